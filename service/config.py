@@ -1,0 +1,65 @@
+"""All settings in one object, read from ``POSEBANK_*`` environment variables (or passed explicitly)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_MODEL_DIR = REPO_ROOT / "models" / "default"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="POSEBANK_", extra="ignore")
+
+    # --- where things are
+    data_dir: Path = Path("./data")
+    model: Path = DEFAULT_MODEL_DIR
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=1, le=65535)
+    log_level: str = "INFO"
+
+    # --- auth
+    admin_token: SecretStr | None = None
+    api_key: SecretStr | None = None
+
+    # --- runtime
+    render_backend: Literal["egl", "osmesa"] = "egl"
+    ort_intra_threads: int = Field(2, ge=1)
+    ort_inter_threads: int = Field(1, ge=1)
+    embed_batch_size: int = Field(32, ge=1)
+
+    # --- templates (defaults for registration; each request may override)
+    views: str = "full-2"
+    inplane_step_deg: float = Field(30.0, gt=0, le=360)
+    render_size: int = Field(320, ge=32, le=2048)
+    crop_margin: float = Field(1.1, ge=1.0, le=3.0)
+
+    # --- matching
+    match_threshold: float = Field(0.2, ge=-1.0, lt=1.0)
+    shortlist: int = Field(512, ge=0)
+
+    # --- limits
+    max_faces: int = Field(1_000_000, ge=1)
+    max_image_pixels: int = Field(40_000_000, ge=1)
+    max_upload_bytes: int = Field(20 * 1024 * 1024, ge=1)
+    max_mesh_bytes: int = Field(200 * 1024 * 1024, ge=1)
+    job_queue_size: int = Field(8, ge=1)
+    max_pending_pose: int = Field(32, ge=1)
+
+    @field_validator("views")
+    @classmethod
+    def _views_parse(cls, value: str) -> str:
+        from service.engine.viewpoints import parse_views
+
+        parse_views(value)
+        return value
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,91 @@
+"""Typed errors. Each carries a stable machine-readable ``code`` and the HTTP status it maps to."""
+
+from __future__ import annotations
+
+
+class PosebankError(Exception):
+    """Base of every error posebank raises on purpose."""
+
+    code = "internal_error"
+    http_status = 500
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.message = message
+
+
+class InvalidInput(PosebankError):
+    code = "invalid_input"
+    http_status = 422
+
+
+class PayloadTooLarge(InvalidInput):
+    code = "payload_too_large"
+    http_status = 413
+
+
+class MeshError(InvalidInput):
+    code = "invalid_mesh"
+
+
+class UnsupportedMeshFormat(MeshError):
+    code = "unsupported_mesh_format"
+
+
+class NotAMesh(MeshError):
+    code = "not_a_mesh"
+
+
+class EmptyMesh(MeshError):
+    code = "empty_mesh"
+
+
+class NonFiniteVertices(MeshError):
+    code = "non_finite_vertices"
+
+
+class ZeroExtent(MeshError):
+    code = "zero_extent"
+
+
+class TooManyFaces(MeshError):
+    code = "too_many_faces"
+
+
+class ObjectNotFound(PosebankError):
+    code = "object_not_found"
+    http_status = 404
+
+
+class NoObjects(PosebankError):
+    code = "no_objects"
+    http_status = 409
+
+
+class ModelError(PosebankError):
+    """The feature model directory is missing, malformed or unusable."""
+
+    code = "model_error"
+    http_status = 500
+
+
+class BankMismatch(PosebankError):
+    """A template bank was built with another feature model (hash differs)."""
+
+    code = "bank_model_mismatch"
+    http_status = 409
+
+
+class NotReady(PosebankError):
+    code = "not_ready"
+    http_status = 503
+
+
+class Overloaded(PosebankError):
+    code = "overloaded"
+    http_status = 503
+
+
+class RenderError(PosebankError):
+    code = "render_error"
+    http_status = 500
