@@ -42,6 +42,7 @@ class Settings(BaseSettings):
     # --- matching
     match_threshold: float = Field(0.2, ge=-1.0, lt=1.0)
     shortlist: int = Field(512, ge=0)
+    match_cells: int = Field(3, ge=1, le=16)
 
     # --- limits
     max_faces: int = Field(1_000_000, ge=1)
@@ -50,6 +51,9 @@ class Settings(BaseSettings):
     max_mesh_bytes: int = Field(200 * 1024 * 1024, ge=1)
     job_queue_size: int = Field(8, ge=1)
     max_pending_pose: int = Field(32, ge=1)
+    # Threads that decode + estimate /pose requests; ORT already spreads one request over
+    # ort_intra_threads cores, so more than a couple only adds contention.
+    pose_threads: int = Field(2, ge=1)
 
     @field_validator("views")
     @classmethod

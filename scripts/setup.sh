@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# One-step install on a fresh Debian machine: headless GL libraries, a venv in .venv, posebank with
+# every extra (runtime, export/train side with the CPU torch wheel, test tools). Safe to re-run.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+GL_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6"
+missing=$(for p in $GL_PACKAGES; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
+if [ -n "$missing" ]; then
+  if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
+  $SUDO apt-get update -qq
+  # shellcheck disable=SC2086
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends $missing
+fi
+
+PYTHON=${PYTHON:-python3.11}
+command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
+[ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+# torch is pinned to 2.13.0 (the CPU wheel on this machine's disk) in pyproject.toml.
+.venv/bin/python -m pip install -q -e ".[train,dev]"
+echo "posebank installed in .venv ($(.venv/bin/python -c 'import service; print(service.__version__)'))"

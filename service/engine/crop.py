@@ -1,0 +1,158 @@
+"""Crops: one function for queries and templates, plus the paper's GT-pose crop for evaluation only.
+
+Boxes are ``[x, y, w, h]`` in pixels, origin top-left. A crop is a square of side ``margin · max(w, h)``
+centred on the box; parts outside the image are zero-padded (never clipped, which would distort it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from service.engine.checks import check_shape
+from service.errors import InvalidInput
+
+
+@dataclass(frozen=True)
+class CropBox:
+    """Integer square region of the source image that became the crop.
+
+    Attributes:
+        x0, y0: top-left corner in source pixels (may be negative: padded).
+        side: side length in source pixels.
+        size: side length of the output crop in pixels.
+    """
+
+    x0: int
+    y0: int
+    side: int
+    size: int
+
+    @property
+    def centre(self) -> np.ndarray:
+        """(2,) centre (u, v) of the square in source pixels."""
+        return np.array([self.x0 + self.side / 2, self.y0 + self.side / 2])
+
+
+def validate_box(box: np.ndarray, image_shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """Check a box [x, y, w, h]: finite, positive size, and overlapping the image when its shape is given."""
+    box = np.asarray(box, dtype=np.float64).reshape(-1)
+    if box.shape != (4,) or not np.all(np.isfinite(box)):
+        raise InvalidInput(f"bbox must be 4 finite numbers [x, y, w, h], got {box.tolist()}")
+    if box[2] < 1 or box[3] < 1:
+        raise InvalidInput(f"bbox width and height must be >= 1 pixel, got w={box[2]:g}, h={box[3]:g}")
+    if image_shape is not None:
+        height, width = image_shape[:2]
+        if box[0] >= width or box[1] >= height or box[0] + box[2] <= 0 or box[1] + box[3] <= 0:
+            raise InvalidInput(f"bbox {box.tolist()} does not overlap the {width}x{height} image")
+        if box[2] > 4 * width or box[3] > 4 * height:
+            raise InvalidInput(f"bbox {box.tolist()} is more than 4x the {width}x{height} image")
+    return box
+
+
+def square_box(box: np.ndarray, margin: float) -> CropBox:
+    """The integer square region around ``box`` (side = margin · max(w, h)), output size unset (0)."""
+    box = np.asarray(box, dtype=np.float64)
+    side = max(1, int(round(margin * max(box[2], box[3]))))
+    cx, cy = box[0] + box[2] / 2, box[1] + box[3] / 2
+    return CropBox(x0=int(round(cx - side / 2)), y0=int(round(cy - side / 2)), side=side, size=0)
+
+
+def square_crop(image: np.ndarray, box: np.ndarray, size: int, margin: float = 1.1) -> tuple[np.ndarray, CropBox]:
+    """Square crop around ``box`` resized to ``size`` × ``size``; outside the image is zero.
+
+    Args:
+        image: (H, W, 3) uint8 RGB or (H, W) bool/uint8 mask.
+        box: (4,) [x, y, w, h] in pixels.
+        size: output side in pixels.
+        margin: square side as a multiple of max(w, h).
+
+    Returns:
+        The crop ((size, size, 3) uint8, or (size, size) of the input dtype for a mask; bool masks are
+        resized by area and thresholded at 0.5) and the CropBox it came from.
+    """
+    box = validate_box(box)
+    region = square_box(box, margin)
+    height, width = image.shape[:2]
+    is_bool = image.dtype == bool
+    src = image.view(np.uint8) * 255 if is_bool else image
+    padded = np.zeros((region.side, region.side) + src.shape[2:], dtype=src.dtype)
+    sx0, sy0 = max(region.x0, 0), max(region.y0, 0)
+    sx1, sy1 = min(region.x0 + region.side, width), min(region.y0 + region.side, height)
+    if sx1 > sx0 and sy1 > sy0:
+        padded[sy0 - region.y0 : sy1 - region.y0, sx0 - region.x0 : sx1 - region.x0] = src[sy0:sy1, sx0:sx1]
+    interpolation = cv2.INTER_AREA if region.side > size else cv2.INTER_LINEAR
+    crop = cv2.resize(padded, (size, size), interpolation=interpolation)
+    if is_bool:
+        crop = crop >= 128
+    return crop, CropBox(region.x0, region.y0, region.side, size)
+
+
+def mask_bbox(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool → (4,) [x, y, w, h] of its True pixels; raises InvalidInput when empty."""
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        raise InvalidInput("mask is empty")
+    return np.array([xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1], dtype=np.float64)
+
+
+def mask_to_grid(mask: np.ndarray, grid: tuple[int, int], min_coverage: float = 0.25) -> np.ndarray:
+    """The matching mask: cells of the descriptor grid covered by at least ``min_coverage`` of the mask.
+
+    Args:
+        mask: (S, S) or (N, S, S) bool crop masks.
+        grid: (H, W) descriptor grid.
+
+    Returns:
+        (H, W) or (N, H, W) bool.
+    """
+    masks = np.asarray(mask)
+    single = masks.ndim == 2
+    masks = masks[None] if single else masks
+    height, width = grid
+    coverage = np.stack(
+        [cv2.resize(m.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA) for m in masks]
+    )
+    out = coverage >= min_coverage
+    return out[0] if single else out
+
+
+def gt_pose_crop(
+    image: np.ndarray,
+    K: np.ndarray,
+    R_m2c: np.ndarray,
+    t_m2c_mm: np.ndarray,
+    size: int,
+    box_mm: float = 200.0,
+    interpolation: int = cv2.INTER_LINEAR,
+) -> np.ndarray:
+    """The paper's GT-pose crop (Wohlhart & Lepetit; method-spec §5) — evaluation of the paper protocol only.
+
+    A ``box_mm`` square centred on the object origin, facing the camera, with its "up" along the object's
+    +z axis as seen by the camera, is projected with K and perspective-warped to ``size`` × ``size``. The
+    ground truth thus fixes translation, scale and in-plane rotation of the crop.
+
+    Args:
+        image: (H, W, 3) uint8 or (H, W) mask.
+        K: (3, 3) intrinsics.
+        R_m2c: (3, 3) ground-truth rotation. t_m2c_mm: (3,) ground-truth translation in mm.
+    """
+    check_shape(K, (3, 3), "K")
+    check_shape(R_m2c, (3, 3), "R_m2c")
+    origin = np.asarray(t_m2c_mm, dtype=np.float64).reshape(3)
+    up = np.asarray(R_m2c, dtype=np.float64) @ np.array([0.0, 0.0, 1.0])
+    right = np.cross(origin, up)
+    up = np.cross(right, origin)  # make "up" perpendicular to the line of sight
+    up *= (box_mm / 2) / np.linalg.norm(up)
+    right *= (box_mm / 2) / np.linalg.norm(right)
+    # image y grows downwards, so the corner "origin + up" is at the top.
+    corners = np.stack([origin + up - right, origin + up + right, origin - up + right, origin - up - right])
+    projected = (np.asarray(K, dtype=np.float64) @ corners.T).T
+    src = (projected[:, :2] / projected[:, 2:3]).astype(np.float32)
+    dst = np.array([[0, 0], [size, 0], [size, size], [0, size]], dtype=np.float32)
+    H = cv2.getPerspectiveTransform(src, dst)
+    src_image = image.astype(np.uint8) * 255 if image.dtype == bool else image
+    out = cv2.warpPerspective(src_image, H, (size, size), flags=interpolation, borderMode=cv2.BORDER_CONSTANT)
+    return out >= 128 if image.dtype == bool else out

@@ -1,0 +1,244 @@
+"""The pose engine: the whole data path in one place.
+
+Registration: mesh → views → renders (RenderWorker) → in-plane crops → ONNX descriptors → TemplateBank.
+Query: image + box → square crop → ONNX descriptors → masked matching against every served template →
+template pose → off-axis correction (with K) → rotation, quaternion and translation.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.config import Settings
+from service.engine.bank import TemplateBank
+from service.engine.crop import mask_to_grid, square_crop, validate_box
+from service.engine.geometry import ray_alignment_rotation, rotmat_to_quat, translation_from_boxes
+from service.engine.matching import BankIndex, PreparedBank, match, prepare_bank
+from service.engine.templates import TemplateSpec, iter_template_crops, render_setup
+from service.engine.viewpoints import template_rotations
+from service.errors import InvalidInput, ObjectNotFound
+from service.inference.onnx_model import FeatureModel
+
+logger = logging.getLogger(__name__)
+
+Progress = Callable[[str, float], None]
+
+
+@dataclass
+class Candidate:
+    """One pose hypothesis.
+
+    Attributes:
+        R_m2c: (3, 3) object→camera rotation, OpenCV axes. ``frame`` says which camera: ``"camera"`` (the
+            full image's, when K was given) or ``"crop"`` (a virtual camera looking through the crop centre).
+        quaternion: (4,) (w, x, y, z) of R_m2c.
+        translation_mm: (3,) t_m2c in mm in the full camera frame, only when K was given.
+    """
+
+    object_id: str
+    object_name: str
+    template_index: int
+    score: float
+    R_m2c: np.ndarray
+    quaternion: np.ndarray
+    frame: str
+    translation_mm: np.ndarray | None
+
+
+@dataclass
+class PoseEstimate:
+    candidates: list[Candidate]
+    timing_ms: dict[str, float]
+
+    @property
+    def best(self) -> Candidate:
+        return self.candidates[0]
+
+
+@dataclass
+class _Served:
+    name: str
+    bank: TemplateBank
+    prepared: PreparedBank
+
+
+class PoseEngine:
+    """Holds the feature model and every served bank; thread-safe for concurrent ``estimate`` calls."""
+
+    def __init__(self, model: FeatureModel, settings: Settings | None = None):
+        self.model = model
+        self.settings = settings or Settings()
+        self._lock = threading.Lock()
+        self._served: dict[str, _Served] = {}
+        self._order: list[str] = []
+        self._index = BankIndex.build([], cells=self.settings.match_cells)
+
+    # ---------------------------------------------------------------- registry
+    @property
+    def model_info(self) -> dict[str, str]:
+        return {"name": self.model.name, "hash": self.model.hash}
+
+    @property
+    def object_ids(self) -> list[str]:
+        return list(self._order)
+
+    @property
+    def template_count(self) -> int:
+        return len(self._index)
+
+    def add_bank(self, object_id: str, name: str, bank: TemplateBank) -> None:
+        """Serve ``bank`` from the next request on (replaces an object with the same id)."""
+        if bank.model_hash != self.model.hash:
+            raise InvalidInput(f"bank for {object_id} was built with another model ({bank.model_hash[:12]})")
+        if bank.descriptors.shape[1:3] != self.model.grid:
+            raise InvalidInput(f"bank grid {bank.descriptors.shape[1:3]} != model grid {self.model.grid}")
+        prepared = prepare_bank(bank.descriptors, bank.masks, self.settings.match_cells)
+        with self._lock:
+            self._served[object_id] = _Served(name, bank, prepared)
+            if object_id not in self._order:
+                self._order.append(object_id)
+            self._rebuild_index()
+
+    def remove(self, object_id: str) -> None:
+        with self._lock:
+            if self._served.pop(object_id, None) is None:
+                raise ObjectNotFound(f"object {object_id} is not served")
+            self._order.remove(object_id)
+            self._rebuild_index()
+
+    def _rebuild_index(self) -> None:
+        # Readers take a reference to the old index, so swapping it in is atomic for them.
+        entries = [(oid, self._served[oid].name, self._served[oid].prepared) for oid in self._order]
+        self._index = BankIndex.build(entries, cells=self.settings.match_cells)
+
+    # ---------------------------------------------------------------- registration
+    def build_bank(self, mesh, spec: TemplateSpec, worker, progress: Progress | None = None,
+                   keep_previews: bool = False) -> tuple[TemplateBank, np.ndarray | None]:
+        """Render, crop and embed every template of ``mesh``.
+
+        Args:
+            mesh: a loaded ``service.engine.mesh.Mesh`` (mm, centred).
+            spec: template set; its crop size is replaced by the model's input size.
+            worker: the RenderWorker that owns the GL context.
+            progress: called with ("rendering" | "embedding", fraction 0..1).
+            keep_previews: also return the in-plane-0 crop of every view, (V, S, S, 3) uint8.
+
+        Returns:
+            (bank, previews or None).
+        """
+        report = progress or (lambda stage, fraction: None)
+        spec = TemplateSpec(**{**spec.to_dict(), "crop_size": self.model.input_size})
+        setup = render_setup(spec, mesh.diameter_mm)
+        started = time.perf_counter()
+        renders = worker.render_views(mesh, setup.R_m2c, np.array([0.0, 0.0, setup.distance_mm]), setup.K,
+                                      setup.size, setup.size, progress=lambda f: report("rendering", f))
+        rendered = time.perf_counter()
+        descriptors, masks, views, angles, boxes, previews = [], [], [], [], [], []
+        for view, crops in iter_template_crops(renders, setup, spec):
+            descriptors.append(self.model.embed(crops.crops, self.settings.embed_batch_size).astype(np.float16))
+            masks.append(mask_to_grid(crops.masks, self.model.grid))
+            views.append(np.full(len(crops.angles), view, np.int32))
+            angles.append(crops.angles)
+            boxes.append(crops.boxes)
+            if keep_previews:
+                previews.append(crops.crops[0])
+            report("embedding", (view + 1) / len(renders))
+        del renders
+        R_m2c = template_rotations(setup.R_m2c, angles[0])
+        bank = TemplateBank(
+            descriptors=np.concatenate(descriptors),
+            masks=np.concatenate(masks),
+            R_m2c=R_m2c,
+            view_index=np.concatenate(views),
+            inplane_deg=np.concatenate(angles),
+            boxes=np.concatenate(boxes).astype(np.float32),
+            meta={
+                "model_hash": self.model.hash,
+                "model_name": self.model.name,
+                "focal_px": setup.focal_px,
+                "distance_mm": setup.distance_mm,
+                "principal_point": setup.principal_point.tolist(),
+                "diameter_mm": float(mesh.diameter_mm),
+                "spec": spec.to_dict(),
+                "render_s": round(rendered - started, 3),
+                "embed_s": round(time.perf_counter() - rendered, 3),
+            },
+        )
+        logger.info("built %d templates for %s: render %.1fs, crop+embed %.1fs", len(bank), mesh.name,
+                    bank.meta["render_s"], bank.meta["embed_s"])
+        return bank, (np.stack(previews) if keep_previews else None)
+
+    # ---------------------------------------------------------------- query
+    def estimate(self, image: np.ndarray, bbox=None, K=None, mask=None, object_ids: list[str] | None = None,
+                 top_k: int = 1) -> PoseEstimate:
+        """Pose of the object in ``image``.
+
+        Args:
+            image: (H, W, 3) uint8 RGB: a crop of the object, or a full image with ``bbox``.
+            bbox: (4,) [x, y, w, h] of the object in ``image``; None means the whole image is the crop.
+            K: (3, 3) intrinsics of ``image``; gives rotations in the camera frame and a translation.
+            mask: optional (H, W) bool object mask; background pixels are blacked out like templates.
+            object_ids: restrict the search to these objects.
+            top_k: number of candidates returned.
+        """
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise InvalidInput(f"image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
+        height, width = image.shape[:2]
+        box = validate_box([0, 0, width, height] if bbox is None else bbox, image.shape)
+        if mask is not None:
+            if mask.shape != (height, width):
+                raise InvalidInput(f"mask shape {mask.shape} must equal the image's {(height, width)}")
+            image = image * mask[..., None].astype(np.uint8)
+        K = None if K is None else _check_K(K)
+        crop, crop_box = square_crop(image, box, self.model.input_size, self.settings.crop_margin)
+        t1 = time.perf_counter()
+        query = self.model.embed(crop[None])[0]
+        t2 = time.perf_counter()
+        index = self._index
+        matches = match(query, index, top_k, object_ids, self.settings.match_threshold, self.settings.shortlist)
+        t3 = time.perf_counter()
+        R_align = ray_alignment_rotation(K, crop_box.centre) if K is not None else None
+        candidates = []
+        for m in matches:
+            entry = index.objects[m.object_slot]
+            served = self._served.get(entry.object_id)
+            if served is None:  # removed between matching and here
+                continue
+            candidates.append(self._candidate(entry.object_id, served, m.template_index, m.score, box, K, R_align))
+        timings.update(crop=(t1 - t0) * 1e3, features=(t2 - t1) * 1e3, match=(t3 - t2) * 1e3,
+                       pose=(time.perf_counter() - t3) * 1e3)
+        return PoseEstimate(candidates, {k: round(v, 3) for k, v in timings.items()})
+
+    def _candidate(self, object_id: str, served: _Served, template: int, score: float, box: np.ndarray,
+                   K: np.ndarray | None, R_align: np.ndarray | None) -> Candidate:
+        bank = served.bank
+        R_crop = bank.R_m2c[template]
+        translation = None
+        if K is None:
+            R, frame = R_crop, "crop"
+        else:
+            R, frame = R_align.T @ R_crop, "camera"
+            template_box = bank.boxes[template].astype(np.float64)
+            offset = template_box[:2] + template_box[2:] / 2 - np.asarray(bank.meta["principal_point"])
+            translation = translation_from_boxes(K, box, template_box, bank.meta["focal_px"],
+                                                 bank.meta["distance_mm"], offset)
+        return Candidate(object_id, served.name, int(template), float(score), R, rotmat_to_quat(R), frame,
+                         translation)
+
+
+def _check_K(K) -> np.ndarray:
+    K = np.asarray(K, dtype=np.float64)
+    if K.size != 9 or not np.all(np.isfinite(K)):
+        raise InvalidInput("K must be 9 finite numbers (3x3 row-major)")
+    K = K.reshape(3, 3)
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-6 or np.any(K[2, :2] != 0):
+        raise InvalidInput(f"K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0, got {K.tolist()}")
+    return K
