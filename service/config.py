@@ -34,8 +34,10 @@ class Settings(BaseSettings):
     embed_batch_size: int = Field(32, ge=1)
 
     # --- templates (defaults for registration; each request may override)
-    views: str = "full-2"
-    inplane_step_deg: float = Field(30.0, gt=0, le=360)
+    # full-1 (162 views) x 18 in-plane copies = 2916 templates covers every rotation within 13.6 deg
+    # (full-2 x 12 needs 7704 for 15.4 deg): see docs/templates.md.
+    views: str = "full-1"
+    inplane_step_deg: float = Field(20.0, gt=0, le=360)
     render_size: int = Field(320, ge=32, le=2048)
     crop_margin: float = Field(1.1, ge=1.0, le=3.0)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -99,7 +100,7 @@ def load_bank(path: str | Path, expected_model_hash: str | None = None) -> Templ
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(bytes(data["meta_json"]).decode())
             arrays = {name: data[name] for name in _ARRAYS}
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise InvalidInput(f"{path} is not a readable template bank: {exc}") from exc
     if meta.get("format_version") != BANK_FORMAT_VERSION:
         raise InvalidInput(f"{path}: bank format {meta.get('format_version')} != {BANK_FORMAT_VERSION}")

@@ -30,15 +30,19 @@ class TemplateSpec:
         crop_margin: crop side as a multiple of the silhouette box's longer side (same as queries).
         distance_factor: camera distance as a multiple of the object diameter.
         fill: fraction of the render the object diameter spans, leaving room for rotated copies.
+        metric_crop_mm: None for silhouette-box crops (queries come from boxes: the product). A size in mm
+            gives the paper's GT-pose crop instead (method-spec §5): a square of that metric size at the
+            object's depth, centred on its origin; used by the ``paper`` evaluation protocol only.
     """
 
-    views: str = "full-2"
-    inplane_step_deg: float = 30.0
+    views: str = "full-1"
+    inplane_step_deg: float = 20.0
     render_size: int = 320
     crop_size: int = 224
     crop_margin: float = 1.1
     distance_factor: float = 4.0
     fill: float = 0.6
+    metric_crop_mm: float | None = None
 
     def __post_init__(self) -> None:
         parse_views(self.views)
@@ -104,15 +108,23 @@ class ViewCrops:
 
 
 def inplane_crops(rgb: np.ndarray, mask: np.ndarray, principal_point: np.ndarray, angles_deg: np.ndarray,
-                  crop_size: int, crop_margin: float) -> ViewCrops:
-    """Cut each in-plane copy of one render with the same crop function queries use."""
+                  crop_size: int, crop_margin: float, fixed_side_px: float | None = None) -> ViewCrops:
+    """Cut each in-plane copy of one render with the same crop function queries use.
+
+    With ``fixed_side_px`` the crop is that square around the principal point (the GT-pose crop of a
+    template, whose origin is on the axis) instead of the silhouette box times the margin.
+    """
     crops, masks, boxes = [], [], []
     for angle in angles_deg:
         rotated_rgb = rotate_about(rgb, principal_point, angle)
         rotated_mask = rotate_about(mask, principal_point, angle, nearest=True)
         box = mask_bbox(rotated_mask)
-        crop, _ = square_crop(rotated_rgb, box, crop_size, crop_margin)
-        crop_mask, _ = square_crop(rotated_mask, box, crop_size, crop_margin)
+        crop_box, margin = box, crop_margin
+        if fixed_side_px is not None:
+            crop_box = np.array([*(principal_point - fixed_side_px / 2), fixed_side_px, fixed_side_px])
+            margin = 1.0
+        crop, _ = square_crop(rotated_rgb, crop_box, crop_size, margin)
+        crop_mask, _ = square_crop(rotated_mask, crop_box, crop_size, margin)
         crops.append(crop)
         masks.append(crop_mask)
         boxes.append(box)
@@ -122,8 +134,11 @@ def inplane_crops(rgb: np.ndarray, mask: np.ndarray, principal_point: np.ndarray
 def iter_template_crops(renders: list, setup: RenderSetup, spec: TemplateSpec) -> Iterator[tuple[int, ViewCrops]]:
     """Yield (view index, its in-plane crops) for every render; a view with an empty silhouette fails loudly."""
     angles = inplane_angles(spec.inplane_step_deg)
+    fixed_side = None
+    if spec.metric_crop_mm is not None:
+        fixed_side = setup.focal_px * spec.metric_crop_mm / setup.distance_mm
     for view, render in enumerate(renders):
         if not render.mask.any():
             raise InvalidInput(f"view {view} rendered an empty silhouette; is the mesh degenerate?")
         yield view, inplane_crops(render.rgb, render.mask, setup.principal_point, angles,
-                                  spec.crop_size, spec.crop_margin)
+                                  spec.crop_size, spec.crop_margin, fixed_side)

@@ -1,0 +1,204 @@
+"""bank: npz round trip without pickle, atomic writes, model-hash check, unreadable files."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.engine.bank import BANK_FORMAT_VERSION, TemplateBank, load_bank, save_bank
+from service.engine.checks import ShapeError
+from service.engine.matching import l2_normalise
+from service.errors import BankMismatch, InvalidInput
+
+MODEL_HASH = "ab" * 32
+
+
+def make_bank(n: int = 6, seed: int = 0, model_hash: str = MODEL_HASH) -> TemplateBank:
+    rng = np.random.default_rng(seed)
+    q, _ = np.linalg.qr(rng.normal(size=(n, 3, 3)))
+    return TemplateBank(
+        descriptors=l2_normalise(rng.normal(size=(n, 4, 5, 8))).astype(np.float32),
+        masks=rng.random((n, 4, 5)) < 0.5,
+        R_m2c=q,
+        view_index=np.arange(n) // 2,
+        inplane_deg=np.tile([0.0, 180.0], n // 2),
+        boxes=rng.uniform(0, 100, size=(n, 4)),
+        meta={
+            "model_hash": model_hash,
+            "model_name": "tiny",
+            "focal_px": 400.0,
+            "distance_mm": 612.5,
+            "render_size": 256,
+            "views": "upper-0",
+            "inplane_step_deg": 180.0,
+            "crop_margin": 1.1,
+            "diameter_mm": 123.4,
+            "name": "box é",
+        },
+    )
+
+
+def test_round_trip(tmp_path: Path):
+    bank = make_bank()
+    path = tmp_path / "nested" / "dir" / "bank.npz"
+    save_bank(path, bank)
+    loaded = load_bank(path, expected_model_hash=MODEL_HASH)
+    assert len(loaded) == len(bank)
+    assert loaded.descriptors.dtype == np.float16
+    np.testing.assert_array_equal(loaded.descriptors, bank.descriptors.astype(np.float16))
+    np.testing.assert_allclose(loaded.descriptors, bank.descriptors, atol=1e-3)
+    assert loaded.masks.dtype == bool
+    np.testing.assert_array_equal(loaded.masks, bank.masks)
+    assert loaded.R_m2c.dtype == np.float64
+    np.testing.assert_array_equal(loaded.R_m2c, bank.R_m2c)
+    assert loaded.view_index.dtype == np.int32
+    np.testing.assert_array_equal(loaded.view_index, bank.view_index)
+    assert loaded.inplane_deg.dtype == np.float32
+    np.testing.assert_array_equal(loaded.inplane_deg, bank.inplane_deg.astype(np.float32))
+    assert loaded.boxes.dtype == np.float32
+    np.testing.assert_array_equal(loaded.boxes, bank.boxes.astype(np.float32))
+    assert loaded.meta == dict(bank.meta, format_version=BANK_FORMAT_VERSION)
+    assert loaded.model_hash == MODEL_HASH
+    # saving does not alter the bank in memory
+    assert "format_version" not in bank.meta
+
+
+def test_round_trip_without_hash_check(tmp_path: Path):
+    save_bank(tmp_path / "b.npz", make_bank(model_hash="cd" * 32))
+    assert load_bank(tmp_path / "b.npz").model_hash == "cd" * 32
+
+
+def test_file_has_no_pickle(tmp_path: Path):
+    path = tmp_path / "bank.npz"
+    save_bank(path, make_bank())
+    with np.load(path, allow_pickle=False) as data:
+        names = set(data.files)
+        assert {"descriptors", "masks", "R_m2c", "view_index", "inplane_deg", "boxes", "meta_json"} <= names
+        for name in names:
+            assert data[name].dtype != object
+        json.loads(bytes(data["meta_json"]).decode())
+
+
+def test_atomic_write_leaves_no_temp_file(tmp_path: Path):
+    path = tmp_path / "bank.npz"
+    save_bank(path, make_bank(seed=1))
+    save_bank(path, make_bank(seed=2))  # overwrite in place
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bank.npz"]
+    np.testing.assert_array_equal(load_bank(path).masks, make_bank(seed=2).masks)
+
+
+def test_failing_write_keeps_old_file(tmp_path: Path, monkeypatch):
+    path = tmp_path / "bank.npz"
+    old = make_bank(seed=3)
+    save_bank(path, old)
+    before = path.read_bytes()
+
+    def broken_savez(fh, **arrays):
+        fh.write(b"PK\x03\x04 half a zip")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", broken_savez)
+    with pytest.raises(OSError, match="disk full"):
+        save_bank(path, make_bank(seed=4))
+    monkeypatch.undo()
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bank.npz"]
+    np.testing.assert_array_equal(load_bank(path).masks, old.masks)
+
+
+def test_hash_mismatch(tmp_path: Path):
+    path = tmp_path / "bank.npz"
+    save_bank(path, make_bank())
+    other = "ef" * 32
+    with pytest.raises(BankMismatch) as info:
+        load_bank(path, expected_model_hash=other)
+    message = str(info.value)
+    assert MODEL_HASH[:12] in message and other[:12] in message
+    assert "tiny" in message and "rebuild" in message
+    assert str(path) in message
+
+
+def test_garbage_file(tmp_path: Path):
+    path = tmp_path / "bank.npz"
+    path.write_bytes(b"this is not a bank\x00\x01\x02" * 10)
+    with pytest.raises(InvalidInput):
+        load_bank(path)
+
+
+def test_missing_file(tmp_path: Path):
+    with pytest.raises(InvalidInput):
+        load_bank(tmp_path / "absent.npz")
+
+
+def test_truncated_bank_file(tmp_path: Path):
+    path = tmp_path / "bank.npz"
+    save_bank(path, make_bank())
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InvalidInput):
+        load_bank(path)
+
+
+def test_empty_bank_file(tmp_path: Path):
+    path = tmp_path / "bank.npz"
+    path.write_bytes(b"")
+    with pytest.raises(InvalidInput):
+        load_bank(path)
+
+
+def test_corrupted_member_in_bank_file(tmp_path: Path):
+    path = tmp_path / "bank.npz"
+    save_bank(path, make_bank())
+    data = bytearray(path.read_bytes())
+    start = data.index(b"\x93NUMPY") + 200  # inside the first array's payload
+    data[start : start + 16] = bytes(16)
+    path.write_bytes(bytes(data))
+    with pytest.raises(InvalidInput):
+        load_bank(path)
+
+
+def test_npz_without_bank_arrays(tmp_path: Path):
+    path = tmp_path / "other.npz"
+    np.savez(path, x=np.arange(3))
+    with pytest.raises(InvalidInput):
+        load_bank(path)
+
+
+def test_pickled_npz_is_refused(tmp_path: Path):
+    path = tmp_path / "pickled.npz"
+    bank = make_bank()
+    arrays = {name: getattr(bank, name) for name in ("descriptors", "masks", "R_m2c", "view_index", "inplane_deg",
+                                                     "boxes")}
+    np.savez(path, meta_json=np.array([{"format_version": 1}], dtype=object), **arrays)
+    with pytest.raises(InvalidInput):
+        load_bank(path)
+
+
+def test_wrong_format_version(tmp_path: Path):
+    path = tmp_path / "bank.npz"
+    save_bank(path, make_bank())
+    with zipfile.ZipFile(path) as zf:
+        contents = {name: zf.read(name) for name in zf.namelist()}
+    with np.load(path) as data:
+        arrays = {name: data[name] for name in data.files}
+    meta = json.loads(bytes(arrays["meta_json"]).decode())
+    meta["format_version"] = 99
+    arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    np.savez(path, **arrays)
+    assert contents  # the original was a zip of .npy members
+    with pytest.raises(InvalidInput, match="format"):
+        load_bank(path)
+
+
+def test_template_bank_checks_shapes():
+    bank = make_bank()
+    with pytest.raises(ShapeError):
+        TemplateBank(bank.descriptors, bank.masks[:, :3], bank.R_m2c, bank.view_index, bank.inplane_deg, bank.boxes)
+    with pytest.raises(ShapeError):
+        TemplateBank(bank.descriptors, bank.masks, bank.R_m2c[:-1], bank.view_index, bank.inplane_deg, bank.boxes)
+    with pytest.raises(ShapeError):
+        TemplateBank(bank.descriptors, bank.masks, bank.R_m2c, bank.view_index, bank.inplane_deg, bank.boxes[:, :3])

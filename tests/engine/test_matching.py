@@ -1,0 +1,284 @@
+"""matching: vectorised score = literal reference, match() ranking, restriction, shortlist, index layout."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.engine.checks import ShapeError
+from service.engine.matching import (
+    BankIndex,
+    coarse_query_vector,
+    coarse_template_vectors,
+    exact_scores,
+    l2_normalise,
+    match,
+    prepare_bank,
+    score_reference,
+)
+from service.errors import InvalidInput, NoObjects, ObjectNotFound
+
+H, W, D = 6, 6, 8
+
+
+def random_descriptors(rng, n, h=H, w=W, d=D) -> np.ndarray:
+    return l2_normalise(rng.normal(size=(n, h, w, d))).astype(np.float32)
+
+
+def random_masks(rng, n, h=H, w=W, p=0.6) -> np.ndarray:
+    masks = rng.random((n, h, w)) < p
+    masks[:, h // 2, w // 2] = True  # never empty unless a test wants it
+    return masks
+
+
+def make_index(rng, sizes=(("a", 30), ("b", 20), ("c", 25)), cells=3):
+    banks, raw = [], {}
+    for object_id, n in sizes:
+        desc, masks = random_descriptors(rng, n), random_masks(rng, n)
+        raw[object_id] = (desc, masks)
+        banks.append((object_id, object_id.upper(), prepare_bank(desc, masks, cells)))
+    return BankIndex.build(banks, cells=cells), raw
+
+
+def all_templates(raw):
+    desc = np.concatenate([d for d, _ in raw.values()])
+    masks = np.concatenate([m for _, m in raw.values()])
+    return desc, masks
+
+
+# ------------------------------------------------------------------------------------------- l2_normalise
+
+
+def test_l2_normalise():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(5, 3, 7))
+    x[1, 2] = 0.0
+    y = l2_normalise(x)
+    norms = np.linalg.norm(y, axis=-1)
+    norms_expected = np.ones((5, 3))
+    norms_expected[1, 2] = 0.0
+    np.testing.assert_allclose(norms, norms_expected, atol=1e-12)
+    assert np.all(np.isfinite(y)) and not y[1, 2].any()
+    np.testing.assert_allclose(y[0, 0], x[0, 0] / np.linalg.norm(x[0, 0]))
+    z = l2_normalise(x, axis=0)
+    np.testing.assert_allclose(np.linalg.norm(z, axis=0), 1.0, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------------- exact score
+
+
+@pytest.mark.parametrize("threshold", [-1.0, 0.0, 0.2, 0.5])
+def test_exact_scores_equal_reference(threshold):
+    rng = np.random.default_rng(1)
+    n = 12
+    desc = random_descriptors(rng, n)
+    masks = random_masks(rng, n)
+    masks[3] = False  # empty mask scores 0
+    masks[4] = True  # full mask
+    query = random_descriptors(rng, 1)[0]
+    # make some cosines large so the threshold matters
+    desc[5] = l2_normalise(query + 0.3 * rng.normal(size=query.shape)).astype(np.float32)
+    fast = exact_scores(query.reshape(-1, D), desc.reshape(n, -1, D), masks.reshape(n, -1), threshold)
+    slow = score_reference(query, desc, masks, threshold)
+    assert fast.shape == (n,) and fast.dtype == np.float32
+    np.testing.assert_allclose(fast, slow, atol=1e-5)
+    assert fast[3] == 0.0
+
+
+def test_exact_scores_accepts_float16_descriptors():
+    rng = np.random.default_rng(2)
+    desc = random_descriptors(rng, 6)
+    masks = random_masks(rng, 6)
+    query = random_descriptors(rng, 1)[0]
+    fast16 = exact_scores(query.reshape(-1, D), desc.astype(np.float16).reshape(6, -1, D), masks.reshape(6, -1), -1.0)
+    fast32 = exact_scores(query.reshape(-1, D), desc.reshape(6, -1, D), masks.reshape(6, -1), -1.0)
+    np.testing.assert_allclose(fast16, fast32, atol=2e-3)
+
+
+def test_exact_score_semantics_by_hand():
+    # 2 locations, D = 2: cosines 1 and 0.1; threshold 0.2 keeps the first only; mask counts both
+    query = np.array([[1.0, 0.0], [1.0, 0.0]], np.float32)
+    t = np.array([[[1.0, 0.0], [0.1, np.sqrt(1 - 0.01)]]], np.float32)
+    np.testing.assert_allclose(exact_scores(query, t, np.array([[True, True]]), 0.2), [0.5], atol=1e-6)
+    np.testing.assert_allclose(exact_scores(query, t, np.array([[True, True]]), 0.0), [0.55], atol=1e-6)
+    np.testing.assert_allclose(exact_scores(query, t, np.array([[False, True]]), 0.2), [0.0], atol=1e-6)
+    np.testing.assert_allclose(exact_scores(query, t, np.array([[True, False]]), 0.2), [1.0], atol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------- match
+
+
+def test_match_exhaustive_equals_reference_argmax_and_top_k_order():
+    rng = np.random.default_rng(3)
+    index, raw = make_index(rng)
+    desc, masks = all_templates(raw)
+    query = random_descriptors(rng, 1)[0]
+    reference = score_reference(query, desc, masks, 0.2)
+    best = match(query, index, top_k=1, shortlist=0)
+    assert len(best) == 1 and best[0].row == int(np.argmax(reference))
+    np.testing.assert_allclose(best[0].score, reference.max(), atol=1e-5)
+
+    top = match(query, index, top_k=10, shortlist=0)
+    assert len(top) == 10
+    scores = [m.score for m in top]
+    assert scores == sorted(scores, reverse=True)
+    np.testing.assert_allclose(scores, np.sort(reference)[::-1][:10], atol=1e-5)
+    assert [m.row for m in top] == list(np.argsort(-reference, kind="stable")[:10])
+    for m in top:
+        entry = index.objects[m.object_slot]
+        assert entry.start <= m.row < entry.start + entry.count
+        assert m.template_index == m.row - entry.start
+
+
+def test_match_top_k_larger_than_candidates_returns_all():
+    rng = np.random.default_rng(4)
+    index, raw = make_index(rng)
+    query = random_descriptors(rng, 1)[0]
+    out = match(query, index, top_k=1000, object_ids=["b"], shortlist=0)
+    assert len(out) == 20
+    assert sorted(m.template_index for m in out) == list(range(20))
+
+
+def test_match_object_ids_restriction():
+    rng = np.random.default_rng(5)
+    index, raw = make_index(rng)
+    query = random_descriptors(rng, 1)[0]
+    desc_c, masks_c = raw["c"]
+    reference_c = score_reference(query, desc_c, masks_c, 0.2)
+    out = match(query, index, top_k=5, object_ids=["c"], shortlist=0)
+    slot_c = [o.object_id for o in index.objects].index("c")
+    assert all(m.object_slot == slot_c for m in out)
+    assert out[0].template_index == int(np.argmax(reference_c))
+    # two objects: every result belongs to one of them
+    out = match(query, index, top_k=50, object_ids=["a", "c"], shortlist=0)
+    assert len(out) == 50
+    assert {index.objects[m.object_slot].object_id for m in out} <= {"a", "c"}
+
+
+def test_match_unknown_object_id():
+    rng = np.random.default_rng(6)
+    index, _ = make_index(rng)
+    query = random_descriptors(rng, 1)[0]
+    with pytest.raises(ObjectNotFound) as info:
+        match(query, index, object_ids=["a", "nope"])
+    assert "nope" in str(info.value)
+
+
+def test_match_empty_index():
+    index = BankIndex.build([])
+    assert len(index) == 0
+    with pytest.raises(NoObjects):
+        match(np.zeros((H, W, D), np.float32), index)
+
+
+def test_match_rejects_bad_top_k_and_grid():
+    rng = np.random.default_rng(7)
+    index, _ = make_index(rng)
+    with pytest.raises(InvalidInput):
+        match(random_descriptors(rng, 1)[0], index, top_k=0)
+    with pytest.raises(InvalidInput):
+        match(random_descriptors(rng, 1, h=5)[0], index)
+    with pytest.raises(InvalidInput):
+        match(random_descriptors(rng, 1, d=4)[0], index)
+
+
+@pytest.mark.parametrize("planted", [0, 137, 399])
+def test_shortlist_finds_planted_match(planted):
+    rng = np.random.default_rng(8 + planted)
+    n = 400
+    desc = random_descriptors(rng, n, d=16)
+    masks = random_masks(rng, n)
+    index = BankIndex.build([("obj", "Obj", prepare_bank(desc, masks, cells=3))], cells=3)
+    query = l2_normalise(desc[planted] + 0.25 * rng.normal(size=desc[planted].shape)).astype(np.float32)
+    exhaustive = match(query, index, top_k=1, shortlist=0)[0]
+    staged = match(query, index, top_k=1, shortlist=16)[0]
+    assert exhaustive.row == planted
+    assert staged.row == exhaustive.row
+    np.testing.assert_allclose(staged.score, exhaustive.score, atol=1e-6)
+
+
+def test_query_equal_to_template_finds_it():
+    rng = np.random.default_rng(9)
+    index, raw = make_index(rng, sizes=(("a", 200), ("b", 150)))
+    desc_b, _ = raw["b"]
+    for shortlist in (0, 8):
+        out = match(desc_b[77], index, top_k=3, shortlist=shortlist)
+        assert index.objects[out[0].object_slot].object_id == "b"
+        assert out[0].template_index == 77
+        np.testing.assert_allclose(out[0].score, 1.0, atol=1e-5)
+        assert out[1].score < out[0].score
+        restricted = match(desc_b[77], index, top_k=1, object_ids=["b"], shortlist=shortlist)[0]
+        assert (restricted.row, restricted.template_index) == (out[0].row, 77)
+
+
+def test_shortlist_larger_than_candidates_is_exhaustive():
+    rng = np.random.default_rng(10)
+    index, _ = make_index(rng)
+    query = random_descriptors(rng, 1)[0]
+    a = match(query, index, top_k=5, shortlist=0)
+    b = match(query, index, top_k=5, shortlist=10_000)
+    assert [m.row for m in a] == [m.row for m in b]
+
+
+# --------------------------------------------------------------------------------------- index layout
+
+
+def test_prepare_bank_shapes():
+    rng = np.random.default_rng(11)
+    desc, masks = random_descriptors(rng, 7).astype(np.float16), random_masks(rng, 7)
+    prepared = prepare_bank(desc, masks, cells=3)
+    assert prepared.descriptors.shape == (7, H * W, D) and prepared.descriptors.dtype == np.float32
+    assert prepared.descriptors.flags["C_CONTIGUOUS"]
+    assert prepared.masks.shape == (7, H * W) and prepared.masks.dtype == bool
+    assert prepared.coarse.shape == (7, 3 * 3 * D) and prepared.coarse.dtype == np.float32
+    assert prepared.cells == 3
+    np.testing.assert_array_equal(prepared.descriptors, desc.astype(np.float32).reshape(7, -1, D))
+
+
+def test_prepare_bank_rejects_bad_shapes():
+    rng = np.random.default_rng(12)
+    desc = random_descriptors(rng, 4)
+    with pytest.raises(ShapeError):
+        prepare_bank(desc, random_masks(rng, 3))
+    with pytest.raises(ShapeError):
+        prepare_bank(desc.reshape(4, -1, D), random_masks(rng, 4))
+
+
+def test_bank_index_build_layout():
+    rng = np.random.default_rng(13)
+    index, raw = make_index(rng)
+    assert len(index) == 75
+    assert index.descriptors.shape == (75, H * W, D)
+    assert index.masks.shape == (75, H * W)
+    assert index.coarse.shape == (75, 9 * D)
+    assert [(o.object_id, o.name, o.start, o.count) for o in index.objects] == [
+        ("a", "A", 0, 30), ("b", "B", 30, 20), ("c", "C", 50, 25)]
+    np.testing.assert_array_equal(index.template_object, np.repeat([0, 1, 2], [30, 20, 25]))
+    np.testing.assert_array_equal(index.descriptors[30:50], raw["b"][0].reshape(20, -1, D))
+    np.testing.assert_array_equal(index.rows_for(["c", "a"]), np.r_[50:75, 0:30])
+    assert index.rows_for(None) is None
+
+
+def test_bank_index_rejects_cells_mismatch():
+    rng = np.random.default_rng(14)
+    prepared = prepare_bank(random_descriptors(rng, 3), random_masks(rng, 3), cells=2)
+    with pytest.raises(InvalidInput):
+        BankIndex.build([("x", "X", prepared)], cells=4)
+
+
+def test_coarse_stage_is_unthresholded_score_when_cells_equal_grid():
+    """With one location per cell the stage-1 dot product is exactly the score without threshold."""
+    rng = np.random.default_rng(15)
+    desc, masks = random_descriptors(rng, 10, h=4, w=4), random_masks(rng, 10, h=4, w=4)
+    query = random_descriptors(rng, 1, h=4, w=4)[0]
+    coarse = coarse_template_vectors(desc, masks, cells=4) @ coarse_query_vector(query, cells=4)
+    np.testing.assert_allclose(coarse, score_reference(query, desc, masks, -2.0), atol=1e-5)
+
+
+def test_coarse_query_vector_is_cell_means():
+    rng = np.random.default_rng(16)
+    query = rng.normal(size=(5, 7, 3)).astype(np.float32)
+    v = coarse_query_vector(query, cells=2).reshape(2, 2, 3)
+    # np.array_split: rows [0:3], [3:5]; cols [0:4], [4:7]
+    np.testing.assert_allclose(v[0, 0], query[:3, :4].mean(axis=(0, 1)), atol=1e-6)
+    np.testing.assert_allclose(v[1, 1], query[3:, 4:].mean(axis=(0, 1)), atol=1e-6)

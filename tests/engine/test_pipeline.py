@@ -1,0 +1,161 @@
+"""End-to-end engine tests: real renders, the real untrained backbone, matching, pose and translation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.config import Settings
+from service.engine.bank import load_bank, save_bank
+from service.engine.crop import mask_bbox
+from service.engine.geometry import geodesic_deg, look_at_R_m2c, quat_to_rotmat, ray_alignment_rotation, rot_z_deg
+from service.engine.mesh import load_mesh
+from service.engine.render import RenderWorker
+from service.engine.templates import TemplateSpec
+from service.errors import BankMismatch, InvalidInput, NoObjects, ObjectNotFound
+from service.inference.onnx_model import FeatureModel
+from service.pipeline import PoseEngine
+
+REPO = Path(__file__).resolve().parents[2]
+LMO = REPO.parent / "shared" / "data" / "lmo_bop"
+MODEL_DIR = REPO / "models" / "effnet-lite0-none"
+K_LM = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+SPEC = TemplateSpec(views="upper-1", inplane_step_deg=30)  # 71 views x 12 = 852 templates
+
+
+@pytest.fixture(scope="module")
+def worker():
+    w = RenderWorker(backend="egl")
+    yield w
+    w.close()
+
+
+@pytest.fixture(scope="module")
+def driller():
+    return load_mesh(LMO / "models" / "obj_000008.ply", name="driller")
+
+
+@pytest.fixture(scope="module")
+def engine(worker, driller):
+    model = FeatureModel.load(MODEL_DIR)
+    eng = PoseEngine(model, Settings(shortlist=256))
+    bank, previews = eng.build_bank(driller, SPEC, worker, keep_previews=True)
+    eng.add_bank("driller", "driller", bank)
+    eng.previews = previews
+    return eng
+
+
+def render_query(worker, mesh, R_m2c, t_mm, size=(640, 480)):
+    result = worker.render_views(mesh, R_m2c[None], t_mm, K_LM, size[0], size[1])[0]
+    return result.rgb, result.mask
+
+
+def upper_view_rotation(rng, min_elevation_deg=15.0):
+    """A random rotation whose camera sits in the upper hemisphere (what upper-* templates cover)."""
+    while True:
+        direction = rng.standard_normal(3)
+        direction /= np.linalg.norm(direction)
+        if np.rad2deg(np.arcsin(direction[2])) > min_elevation_deg:
+            break
+    return rot_z_deg(rng.uniform(0, 360)) @ look_at_R_m2c(direction[None])[0]
+
+
+def test_bank_shapes_and_progress(engine, driller, worker):
+    bank = engine._served["driller"].bank
+    assert len(bank) == 71 * 12
+    assert bank.descriptors.shape[1:3] == engine.model.grid
+    assert bank.masks.any(axis=(1, 2)).all(), "every template needs a non-empty matching mask"
+    assert np.allclose(np.linalg.det(bank.R_m2c), 1.0)
+    assert engine.previews.shape == (71, 224, 224, 3)
+    stages = []
+    small = TemplateSpec(views="upper-0", inplane_step_deg=180)
+    engine.build_bank(driller, small, worker, progress=lambda stage, f: stages.append((stage, f)))
+    assert stages[0][0] == "rendering" and stages[-1] == ("embedding", 1.0)
+    fractions = [f for s, f in stages if s == "embedding"]
+    assert fractions == sorted(fractions)
+
+
+def test_held_out_poses_are_recovered(engine, worker, driller):
+    """Renders at random poses that are not templates, off the optical axis, with K: rotation in the camera frame."""
+    rng = np.random.default_rng(7)
+    errors = []
+    for _ in range(10):
+        R = upper_view_rotation(rng)
+        t = np.array([rng.uniform(-150, 150), rng.uniform(-100, 100), rng.uniform(700, 1000)])
+        rgb, mask = render_query(worker, driller, R, t)
+        estimate = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM)
+        best = estimate.best
+        assert best.frame == "camera"
+        assert np.allclose(best.R_m2c @ best.R_m2c.T, np.eye(3), atol=1e-6)
+        assert np.isclose(np.linalg.det(best.R_m2c), 1.0)
+        assert np.allclose(quat_to_rotmat(best.quaternion), best.R_m2c, atol=1e-6)
+        errors.append(geodesic_deg(best.R_m2c, R))
+    errors = np.array(errors)
+    # The template grid alone allows up to ~20 deg (upper-1, 30 deg in-plane); untrained features on clean renders.
+    assert np.mean(errors < 20) >= 0.8, errors.round(1)
+    assert np.median(errors) < 15, errors.round(1)
+
+
+def test_off_axis_correction_and_translation(engine, worker, driller):
+    """A query that shows exactly template n in its crop frame: the engine returns R_align^T R_n and t within 2%."""
+    bank = engine._served["driller"].bank
+    rng = np.random.default_rng(3)
+    for template in rng.choice(len(bank), size=4, replace=False):
+        t = np.array([rng.uniform(-200, 200), rng.uniform(-120, 120), rng.uniform(600, 1100)])
+        uv = (K_LM @ t)[:2] / t[2]
+        R_true = ray_alignment_rotation(K_LM, uv).T @ bank.R_m2c[template]
+        rgb, mask = render_query(worker, driller, R_true, t)
+        best = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM, top_k=3).best
+        assert geodesic_deg(best.R_m2c, R_true) < 12
+        assert best.translation_mm is not None
+        assert abs(best.translation_mm[2] - t[2]) < 0.02 * t[2], (best.translation_mm, t)
+        assert np.linalg.norm(best.translation_mm[:2] - t[:2]) < 0.02 * t[2]
+
+
+def test_crop_without_K_is_in_crop_frame(engine, worker, driller):
+    R = engine._served["driller"].bank.R_m2c[100]
+    rgb, mask = render_query(worker, driller, R, np.array([0.0, 0.0, 800.0]))
+    box = mask_bbox(mask).astype(int)
+    crop = rgb[box[1] - 20 : box[1] + box[3] + 20, box[0] - 20 : box[0] + box[2] + 20]
+    estimate = engine.estimate(crop, top_k=5)
+    assert estimate.best.frame == "crop" and estimate.best.translation_mm is None
+    assert len(estimate.candidates) == 5
+    assert [c.score for c in estimate.candidates] == sorted((c.score for c in estimate.candidates), reverse=True)
+    assert geodesic_deg(estimate.best.R_m2c, R) < 12
+    assert set(estimate.timing_ms) >= {"crop", "features", "match"}
+
+
+def test_restriction_and_errors(engine):
+    image = np.zeros((100, 100, 3), np.uint8)
+    with pytest.raises(ObjectNotFound):
+        engine.estimate(image, object_ids=["nope"])
+    with pytest.raises(InvalidInput):
+        engine.estimate(image, bbox=[10, 10, 0, 5])
+    with pytest.raises(InvalidInput):
+        engine.estimate(image, bbox=[500, 500, 10, 10])
+    with pytest.raises(InvalidInput):
+        engine.estimate(image, K=[[1, 0, 0], [0, 1, 0], [0, 0, 0]])
+    with pytest.raises(InvalidInput):
+        engine.estimate(image.astype(np.float32))
+    empty = PoseEngine(engine.model, engine.settings)
+    with pytest.raises(NoObjects):
+        empty.estimate(image)
+
+
+def test_bank_round_trip_serves_the_same_answer(engine, worker, driller, tmp_path):
+    bank = engine._served["driller"].bank
+    save_bank(tmp_path / "bank.npz", bank)
+    reloaded = load_bank(tmp_path / "bank.npz", expected_model_hash=engine.model.hash)
+    other = PoseEngine(engine.model, engine.settings)
+    other.add_bank("driller", "driller", reloaded)
+    rgb, mask = render_query(worker, driller, bank.R_m2c[42], np.array([30.0, -20.0, 900.0]))
+    a = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM).best
+    b = other.estimate(rgb, bbox=mask_bbox(mask), K=K_LM).best
+    assert a.template_index == b.template_index
+    assert abs(a.score - b.score) < 1e-3
+    with pytest.raises(BankMismatch):
+        load_bank(tmp_path / "bank.npz", expected_model_hash="0" * 64)
+    other.remove("driller")
+    assert other.object_ids == []
