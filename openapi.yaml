@@ -1,0 +1,802 @@
+openapi: 3.1.0
+info:
+  title: posebank
+  description: 3D orientation (and, with camera intrinsics, position) of a known object in an image crop,
+    by matching neural features against templates rendered from its CAD mesh.
+  version: 1.0.0
+paths:
+  /healthz:
+    get:
+      tags:
+      - health
+      summary: The process is alive
+      operationId: healthz
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Health'
+  /readyz:
+    get:
+      tags:
+      - health
+      summary: Model and every ready object's bank are loaded
+      operationId: readyz
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Readiness'
+        '503':
+          description: still loading (or loading failed)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Readiness'
+  /pose:
+    post:
+      tags:
+      - pose
+      summary: Orientation (and, with K and bbox, position) of the object in an image crop
+      operationId: estimate_pose
+      requestBody:
+        content:
+          multipart/form-data:
+            schema:
+              properties:
+                image:
+                  type: string
+                  format: binary
+                  description: 'PNG or JPEG: the crop, or the full image together with bbox'
+                bbox:
+                  type: string
+                  description: x,y,w,h in pixels of image (or a JSON list)
+                  example: 120,80,64,72
+                mask:
+                  type: string
+                  format: binary
+                  description: PNG of the image's size; >0 (or alpha) = object
+                K:
+                  type: string
+                  description: 'camera intrinsics: 9 numbers row-major, comma list or JSON'
+                  example: 572.4,0,325.3,0,573.6,242.0,0,0,1
+                object_ids:
+                  items:
+                    type: string
+                  type: array
+                  description: restrict to these objects; comma list or repeated field
+                top_k:
+                  type: integer
+                  maximum: 100.0
+                  minimum: 1.0
+                  default: 1
+              type: object
+              required:
+              - image
+          application/json:
+            schema:
+              properties:
+                image_base64:
+                  type: string
+                  title: Image Base64
+                  description: PNG or JPEG bytes, base64
+                bbox:
+                  anyOf:
+                  - items:
+                      type: number
+                    type: array
+                  - type: string
+                  - type: 'null'
+                  title: Bbox
+                  description: '[x, y, w, h] in pixels of the image'
+                K:
+                  anyOf:
+                  - items:
+                      items:
+                        type: number
+                      type: array
+                    type: array
+                  - items:
+                      type: number
+                    type: array
+                  - type: string
+                  - type: 'null'
+                  title: K
+                  description: 3×3 intrinsics or 9 numbers row-major
+                mask_base64:
+                  anyOf:
+                  - type: string
+                  - type: 'null'
+                  title: Mask Base64
+                  description: PNG mask of the image's size, base64
+                object_ids:
+                  anyOf:
+                  - items:
+                      type: string
+                    type: array
+                  - type: string
+                  - type: 'null'
+                  title: Object Ids
+                top_k:
+                  type: integer
+                  maximum: 100.0
+                  minimum: 1.0
+                  title: Top K
+                  default: 1
+              additionalProperties: false
+              type: object
+              required:
+              - image_base64
+              title: PoseJsonRequest
+              description: The JSON alternative to the multipart form of POST /pose.
+        required: true
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/PoseResponse'
+        '401':
+          description: Unauthorized
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '403':
+          description: Forbidden
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '404':
+          description: Not Found
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '409':
+          description: Conflict
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '413':
+          description: Request Entity Too Large
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '415':
+          description: Unsupported Media Type
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '422':
+          description: Unprocessable Entity
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '503':
+          description: Service Unavailable
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+      security:
+      - ApiKey: []
+  /objects:
+    get:
+      tags:
+      - objects
+      summary: All objects and their build status
+      operationId: list_objects
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ObjectList'
+        '401':
+          description: Unauthorized
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '403':
+          description: Forbidden
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+      security:
+      - AdminToken: []
+    post:
+      tags:
+      - objects
+      summary: Upload a mesh; its templates are rendered and embedded in the background
+      operationId: register_object
+      requestBody:
+        content:
+          multipart/form-data:
+            schema:
+              $ref: '#/components/schemas/Body_register_object'
+        required: true
+      responses:
+        '202':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ObjectCreated'
+        '401':
+          description: Unauthorized
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '403':
+          description: Forbidden
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '413':
+          description: Request Entity Too Large
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '415':
+          description: Unsupported Media Type
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '422':
+          description: Unprocessable Entity
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '503':
+          description: Service Unavailable
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+      security:
+      - AdminToken: []
+  /objects/{object_id}:
+    get:
+      tags:
+      - objects
+      summary: One object's build status
+      operationId: get_object
+      security:
+      - AdminToken: []
+      parameters:
+      - name: object_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Object Id
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ObjectInfo'
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Unauthorized
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Forbidden
+        '404':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Not Found
+        '422':
+          description: Validation Error
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/HTTPValidationError'
+    delete:
+      tags:
+      - objects
+      summary: Stop serving and delete
+      operationId: delete_object
+      security:
+      - AdminToken: []
+      parameters:
+      - name: object_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Object Id
+      responses:
+        '204':
+          description: Successful Response
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Unauthorized
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Forbidden
+        '404':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Not Found
+        '422':
+          description: Validation Error
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/HTTPValidationError'
+  /objects/{object_id}/templates/{index}.png:
+    get:
+      tags:
+      - objects
+      summary: A rendered template image (the crop the bank embedded)
+      operationId: get_template_image
+      security:
+      - AdminToken: []
+      parameters:
+      - name: object_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Object Id
+      - name: index
+        in: path
+        required: true
+        schema:
+          type: integer
+          title: Index
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            image/png: {}
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Unauthorized
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Forbidden
+        '404':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Not Found
+        '409':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Conflict
+        '422':
+          description: Validation Error
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/HTTPValidationError'
+  /metrics:
+    get:
+      tags:
+      - metrics
+      summary: Prometheus metrics
+      operationId: metrics
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            text/plain; version=1.0.0; charset=utf-8:
+              schema:
+                type: string
+components:
+  schemas:
+    Body_register_object:
+      properties:
+        mesh:
+          type: string
+          format: binary
+          contentMediaType: application/octet-stream
+          title: Mesh
+          description: PLY, OBJ, STL, GLB or GLTF; the extension picks the parser
+        name:
+          type: string
+          maxLength: 200
+          minLength: 1
+          title: Name
+        units:
+          anyOf:
+          - type: string
+            enum:
+            - mm
+            - cm
+            - m
+          - type: 'null'
+          title: Units
+          description: file units; inferred if omitted
+        views:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Views
+          description: viewpoint set, e.g. upper-2 or full-2
+        inplane_step_deg:
+          anyOf:
+          - type: number
+            maximum: 360.0
+            exclusiveMinimum: 0.0
+          - type: 'null'
+          title: Inplane Step Deg
+          description: 360 = no in-plane copies
+      type: object
+      required:
+      - mesh
+      - name
+      title: Body_register_object
+    ErrorBody:
+      properties:
+        code:
+          type: string
+          title: Code
+          description: stable machine-readable error code, e.g. invalid_bbox
+        message:
+          type: string
+          title: Message
+      type: object
+      required:
+      - code
+      - message
+      title: ErrorBody
+    ErrorResponse:
+      properties:
+        error:
+          $ref: '#/components/schemas/ErrorBody'
+      type: object
+      required:
+      - error
+      title: ErrorResponse
+    HTTPValidationError:
+      properties:
+        detail:
+          items:
+            $ref: '#/components/schemas/ValidationError'
+          type: array
+          title: Detail
+      type: object
+      title: HTTPValidationError
+    Health:
+      properties:
+        status:
+          type: string
+          const: ok
+          title: Status
+      type: object
+      required:
+      - status
+      title: Health
+    ModelInfo:
+      properties:
+        name:
+          type: string
+          title: Name
+        hash:
+          type: string
+          title: Hash
+      type: object
+      required:
+      - name
+      - hash
+      title: ModelInfo
+    ObjectCreated:
+      properties:
+        id:
+          type: string
+          title: Id
+        job:
+          type: string
+          title: Job
+        status:
+          type: string
+          title: Status
+      type: object
+      required:
+      - id
+      - job
+      - status
+      title: ObjectCreated
+    ObjectInfo:
+      properties:
+        id:
+          type: string
+          title: Id
+        name:
+          type: string
+          title: Name
+        status:
+          type: string
+          enum:
+          - queued
+          - rendering
+          - embedding
+          - ready
+          - failed
+          - stale
+          title: Status
+        reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Reason
+          description: why the object failed or is stale
+        progress:
+          type: number
+          maximum: 1.0
+          minimum: 0.0
+          title: Progress
+        template_count:
+          type: integer
+          title: Template Count
+        views:
+          type: string
+          title: Views
+        inplane_step_deg:
+          type: number
+          title: Inplane Step Deg
+        units:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Units
+        job:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Job
+        created_at:
+          type: number
+          title: Created At
+        updated_at:
+          type: number
+          title: Updated At
+      type: object
+      required:
+      - id
+      - name
+      - status
+      - reason
+      - progress
+      - template_count
+      - views
+      - inplane_step_deg
+      - units
+      - job
+      - created_at
+      - updated_at
+      title: ObjectInfo
+    ObjectList:
+      properties:
+        objects:
+          items:
+            $ref: '#/components/schemas/ObjectInfo'
+          type: array
+          title: Objects
+      type: object
+      required:
+      - objects
+      title: ObjectList
+    PoseCandidate:
+      properties:
+        object_id:
+          type: string
+          title: Object Id
+        object_name:
+          type: string
+          title: Object Name
+        score:
+          type: number
+          title: Score
+        rotation:
+          $ref: '#/components/schemas/Rotation'
+        translation_mm:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Translation Mm
+          description: object origin in camera coordinates; needs K and bbox
+        template_index:
+          type: integer
+          title: Template Index
+      type: object
+      required:
+      - object_id
+      - object_name
+      - score
+      - rotation
+      - translation_mm
+      - template_index
+      title: PoseCandidate
+    PoseResponse:
+      properties:
+        object_id:
+          type: string
+          title: Object Id
+        object_name:
+          type: string
+          title: Object Name
+        score:
+          type: number
+          title: Score
+        rotation:
+          $ref: '#/components/schemas/Rotation'
+        translation_mm:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Translation Mm
+          description: object origin in camera coordinates; needs K and bbox
+        template_index:
+          type: integer
+          title: Template Index
+        candidates:
+          items:
+            $ref: '#/components/schemas/PoseCandidate'
+          type: array
+          title: Candidates
+          description: top-k, best first; candidates[0] is the answer
+        model:
+          $ref: '#/components/schemas/ModelInfo'
+        timing_ms:
+          additionalProperties:
+            type: number
+          type: object
+          title: Timing Ms
+      type: object
+      required:
+      - object_id
+      - object_name
+      - score
+      - rotation
+      - translation_mm
+      - template_index
+      - candidates
+      - model
+      - timing_ms
+      title: PoseResponse
+    Readiness:
+      properties:
+        ready:
+          type: boolean
+          title: Ready
+        objects_loaded:
+          type: integer
+          title: Objects Loaded
+        objects_failed:
+          type: integer
+          title: Objects Failed
+        model:
+          anyOf:
+          - $ref: '#/components/schemas/ModelInfo'
+          - type: 'null'
+        reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Reason
+      type: object
+      required:
+      - ready
+      - objects_loaded
+      - objects_failed
+      - model
+      - reason
+      title: Readiness
+    Rotation:
+      properties:
+        matrix:
+          items:
+            items:
+              type: number
+            type: array
+          type: array
+          title: Matrix
+          description: 3×3 row-major object→camera rotation, OpenCV axes
+        quaternion:
+          items:
+            type: number
+          type: array
+          title: Quaternion
+          description: (w, x, y, z), w >= 0
+        frame:
+          type: string
+          enum:
+          - camera
+          - crop
+          title: Frame
+          description: '''camera'' when K was given (corrected for the off-axis crop), else ''crop'''
+      type: object
+      required:
+      - matrix
+      - quaternion
+      - frame
+      title: Rotation
+    ValidationError:
+      properties:
+        loc:
+          items:
+            anyOf:
+            - type: string
+            - type: integer
+          type: array
+          title: Location
+        msg:
+          type: string
+          title: Message
+        type:
+          type: string
+          title: Error Type
+        input:
+          title: Input
+        ctx:
+          type: object
+          title: Context
+      type: object
+      required:
+      - loc
+      - msg
+      - type
+      title: ValidationError
+  securitySchemes:
+    ApiKey:
+      type: apiKey
+      description: Settings.api_key (only enforced when set)
+      in: header
+      name: X-API-Key
+    AdminToken:
+      type: http
+      description: Settings.admin_token
+      scheme: bearer

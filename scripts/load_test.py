@@ -1,0 +1,229 @@
+"""Load test of POST /pose on loopback: latency percentiles and throughput at concurrency 1, 4, 16, then an
+overload burst that must be shed (503 + Retry-After), and the server's RSS before/after.
+
+By default it starts ``posebank serve`` itself on 127.0.0.1 with a data dir under runs/ and makes sure
+10 objects × 301 templates (``upper-2`` views, no in-plane copies: ``inplane_step_deg=360``) are
+registered, building the missing ones first (minutes, once; the data dir is reused by later runs).
+
+    .venv/bin/python scripts/load_test.py                      # start a server, build, measure
+    .venv/bin/python scripts/load_test.py --url http://127.0.0.1:8000 --token T [--pid PID]
+
+Every phase is bounded by a request count and a wall-clock limit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from urllib.parse import urlparse
+
+import httpx
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+LMO = REPO_ROOT.parent / "shared" / "data" / "lmo_bop"
+VIEWS, INPLANE_STEP = "upper-2", "360"
+TOKEN = "load-test-token"
+
+
+def primitive_meshes() -> dict[str, bytes]:
+    import trimesh
+
+    shapes = {
+        "box": trimesh.creation.box(extents=(80, 50, 30)),
+        "cylinder": trimesh.creation.cylinder(radius=30, height=90, sections=32),
+        "cone": trimesh.creation.cone(radius=35, height=80, sections=32),
+        "capsule": trimesh.creation.capsule(radius=20, height=70),
+        "annulus": trimesh.creation.annulus(r_min=15, r_max=40, height=20, sections=32),
+        "icosphere": trimesh.creation.icosphere(subdivisions=2, radius=40),
+    }
+    return {name: mesh.export(file_type="ply") for name, mesh in shapes.items()}
+
+
+def objects_to_register() -> dict[str, tuple[str, bytes]]:
+    meshes = {f"lmo-{i:02d}": (f"obj_{i:06d}.ply", (LMO / "models" / f"obj_{i:06d}.ply").read_bytes())
+              for i in (1, 5, 6, 8)}
+    meshes.update({name: (f"{name}.ply", data) for name, data in primitive_meshes().items()})
+    return meshes
+
+
+def rss_mb(pid: int | None) -> float | None:
+    if pid is None:
+        return None
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return None
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def start_server(data_dir: Path, port: int, log_path: Path) -> subprocess.Popen:
+    env = {**os.environ, "POSEBANK_DATA_DIR": str(data_dir), "POSEBANK_ADMIN_TOKEN": TOKEN,
+           "POSEBANK_LOG_LEVEL": "WARNING"}
+    process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port",
+                                str(port)], cwd=REPO_ROOT, env=env, stdout=log_path.open("ab"),
+                               stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise SystemExit(f"server exited; see {log_path}")
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
+                return process
+        except httpx.TransportError:
+            pass
+        time.sleep(0.3)
+    process.kill()
+    raise SystemExit(f"server not ready after 120 s; see {log_path}")
+
+
+def ensure_objects(client: httpx.Client, headers: dict, build_timeout_s: float) -> list[dict]:
+    existing = {o["name"]: o for o in client.get("/objects", headers=headers).json()["objects"]
+                if o["status"] in ("queued", "rendering", "embedding", "ready")}
+    for name, (filename, data) in objects_to_register().items():
+        if name in existing:
+            continue
+        while True:
+            response = client.post("/objects", headers=headers, files={"mesh": (filename, data)},
+                                   data={"name": name, "views": VIEWS, "inplane_step_deg": INPLANE_STEP})
+            if response.status_code != 503:
+                break
+            time.sleep(float(response.headers.get("retry-after", "1")))
+        response.raise_for_status()
+        print(f"registered {name}: {response.json()['id']}", flush=True)
+    deadline = time.monotonic() + build_timeout_s
+    while True:
+        objects = client.get("/objects", headers=headers).json()["objects"]
+        pending = [o for o in objects if o["status"] in ("queued", "rendering", "embedding")]
+        if not pending:
+            return [o for o in objects if o["status"] == "ready"]
+        if time.monotonic() > deadline:
+            raise SystemExit(f"objects still building after {build_timeout_s} s: {[o['name'] for o in pending]}")
+        print(f"building: {len(pending)} left, {pending[0]['name']} {pending[0]['status']} "
+              f"{pending[0]['progress']:.0%}", flush=True)
+        time.sleep(10)
+
+
+def query_request() -> tuple[dict, dict]:
+    """The LM-O scene 2 image 3 with the can's box and the camera K: full image + bbox, as a robot sends."""
+    scene = LMO / "test" / "000002"
+    info = json.loads((scene / "scene_gt_info.json").read_text())["3"]
+    gt = json.loads((scene / "scene_gt.json").read_text())["3"]
+    bbox = info[next(i for i, g in enumerate(gt) if g["obj_id"] == 5)]["bbox_obj"]
+    K = json.loads((scene / "scene_camera.json").read_text())["3"]["cam_K"]
+    files = {"image": ("scene.png", (scene / "rgb" / "000003.png").read_bytes(), "image/png")}
+    return files, {"bbox": ",".join(map(str, bbox)), "K": json.dumps(K)}
+
+
+async def run_phase(url: str, concurrency: int, requests: int, time_limit_s: float, headers: dict) -> dict:
+    files, data = query_request()
+    latencies: list[float] = []
+    statuses: dict[int, int] = {}
+    retry_after: set[str] = set()
+    stage_ms: dict[str, list[float]] = {}  # the server's own timing_ms, per stage
+    issued = 0
+    deadline = time.monotonic() + time_limit_s
+
+    async def worker(client: httpx.AsyncClient) -> None:
+        nonlocal issued
+        while issued < requests and time.monotonic() < deadline:
+            issued += 1
+            started = time.perf_counter()
+            response = await client.post("/pose", files=files, data=data, headers=headers)
+            elapsed = time.perf_counter() - started
+            statuses[response.status_code] = statuses.get(response.status_code, 0) + 1
+            if response.status_code == 200:
+                latencies.append(elapsed)
+                for stage, ms in response.json()["timing_ms"].items():
+                    stage_ms.setdefault(stage, []).append(ms)
+            elif response.status_code == 503:
+                retry_after.add(response.headers.get("retry-after", "(missing)"))
+
+    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
+    async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as client:
+        await client.post("/pose", files=files, data=data, headers=headers)  # warm-up, not counted
+        started = time.perf_counter()
+        await asyncio.gather(*(worker(client) for _ in range(concurrency)))
+        wall = time.perf_counter() - started
+    result = {"concurrency": concurrency, "requests": sum(statuses.values()), "statuses": statuses,
+              "loadavg_1m": round(os.getloadavg()[0], 1),
+              "wall_s": round(wall, 2), "ok_per_s": round(len(latencies) / wall, 2) if wall else 0.0}
+    if latencies:
+        cuts = statistics.quantiles(latencies, n=100, method="inclusive")
+        result.update(p50_ms=round(cuts[49] * 1000, 1), p95_ms=round(cuts[94] * 1000, 1),
+                      p99_ms=round(cuts[98] * 1000, 1))
+        result["server_median_ms"] = {stage: round(statistics.median(v), 1) for stage, v in stage_ms.items()}
+    if retry_after:
+        result["retry_after"] = sorted(retry_after)
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--url", help="target a running server (loopback only) instead of starting one")
+    parser.add_argument("--token", default=TOKEN, help="admin token of the target server")
+    parser.add_argument("--pid", type=int, help="server pid for RSS when --url is used")
+    parser.add_argument("--data-dir", type=Path, default=REPO_ROOT / "runs" / "load_test_data")
+    parser.add_argument("--requests", type=int, default=60, help="requests per concurrency level")
+    parser.add_argument("--phase-time-s", type=float, default=90.0, help="wall-clock cap per phase")
+    parser.add_argument("--overload-concurrency", type=int, default=96)
+    parser.add_argument("--build-timeout-s", type=float, default=1800.0)
+    args = parser.parse_args(argv)
+
+    process = None
+    if args.url:
+        host = urlparse(args.url).hostname
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            raise SystemExit(f"load tests run on loopback only, not {host!r}")
+        url, pid = args.url.rstrip("/"), args.pid
+    else:
+        args.data_dir.mkdir(parents=True, exist_ok=True)
+        port = free_port()
+        process = start_server(args.data_dir, port, args.data_dir / "server.log")
+        url, pid = f"http://127.0.0.1:{port}", process.pid
+    headers = {"Authorization": f"Bearer {args.token}"}
+    try:
+        with httpx.Client(base_url=url, timeout=120) as client:
+            objects = ensure_objects(client, headers, args.build_timeout_s)
+            settings_note = f"{len(objects)} objects × {sorted({o['template_count'] for o in objects})} templates " \
+                            f"(views {sorted({o['views'] for o in objects})}, in-plane step " \
+                            f"{sorted({o['inplane_step_deg'] for o in objects})}°)"
+        print(settings_note, flush=True)
+        print(f"host: {os.cpu_count()} CPUs, load average {os.getloadavg()} before measuring", flush=True)
+        rss_before = rss_mb(pid)
+        results = []
+        for concurrency in (1, 4, 16):
+            result = asyncio.run(run_phase(url, concurrency, args.requests, args.phase_time_s, {}))
+            results.append(result)
+            print(json.dumps(result), flush=True)
+        overload = asyncio.run(run_phase(url, args.overload_concurrency, args.overload_concurrency * 3,
+                                         args.phase_time_s, {}))
+        print("overload:", json.dumps(overload), flush=True)
+        rss_after = rss_mb(pid)
+        print(f"server RSS: before load {rss_before and round(rss_before)} MB, "
+              f"after {rss_after and round(rss_after)} MB")
+        shed = overload["statuses"].get(503, 0)
+        print(f"shed under overload: {shed} of {overload['requests']} answered 503, "
+              f"Retry-After {overload.get('retry_after')}")
+        return 0
+    finally:
+        if process is not None:
+            process.send_signal(signal.SIGTERM)
+            process.wait(60)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,59 @@
+"""FastAPI dependencies: the app's Runtime and the two auth checks."""
+
+from __future__ import annotations
+
+import hmac
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+
+from service.api.errors import AdminDisabled, Forbidden, Unauthorized
+from service.api.runtime import Runtime
+
+
+def get_runtime(request: Request) -> Runtime:
+    return request.app.state.runtime
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+
+# auto_error=False: we raise our own typed errors (401 vs 403, one error shape); these objects only
+# read the headers and declare the security schemes in the OpenAPI document.
+_bearer = HTTPBearer(auto_error=False, scheme_name="AdminToken", description="Settings.admin_token")
+_api_key = APIKeyHeader(name="X-API-Key", auto_error=False, scheme_name="ApiKey",
+                        description="Settings.api_key (only enforced when set)")
+
+
+def _same_secret(given: str, expected: str) -> bool:
+    return hmac.compare_digest(given.encode("utf-8"), expected.encode("utf-8"))
+
+
+def require_admin(request: Request, runtime: RuntimeDep,
+                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)] = None) -> None:
+    """Bearer token for the admin routes. With no token configured the admin API is switched off (403),
+    never open: an unconfigured deployment must not let anyone upload meshes."""
+    token = runtime.settings.admin_token
+    if token is None or not token.get_secret_value():
+        raise AdminDisabled("the admin API is disabled: no admin token is configured (set POSEBANK_ADMIN_TOKEN)")
+    if credentials is None:
+        if request.headers.get("authorization"):
+            raise Unauthorized("Authorization header must be 'Bearer <admin token>'")
+        raise Unauthorized("missing Authorization: Bearer <admin token>")
+    if not _same_secret(credentials.credentials, token.get_secret_value()):
+        raise Forbidden("wrong admin token")
+
+
+def require_api_key(runtime: RuntimeDep, x_api_key: Annotated[str | None, Depends(_api_key)] = None) -> None:
+    """Optional key for /pose: enforced only when Settings.api_key is set."""
+    key = runtime.settings.api_key
+    if key is None or not key.get_secret_value():
+        return
+    if not x_api_key:
+        raise Unauthorized("missing X-API-Key header")
+    if not _same_secret(x_api_key, key.get_secret_value()):
+        raise Forbidden("wrong API key")
+
+
+AdminDep = Depends(require_admin)
+ApiKeyDep = Depends(require_api_key)

@@ -1,0 +1,169 @@
+"""Parse and validate /pose inputs. Pure functions: bytes/strings in, numpy arrays out, typed errors on
+anything wrong, so every bad-input class becomes a 4xx and nothing reaches the engine half-checked."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import warnings
+from collections.abc import Iterable
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from service.api.errors import ImageTooLarge, InvalidBBox, InvalidImage, InvalidIntrinsics, InvalidMask
+from service.errors import InvalidInput
+
+ACCEPTED_IMAGE_FORMATS = ("PNG", "JPEG")
+MAX_TOP_K = 100
+# A box may hang over the image border (the crop pads) but not be wildly bigger than the image.
+MAX_BBOX_SCALE = 4.0
+
+# Our own pixel check runs first and is the one that matters; PIL's bomb check (2× its limit → error)
+# stays as a second line of defence for headers that lie.
+Image.MAX_IMAGE_PIXELS = None
+
+
+def _open_header(data: bytes, what: str, max_pixels: int) -> Image.Image:
+    if not data:
+        raise InvalidImage(f"{what} is empty")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            image = Image.open(io.BytesIO(data), formats=ACCEPTED_IMAGE_FORMATS)  # reads the header only
+    except UnidentifiedImageError:
+        raise InvalidImage(f"{what} is not a PNG or JPEG image") from None
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
+        raise InvalidImage(f"{what} could not be read: {exc}") from None
+    width, height = image.size
+    if width <= 0 or height <= 0:
+        raise InvalidImage(f"{what} has zero size ({width}×{height})")
+    if width * height > max_pixels:
+        raise ImageTooLarge(f"{what} is {width}×{height} = {width * height} pixels; the limit is {max_pixels}")
+    return image
+
+
+def _load(image: Image.Image, what: str) -> Image.Image:
+    try:
+        image.load()
+    except (OSError, ValueError, SyntaxError, EOFError) as exc:  # truncated / corrupt data
+        raise InvalidImage(f"{what} is truncated or corrupt: {exc}") from None
+    return image
+
+
+def decode_image(data: bytes, *, max_pixels: int) -> np.ndarray:
+    """PNG/JPEG bytes → (H, W, 3) RGB uint8. Size is checked from the header before any pixel is decoded."""
+    image = _load(_open_header(data, "image", max_pixels), "image")
+    if image.mode != "RGB":
+        image = image.convert("RGBA").convert("RGB") if image.mode in ("P", "LA", "PA") else image.convert("RGB")
+    return np.asarray(image, dtype=np.uint8)
+
+
+def decode_mask(data: bytes, *, image_shape: tuple[int, int], max_pixels: int) -> np.ndarray:
+    """PNG bytes → (H, W) bool of the image's size. An alpha channel is the mask if present, else gray > 0."""
+    image = _open_header(data, "mask", max_pixels)
+    if image.format != "PNG":
+        raise InvalidMask("mask must be a PNG")
+    if (image.height, image.width) != tuple(image_shape):
+        raise InvalidMask(f"mask is {image.width}×{image.height} but the image is {image_shape[1]}×{image_shape[0]}")
+    image = _load(image, "mask")
+    if "A" in image.getbands():
+        values = np.asarray(image.getchannel("A"))
+    else:
+        values = np.asarray(image.convert("L"))
+    mask = values > 0
+    if not mask.any():
+        raise InvalidMask("mask is empty (no foreground pixel)")
+    return mask
+
+
+def _numbers(value: object, what: str, error: type[InvalidInput]) -> list[float]:
+    """Accept a JSON list (possibly nested), a JSON string of one, or a comma/space separated string."""
+    if isinstance(value, str):
+        text = value.strip()
+        if text.startswith("["):
+            try:
+                value = json.loads(text)
+            except json.JSONDecodeError:
+                raise error(f"{what} is not valid JSON: {text[:80]!r}") from None
+        else:
+            parts = [p for p in text.replace(",", " ").split() if p]
+            try:
+                return [float(p) for p in parts]
+            except ValueError:
+                raise error(f"{what} must be numbers, got {text[:80]!r}") from None
+    flat: list[float] = []
+
+    def walk(item: object) -> None:
+        if isinstance(item, (list, tuple)):
+            for sub in item:
+                walk(sub)
+        elif isinstance(item, (int, float)) and not isinstance(item, bool):
+            flat.append(float(item))
+        else:
+            raise error(f"{what} must contain only numbers, got {item!r}")
+
+    walk(value)
+    return flat
+
+
+def parse_bbox(value: object, *, image_size: tuple[int, int]) -> np.ndarray:
+    """``"x,y,w,h"`` or ``[x, y, w, h]`` → float64 (4,), checked against the (width, height) of the image."""
+    numbers = _numbers(value, "bbox", InvalidBBox)
+    if len(numbers) != 4:
+        raise InvalidBBox(f"bbox must be 4 numbers x,y,w,h; got {len(numbers)}")
+    if not all(math.isfinite(v) for v in numbers):
+        raise InvalidBBox(f"bbox must be finite numbers, got {numbers}")
+    x, y, w, h = numbers
+    width, height = image_size
+    if w < 1 or h < 1:
+        raise InvalidBBox(f"bbox width and height must be at least 1 pixel, got w={w}, h={h}")
+    if w > MAX_BBOX_SCALE * width or h > MAX_BBOX_SCALE * height:
+        raise InvalidBBox(f"bbox {w}×{h} is far larger than the {width}×{height} image")
+    if x >= width or y >= height or x + w <= 0 or y + h <= 0:
+        raise InvalidBBox(f"bbox {numbers} lies entirely outside the {width}×{height} image")
+    return np.array(numbers, dtype=np.float64)
+
+
+def parse_intrinsics(value: object) -> np.ndarray:
+    """9 numbers row-major (flat, nested 3×3, JSON or comma string) → (3, 3) float64 pinhole K."""
+    numbers = _numbers(value, "K", InvalidIntrinsics)
+    if len(numbers) != 9:
+        raise InvalidIntrinsics(f"K must be 9 numbers (3×3 row-major); got {len(numbers)}")
+    K = np.array(numbers, dtype=np.float64).reshape(3, 3)
+    if not np.isfinite(K).all():
+        raise InvalidIntrinsics("K must be finite")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InvalidIntrinsics(f"K focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 1e-9:
+        raise InvalidIntrinsics("K must be upper-triangular with last row [0, 0, 1]")
+    return K
+
+
+def parse_object_ids(values: Iterable[object] | str | None) -> list[str] | None:
+    """Comma lists and repeated fields both work: ``["a,b", "c"]`` → ``["a", "b", "c"]``; empty → None."""
+    if values is None:
+        return None
+    if isinstance(values, str):
+        values = [values]
+    ids: list[str] = []
+    for value in values:
+        if not isinstance(value, str):
+            raise InvalidInput(f"object_ids must be strings, got {value!r}")
+        ids.extend(part.strip() for part in value.split(",") if part.strip())
+    return list(dict.fromkeys(ids)) or None
+
+
+def parse_top_k(value: object) -> int:
+    if value is None or value == "":
+        return 1
+    try:
+        if isinstance(value, bool):
+            raise ValueError
+        top_k = int(value) if not isinstance(value, float) or value.is_integer() else None
+    except (TypeError, ValueError):
+        top_k = None
+    if top_k is None or not 1 <= top_k <= MAX_TOP_K:
+        raise InvalidInput(f"top_k must be an integer in 1..{MAX_TOP_K}, got {value!r}")
+    return top_k

@@ -1,0 +1,141 @@
+"""Read a /pose request body — multipart form or JSON — into one ``PoseRequest``.
+
+Parsing is done here, not by FastAPI parameters, because one route accepts two content types; the
+OpenAPI description of both is ``POSE_REQUEST_BODY``. Only the shape is checked here (fields present,
+base64 valid, sizes); pixel-level validation happens in ``inputs`` inside the worker thread.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+from dataclasses import dataclass
+
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+from starlette.requests import Request
+
+from service.api import inputs
+from service.api.errors import InvalidImage, InvalidMask, UnsupportedMediaType
+from service.api.schemas import PoseJsonRequest
+from service.config import Settings
+from service.errors import InvalidInput, PayloadTooLarge
+
+
+@dataclass(frozen=True)
+class PoseRequest:
+    image_bytes: bytes
+    bbox: object | None  # raw: "x,y,w,h" or list; parsed against the decoded image size later
+    K: object | None
+    mask_bytes: bytes | None
+    object_ids: list[str] | None
+    top_k: int
+
+
+def _check_size(data: bytes, what: str, settings: Settings) -> bytes:
+    if len(data) > settings.max_upload_bytes:
+        raise PayloadTooLarge(f"{what} is {len(data)} bytes; the limit is {settings.max_upload_bytes}")
+    return data
+
+
+async def _file_bytes(value: object, what: str, settings: Settings, error: type[InvalidInput]) -> bytes:
+    if not isinstance(value, UploadFile):
+        raise error(f"{what} must be sent as a file part (multipart/form-data)")
+    data = await value.read(settings.max_upload_bytes + 1)
+    return _check_size(data, what, settings)
+
+
+def _b64(text: str, what: str, settings: Settings, error: type[InvalidInput]) -> bytes:
+    if "," in text[:100] and text.startswith("data:"):  # tolerate data: URLs
+        text = text.split(",", 1)[1]
+    if len(text) > settings.max_upload_bytes * 4 // 3 + 4:
+        raise PayloadTooLarge(f"{what} is over the {settings.max_upload_bytes}-byte limit")
+    try:
+        return _check_size(base64.b64decode(text, validate=True), what, settings)
+    except binascii.Error:
+        raise error(f"{what} is not valid base64") from None
+
+
+def _single(form, key: str) -> object | None:
+    values = form.getlist(key)
+    if len(values) > 1:
+        raise InvalidInput(f"{key} given {len(values)} times; send it once")
+    if not values or values[0] == "":
+        return None
+    return values[0]
+
+
+async def read_pose_request(request: Request, settings: Settings) -> PoseRequest:
+    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    # A urlencoded form cannot carry the image, but parsing it gives the clearer "image must be a file" error.
+    if content_type in ("multipart/form-data", "application/x-www-form-urlencoded"):
+        form = await request.form(max_files=2, max_fields=64, max_part_size=64 * 1024)
+        try:
+            unknown = set(form.keys()) - {"image", "mask", "bbox", "K", "object_ids", "top_k"}
+            if unknown:
+                raise InvalidInput(f"unknown form field(s): {', '.join(sorted(unknown))}")
+            image = _single(form, "image")
+            if image is None:
+                raise InvalidImage("missing form field 'image' (PNG or JPEG file)")
+            image_bytes = await _file_bytes(image, "image", settings, InvalidImage)
+            mask = _single(form, "mask")
+            mask_bytes = None if mask is None else await _file_bytes(mask, "mask", settings, InvalidMask)
+            return PoseRequest(image_bytes=image_bytes, bbox=_single(form, "bbox"), K=_single(form, "K"),
+                               mask_bytes=mask_bytes, object_ids=inputs.parse_object_ids(form.getlist("object_ids")),
+                               top_k=inputs.parse_top_k(_single(form, "top_k")))
+        finally:
+            await form.close()
+    if content_type == "application/json" or content_type.endswith("+json"):
+        raw = await request.body()
+        try:
+            body = PoseJsonRequest.model_validate(json.loads(raw))
+        except json.JSONDecodeError as exc:
+            raise InvalidInput(f"request body is not valid JSON: {exc.msg} at {exc.pos}") from None
+        except ValidationError as exc:
+            raise InvalidInput(validation_message(exc.errors())) from None
+        return PoseRequest(
+            image_bytes=_b64(body.image_base64, "image_base64", settings, InvalidImage),
+            bbox=body.bbox, K=body.K,
+            mask_bytes=None if body.mask_base64 is None else _b64(body.mask_base64, "mask_base64", settings,
+                                                                  InvalidMask),
+            object_ids=inputs.parse_object_ids(body.object_ids), top_k=body.top_k)
+    raise UnsupportedMediaType(
+        f"Content-Type must be multipart/form-data or application/json, got {content_type or '(none)'!r}")
+
+
+def validation_message(errors: list[dict]) -> str:
+    """pydantic/FastAPI error list → one readable line: ``body.top_k: Input should be ... ; ...``."""
+    parts = []
+    for error in errors[:5]:
+        location = ".".join(str(part) for part in error.get("loc", ()))
+        parts.append(f"{location}: {error.get('msg', 'invalid')}" if location else error.get("msg", "invalid"))
+    if len(errors) > 5:
+        parts.append(f"... and {len(errors) - 5} more")
+    return "; ".join(parts) or "invalid request"
+
+
+_MULTIPART_SCHEMA = {
+    "type": "object",
+    "required": ["image"],
+    "properties": {
+        "image": {"type": "string", "format": "binary",
+                  "description": "PNG or JPEG: the crop, or the full image together with bbox"},
+        "bbox": {"type": "string", "description": "x,y,w,h in pixels of image (or a JSON list)",
+                 "example": "120,80,64,72"},
+        "mask": {"type": "string", "format": "binary", "description": "PNG of the image's size; >0 (or alpha) = object"},
+        "K": {"type": "string", "description": "camera intrinsics: 9 numbers row-major, comma list or JSON",
+              "example": "572.4,0,325.3,0,573.6,242.0,0,0,1"},
+        "object_ids": {"type": "array", "items": {"type": "string"},
+                       "description": "restrict to these objects; comma list or repeated field"},
+        "top_k": {"type": "integer", "minimum": 1, "maximum": inputs.MAX_TOP_K, "default": 1},
+    },
+}
+
+POSE_REQUEST_BODY = {
+    "required": True,
+    "content": {
+        "multipart/form-data": {"schema": _MULTIPART_SCHEMA},
+        "application/json": {"schema": PoseJsonRequest.model_json_schema()},
+    },
+}

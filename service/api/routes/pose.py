@@ -1,0 +1,23 @@
+"""POST /pose: the public inference route (optional X-API-Key)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+
+from service.api.deps import ApiKeyDep, RuntimeDep
+from service.api.pose_request import POSE_REQUEST_BODY, read_pose_request
+from service.api.schemas import ErrorResponse, PoseResponse
+
+router = APIRouter(tags=["pose"])
+
+_ERRORS = {code: {"model": ErrorResponse} for code in (401, 403, 404, 409, 413, 415, 422, 503)}
+
+
+@router.post("/pose", response_model=PoseResponse, dependencies=[ApiKeyDep], responses=_ERRORS,
+             summary="Orientation (and, with K and bbox, position) of the object in an image crop",
+             openapi_extra={"requestBody": POSE_REQUEST_BODY})
+async def estimate_pose(runtime: RuntimeDep, request: Request) -> PoseResponse:
+    # Admission first, before the body is read: an overloaded server refuses in microseconds.
+    async with runtime.admit_pose():
+        pose_request = await read_pose_request(request, runtime.settings)
+        return await runtime.estimate_pose_async(pose_request)

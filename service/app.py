@@ -1,0 +1,107 @@
+"""The FastAPI application: ``create_app(settings)``; ``uvicorn service.app:create_app --factory``."""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.api.errors import Unauthorized
+from service.api.limits import BODY_TOO_LARGE_SCOPE_KEY, BodySizeLimit
+from service.api.pose_request import validation_message
+from service.api.routes import health, metrics, objects, pose
+from service.api.runtime import Runtime
+from service.config import Settings, get_settings
+from service.errors import PayloadTooLarge, PosebankError
+from service.metrics import MetricsMiddleware
+
+log = logging.getLogger(__name__)
+
+API_VERSION = "1.0.0"
+# Multipart framing and form fields around the file itself.
+_MULTIPART_SLACK_BYTES = 256 * 1024
+
+
+def operation_id(route: APIRoute) -> str:
+    """Operation ids are the endpoint function names: stable, readable, and what clients generate from."""
+    return route.name
+
+
+def error_response(error: PosebankError) -> JSONResponse:
+    headers = {}
+    if error.http_status == 503:
+        headers["Retry-After"] = "1"
+    if isinstance(error, Unauthorized):
+        headers["WWW-Authenticate"] = "Bearer"
+    return JSONResponse({"error": {"code": error.code, "message": error.message}}, status_code=error.http_status,
+                        headers=headers)
+
+
+async def _posebank_error(request: Request, error: PosebankError) -> JSONResponse:
+    if error.http_status >= 500 and error.http_status != 503:
+        log.error("%s %s failed: %s", request.method, request.url.path, error.message)
+    return error_response(error)
+
+
+async def _validation_error(request: Request, error: RequestValidationError) -> JSONResponse:
+    return JSONResponse({"error": {"code": "validation_error", "message": validation_message(error.errors())}},
+                        status_code=422)
+
+
+_HTTP_CODES = {400: "bad_request", 404: "not_found", 405: "method_not_allowed", 413: PayloadTooLarge.code,
+               415: "unsupported_media_type"}
+
+
+async def _http_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
+    # FastAPI turns any failure while parsing a form body into a 400; one caused by our size limit is a 413.
+    if request.scope.get(BODY_TOO_LARGE_SCOPE_KEY) or isinstance(error.__cause__, PayloadTooLarge):
+        return error_response(PayloadTooLarge("request body is over the size limit"))
+    code = _HTTP_CODES.get(error.status_code, f"http_{error.status_code}")
+    return JSONResponse({"error": {"code": code, "message": str(error.detail)}}, status_code=error.status_code,
+                        headers=getattr(error, "headers", None))
+
+
+async def _unexpected_error(request: Request, error: Exception) -> JSONResponse:
+    log.exception("%s %s: unexpected error", request.method, request.url.path, exc_info=error)
+    return JSONResponse({"error": {"code": "internal_error", "message": "internal error; see the server log"}},
+                        status_code=500)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    runtime = Runtime(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        runtime.start()
+        try:
+            yield
+        finally:
+            runtime.close()
+
+    app = FastAPI(
+        title="posebank",
+        version=API_VERSION,
+        description="3D orientation (and, with camera intrinsics, position) of a known object in an image "
+                    "crop, by matching neural features against templates rendered from its CAD mesh.",
+        lifespan=lifespan,
+        generate_unique_id_function=operation_id,
+    )
+    app.state.runtime = runtime
+    for router_module in (health, pose, objects, metrics):
+        app.include_router(router_module.router)
+    app.add_exception_handler(PosebankError, _posebank_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(Exception, _unexpected_error)
+    pose_body_limit = settings.max_upload_bytes * 4 // 3 + _MULTIPART_SLACK_BYTES  # base64 JSON is 4/3
+    app.add_middleware(BodySizeLimit, limits={"/pose": pose_body_limit,
+                                              "/objects": settings.max_mesh_bytes + _MULTIPART_SLACK_BYTES},
+                       default_limit=_MULTIPART_SLACK_BYTES)
+    app.add_middleware(MetricsMiddleware, metrics=runtime.metrics)
+    return app

@@ -1,0 +1,42 @@
+"""Fixtures for the REST service tests: the real engine and default model, tiny template sets."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service_helpers import box_ply, make_settings, register, wait_status
+
+
+@pytest.fixture
+def app_factory(tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
+    """Start apps (lifespan included) on a data dir; all are closed at teardown."""
+    clients: list[TestClient] = []
+
+    def start(data_dir: Path | None = None, wait_ready: bool = True, **overrides) -> TestClient:
+        client = TestClient(create_app(make_settings(data_dir or tmp_path / "data", **overrides)))
+        client.__enter__()
+        clients.append(client)
+        if wait_ready:
+            assert client.app.state.runtime.wait_ready(timeout=60)
+        return client
+
+    yield start
+    for client in reversed(clients):
+        client.__exit__(None, None, None)
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory) -> Iterator[tuple[TestClient, dict]]:
+    """One app shared by a module's read-only tests, with a box registered and ready."""
+    data_dir = tmp_path_factory.mktemp("served")
+    with TestClient(create_app(make_settings(data_dir))) as client:
+        assert client.app.state.runtime.wait_ready(timeout=60)
+        created = register(client, box_ply(), "box")
+        info = wait_status(client, created["id"])
+        assert info["status"] == "ready", info
+        yield client, info

@@ -1,0 +1,67 @@
+"""Helpers for the REST service tests (imported by name; conftest.py holds the fixtures)."""
+
+from __future__ import annotations
+
+import io
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from fastapi.testclient import TestClient
+from PIL import Image
+
+from service.config import REPO_ROOT, Settings
+
+ADMIN_TOKEN = "test-admin-token"
+AUTH = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+# 16 views, no in-plane copies: the smallest template set the viewpoints module makes (seconds to build).
+SMALL_VIEWS = {"views": "upper-0", "inplane_step_deg": "360"}
+LMO_DIR = REPO_ROOT.parent / "shared" / "data" / "lmo_bop"
+
+
+def make_settings(data_dir: Path, **overrides) -> Settings:
+    values = dict(data_dir=data_dir, admin_token=ADMIN_TOKEN, views="upper-0", inplane_step_deg=360.0,
+                  ort_intra_threads=2)
+    values.update(overrides)
+    return Settings(**values)
+
+
+def box_ply(extents=(60.0, 40.0, 20.0)) -> bytes:
+    return trimesh.creation.box(extents=extents).export(file_type="ply")
+
+
+def cylinder_ply() -> bytes:
+    return trimesh.creation.cylinder(radius=25.0, height=70.0, sections=24).export(file_type="ply")
+
+
+def png_bytes(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(array).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def sample_image(height: int = 96, width: int = 128) -> np.ndarray:
+    """A grey rectangle on black: object-like enough for a score, cheap to make."""
+    image = np.zeros((height, width, 3), np.uint8)
+    image[height // 4: 3 * height // 4, width // 4: 3 * width // 4] = (170, 170, 170)
+    return image
+
+
+def wait_status(client: TestClient, object_id: str, statuses=("ready", "failed", "stale"),
+                timeout: float = 120.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        body = client.get(f"/objects/{object_id}", headers=AUTH).json()
+        if body["status"] in statuses or time.monotonic() > deadline:
+            return body
+        time.sleep(0.05)
+
+
+def register(client: TestClient, mesh: bytes, name: str, filename: str = "mesh.ply", **fields) -> dict:
+    response = client.post("/objects", headers=AUTH, data={"name": name, **SMALL_VIEWS, **fields},
+                           files={"mesh": (filename, mesh)})
+    assert response.status_code == 202, response.text
+    return response.json()
+
+

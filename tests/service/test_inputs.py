@@ -1,0 +1,110 @@
+"""Unit tests of /pose input parsing: every malformed value is a typed 4xx error, never a crash."""
+
+from __future__ import annotations
+
+import io
+import math
+import struct
+import zlib
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from service_helpers import png_bytes, sample_image
+from service.api import inputs
+from service.api.errors import ImageTooLarge, InvalidBBox, InvalidImage, InvalidIntrinsics, InvalidMask
+from service.errors import InvalidInput
+
+
+def _chunk(kind: bytes, payload: bytes) -> bytes:
+    return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
+
+
+def png_header_only(width: int, height: int) -> bytes:
+    """A PNG claiming width×height with only a few bytes of pixel data: header readable, undecodable."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", zlib.compress(b"\0" * 16))
+
+
+def test_decode_png_and_jpeg_to_rgb_uint8():
+    image = sample_image()
+    assert np.array_equal(inputs.decode_image(png_bytes(image), max_pixels=10**8), image)
+    buffer = io.BytesIO()
+    Image.fromarray(image).convert("L").save(buffer, format="JPEG")
+    decoded = inputs.decode_image(buffer.getvalue(), max_pixels=10**8)
+    assert decoded.shape == (*image.shape[:2], 3) and decoded.dtype == np.uint8
+
+
+def test_pixel_limit_checked_from_header_before_decoding():
+    # The file holds no pixels at all: reaching the size error proves nothing was decoded first.
+    with pytest.raises(ImageTooLarge):
+        inputs.decode_image(png_header_only(20000, 20000), max_pixels=40_000_000)
+    with pytest.raises(InvalidImage, match="truncated"):
+        inputs.decode_image(png_header_only(64, 64), max_pixels=40_000_000)
+
+
+@pytest.mark.parametrize("data", [b"", b"hello, not an image", b"GIF89a" + b"\0" * 40])
+def test_not_an_image(data):
+    with pytest.raises(InvalidImage):
+        inputs.decode_image(data, max_pixels=10**8)
+
+
+def test_truncated_png():
+    data = png_bytes(np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8))
+    with pytest.raises(InvalidImage, match="truncated"):
+        inputs.decode_image(data[: len(data) // 2], max_pixels=10**8)
+
+
+@pytest.mark.parametrize("value, expected", [
+    ("10,20,30,40", [10, 20, 30, 40]), ("10 20 30.5 40", [10, 20, 30.5, 40]),
+    ("[10, 20, 30, 40]", [10, 20, 30, 40]), ([-5, -5, 20, 20], [-5, -5, 20, 20]),
+])
+def test_bbox_forms(value, expected):
+    assert inputs.parse_bbox(value, image_size=(100, 80)).tolist() == expected
+
+
+@pytest.mark.parametrize("value", [
+    "1,2,3", "a,b,c,d", "[1,2,3", [1, 2, "x", 4], "10,10,0,5", "10,10,-5,5", "nan,1,5,5", [1, 2, math.inf, 4],
+    "100,10,5,5", "-50,10,20,20", "0,0,1000,10",
+])
+def test_bad_bbox(value):
+    with pytest.raises(InvalidBBox):
+        inputs.parse_bbox(value, image_size=(100, 80))
+
+
+def test_intrinsics_forms():
+    flat = [572.4, 0, 325.3, 0, 573.6, 242.0, 0, 0, 1]
+    for value in (flat, [flat[:3], flat[3:6], flat[6:]], ",".join(map(str, flat)), str(flat)):
+        assert inputs.parse_intrinsics(value).tolist() == [flat[:3], flat[3:6], flat[6:]]
+
+
+@pytest.mark.parametrize("value", ["1,2,3", "-500,0,320,0,500,240,0,0,1", "500,0,320,0,500,240,0,1,1",
+                                   "500,0,320,0,nan,240,0,0,1", "x"])
+def test_bad_intrinsics(value):
+    with pytest.raises(InvalidIntrinsics):
+        inputs.parse_intrinsics(value)
+
+
+def test_mask_alpha_or_gray_and_size_check():
+    mask = np.zeros((96, 128), np.uint8)
+    mask[10:50, 20:60] = 255
+    assert inputs.decode_mask(png_bytes(mask), image_shape=(96, 128), max_pixels=10**8).sum() == 40 * 40
+    rgba = np.zeros((96, 128, 4), np.uint8)
+    rgba[..., :3] = 255  # white everywhere, but only the alpha says "object"
+    rgba[0:10, 0:10, 3] = 255
+    assert inputs.decode_mask(png_bytes(rgba), image_shape=(96, 128), max_pixels=10**8).sum() == 100
+    with pytest.raises(InvalidMask, match="but the image"):
+        inputs.decode_mask(png_bytes(mask), image_shape=(50, 50), max_pixels=10**8)
+    with pytest.raises(InvalidMask, match="empty"):
+        inputs.decode_mask(png_bytes(np.zeros((8, 8), np.uint8)), image_shape=(8, 8), max_pixels=10**8)
+
+
+def test_object_ids_and_top_k():
+    assert inputs.parse_object_ids(["a,b", "c", "a"]) == ["a", "b", "c"]
+    assert inputs.parse_object_ids("x, y") == ["x", "y"]
+    assert inputs.parse_object_ids([]) is None
+    assert inputs.parse_top_k(None) == 1 and inputs.parse_top_k("3") == 3
+    for bad in ("0", "101", "2.5", "two", True):
+        with pytest.raises(InvalidInput):
+            inputs.parse_top_k(bad)
