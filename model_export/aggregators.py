@@ -1,0 +1,240 @@
+"""Trainable aggregators: a list of backbone maps → one local descriptor map (B, D, H, W).
+
+Every aggregator first resizes each input layer bilinearly (align_corners=False) to the grid (H, W), then:
+
+- ``va`` (vanilla aggregation, paper Arch. a): a 3×3 conv C_l→D per layer, summed.
+- ``na`` (nonlinear aggregation, Arch. b): per layer a bottleneck 1×1 C→C/2, ReLU, 3×3 →D, ReLU, 1×1 D→D
+  plus a projection shortcut 3×3 C→D, summed over layers. Only the LAST 1×1 of the bottleneck is zero-
+  initialised (ControlNet-style, as the paper text says). The paper's code zeroes all three convs, which
+  leaves the branch dead forever (method-spec §2); we deliberately do not copy that.
+- ``cwa`` (context-aware weighted aggregation, Arch. c): NA's extractors; each layer's D-map is average-
+  pooled, the L vectors concatenated, an MLP gives L logits (Linear(L·D→L) with weight 0 and bias 1, as the
+  paper code, so the weights start uniform), softmax over layers, per-image weighted sum.
+- ``none``: no parameters; one backbone layer resized to the grid (the untrained baseline), D = its channels.
+
+Construct with :func:`build_aggregator`; ``aggregator.constructor_args`` holds every argument needed to
+rebuild it (it goes into checkpoints and the model manifest).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+AGGREGATORS = ("va", "na", "cwa", "none")
+
+
+def _resize(feature_map: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """(B, C, h, w) → (B, C, H, W), bilinear, align_corners=False."""
+    if tuple(feature_map.shape[-2:]) == tuple(grid):
+        return feature_map
+    return F.interpolate(feature_map, size=tuple(grid), mode="bilinear", align_corners=False)
+
+
+class Aggregator(nn.Module):
+    """Base: remembers its constructor arguments and checks the number and channels of input layers."""
+
+    kind: str
+
+    def __init__(self, layer_channels: list[int], grid: tuple[int, int] | list[int] | int, descriptor_dim: int):
+        super().__init__()
+        grid = (grid, grid) if isinstance(grid, int) else tuple(int(g) for g in grid)
+        if len(grid) != 2 or min(grid) <= 0:
+            raise ValueError(f"grid must be one or two positive ints, got {grid}")
+        if not layer_channels:
+            raise ValueError("an aggregator needs at least one input layer")
+        self.layer_channels = [int(c) for c in layer_channels]
+        self.grid = grid
+        self.descriptor_dim = int(descriptor_dim)
+
+    @property
+    def constructor_args(self) -> dict:
+        """JSON-able keyword arguments of :func:`build_aggregator` that rebuild this module."""
+        return {"layer_channels": list(self.layer_channels), "grid": list(self.grid),
+                "descriptor_dim": self.descriptor_dim}
+
+    def _check_inputs(self, maps) -> None:
+        if len(maps) != len(self.layer_channels):
+            raise ValueError(f"{self.kind}: expected {len(self.layer_channels)} layers, got {len(maps)}")
+        for index, (feature_map, channels) in enumerate(zip(maps, self.layer_channels)):
+            if feature_map.dim() != 4 or feature_map.shape[1] != channels:
+                raise ValueError(f"{self.kind}: layer {index} should be (B, {channels}, h, w), "
+                                 f"got {tuple(feature_map.shape)}")
+
+
+class VanillaAggregator(Aggregator):
+    """Sum over layers of a 3×3 conv C_l → D (no bias, like the paper's convs). Output (B, D, H, W)."""
+
+    kind = "va"
+
+    def __init__(self, layer_channels, grid=14, descriptor_dim=16):
+        super().__init__(layer_channels, grid, descriptor_dim)
+        self.projections = nn.ModuleList(
+            nn.Conv2d(c, self.descriptor_dim, 3, padding=1, bias=False) for c in self.layer_channels)
+
+    def forward(self, *maps: torch.Tensor) -> torch.Tensor:
+        """maps: L tensors (B, C_l, h_l, w_l) → (B, D, H, W)."""
+        self._check_inputs(maps)
+        out = None
+        for feature_map, projection in zip(maps, self.projections):
+            term = projection(_resize(feature_map, self.grid))
+            out = term if out is None else out + term
+        return out
+
+
+class BottleneckExtractor(nn.Module):
+    """One layer's extractor: conv3(relu(conv2(relu(conv1(x))))) + shortcut(x), all at the grid resolution.
+
+    conv1 1×1 C→C/2, conv2 3×3 C/2→D, conv3 1×1 D→D (zero-initialised), shortcut 3×3 C→D; no biases
+    (paper code). With conv3 = 0 the block starts as its shortcut, and conv1/conv2 start receiving gradient
+    as soon as the first optimiser step moves conv3 off zero.
+    """
+
+    def __init__(self, in_channels: int, descriptor_dim: int):
+        super().__init__()
+        hidden = max(1, in_channels // 2)
+        self.conv1 = nn.Conv2d(in_channels, hidden, 1, bias=False)
+        self.conv2 = nn.Conv2d(hidden, descriptor_dim, 3, padding=1, bias=False)
+        self.conv3 = nn.Conv2d(descriptor_dim, descriptor_dim, 1, bias=False)
+        self.shortcut = nn.Conv2d(in_channels, descriptor_dim, 3, padding=1, bias=False)
+        nn.init.zeros_(self.conv3.weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, W) → (B, D, H, W)."""
+        branch = self.conv3(F.relu(self.conv2(F.relu(self.conv1(x)))))
+        return branch + self.shortcut(x)
+
+
+class NonlinearAggregator(Aggregator):
+    """Sum over layers of a :class:`BottleneckExtractor`. Output (B, D, H, W)."""
+
+    kind = "na"
+
+    def __init__(self, layer_channels, grid=14, descriptor_dim=16):
+        super().__init__(layer_channels, grid, descriptor_dim)
+        self.extractors = nn.ModuleList(BottleneckExtractor(c, self.descriptor_dim) for c in self.layer_channels)
+
+    def layer_descriptors(self, maps) -> list[torch.Tensor]:
+        """L maps → L extracted (B, D, H, W) maps."""
+        self._check_inputs(maps)
+        return [extractor(_resize(m, self.grid)) for m, extractor in zip(maps, self.extractors)]
+
+    def forward(self, *maps: torch.Tensor) -> torch.Tensor:
+        """maps: L tensors (B, C_l, h_l, w_l) → (B, D, H, W)."""
+        extracted = self.layer_descriptors(maps)
+        out = extracted[0]
+        for term in extracted[1:]:
+            out = out + term
+        return out
+
+
+class ContextWeightedAggregator(NonlinearAggregator):
+    """NA extractors fused by per-image softmax weights from pooled context. Output (B, D, H, W).
+
+    context_hidden=0: the paper's fusion, Linear(L·D → L) with weight 0, bias 1 (uniform weights at init).
+    context_hidden>0: Linear(L·D → hidden), ReLU, Linear(hidden → L), the last one initialised the same way.
+    """
+
+    kind = "cwa"
+
+    def __init__(self, layer_channels, grid=14, descriptor_dim=16, context_hidden: int = 0):
+        super().__init__(layer_channels, grid, descriptor_dim)
+        self.context_hidden = int(context_hidden)
+        layers = len(self.layer_channels)
+        context_dim = layers * self.descriptor_dim
+        final = nn.Linear(self.context_hidden or context_dim, layers)
+        nn.init.zeros_(final.weight)
+        nn.init.ones_(final.bias)
+        if self.context_hidden:
+            self.context_mlp = nn.Sequential(nn.Linear(context_dim, self.context_hidden), nn.ReLU(), final)
+        else:
+            self.context_mlp = nn.Sequential(final)
+
+    @property
+    def constructor_args(self) -> dict:
+        return {**super().constructor_args, "context_hidden": self.context_hidden}
+
+    def _weights_from(self, extracted: list[torch.Tensor]) -> torch.Tensor:
+        pooled = torch.cat([m.mean(dim=(2, 3)) for m in extracted], dim=1)  # (B, L·D)
+        return torch.softmax(self.context_mlp(pooled), dim=1)  # (B, L)
+
+    def layer_weights(self, *maps: torch.Tensor) -> torch.Tensor:
+        """maps → (B, L) per-image fusion weights; each row sums to 1."""
+        return self._weights_from(self.layer_descriptors(maps))
+
+    def forward(self, *maps: torch.Tensor) -> torch.Tensor:
+        """maps: L tensors (B, C_l, h_l, w_l) → (B, D, H, W) = Σ_l w_l(image) · extractor_l(map_l)."""
+        extracted = self.layer_descriptors(maps)
+        weights = self._weights_from(extracted)
+        stacked = torch.stack(extracted, dim=1)  # (B, L, D, H, W)
+        return (stacked * weights[:, :, None, None, None]).sum(dim=1)
+
+
+class SingleLayerSelector(Aggregator):
+    """No parameters: layer ``layer`` resized to the grid; D = its channel count. Output (B, C_layer, H, W)."""
+
+    kind = "none"
+
+    def __init__(self, layer_channels, grid=14, descriptor_dim=None, layer: int | None = None):
+        if layer is None:
+            raise ValueError("the 'none' aggregator needs layer=<index into the backbone's layers>")
+        if not -len(layer_channels) <= layer < len(layer_channels):
+            raise ValueError(f"layer {layer} out of range for {len(layer_channels)} backbone layers")
+        layer = layer % len(layer_channels)
+        channels = int(layer_channels[layer])
+        if descriptor_dim not in (None, channels):
+            raise ValueError(f"the 'none' aggregator's descriptor_dim is layer {layer}'s channel count {channels}, "
+                             f"not {descriptor_dim}")
+        super().__init__(layer_channels, grid, channels)
+        self.layer = layer
+
+    @property
+    def constructor_args(self) -> dict:
+        return {**super().constructor_args, "layer": self.layer}
+
+    def forward(self, *maps: torch.Tensor) -> torch.Tensor:
+        """maps: L tensors → (B, C_layer, H, W)."""
+        self._check_inputs(maps)
+        return _resize(maps[self.layer], self.grid)
+
+
+_KINDS = {"va": VanillaAggregator, "na": NonlinearAggregator, "cwa": ContextWeightedAggregator,
+          "none": SingleLayerSelector}
+
+
+def default_layer_for_none(layer_strides: list[int]) -> int:
+    """The 'none' baseline's default layer: the last stride-16 layer (112 ch in effnet-lite0, baseline-notes),
+    else the layer whose stride is closest to 16."""
+    candidates = [i for i, s in enumerate(layer_strides) if s == 16]
+    if candidates:
+        return candidates[-1]
+    return min(range(len(layer_strides)), key=lambda i: (abs(layer_strides[i] - 16), -i))
+
+
+def build_aggregator(kind: str, layer_channels: list[int], grid=14, descriptor_dim: int | None = 16,
+                     seed: int | None = 0, **kwargs) -> Aggregator:
+    """Build an aggregator from its constructor args (the manifest's ``aggregator_args``).
+
+    kind: one of :data:`AGGREGATORS`. seed: initialise under ``torch.manual_seed(seed)`` (None: current RNG).
+    kwargs: ``context_hidden`` (cwa), ``layer`` (none, required).
+    """
+    if kind not in _KINDS:
+        raise ValueError(f"unknown aggregator {kind!r}; choose one of {', '.join(AGGREGATORS)}")
+    generator_state = torch.random.get_rng_state()
+    try:
+        if seed is not None:
+            torch.manual_seed(int(seed))
+        if kind == "none":
+            module = SingleLayerSelector(layer_channels, grid, descriptor_dim=None, **kwargs)
+        else:
+            module = _KINDS[kind](layer_channels, grid, 16 if descriptor_dim is None else descriptor_dim, **kwargs)
+    finally:
+        if seed is not None:
+            torch.random.set_rng_state(generator_state)  # do not disturb the caller's RNG stream
+    return module.eval()
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of trainable scalars."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)

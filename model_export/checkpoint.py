@@ -1,0 +1,92 @@
+"""Aggregator checkpoints: only the trainable aggregator is saved (the backbone is frozen and rebuilt by name).
+
+File format: a ``torch.save`` dict of plain tensors and JSON-able values, loadable with ``weights_only=True``::
+
+    {"format_version": 1,
+     "config": {"backbone": "effnet-lite0", "input_size": 224,
+                "aggregator": "cwa", "aggregator_args": {...build_aggregator kwargs...}},
+     "state_dict": {...aggregator tensors...},
+     "extra": {...anything JSON-able: epoch, metrics, training settings...}}
+
+Usage from a training loop::
+
+    config = checkpoint_config(backbone, aggregator)
+    save_checkpoint("runs/x/last.pt", aggregator, config, extra={"epoch": 3})
+    aggregator, config = load_checkpoint("runs/x/last.pt")   # eval mode; .train() to continue training
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from model_export.aggregators import Aggregator, build_aggregator
+
+CHECKPOINT_FORMAT_VERSION = 1
+REQUIRED_CONFIG_KEYS = ("backbone", "input_size", "aggregator", "aggregator_args")
+
+
+def checkpoint_config(backbone, aggregator: Aggregator) -> dict:
+    """The config dict for :func:`save_checkpoint` from a built backbone and aggregator."""
+    return {"backbone": backbone.name, "input_size": int(backbone.input_size), "aggregator": aggregator.kind,
+            "aggregator_args": aggregator.constructor_args}
+
+
+def _validate_config(config: dict) -> None:
+    missing = [key for key in REQUIRED_CONFIG_KEYS if key not in config]
+    if missing:
+        raise ValueError(f"checkpoint config lacks {missing}; build it with checkpoint_config(backbone, aggregator)")
+    json.dumps(config)  # must be JSON-able: it is copied into the model manifest
+
+
+def save_checkpoint(path: str | Path, aggregator: Aggregator, config: dict, extra: dict | None = None) -> Path:
+    """Write the aggregator's weights + config (+ JSON-able extra) atomically; returns the path.
+
+    config: at least backbone, input_size, aggregator (kind), aggregator_args (see :func:`checkpoint_config`);
+    its aggregator/aggregator_args must describe ``aggregator``.
+    """
+    _validate_config(config)
+    if config["aggregator"] != aggregator.kind:
+        raise ValueError(f"config says aggregator {config['aggregator']!r} but the module is {aggregator.kind!r}")
+    extra = dict(extra or {})
+    json.dumps(extra)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format_version": CHECKPOINT_FORMAT_VERSION, "config": dict(config),
+               "state_dict": {k: v.detach().cpu().clone() for k, v in aggregator.state_dict().items()},
+               "extra": extra}
+    handle, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(handle)
+    try:
+        torch.save(payload, tmp_name)
+        os.replace(tmp_name, path)
+    finally:
+        if os.path.exists(tmp_name):
+            os.unlink(tmp_name)
+    return path
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The raw checkpoint dict (format_version, config, state_dict, extra), validated."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(payload, dict) or payload.get("format_version") != CHECKPOINT_FORMAT_VERSION:
+        raise ValueError(f"{str(path)!r} is not a posebank aggregator checkpoint (format {CHECKPOINT_FORMAT_VERSION})")
+    _validate_config(payload["config"])
+    return payload
+
+
+def load_checkpoint(path: str | Path) -> tuple[Aggregator, dict]:
+    """Rebuild the aggregator from the checkpoint's config and load its weights (strict). Returns
+    (aggregator in eval mode, config). ``read_checkpoint(path)["extra"]`` gives the extra dict."""
+    payload = read_checkpoint(path)
+    config = payload["config"]
+    aggregator = build_aggregator(config["aggregator"], seed=None, **config["aggregator_args"])
+    aggregator.load_state_dict(payload["state_dict"], strict=True)
+    return aggregator.eval(), config

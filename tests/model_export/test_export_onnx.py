@@ -1,0 +1,183 @@
+"""ONNX export: ORT-vs-torch parity on real crops, manifest contract, byte-stable backbone, checkpoints, CLI."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from conftest import OrtChain, assert_close, normalise, real_crops
+from model_export.aggregators import build_aggregator
+from model_export.checkpoint import checkpoint_config, load_checkpoint, read_checkpoint, save_checkpoint
+from model_export.export import export_model, hash_files
+
+PAIRS = [("effnet-lite0", "va"), ("effnet-lite0", "na"), ("effnet-lite0", "cwa"), ("effnet-lite0", "none"),
+         ("sd15-tiny", "cwa"), ("dinov2-tiny", "cwa")]
+
+
+def _torch_reference(backbone, manifest, image: np.ndarray):
+    aggregator = build_aggregator(manifest["aggregator"], seed=manifest["seed"], **manifest["aggregator_args"])
+    with torch.no_grad():
+        maps = backbone(torch.from_numpy(image))
+        return [m.numpy() for m in maps], aggregator(*maps).numpy()
+
+
+@pytest.mark.parametrize("backbone_name,kind", PAIRS)
+def test_onnx_runtime_matches_torch_on_real_crops(backbone_name, kind, get_backbone, exported):
+    backbone = get_backbone(backbone_name)
+    model_dir = exported(backbone_name, kind)
+    chain = OrtChain(model_dir)
+    manifest = chain.manifest
+    for batch in (1, 8):
+        image = normalise(real_crops(batch, manifest["input_size"], seed=batch), manifest["normalization"])
+        values = chain.run(image)
+        maps, descriptors = _torch_reference(backbone, manifest, image)
+        for index, expected in enumerate(maps):
+            assert_close(values[f"feat{index}"], expected, what=f"{backbone_name} feat{index} batch {batch}")
+        assert_close(values["descriptors"], descriptors, what=f"{backbone_name}+{kind} batch {batch}")
+        grid = manifest["grid"]
+        assert values["descriptors"].shape == (batch, manifest["descriptor_dim"], *grid)
+
+
+@pytest.mark.parametrize("backbone_name,kind", PAIRS)
+def test_manifest_contract(backbone_name, kind, exported, get_backbone):
+    model_dir = exported(backbone_name, kind)
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    backbone = get_backbone(backbone_name)
+    assert manifest["format_version"] == 1
+    assert manifest["graphs"] == ["backbone.onnx", "aggregator.onnx"]
+    assert manifest["input_name"] == "image" and manifest["output_name"] == "descriptors"
+    assert manifest["input_size"] == backbone.input_size
+    assert manifest["normalization"] == backbone.normalization
+    assert manifest["backbone"] == backbone_name and manifest["aggregator"] == kind
+    assert manifest["trained"] is False and manifest["opset"] == 17
+    side = round(backbone.input_size / 16)  # default grid: one cell per 16 px (14 at 224 px)
+    assert manifest["grid"] == [side, side] and "created" in manifest and "torch" in manifest["versions"]
+    expected_dim = 112 if kind == "none" else 16
+    assert manifest["descriptor_dim"] == expected_dim
+    assert manifest["hash"] == hash_files([model_dir / f for f in manifest["files"]])
+    # every file that hashes is present and every graph's inputs are produced upstream
+    produced = {manifest["input_name"]}
+    for graph_name, io in zip(manifest["graphs"], manifest["graph_io"]):
+        model = onnx.load(str(model_dir / graph_name), load_external_data=False)
+        assert model.opset_import[0].version == 17
+        assert set(io["inputs"]) <= produced, (graph_name, io["inputs"])
+        produced |= set(io["outputs"])
+        batch_dim = model.graph.input[0].type.tensor_type.shape.dim[0]
+        assert batch_dim.dim_param == "batch", "batch axis must be dynamic"
+    assert manifest["output_name"] in produced
+    if backbone_name == "sd15-tiny":
+        assert manifest["files"] == ["backbone.onnx", "backbone.onnx.data", "aggregator.onnx"]
+
+
+def test_effnet_graph_sizes(exported):
+    """The backbone graph stops at the last used block: no 1280-ch head, no classifier (≈12 MB of weights)."""
+    model_dir = exported("effnet-lite0", "cwa")
+    backbone_mb = (model_dir / "backbone.onnx").stat().st_size / 1e6
+    assert 10 < backbone_mb < 13
+    assert (model_dir / "aggregator.onnx").stat().st_size < 1e6
+
+
+def test_backbone_graph_is_byte_identical_across_aggregators_and_exports(exported, get_backbone, tmp_path):
+    """The reason for two graphs: git must store the frozen backbone once."""
+    digests = {json.loads((exported("effnet-lite0", k) / "manifest.json").read_text())["backbone_hash"]
+               for k in ("va", "na", "cwa", "none")}
+    assert len(digests) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        again = export_model("effnet-lite0", "va", tmp_path / "again", seed=5, backbone=get_backbone("effnet-lite0"))
+    manifest = json.loads((again / "manifest.json").read_text())
+    assert manifest["backbone_hash"] in digests
+    assert manifest["hash"] != json.loads((exported("effnet-lite0", "va") / "manifest.json").read_text())["hash"]
+
+
+def test_checkpoint_round_trip_and_trained_export(tmp_path, get_backbone, exported):
+    backbone = get_backbone("dinov2-tiny")
+    aggregator = build_aggregator("cwa", backbone.layer_channels, grid=14, seed=3)
+    with torch.no_grad():  # pretend training moved every weight
+        for parameter in aggregator.parameters():
+            parameter.add_(torch.randn_like(parameter) * 0.1)
+    path = save_checkpoint(tmp_path / "ckpt" / "last.pt", aggregator, checkpoint_config(backbone, aggregator),
+                           extra={"epoch": 4, "loss": 0.5})
+    loaded, config = load_checkpoint(path)
+    assert config == {"backbone": "dinov2-tiny", "input_size": 224, "aggregator": "cwa",
+                      "aggregator_args": aggregator.constructor_args}
+    assert read_checkpoint(path)["extra"] == {"epoch": 4, "loss": 0.5}
+    assert not loaded.training
+    for (name, a), b in zip(aggregator.state_dict().items(), loaded.state_dict().values()):
+        assert torch.equal(a, b), name
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        out = export_model("dinov2-tiny", "cwa", tmp_path / "trained", weights=path, backbone=backbone)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["trained"] is True and manifest["training"] == {"epoch": 4, "loss": 0.5}
+    image = normalise(real_crops(2, 224), manifest["normalization"])
+    with torch.no_grad():
+        expected = aggregator(*backbone(torch.from_numpy(image))).numpy()
+    assert_close(OrtChain(out).run(image)["descriptors"], expected, what="trained export")
+    untrained = json.loads((exported("dinov2-tiny", "cwa") / "manifest.json").read_text())
+    assert manifest["backbone_hash"] == untrained["backbone_hash"] and manifest["hash"] != untrained["hash"]
+
+    with pytest.raises(ValueError, match="trained on backbone"):
+        export_model("effnet-lite0", "cwa", tmp_path / "wrong", weights=path)
+    with pytest.raises(ValueError, match="holds a 'cwa'"):
+        export_model("dinov2-tiny", "va", tmp_path / "wrong", weights=path, backbone=backbone)
+
+
+def test_checkpoint_rejects_bad_input(tmp_path):
+    aggregator = build_aggregator("va", [8, 16])
+    with pytest.raises(ValueError, match="lacks"):
+        save_checkpoint(tmp_path / "x.pt", aggregator, {"backbone": "effnet-lite0"})
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "missing.pt")
+    torch.save({"something": 1}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a posebank aggregator checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+
+
+def test_export_cli_end_to_end(tmp_path, capsys):
+    from service.cli import main
+
+    out = tmp_path / "cli-model"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        code = main(["export", "--backbone", "dinov2-tiny", "--aggregator", "na", "--out", str(out),
+                     "--grid", "7", "--dim", "8", "--seed", "2"])
+    assert code == 0
+    assert "wrote" in capsys.readouterr().out
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert (manifest["name"], manifest["grid"], manifest["descriptor_dim"], manifest["seed"]) == \
+           ("cli-model", [7, 7], 8, 2)
+    image = normalise(real_crops(1, 224), manifest["normalization"])
+    assert OrtChain(out).run(image)["descriptors"].shape == (1, 8, 7, 7)
+
+
+def test_export_cli_reports_missing_weights_folder(tmp_path, capsys):
+    from service.cli import main
+
+    code = main(["export", "--backbone", "sd15", "--aggregator", "cwa", "--out", str(tmp_path / "m"),
+                 "--weights-dir", str(tmp_path / "no-sd")])
+    assert code == 2
+    assert "no-sd" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists()
+
+
+def test_committed_default_models(get_backbone):
+    """models/default (effnet-lite0 + CWA, seeded, untrained) and models/effnet-lite0-none exist, hash-check,
+    and run in ORT with the torch result."""
+    from conftest import REPO_ROOT
+
+    for folder, kind, dim in (("default", "cwa", 16), ("effnet-lite0-none", "none", 112)):
+        model_dir = REPO_ROOT / "models" / folder
+        manifest = json.loads((model_dir / "manifest.json").read_text())
+        assert (manifest["backbone"], manifest["aggregator"], manifest["descriptor_dim"]) == ("effnet-lite0", kind, dim)
+        assert manifest["input_size"] == 224 and manifest["grid"] == [14, 14] and manifest["trained"] is False
+        assert manifest["hash"] == hash_files([model_dir / f for f in manifest["files"]])
+        image = normalise(real_crops(2, 224, seed=9), manifest["normalization"])
+        _, expected = _torch_reference(get_backbone("effnet-lite0"), manifest, image)
+        assert_close(OrtChain(model_dir).run(image)["descriptors"], expected, what=folder)
