@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import hashlib
 import json
 import logging
 import sys
@@ -30,6 +29,7 @@ from torch import nn
 
 from model_export.aggregators import AGGREGATORS, Aggregator, build_aggregator, default_layer_for_none
 from model_export.backbones import BACKBONES, Backbone, build_backbone
+from service.inference.onnx_model import hash_files
 
 log = logging.getLogger(__name__)
 
@@ -103,16 +103,6 @@ def _graph_io(path: Path) -> dict:
     initializers = {t.name for t in model.graph.initializer}
     return {"file": path.name, "inputs": [i.name for i in model.graph.input if i.name not in initializers],
             "outputs": [o.name for o in model.graph.output]}
-
-
-def hash_files(paths: list[Path]) -> str:
-    """sha256 over the bytes of the files, in the given order."""
-    digest = hashlib.sha256()
-    for path in paths:
-        with open(path, "rb") as handle:
-            for chunk in iter(lambda: handle.read(1 << 20), b""):
-                digest.update(chunk)
-    return digest.hexdigest()
 
 
 def _versions() -> dict:

@@ -39,7 +39,8 @@ from service.jobs import BuildJob, JobRunner
 from service.metrics import Metrics
 from service.store import repository as status
 from service.store.db import Database
-from service.store.files import MESH_EXTENSIONS, DataLayout, atomic_write_bytes, is_object_id
+from service.atomic import atomic_write_bytes
+from service.store.files import MESH_EXTENSIONS, DataLayout, is_object_id
 from service.store.repository import ObjectRecord, Repository
 
 log = logging.getLogger(__name__)

@@ -7,14 +7,13 @@ by another model is refused (``BankMismatch``) so stale descriptors are never ma
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from service.atomic import atomic_write
 from service.engine.checks import check_shape
 from service.errors import BankMismatch, InvalidInput
 
@@ -64,8 +63,6 @@ class TemplateBank:
 
 def save_bank(path: str | Path, bank: TemplateBank) -> None:
     """Write ``bank`` to ``path`` atomically: a temp file in the same folder, then ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     meta = dict(bank.meta, format_version=BANK_FORMAT_VERSION)
     arrays = {
         "descriptors": bank.descriptors.astype(np.float16),
@@ -76,16 +73,7 @@ def save_bank(path: str | Path, bank: TemplateBank) -> None:
         "boxes": bank.boxes.astype(np.float32),
         "meta_json": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
     }
-    fd, tmp = tempfile.mkstemp(prefix=".bank-", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda handle: np.savez(handle, **arrays))
 
 
 def load_bank(path: str | Path, expected_model_hash: str | None = None) -> TemplateBank:

@@ -6,11 +6,10 @@ ever becomes part of a path; ``object_dir`` re-checks the id shape anyway.
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
-import tempfile
 from pathlib import Path
+
 
 from service.engine.mesh import SUPPORTED_FORMATS
 
@@ -20,21 +19,6 @@ _OBJECT_ID = re.compile(r"^[0-9a-f]{32}$")
 
 def is_object_id(text: str) -> bool:
     return bool(_OBJECT_ID.match(text))
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write to a temp file in the same directory, fsync, then ``os.replace``: readers see old or new, never half."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
 
 
 class DataLayout:
