@@ -1,0 +1,583 @@
+"""``posebank eval``: score a feature model on a BOP dataset through the service's own engine (no torch).
+
+Every listed object's mesh goes through the path the service uses (``load_mesh`` →
+``PoseEngine.build_bank`` → ``add_bank``); banks are cached per (model hash, object, mesh bytes, spec) under
+``--cache-dir`` (the engine's code is not part of the key: pass ``--rebuild-banks`` after changing how
+templates are rendered or cropped). Each GT instance (``visib_fract >= --min-visib``) becomes one query, and the class is
+predicted among all listed objects (top-1 template over every bank).
+
+Protocols:
+    * ``bbox`` (ours, realistic): the query is the full image with ``bbox_obj`` (optionally jittered like a
+      detector) and K, so the engine crops it and returns R in the camera frame (off-axis corrected).
+      Templates: the engine's default spec (full sphere with in-plane copies) unless ``--views`` /
+      ``--inplane-step`` say otherwise. Error: full 3-DoF geodesic angle to GT ``cam_R_m2c``.
+    * ``paper`` (method-spec §4-§5): the query is the paper's GT-pose crop (a 200 mm square at the object,
+      ``crop.gt_pose_crop``), matched with ``bbox=None`` and no K against ``upper-2`` templates (301 views,
+      no in-plane copies, ``metric_crop_mm=200``). Error: viewpoint angle between the predicted template's
+      view direction and the GT's. The engine runs with ``crop_margin=1.0`` here, so the GT-pose crop is
+      the model input as is (the templates' metric crops have no margin either).
+
+Both report class-and-pose Acc15 (error < 15° and right class; symmetry-aware from models_info, never
+"symmetric = correct"), per object and overall, class accuracy, pose Acc15 given the class, median error
+(right-class queries), an accuracy-vs-threshold curve and timings. Writes ``--out`` (JSON), prints a
+markdown table and writes a PNG plot next to the JSON when matplotlib is installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from model_export import bop
+from model_export.metrics import (
+    DEFAULT_THRESHOLD_DEG,
+    accuracy_curve,
+    confusion_matrix,
+    oracle_rotation_error_deg,
+    oracle_viewpoint_error_deg,
+    pose_view_direction,
+    rotation_error_deg,
+    summarise,
+    symmetry_rotations,
+    template_view_direction,
+    viewpoint_error_deg,
+)
+from service.config import Settings
+from service.engine.bank import BANK_FORMAT_VERSION, TemplateBank, load_bank, save_bank
+from service.engine.crop import gt_pose_crop, square_box
+from service.engine.geometry import ray_alignment_rotation
+from service.engine.templates import TemplateSpec
+from service.errors import BankMismatch, InvalidInput, PosebankError
+
+logger = logging.getLogger(__name__)
+
+PROTOCOLS = ("bbox", "paper")
+PAPER_BOX_MM = 200.0
+PAPER_VIEWS = "upper-2"
+PAPER_INPLANE_STEP_DEG = 360.0
+CURVE_THRESHOLDS_DEG = np.arange(5.0, 45.0 + 1e-9, 1.0)
+# Published unseen-object O-LM class-and-pose Acc15 (method-spec §7): DFP (CWA) and template-pose.
+PUBLISHED_OLM_UNSEEN = {"dfp_cwa": 85.9, "template_pose": 76.3}
+DEFAULT_CACHE_DIR = Path("cache/banks")
+
+
+# ------------------------------------------------------------------------------------------ setup
+def template_spec(protocol: str, settings: Settings, views: str | None = None,
+                  inplane_step_deg: float | None = None) -> TemplateSpec:
+    """The template set of a protocol: ``bbox`` = the engine's defaults, ``paper`` = upper-2, no in-plane, 200 mm crop."""
+    if protocol == "bbox":
+        return TemplateSpec(views=views or settings.views,
+                            inplane_step_deg=inplane_step_deg or settings.inplane_step_deg,
+                            render_size=settings.render_size, crop_margin=settings.crop_margin)
+    if protocol == "paper":
+        return TemplateSpec(views=views or PAPER_VIEWS, inplane_step_deg=inplane_step_deg or PAPER_INPLANE_STEP_DEG,
+                            render_size=settings.render_size, metric_crop_mm=PAPER_BOX_MM)
+    raise InvalidInput(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+
+
+def engine_settings(protocol: str, shortlist: int | None = None) -> Settings:
+    """Service settings (``POSEBANK_*`` env honoured); the paper protocol feeds its crop with no extra margin."""
+    overrides: dict = {}
+    if protocol == "paper":
+        overrides["crop_margin"] = 1.0
+    if shortlist is not None:
+        overrides["shortlist"] = shortlist
+    return Settings(**overrides)
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def bank_cache_path(cache_dir: Path, model_hash: str, obj_id: int, mesh_sha256: str, spec: TemplateSpec) -> Path:
+    """``cache_dir/<model hash[:16]>/obj_<id>-<key>.npz``, key = hash of (model, mesh bytes, spec, bank format)."""
+    key = json.dumps({"model": model_hash, "mesh": mesh_sha256, "spec": spec.to_dict(),
+                      "bank_format": BANK_FORMAT_VERSION}, sort_keys=True)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    return cache_dir / model_hash[:16] / f"obj_{obj_id:06d}-{digest}.npz"
+
+
+def load_or_build_bank(engine, dataset_dir: Path, obj_id: int, spec: TemplateSpec, cache_dir: Path | None,
+                       worker_factory, rebuild: bool = False) -> tuple[TemplateBank, dict]:
+    """One object's bank from the cache, or built the service's way (``load_mesh`` → ``build_bank``) and cached.
+
+    Returns:
+        (bank, info) with info = {templates, cached, load_s | build_s, render_s, embed_s, path}.
+    """
+    from service.engine.mesh import load_mesh
+
+    path_mesh = bop.mesh_path(dataset_dir, obj_id)
+    spec = TemplateSpec(**{**spec.to_dict(), "crop_size": engine.model.input_size})  # what build_bank uses
+    cache_path = None
+    if cache_dir is not None:
+        cache_path = bank_cache_path(cache_dir, engine.model.hash, obj_id, file_sha256(path_mesh), spec)
+        if cache_path.is_file() and not rebuild:
+            started = time.perf_counter()
+            try:
+                bank = load_bank(cache_path, expected_model_hash=engine.model.hash)
+            except (BankMismatch, InvalidInput) as exc:
+                logger.warning("ignoring cached bank %s: %s", cache_path, exc)
+            else:
+                return bank, {"templates": len(bank), "cached": True, "path": str(cache_path),
+                              "load_s": round(time.perf_counter() - started, 3),
+                              "build_s": bank.meta.get("build_s"), "render_s": bank.meta.get("render_s"),
+                              "embed_s": bank.meta.get("embed_s")}
+    started = time.perf_counter()
+    mesh = load_mesh(path_mesh, units="mm", name=f"obj_{obj_id:06d}")
+    bank, _ = engine.build_bank(mesh, spec, worker_factory())
+    build_s = round(time.perf_counter() - started, 3)
+    bank.meta["build_s"] = build_s
+    bank.meta["object"] = {"dataset": str(dataset_dir), "obj_id": obj_id}
+    if cache_path is not None:
+        save_bank(cache_path, bank)
+    logger.info("object %d: %d templates built in %.1fs", obj_id, len(bank), build_s)
+    return bank, {"templates": len(bank), "cached": False, "path": None if cache_path is None else str(cache_path),
+                  "build_s": build_s, "render_s": bank.meta.get("render_s"), "embed_s": bank.meta.get("embed_s")}
+
+
+def expected_identity(config: EvalConfig) -> dict:
+    """What a report of ``config`` must say about itself to be reused instead of rerun (no model loaded).
+
+    Keys: protocol, model hash, spec, dataset (resolved), objects, min_visib, limit, jitter, seed and the
+    engine's matching settings; compare with :func:`report_identity`.
+    """
+    manifest = json.loads((Path(config.model_dir) / "manifest.json").read_text())
+    settings = engine_settings(config.protocol, config.shortlist)
+    spec = template_spec(config.protocol, settings, config.views, config.inplane_step_deg)
+    spec = TemplateSpec(**{**spec.to_dict(), "crop_size": int(manifest["input_size"])})
+    models_info = bop.load_models_info(config.dataset)
+    return {
+        "protocol": config.protocol,
+        "model_hash": manifest["hash"],
+        "spec": spec.to_dict(),
+        "dataset": str(Path(config.dataset).resolve()),
+        "objects": sorted(config.objects or models_info),
+        "min_visib": config.min_visib,
+        "limit": config.limit,
+        "jitter": config.jitter if config.protocol == "bbox" else None,
+        "seed": config.seed,
+        "engine_settings": {"crop_margin": settings.crop_margin, "match_threshold": settings.match_threshold,
+                            "shortlist": settings.shortlist, "match_cells": settings.match_cells},
+    }
+
+
+def report_identity(report: dict) -> dict:
+    """The fields of a written report that :func:`expected_identity` predicts."""
+    return {
+        "protocol": report.get("protocol"),
+        "model_hash": report.get("model", {}).get("hash"),
+        "spec": report.get("spec"),
+        "dataset": str(Path(report.get("dataset", "")).resolve()),
+        "objects": report.get("objects"),
+        "min_visib": report.get("min_visib"),
+        "limit": report.get("limit"),
+        "jitter": report.get("jitter"),
+        "seed": report.get("seed"),
+        "engine_settings": report.get("engine_settings"),
+    }
+
+
+def select_evenly(items: list, limit: int | None) -> list:
+    """At most ``limit`` items spread evenly over the list (deterministic; all when limit is None or larger)."""
+    if limit is None or limit >= len(items):
+        return list(items)
+    if limit < 1:
+        raise InvalidInput(f"limit must be >= 1, got {limit}")
+    picks = np.unique(np.linspace(0, len(items) - 1, limit).round().astype(int))
+    return [items[i] for i in picks]
+
+
+def jitter_box(box: np.ndarray, jitter: float, rng: np.random.Generator) -> np.ndarray:
+    """Detector-like noise on [x, y, w, h]: centre shift up to ``jitter``·(w, h), each side scaled by 1 ± ``jitter``."""
+    box = np.asarray(box, dtype=np.float64)
+    if jitter <= 0:
+        return box.copy()
+    x, y, w, h = box
+    cx = x + w / 2 + rng.uniform(-jitter, jitter) * w
+    cy = y + h / 2 + rng.uniform(-jitter, jitter) * h
+    w_new = max(1.0, w * (1 + rng.uniform(-jitter, jitter)))
+    h_new = max(1.0, h * (1 + rng.uniform(-jitter, jitter)))
+    return np.array([cx - w_new / 2, cy - h_new / 2, w_new, h_new])
+
+
+# ------------------------------------------------------------------------------------------ evaluation
+@dataclass
+class EvalConfig:
+    """What ``evaluate`` runs; see ``add_arguments`` for the meaning of each field."""
+
+    dataset: Path
+    model_dir: Path
+    protocol: str = "bbox"
+    objects: list[int] | None = None
+    min_visib: float = 0.5
+    limit: int | None = None
+    jitter: float = 0.0
+    views: str | None = None
+    inplane_step_deg: float | None = None
+    seed: int = 0
+    cache_dir: Path | None = DEFAULT_CACHE_DIR
+    rebuild_banks: bool = False
+    shortlist: int | None = None
+    threshold_deg: float = DEFAULT_THRESHOLD_DEG
+    keep_queries: bool = True
+    extra: dict = field(default_factory=dict)
+
+
+class _LazyWorker:
+    """Creates one RenderWorker on first use (a fully cached run never starts a GL context)."""
+
+    def __init__(self, backend: str, worker=None):
+        self.backend = backend
+        self.worker = worker
+        self.owned = False
+
+    def __call__(self):
+        if self.worker is None:
+            from service.engine.render import RenderWorker
+
+            self.worker = RenderWorker(backend=self.backend)
+            self.owned = True
+        return self.worker
+
+    def close(self) -> None:
+        if self.owned and self.worker is not None:
+            self.worker.close()
+
+
+def evaluate(config: EvalConfig, worker=None) -> dict:
+    """Run one evaluation; returns the report dict (see the module docstring; percentages 0-100).
+
+    Args:
+        config: what to run.
+        worker: an existing RenderWorker to reuse (one GL backend per process); None creates one if needed.
+    """
+    from service.inference.onnx_model import FeatureModel
+    from service.pipeline import PoseEngine
+
+    if config.protocol not in PROTOCOLS:
+        raise InvalidInput(f"protocol must be one of {PROTOCOLS}, got {config.protocol!r}")
+    started = time.perf_counter()
+    dataset = Path(config.dataset)
+    models_info = bop.load_models_info(dataset)
+    objects = sorted(config.objects or models_info)
+    missing = [o for o in objects if o not in models_info]
+    if missing:
+        raise InvalidInput(f"objects {missing} are not in {dataset}/models/models_info.json")
+    settings = engine_settings(config.protocol, config.shortlist)
+    model = FeatureModel.load(config.model_dir, intra_threads=settings.ort_intra_threads,
+                              inter_threads=settings.ort_inter_threads)
+    engine = PoseEngine(model, settings)
+    spec = template_spec(config.protocol, settings, config.views, config.inplane_step_deg)
+    spec = TemplateSpec(**{**spec.to_dict(), "crop_size": model.input_size})  # what build_bank uses
+
+    workers = _LazyWorker(settings.render_backend, worker)
+    banks: dict[str, dict] = {}
+    engine_bank_rotations: dict[str, np.ndarray] = {}
+    try:
+        for obj_id in objects:
+            bank, info = load_or_build_bank(engine, dataset, obj_id, spec, config.cache_dir, workers,
+                                            config.rebuild_banks)
+            engine.add_bank(str(obj_id), f"obj_{obj_id:06d}", bank)
+            banks[str(obj_id)] = info
+            engine_bank_rotations[str(obj_id)] = bank.R_m2c
+    finally:
+        workers.close()
+    banks_s = time.perf_counter() - started
+
+    instances = select_evenly(bop.load_instances(dataset, objects, config.min_visib), config.limit)
+    if not instances:
+        raise InvalidInput(f"no GT instance of objects {objects} with visib_fract >= {config.min_visib} in {dataset}")
+    symmetries = {o: symmetry_rotations(models_info[o]) for o in objects}
+    template_R = {o: engine_bank_rotations[str(o)] for o in objects}
+    rng = np.random.default_rng(config.seed)
+    records = []
+    image_cache: dict[Path, np.ndarray] = {}
+    query_started = time.perf_counter()
+    for number, inst in enumerate(instances):
+        if inst.rgb_path not in image_cache:
+            image_cache.clear()  # instances are sorted by frame: keep only the current image
+            image_cache[inst.rgb_path] = bop.read_rgb(inst.rgb_path)
+        image = image_cache[inst.rgb_path]
+        records.append(_score_query(engine, inst, image, config, symmetries, rng, template_R[inst.obj_id]))
+        if (number + 1) % 100 == 0:
+            logger.info("%s/%s: %d/%d queries", model.name, config.protocol, number + 1, len(instances))
+    query_s = time.perf_counter() - query_started
+    report = _report(config, model, spec, settings, objects, banks, records, banks_s, query_s)
+    report["total_s"] = round(time.perf_counter() - started, 2)
+    return report
+
+
+def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalConfig, symmetries: dict,
+                 rng: np.random.Generator, gt_object_R: np.ndarray) -> dict:
+    """One GT instance → the engine's top-1 answer and its error (degrees) under the protocol.
+
+    Also ``oracle_error_deg``: the error of the best template of the right object (what a perfect matcher
+    would get from this template grid), with ``gt_object_R`` (N, 3, 3) that object's template poses.
+    """
+    t0 = time.perf_counter()
+    sym = symmetries[inst.obj_id]
+    record = {"key": inst.key, "obj_id": inst.obj_id, "visib_fract": round(inst.visib_fract, 4)}
+    if config.protocol == "bbox":
+        box = jitter_box(inst.bbox_obj, config.jitter, rng)
+        t1 = time.perf_counter()
+        estimate = engine.estimate(image, bbox=box, K=inst.K)
+        t2 = time.perf_counter()
+        best = estimate.best
+        record["error_deg"] = rotation_error_deg(best.R_m2c, inst.R_m2c, sym)
+        # Secondary: viewpoint only (in-plane ignored), both poses seen along the GT line of sight.
+        record["viewpoint_error_deg"] = viewpoint_error_deg(pose_view_direction(best.R_m2c, inst.t_m2c_mm),
+                                                            pose_view_direction(inst.R_m2c, inst.t_m2c_mm), sym)
+        centre = square_box(box, engine.settings.crop_margin)
+        R_align = ray_alignment_rotation(inst.K, np.array([centre.x0 + centre.side / 2, centre.y0 + centre.side / 2]))
+        record["oracle_error_deg"] = oracle_rotation_error_deg(R_align.T @ gt_object_R, inst.R_m2c, sym)
+    else:
+        crop = gt_pose_crop(image, inst.K, inst.R_m2c, inst.t_m2c_mm, engine.model.input_size, PAPER_BOX_MM)
+        t1 = time.perf_counter()
+        estimate = engine.estimate(crop, bbox=None, K=None)
+        t2 = time.perf_counter()
+        best = estimate.best
+        view_gt = pose_view_direction(inst.R_m2c, inst.t_m2c_mm)
+        record["error_deg"] = viewpoint_error_deg(template_view_direction(best.R_m2c), view_gt, sym)
+        record["oracle_error_deg"] = oracle_viewpoint_error_deg(-gt_object_R[:, 2, :], view_gt, sym)
+    record.update(pred_obj=int(best.object_id), score=round(best.score, 5), template=best.template_index,
+                  prep_ms=round((t1 - t0) * 1e3, 3), engine_ms=round((t2 - t1) * 1e3, 3),
+                  engine_timing_ms=estimate.timing_ms)
+    for key in ("error_deg", "viewpoint_error_deg", "oracle_error_deg"):
+        if key in record:
+            record[key] = round(float(record[key]), 4)
+    return record
+
+
+def _nan_to_none(value):
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def _clean(obj):
+    """JSON-safe copy: NaN → null, numpy scalars → Python."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float):
+        return _nan_to_none(round(obj, 4))
+    return obj
+
+
+def _report(config: EvalConfig, model, spec: TemplateSpec, settings: Settings, objects: list[int], banks: dict,
+            records: list[dict], banks_s: float, query_s: float) -> dict:
+    errors = np.array([r["error_deg"] for r in records])
+    pred = np.array([r["pred_obj"] for r in records])
+    gt = np.array([r["obj_id"] for r in records])
+    threshold = config.threshold_deg
+    overall = summarise(errors, pred, gt, threshold)
+    per_object = {}
+    for obj_id in objects:
+        sel = gt == obj_id
+        per_object[str(obj_id)] = summarise(errors[sel], pred[sel], gt[sel], threshold)
+    engine_ms = np.array([r["engine_ms"] for r in records])
+    prep_ms = np.array([r["prep_ms"] for r in records])
+    stages = sorted({k for r in records for k in r["engine_timing_ms"]})
+    oracle = np.array([r["oracle_error_deg"] for r in records])
+    curve = accuracy_curve(errors, pred == gt, CURVE_THRESHOLDS_DEG)
+    curves_per_object = {str(o): accuracy_curve(errors[gt == o], pred[gt == o] == o, CURVE_THRESHOLDS_DEG).tolist()
+                         for o in objects}
+    manifest = model.manifest
+    report = {
+        "protocol": config.protocol,
+        "error": ("full 3-DoF geodesic angle between predicted and GT R_m2c (camera frame, K given)"
+                  if config.protocol == "bbox" else
+                  "viewpoint angle between the predicted template's and the GT's view directions"),
+        "threshold_deg": threshold,
+        "accuracy_rule": "class-and-pose: error < threshold AND predicted object == GT object; symmetry-aware "
+                         "(min over models_info symmetries, continuous ones every 1 deg); percentages 0-100",
+        "n_queries": overall["n"],
+        "acc15": overall["acc"],
+        "acc15_per_object": {o: s["acc"] for o, s in per_object.items()},
+        "class_accuracy": overall["class_accuracy"],
+        "class_accuracy_per_object": {o: s["class_accuracy"] for o, s in per_object.items()},
+        "pose_acc15_given_class": overall["pose_acc_given_class"],
+        "median_error_deg": overall["median_error_deg"],
+        "median_error_note": "over queries whose class is right",
+        "median_error_all_deg": overall["median_error_all_deg"],
+        "per_object": per_object,
+        "oracle_acc15": float(100.0 * np.mean(oracle < threshold)),
+        "oracle_acc15_per_object": {str(o): float(100.0 * np.mean(oracle[gt == o] < threshold)) for o in objects},
+        "oracle_note": "share of queries whose best template of the right object is within the threshold: "
+                       "the cap the template grid puts on Acc15 (a perfect matcher's score)",
+        "confusion": {"labels": objects, "rows_true_cols_pred": confusion_matrix(pred, gt, objects).tolist()},
+        "accuracy_curve": {"thresholds_deg": CURVE_THRESHOLDS_DEG.tolist(), "acc": curve.tolist(),
+                           "per_object": curves_per_object},
+        "model": {"name": model.name, "hash": model.hash, "dir": str(config.model_dir),
+                  "backbone": manifest.get("backbone"), "aggregator": manifest.get("aggregator"),
+                  "trained": manifest.get("trained")},
+        "dataset": str(Path(config.dataset).resolve()),
+        "objects": objects,
+        "min_visib": config.min_visib,
+        "limit": config.limit,
+        "jitter": config.jitter if config.protocol == "bbox" else None,
+        "seed": config.seed,
+        "spec": spec.to_dict(),
+        "templates_per_object": {o: b["templates"] for o, b in banks.items()},
+        "engine_settings": {"crop_margin": settings.crop_margin, "match_threshold": settings.match_threshold,
+                            "shortlist": settings.shortlist, "match_cells": settings.match_cells},
+        "banks": banks,
+        "timing": {
+            "banks_s": round(banks_s, 2),
+            "queries_s": round(query_s, 2),
+            "per_query_ms_mean": float(np.mean(engine_ms + prep_ms)),
+            "per_query_ms_median": float(np.median(engine_ms + prep_ms)),
+            "engine_ms_mean": float(np.mean(engine_ms)),
+            "engine_stage_ms_mean": {s: float(np.mean([r["engine_timing_ms"].get(s, 0.0) for r in records]))
+                                     for s in stages},
+            "note": "per query = protocol crop prep + engine.estimate; image decoding excluded",
+        },
+    }
+    if config.protocol == "bbox":
+        view_errors = np.array([r["viewpoint_error_deg"] for r in records])
+        report["viewpoint_acc15"] = summarise(view_errors, pred, gt, threshold)["acc"]
+        report["viewpoint_acc15_note"] = "secondary: in-plane ignored, both poses seen along the GT line of sight"
+    else:
+        report["published_olm_unseen_acc15"] = PUBLISHED_OLM_UNSEEN
+        report["protocol_differences"] = (
+            "paper: original O-LM frames, no visibility filter, class among the split's unseen objects (2-4); "
+            f"here: BOP LM-O scene 2, visib_fract >= {config.min_visib}, class among objects {objects}")
+    if config.keep_queries:
+        report["queries"] = [{k: v for k, v in r.items() if k != "engine_timing_ms"} for r in records]
+    report.update(config.extra)
+    return _clean(report)
+
+
+# ------------------------------------------------------------------------------------------ output
+def _fmt(value, digits: int = 1) -> str:
+    return "–" if value is None else f"{value:.{digits}f}"
+
+
+def markdown_table(report: dict) -> str:
+    """Per-object and overall results of one report as a markdown table."""
+    error_name = "3-DoF error" if report["protocol"] == "bbox" else "viewpoint error"
+    lines = [
+        f"**{report['model']['name']}**, protocol `{report['protocol']}` ({error_name}), "
+        f"{report['n_queries']} queries, templates {report['spec']['views']} × in-plane step "
+        f"{report['spec']['inplane_step_deg']:g}° ({'/'.join(str(v) for v in report['templates_per_object'].values())}"
+        f" per object)",
+        "",
+        "| object | n | class acc | class-and-pose Acc15 | pose Acc15 given class | median err given class |",
+        "|---|---|---|---|---|---|",
+    ]
+    for obj_id, s in report["per_object"].items():
+        lines.append(f"| {obj_id} | {s['n']} | {_fmt(s['class_accuracy'])} | {_fmt(s['acc'])} | "
+                     f"{_fmt(s['pose_acc_given_class'])} | {_fmt(s['median_error_deg'])}° |")
+    lines.append(f"| **all** | {report['n_queries']} | {_fmt(report['class_accuracy'])} | **{_fmt(report['acc15'])}** | "
+                 f"{_fmt(report['pose_acc15_given_class'])} | {_fmt(report['median_error_deg'])}° |")
+    timing = report["timing"]
+    lines += ["", f"per query {timing['per_query_ms_mean']:.1f} ms (mean), banks {timing['banks_s']:.1f} s, "
+                  f"queries {timing['queries_s']:.1f} s"]
+    return "\n".join(lines)
+
+
+def write_plot(report: dict, path: Path) -> bool:
+    """Accuracy vs threshold (5°-45°), overall and per object, to a PNG; False when matplotlib is missing."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    curve = report["accuracy_curve"]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    ax.plot(curve["thresholds_deg"], curve["acc"], color="black", linewidth=2, label="all")
+    for obj_id, acc in curve["per_object"].items():
+        ax.plot(curve["thresholds_deg"], acc, linewidth=1, label=f"obj {obj_id}")
+    ax.axvline(report["threshold_deg"], color="grey", linestyle=":", linewidth=1)
+    ax.set_xlabel("error threshold (deg)")
+    ax.set_ylabel("class-and-pose accuracy (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(f"{report['model']['name']} / {report['protocol']} ({report['n_queries']} queries)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+# ------------------------------------------------------------------------------------------ CLI
+def parse_objects(text: str | None) -> list[int] | None:
+    if text is None or text.strip() == "":
+        return None
+    try:
+        return sorted({int(t) for t in text.split(",") if t.strip()})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--objects must be comma-separated ids like 1,5,6,8, got {text!r}") from None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset", type=Path, required=True, help="BOP dataset root (models/, test/)")
+    parser.add_argument("--objects", type=parse_objects, default=None, help="object ids, e.g. 1,5,6,8 (default: all)")
+    parser.add_argument("--model", type=Path, required=True, help="feature model folder (manifest.json)")
+    parser.add_argument("--protocol", choices=PROTOCOLS, default="bbox",
+                        help="bbox: bbox_obj crops, full-sphere templates, 3-DoF error; "
+                             "paper: GT-pose crop, upper-2 templates, viewpoint error")
+    parser.add_argument("--min-visib", type=float, default=0.5, help="keep GT instances with visib_fract >= this")
+    parser.add_argument("--limit", type=int, default=None, help="at most N queries, spread evenly (first pass)")
+    parser.add_argument("--jitter", type=float, default=0.0,
+                        help="bbox protocol: detector-like box noise, centre shift and size change up to this "
+                             "fraction of the box (seeded)")
+    parser.add_argument("--views", default=None, help="template views, upper-L | full-L (default: the protocol's)")
+    parser.add_argument("--inplane-step", type=float, default=None,
+                        help="in-plane copies every this many degrees (default: the protocol's; 360 = none)")
+    parser.add_argument("--shortlist", type=int, default=None,
+                        help="engine stage-1 shortlist (default: the service setting; 0 = score every template)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR, help="bank cache (default cache/banks)")
+    parser.add_argument("--no-cache", action="store_true", help="neither read nor write cached banks")
+    parser.add_argument("--rebuild-banks", action="store_true", help="rebuild banks even when cached")
+    parser.add_argument("--no-queries", action="store_true", help="leave per-query records out of the report")
+    parser.add_argument("--plot", type=Path, default=None, help="PNG plot path (default: the report path with .png)")
+    parser.add_argument("--out", type=Path, required=True, help="report.json path")
+
+
+def config_from_args(args: argparse.Namespace) -> EvalConfig:
+    return EvalConfig(dataset=args.dataset, model_dir=args.model, protocol=args.protocol, objects=args.objects,
+                      min_visib=args.min_visib, limit=args.limit, jitter=args.jitter, views=args.views,
+                      inplane_step_deg=args.inplane_step, seed=args.seed,
+                      cache_dir=None if args.no_cache else args.cache_dir, rebuild_banks=args.rebuild_banks,
+                      shortlist=args.shortlist, keep_queries=not args.no_queries)
+
+
+def write_outputs(report: dict, out: Path, plot: Path | None = None) -> Path | None:
+    """Write the JSON report and its plot; returns the plot path, or None when matplotlib is missing."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=1))
+    plot_path = plot or out.with_suffix(".png")
+    return plot_path if write_plot(report, plot_path) else None
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        report = evaluate(config_from_args(args))
+    except PosebankError as exc:
+        print(f"posebank eval: {exc.message}")
+        return 2
+    plot_path = write_outputs(report, args.out, args.plot)
+    print(markdown_table(report))
+    print(f"\nwrote {args.out}" + (f" and {plot_path}" if plot_path else
+                                    " (no plot: matplotlib is not installed; it comes with the train extra)"))
+    return 0

@@ -1,0 +1,214 @@
+"""``posebank eval`` on real LM-O (read in place from ../shared/data/lmo_bop): BOP loading, the two protocols
+end to end through the service engine with a small template set, the bank cache, and the report schema."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model_export import bop
+from model_export.evaluate import (
+    bank_cache_path,
+    engine_settings,
+    jitter_box,
+    markdown_table,
+    select_evenly,
+    template_spec,
+)
+from service.cli import main as cli_main
+from service.config import Settings
+from service.engine.templates import TemplateSpec
+from service.errors import InvalidInput
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+LMO = REPO_ROOT / ".." / "shared" / "data" / "lmo_bop"
+BASELINE_MODEL = REPO_ROOT / "models" / "effnet-lite0-none"
+
+# Small real evaluations (2 objects: 5 can, 8 driller; 24 queries spread over scene 2; untrained
+# single-layer features). MEASURED on this machine (2026-12, EGL, GT rotations projected onto SO(3)):
+#   bbox,  full-0 views (42) x in-plane 45° (336 templates/object):   class acc 100.0, Acc15 25.0, Acc30 45.8
+#          (the coarse grid alone caps Acc15: oracle_acc15 = 33.3, the nearest template is 14-29° from most GT poses)
+#   paper, upper-1 views (71), no in-plane (71 templates/object):     class acc 100.0, Acc15 100.0 (oracle 100.0)
+# The floors below sit well under these, so renderer/ORT noise passes but a broken crop, frame or
+# pose convention (which sends errors to ~90-180° or class accuracy to chance, 50%) fails.
+SMALL_OBJECTS = "5,8"
+SMALL_QUERIES = 24
+BBOX_FLOOR = {"class_accuracy": 80.0, "acc15": 12.0, "acc30": 25.0}
+PAPER_FLOOR = {"class_accuracy": 80.0, "acc15": 70.0}
+
+REQUIRED_KEYS = {"protocol", "n_queries", "acc15", "acc15_per_object", "class_accuracy", "median_error_deg", "model",
+                 "spec", "timing", "banks", "pose_acc15_given_class", "accuracy_curve", "per_object"}
+
+
+def test_bop_loader_reads_the_lmo_ground_truth():
+    instances = bop.load_instances(LMO, [1, 5, 6, 8], min_visib=0.5)
+    assert len(instances) == 643  # the baseline-notes setting
+    counts = {o: sum(i.obj_id == o for i in instances) for o in (1, 5, 6, 8)}
+    assert counts == {1: 162, 5: 179, 6: 124, 8: 178}
+    assert len(bop.load_instances(LMO, [5])) == 199  # no visibility filter
+    first = instances[0]
+    # the files' rotations are up to ~1% non-orthonormal; the loader projects them onto SO(3)
+    for inst in instances:
+        np.testing.assert_allclose(inst.R_m2c @ inst.R_m2c.T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(inst.R_m2c) == pytest.approx(1.0, abs=1e-9)
+    assert first.K[0, 0] == pytest.approx(572.4114)
+    assert first.t_m2c_mm[2] > 100  # mm, in front of the camera
+    assert bop.read_rgb(first.rgb_path).shape == (480, 640, 3)
+    # the GT origin projects inside the full-silhouette box (conventions: X_cam = R X + t, OpenCV K)
+    for inst in instances[:50]:
+        uv = inst.K @ inst.t_m2c_mm
+        u, v = uv[:2] / uv[2]
+        x, y, w, h = inst.bbox_obj
+        assert x <= u <= x + w and y <= v <= y + h, inst.key
+    info = bop.load_models_info(LMO)
+    assert info[8]["diameter"] == pytest.approx(261.472)
+    assert bop.mesh_path(LMO, 8).name == "obj_000008.ply"
+    with pytest.raises(InvalidInput):
+        bop.mesh_path(LMO, 2)
+
+
+def test_protocol_specs_and_settings():
+    settings = Settings()
+    bbox = template_spec("bbox", settings)
+    assert (bbox.views, bbox.inplane_step_deg, bbox.metric_crop_mm) == (settings.views, settings.inplane_step_deg, None)
+    assert template_spec("bbox", settings, "full-1", 20.0).views == "full-1"
+    paper = template_spec("paper", settings)
+    assert (paper.views, paper.inplane_step_deg, paper.metric_crop_mm) == ("upper-2", 360.0, 200.0)
+    assert engine_settings("paper").crop_margin == 1.0  # the GT-pose crop is the model input as is
+    assert engine_settings("bbox").crop_margin == settings.crop_margin
+    with pytest.raises(InvalidInput):
+        template_spec("nope", settings)
+
+
+def test_bank_cache_key_changes_with_model_mesh_and_spec(tmp_path):
+    spec = TemplateSpec(views="full-1")
+    base = bank_cache_path(tmp_path, "a" * 64, 5, "m" * 64, spec)
+    assert base == bank_cache_path(tmp_path, "a" * 64, 5, "m" * 64, TemplateSpec(views="full-1"))
+    others = [bank_cache_path(tmp_path, "b" * 64, 5, "m" * 64, spec),
+              bank_cache_path(tmp_path, "a" * 64, 8, "m" * 64, spec),
+              bank_cache_path(tmp_path, "a" * 64, 5, "n" * 64, spec),
+              bank_cache_path(tmp_path, "a" * 64, 5, "m" * 64, TemplateSpec(views="full-1", inplane_step_deg=20))]
+    assert len({base, *others}) == 5
+
+
+def test_jitter_box_is_seeded_and_bounded():
+    box = np.array([100.0, 50.0, 80.0, 40.0])
+    np.testing.assert_array_equal(jitter_box(box, 0.0, np.random.default_rng(0)), box)
+    a = np.stack([jitter_box(box, 0.1, np.random.default_rng(7)) for _ in range(2)])
+    np.testing.assert_array_equal(a[0], a[1])
+    rng = np.random.default_rng(1)
+    boxes = np.stack([jitter_box(box, 0.1, rng) for _ in range(500)])
+    centres = boxes[:, :2] + boxes[:, 2:] / 2
+    assert np.all(np.abs(centres - [140.0, 70.0]) <= [8.0 + 1e-9, 4.0 + 1e-9])
+    assert np.all((boxes[:, 2:] >= box[2:] * 0.9 - 1e-9) & (boxes[:, 2:] <= box[2:] * 1.1 + 1e-9))
+    assert boxes[:, 2].std() > 1.0  # it does move
+
+
+def test_select_evenly_spreads_and_keeps_order():
+    items = list(range(100))
+    assert select_evenly(items, None) == items
+    picked = select_evenly(items, 5)
+    assert picked == [0, 25, 50, 74, 99]
+    assert select_evenly(items, 500) == items
+
+
+def test_evaluate_module_does_not_import_torch():
+    code = ("import sys, model_export.evaluate, model_export.metrics, model_export.bop; "
+            "sys.exit(1 if 'torch' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT).returncode == 0
+
+
+def _run_eval(tmp_path: Path, name: str, *extra: str) -> dict:
+    out = tmp_path / f"{name}.json"
+    argv = ["eval", "--dataset", str(LMO), "--objects", SMALL_OBJECTS, "--model", str(BASELINE_MODEL),
+            "--min-visib", "0.5", "--limit", str(SMALL_QUERIES), "--cache-dir", str(tmp_path / "banks"),
+            "--out", str(out), *extra]
+    assert cli_main(argv) == 0
+    return json.loads(out.read_text())
+
+
+def _check_schema(report: dict, protocol: str) -> None:
+    assert REQUIRED_KEYS <= set(report)
+    assert report["protocol"] == protocol
+    assert report["n_queries"] == SMALL_QUERIES == len(report["queries"])
+    assert set(report["acc15_per_object"]) == {"5", "8"}
+    assert report["model"]["hash"] and report["model"]["name"] == "effnet-lite0-none"
+    for key in ("acc15", "class_accuracy"):
+        assert 0.0 <= report[key] <= 100.0
+    n_per_object = [report["per_object"][o]["n"] for o in ("5", "8")]
+    assert sum(n_per_object) == SMALL_QUERIES and min(n_per_object) >= 8  # both objects are really queried
+    # the overall Acc15 is the query-weighted mean of the per-object ones
+    weighted = sum(report["acc15_per_object"][o] * report["per_object"][o]["n"] for o in ("5", "8")) / SMALL_QUERIES
+    assert report["acc15"] == pytest.approx(weighted, abs=0.01)
+    # and it is recomputable from the per-query records (error < 15 and right class)
+    records = report["queries"]
+    recount = 100.0 * np.mean([r["error_deg"] < 15 and r["pred_obj"] == r["obj_id"] for r in records])
+    assert report["acc15"] == pytest.approx(recount, abs=0.01)
+    curve = report["accuracy_curve"]
+    assert curve["thresholds_deg"][0] == 5.0 and curve["thresholds_deg"][-1] == 45.0
+    assert np.all(np.diff(curve["acc"]) >= 0)
+    assert report["timing"]["per_query_ms_mean"] > 0
+    assert "|" in markdown_table(report)
+    # a right-class query within 15° means some template of that object is within 15°: the engine's answer
+    # is one of its bank poses (off-axis corrected the same way here), so Acc15 can never beat the oracle
+    assert report["acc15"] <= report["oracle_acc15"] + 1e-9
+    for r in records:
+        if r["pred_obj"] == r["obj_id"]:
+            assert r["oracle_error_deg"] <= r["error_deg"] + 1e-3, r
+
+
+@pytest.mark.slow
+def test_bbox_protocol_small_real_evaluation_meets_the_measured_floor_and_reruns_from_cache(tmp_path, capsys):
+    report = _run_eval(tmp_path, "bbox", "--protocol", "bbox", "--views", "full-0", "--inplane-step", "45")
+    _check_schema(report, "bbox")
+    assert report["templates_per_object"] == {"5": 42 * 8, "8": 42 * 8}
+    assert report["spec"]["metric_crop_mm"] is None
+    assert all(not b["cached"] and b["build_s"] > 0 for b in report["banks"].values())
+    assert (tmp_path / "bbox.png").is_file() and (tmp_path / "bbox.png").stat().st_size > 1000
+    printed = capsys.readouterr().out
+    assert "class-and-pose Acc15" in printed and "**all**" in printed
+    acc30 = report["accuracy_curve"]["acc"][report["accuracy_curve"]["thresholds_deg"].index(30.0)]
+    assert report["class_accuracy"] >= BBOX_FLOOR["class_accuracy"], report["class_accuracy"]
+    assert report["acc15"] >= BBOX_FLOOR["acc15"], report["acc15"]
+    assert acc30 >= BBOX_FLOOR["acc30"], acc30
+
+    rerun = _run_eval(tmp_path, "bbox-again", "--protocol", "bbox", "--views", "full-0", "--inplane-step", "45")
+    assert all(b["cached"] for b in rerun["banks"].values())
+    assert [q["error_deg"] for q in rerun["queries"]] == [q["error_deg"] for q in report["queries"]]
+    assert rerun["acc15"] == report["acc15"]
+
+    # scripts/compare_models.py finds this report again (same model hash, spec and selection) and tables it
+    capsys.readouterr()
+    compare = _load_compare_models()
+    table = tmp_path / "compare.md"
+    assert compare.main([str(BASELINE_MODEL), "--dataset", str(LMO), "--objects", SMALL_OBJECTS, "--protocols", "bbox",
+                         "--limit", str(SMALL_QUERIES), "--views", "full-0", "--inplane-step", "45",
+                         "--reuse-from", str(tmp_path), "--out", str(table)]) == 0
+    assert "reusing" in capsys.readouterr().out
+    row = [line for line in table.read_text().splitlines() if "untrained single-layer baseline" in line]
+    assert len(row) == 1 and f"**{report['acc15']:.1f}**" in row[0] and "| bbox |" in row[0]
+
+
+def _load_compare_models():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("compare_models", REPO_ROOT / "scripts" / "compare_models.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_paper_protocol_small_real_evaluation_meets_the_measured_floor(tmp_path):
+    report = _run_eval(tmp_path, "paper", "--protocol", "paper", "--views", "upper-1")
+    _check_schema(report, "paper")
+    assert report["templates_per_object"] == {"5": 71, "8": 71}
+    assert report["spec"]["metric_crop_mm"] == 200.0 and report["spec"]["inplane_step_deg"] == 360.0
+    assert report["engine_settings"]["crop_margin"] == 1.0
+    assert report["class_accuracy"] >= PAPER_FLOOR["class_accuracy"], report["class_accuracy"]
+    assert report["acc15"] >= PAPER_FLOOR["acc15"], report["acc15"]

@@ -1,0 +1,207 @@
+"""Synthetic training data and the training loop: a tiny end-to-end run plus unit checks of the recipe."""
+
+from __future__ import annotations
+
+import argparse
+import builtins
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model_export import data as data_module
+from model_export.checkpoint import load_checkpoint, read_checkpoint
+from model_export.data import (
+    SHARED_ROOT,
+    BackgroundSource,
+    EvaluationDataError,
+    add_occluders,
+    assert_no_evaluation_data,
+    image_sources,
+    make_query,
+    nearest_template,
+    random_rotations,
+    split_objects,
+    training_object_sources,
+)
+from model_export.train import add_arguments, epoch_batches, info_nce, main, masked_similarity
+from service.engine.geometry import geodesic_deg
+from service.engine.viewpoints import inplane_angles, template_rotations, view_directions, view_rotations
+
+TINY_RUN_ARGS = [
+    "--aggregator", "va", "--epochs", "3", "--batch-size", "4", "--lr", "3e-3", "--warmup-steps", "2",
+    "--objects", "3", "--val-objects", "1", "--queries-per-object", "4", "--val-queries-per-object", "4",
+    "--views", "full-0", "--inplane-step", "45", "--val-inplane-step", "90", "--render-size", "128",
+    "--objects-per-batch", "2", "--baselines", "none", "--no-progress",
+]
+
+
+def _is_under_shared(path) -> bool:
+    resolved = Path(path).resolve()
+    return resolved == SHARED_ROOT or SHARED_ROOT in resolved.parents
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """One tiny `posebank train` run (3 objects, 4 queries each, 3 epochs), recording every file Python opens."""
+    root = tmp_path_factory.mktemp("train")
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(TINY_RUN_ARGS + ["--out", str(root / "run"), "--cache", str(root / "cache")])
+    # The frozen backbone graph is a pure function of the backbone; reuse the shipped one (exporting it
+    # again costs more than the rest of this run).
+    shipped = Path(__file__).resolve().parents[2] / "models" / "effnet-lite0-none"
+    if (shipped / "manifest.json").is_file():
+        shutil.copytree(shipped, root / "cache" / "backbones" / "effnet-lite0")
+    opened: list[str] = []
+    real_open = builtins.open
+
+    def recording_open(file, *a, **k):
+        if isinstance(file, (str, Path)):
+            opened.append(str(file))
+        return real_open(file, *a, **k)
+
+    builtins.open = recording_open
+    try:
+        code = main(args)
+    finally:
+        builtins.open = real_open
+    assert code == 0
+    return {"run": root / "run", "cache": root / "cache", "opened": opened}
+
+
+def test_tiny_training_run_lowers_the_loss(tiny_run):
+    log = json.loads((tiny_run["run"] / "train_log.json").read_text())
+    train_losses = [epoch["train_loss"] for epoch in log["epochs"]]
+    assert len(train_losses) == 3
+    assert train_losses[-1] < train_losses[0], f"training loss did not decrease: {train_losses}"
+    assert all(np.isfinite(train_losses))
+
+
+def test_training_log_schema(tiny_run):
+    log = json.loads((tiny_run["run"] / "train_log.json").read_text())
+    assert {"format_version", "settings", "data", "selection", "baselines", "steps", "epochs", "best",
+            "total_time_s"} <= set(log)
+    assert {"loss", "step", "epoch", "lr", "batch_acc"} <= set(log["steps"][0])
+    assert [s["step"] for s in log["steps"]] == list(range(len(log["steps"])))
+    assert log["steps"][0]["lr"] < log["steps"][-1]["lr"], "warm-up should start below the base rate"
+    for epoch in log["epochs"]:
+        assert {"epoch", "train_loss", "train_batch_acc", "val", "train_time_s", "elapsed_s"} <= set(epoch)
+        assert np.isfinite(epoch["val"]["loss"])
+    retrieval_keys = {"acc15", "object_acc", "pose_acc15", "pose_acc30", "median_error_deg", "oracle_acc15", "loss"}
+    assert retrieval_keys <= set(log["best"]["val"])
+    assert retrieval_keys <= set(log["baselines"]["none"])
+    assert 0.0 <= log["best"]["val"]["acc15"] <= log["best"]["val"]["pose_acc15"] <= 1.0
+    assert log["best"]["epoch"] in {1, 2, 3}
+    assert log["settings"]["aggregator"] == "va" and log["settings"]["temperature"] == 0.1
+
+
+def test_checkpoints_are_written_and_reload(tiny_run):
+    run = tiny_run["run"]
+    for epoch in (1, 2, 3):
+        assert (run / f"epoch_{epoch:03d}.pt").is_file()
+    aggregator, config = load_checkpoint(run / "best.pt")
+    assert config["backbone"] == "effnet-lite0" and config["aggregator"] == "va"
+    extra = read_checkpoint(run / "best.pt")["extra"]
+    assert "acc15" in extra["val"] and extra["epoch"] in {1, 2, 3}
+    json.dumps(extra)  # it goes into the model manifest
+    last, _ = load_checkpoint(run / "epoch_003.pt")
+    trained_weight = last.projections[0].weight
+    from model_export.aggregators import build_aggregator
+
+    initial = build_aggregator("va", aggregator.layer_channels, grid=aggregator.grid, seed=0)
+    assert not torch.equal(trained_weight, initial.projections[0].weight), "training did not move the weights"
+
+
+def test_no_evaluation_data_is_ever_opened(tiny_run):
+    opened = tiny_run["opened"]
+    assert any("pybullet_data" in p for p in opened), "the check is vacuous: no training mesh was opened"
+    assert not [p for p in opened if _is_under_shared(p)]
+
+
+def test_training_sources_stay_outside_shared():
+    sources = training_object_sources(80, seed=3)
+    root = data_module.pybullet_data_dir()
+    for source in sources:
+        if source.path is not None:
+            assert not _is_under_shared(root / source.path)
+            assert (root / source.path).is_file()
+    assert sum(s.procedural for s in sources) >= 10
+    assert image_sources() and not [p for p in image_sources() if _is_under_shared(p)]
+    with pytest.raises(EvaluationDataError):
+        assert_no_evaluation_data(SHARED_ROOT / "data" / "lmo_bop" / "models" / "obj_000001.ply")
+
+
+def test_split_is_by_object():
+    sources = training_object_sources(20, seed=0)
+    train, val = split_objects(sources, 4, seed=0)
+    assert len(val) == 4 and len(train) == 16
+    assert not {s.name for s in train} & {s.name for s in val}
+
+
+def test_positive_is_the_nearest_template():
+    R_views = view_rotations(view_directions(1, "full"))
+    R_templates = template_rotations(R_views, inplane_angles(30.0))
+    rng = np.random.default_rng(0)
+    for R in random_rotations(20, rng):
+        index, error = nearest_template(R, R_templates)
+        # Independent formula: the angle of R_T^T R from its trace, over every template.
+        traces = np.einsum("nji,jk,nki->n", R_templates, R, np.eye(3)[None].repeat(len(R_templates), 0))
+        brute = np.degrees(np.arccos(np.clip((traces - 1) / 2, -1, 1)))
+        assert index == int(np.argmin(brute))
+        assert error == pytest.approx(brute.min(), abs=1e-6)
+        assert error == pytest.approx(float(geodesic_deg(R_templates[index], R)), abs=1e-6)
+        assert error < 25.0  # full-1 x 30 deg covers every rotation this closely
+    index, error = nearest_template(R_templates[77], R_templates)
+    assert index == 77 and error == pytest.approx(0.0, abs=1e-4)
+
+
+def test_query_augmentation_gives_valid_crops():
+    rng = np.random.default_rng(1)
+    size = 160
+    yy, xx = np.mgrid[0:size, 0:size]
+    mask = (xx - 90) ** 2 + ((yy - 70) / 1.5) ** 2 < 30**2
+    rgb = np.zeros((size, size, 3), np.uint8)
+    rgb[mask] = (200, 120, 40)
+    K = np.array([[300.0, 0, size / 2], [0, 300.0, size / 2], [0, 0, 1]])
+    backgrounds = BackgroundSource()
+    for _ in range(8):
+        R = random_rotations(1, rng)[0]
+        query = make_query(rgb, mask, K, R, rng, backgrounds, crop_size=224, margin=1.1)
+        assert query.crop.dtype == np.uint8 and query.crop.shape == (224, 224, 3)
+        assert query.crop.std() > 1.0  # background and object, not a blank image
+        assert np.allclose(query.R_crop @ query.R_crop.T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(query.R_crop) == pytest.approx(1.0)
+        assert 0.0 <= query.occluded_fraction <= 0.3 + 1e-9
+    for _ in range(10):
+        image = backgrounds.sample(size, rng)
+        assert image.dtype == np.uint8 and image.shape == (size, size, 3)
+        assert add_occluders(image, mask, rng, backgrounds) <= 0.3 + 1e-9
+
+
+def test_masked_similarity_and_info_nce():
+    torch.manual_seed(0)
+    query = torch.randn(3, 8, 4, 4)
+    template = query.clone()
+    template[:, :, 0, :] = -template[:, :, 0, :]  # row 0 disagrees with the query, so masking it matters
+    mask = torch.ones(3, 4, 4, dtype=torch.bool)
+    mask[:, 0, :] = False
+    similarity = masked_similarity(query, template, mask)
+    assert torch.allclose(torch.diagonal(similarity), torch.ones(3), atol=1e-5)
+    assert (similarity <= 1 + 1e-5).all()
+    perfect = info_nce(torch.eye(4), temperature=0.1)
+    uniform = info_nce(torch.zeros(4, 4), temperature=0.1)
+    assert perfect < uniform and uniform == pytest.approx(np.log(4), rel=1e-5)
+
+
+def test_epoch_batches_cover_every_pair_once():
+    pair_objects = np.repeat(np.arange(9), 10)
+    for objects_per_batch in (0, 3):
+        batches = epoch_batches(pair_objects, 12, objects_per_batch, torch.Generator().manual_seed(0))
+        assert sorted(np.concatenate(batches).tolist()) == list(range(len(pair_objects)))
+        assert all(len(b) >= 2 for b in batches)
+        if objects_per_batch:
+            assert max(len(np.unique(pair_objects[b])) for b in batches) <= objects_per_batch
