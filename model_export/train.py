@@ -200,9 +200,15 @@ def learning_rate(step: int, base: float, warmup_steps: int) -> float:
 def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, input_size: int, epochs: int,
           batch_size: int, lr: float, weight_decay: float, warmup_steps: int, temperature: float, seed: int,
           descriptor_dim: int = 16, context_hidden: int = 0, progress: bool = True, extra_info: dict | None = None,
-          baselines: tuple[str, ...] = ("none", "init"), eval_every: int = 0, objects_per_batch: int = 0) -> dict:
+          baselines: tuple[str, ...] = ("none", "init"), eval_every: int = 0, objects_per_batch: int = 0,
+          init: Path | None = None) -> dict:
     """Train one aggregator; writes ``epoch_XXX.pt``, ``best.pt`` and ``train_log.json`` under out_dir and
-    returns the log dict."""
+    returns the log dict.
+
+    init: an aggregator checkpoint of the same kind and shape to start from (e.g. a PCA projection of the
+    backbone's stride-16 layer, ``scripts/pca_init.py``); then the initialisation itself (epoch 0) competes in
+    model selection, so training can only be kept when it lowers the synthetic validation loss.
+    """
     from tqdm import tqdm
 
     if kind not in TRAINABLE:
@@ -216,12 +222,18 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
     extra_args = {"context_hidden": context_hidden} if kind == "cwa" else {}
     aggregator = build_aggregator(kind, layer_channels, grid=grid, descriptor_dim=descriptor_dim, seed=seed,
                                   **extra_args)
+    if init is not None:
+        initial, _ = load_checkpoint(init)
+        if initial.kind != kind or initial.constructor_args != aggregator.constructor_args:
+            raise ValueError(f"--init {init} is a {initial.kind} {initial.constructor_args}, "
+                             f"not a {kind} {aggregator.constructor_args}")
+        aggregator.load_state_dict(initial.state_dict())
     config = {"backbone": backbone_name, "input_size": int(input_size), "aggregator": aggregator.kind,
               "aggregator_args": aggregator.constructor_args}
     settings = {"aggregator": kind, "epochs": epochs, "batch_size": batch_size, "lr": lr,
                 "weight_decay": weight_decay, "warmup_steps": warmup_steps, "temperature": temperature,
                 "seed": seed, "descriptor_dim": descriptor_dim, "context_hidden": context_hidden,
-                "objects_per_batch": objects_per_batch,
+                "objects_per_batch": objects_per_batch, "init": str(init) if init else None,
                 "trainable_parameters": count_parameters(aggregator), **(extra_info or {})}
     training_log = {"format_version": LOG_FORMAT_VERSION, "settings": settings,
                     "data": {"train_pairs": len(train_split), "val_queries": len(val_split),
@@ -243,6 +255,11 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
     optimizer = torch.optim.Adam(aggregator.parameters(), lr=lr, weight_decay=weight_decay)
     generator = torch.Generator().manual_seed(seed)
     best = {"epoch": None, "loss": float("inf")}
+    if init is not None:
+        shutil.copyfile(save_checkpoint(out_dir / "epoch_000.pt", aggregator, config,
+                                        extra={"epoch": 0, "settings": settings, "selection": training_log["selection"]}),
+                        out_dir / "best.pt")
+        best = {"epoch": 0, "loss": training_log["baselines"]["init"]["loss"], "checkpoint": str(out_dir / "best.pt")}
     step = 0
     for epoch in range(1, epochs + 1):
         aggregator.train()
@@ -324,6 +341,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "mostly other poses of the same object; 0: plain shuffled batches")
     parser.add_argument("--dim", type=int, default=16, help="descriptor channels D")
     parser.add_argument("--context-hidden", type=int, default=0, help="hidden width of the CWA weighting MLP")
+    parser.add_argument("--init", type=Path, default=None,
+                        help="start from this aggregator checkpoint (same kind/shape), e.g. runs/pca/pca32.pt")
     data = parser.add_argument_group("synthetic data (cached under --cache, keyed by these values)")
     data.add_argument("--objects", type=int, default=defaults.objects, help="objects in total (train + val)")
     data.add_argument("--val-objects", type=int, default=defaults.val_objects)
@@ -375,7 +394,7 @@ def main(args: argparse.Namespace) -> int:
                          descriptor_dim=args.dim, context_hidden=args.context_hidden,
                          progress=not args.no_progress, extra_info=data_info, eval_every=args.eval_every,
                          baselines=tuple(b for b in args.baselines.split(",") if b),
-                         objects_per_batch=args.objects_per_batch)
+                         objects_per_batch=args.objects_per_batch, init=args.init)
     best = training_log["best"]
     baseline_text = ", ".join(f"{name} {v['acc15']:.3f}" for name, v in training_log["baselines"].items()
                               if "acc15" in v)

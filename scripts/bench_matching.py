@@ -1,13 +1,14 @@
 """Matching time per query vs number of templates (synthetic unit descriptors, 14x14x16 grid).
 
 Prints ms/query for 1, 10 and 100 objects x 301 views, without in-plane copies and with the default
-18 in-plane copies (20 deg), two-stage (shortlist 512) and exhaustive. Usage:
+in-plane copies, two-stage (shortlist) and exhaustive. Usage:
     python scripts/bench_matching.py [--objects 1 10 100] [--repeats 30]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import numpy as np
@@ -16,17 +17,18 @@ from service.config import Settings
 from service.engine.matching import BankIndex, l2_normalise, match, prepare_bank
 
 
-def synthetic_index(objects: int, templates: int, cells: int, rng) -> BankIndex:
+def synthetic_index(objects: int, templates: int, cells: int, dim: int, rng) -> BankIndex:
     entries = []
     for o in range(objects):
-        desc = l2_normalise(rng.standard_normal((templates, 14, 14, 16)).astype(np.float32))
+        desc = l2_normalise(rng.standard_normal((templates, 14, 14, dim)).astype(np.float32))
         masks = rng.random((templates, 14, 14)) > 0.4
         entries.append((f"obj{o}", f"obj{o}", prepare_bank(desc, masks, cells)))
     return BankIndex.build(entries, cells=cells)
 
 
 def time_match(index: BankIndex, shortlist: int, repeats: int, rng) -> float:
-    queries = [l2_normalise(rng.standard_normal((14, 14, 16)).astype(np.float32)) for _ in range(repeats)]
+    dim = index.descriptors.shape[2]
+    queries = [l2_normalise(rng.standard_normal((14, 14, dim)).astype(np.float32)) for _ in range(repeats)]
     match(queries[0], index, 5, shortlist=shortlist)
     start = time.perf_counter()
     for q in queries:
@@ -38,12 +40,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--objects", type=int, nargs="+", default=[1, 10, 100])
     parser.add_argument("--repeats", type=int, default=30)
-    parser.add_argument("--max-templates", type=int, default=600_000, help="skip configs above this (RAM)")
+    parser.add_argument("--max-templates", type=int, default=120_000, help="skip configs above this (RAM)")
+    parser.add_argument("--dim", type=int, default=None, help="descriptor dim (default: the default model's)")
     args = parser.parse_args()
     settings = Settings()
+    dim = args.dim or json.loads((settings.model / "manifest.json").read_text())["descriptor_dim"]
     rng = np.random.default_rng(0)
     copies = int(round(360 / settings.inplane_step_deg))
-    print(f"cells={settings.match_cells}, shortlist={settings.shortlist}, in-plane copies={copies}")
+    print(f"14x14x{dim} descriptors, cells={settings.match_cells}, shortlist={settings.shortlist}, "
+          f"in-plane copies={copies}")
     print("| objects | templates/object | total templates | two-stage ms/query | exhaustive ms/query |")
     print("|---|---|---|---|---|")
     for per_object in (301, 301 * copies):
@@ -52,7 +57,7 @@ def main() -> None:
             if total > args.max_templates:
                 print(f"| {objects} | {per_object} | {total} | skipped (RAM) | |")
                 continue
-            index = synthetic_index(objects, per_object, settings.match_cells, rng)
+            index = synthetic_index(objects, per_object, settings.match_cells, dim, rng)
             two_stage = time_match(index, settings.shortlist, args.repeats, rng)
             exhaustive = time_match(index, 0, max(3, args.repeats // 10), rng) if total <= 60_000 else float("nan")
             print(f"| {objects} | {per_object} | {total} | {two_stage:.2f} | {exhaustive:.1f} |")

@@ -59,7 +59,8 @@ def coarse_query_vector(query: np.ndarray, cells: int) -> np.ndarray:
     sums = pool_cells(query[None].astype(np.float32), cells)[0]
     cell_sizes = np.outer([len(r) for r in np.array_split(np.arange(height), cells)],
                           [len(c) for c in np.array_split(np.arange(width), cells)])
-    return (sums / cell_sizes[..., None]).reshape(-1)
+    # float32 on purpose: a float64 vector would make ``coarse @ vector`` upcast the whole template matrix.
+    return (sums / cell_sizes[..., None]).reshape(-1).astype(np.float32)
 
 
 def exact_scores(query: np.ndarray, descriptors: np.ndarray, masks: np.ndarray, threshold: float) -> np.ndarray:

@@ -167,17 +167,25 @@ def test_export_cli_reports_missing_weights_folder(tmp_path, capsys):
     assert not (tmp_path / "m").exists()
 
 
-def test_committed_default_models(get_backbone):
-    """models/default (effnet-lite0 + CWA, seeded, untrained) and models/effnet-lite0-none exist, hash-check,
-    and run in ORT with the torch result."""
+def test_committed_models(get_backbone):
+    """Every committed model under models/ hash-checks, has a consistent manifest, shares one byte-identical
+    backbone graph, and runs in ORT; untrained ones (no checkpoint needed) also match torch."""
     from conftest import REPO_ROOT
 
-    for folder, kind, dim in (("default", "cwa", 16), ("effnet-lite0-none", "none", 112)):
-        model_dir = REPO_ROOT / "models" / folder
+    folders = sorted(p for p in (REPO_ROOT / "models").iterdir() if (p / "manifest.json").is_file())
+    assert {"default", "effnet-lite0-none"} <= {p.name for p in folders}
+    backbone_bytes = (REPO_ROOT / "models" / "default" / "backbone.onnx").read_bytes()
+    for model_dir in folders:
         manifest = json.loads((model_dir / "manifest.json").read_text())
-        assert (manifest["backbone"], manifest["aggregator"], manifest["descriptor_dim"]) == ("effnet-lite0", kind, dim)
-        assert manifest["input_size"] == 224 and manifest["grid"] == [14, 14] and manifest["trained"] is False
-        assert manifest["hash"] == hash_files([model_dir / f for f in manifest["files"]])
+        assert manifest["backbone"] == "effnet-lite0" and manifest["input_size"] == 224
+        assert manifest["grid"] == [14, 14]
+        assert manifest["aggregator_args"].get("descriptor_dim", manifest["descriptor_dim"]) == manifest["descriptor_dim"]
+        assert manifest["hash"] == hash_files([model_dir / f for f in manifest["files"]]), model_dir.name
+        assert (model_dir / "backbone.onnx").read_bytes() == backbone_bytes, model_dir.name
         image = normalise(real_crops(2, 224, seed=9), manifest["normalization"])
-        _, expected = _torch_reference(get_backbone("effnet-lite0"), manifest, image)
-        assert_close(OrtChain(model_dir).run(image)["descriptors"], expected, what=folder)
+        descriptors = OrtChain(model_dir).run(image)["descriptors"]
+        assert descriptors.shape == (2, manifest["descriptor_dim"], 14, 14)
+        assert np.isfinite(descriptors).all() and np.abs(descriptors).max() > 0
+        if not manifest["trained"]:
+            _, expected = _torch_reference(get_backbone("effnet-lite0"), manifest, image)
+            assert_close(descriptors, expected, what=model_dir.name)

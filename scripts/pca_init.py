@@ -1,0 +1,63 @@
+"""A PCA-initialised VA aggregator: project the stride-16 effnet-lite0 layer onto its top-D directions.
+
+Fitted on the cached backbone features of the synthetic training renders (``posebank train`` builds the
+cache; never real or evaluation images). The directions are the eigenvectors of the uncentred second
+moment of the per-location 112-d features, which best preserve the dot products (and so the cosines)
+that matching uses. The VA's stride-16 3×3 conv gets them as its centre tap; the other layers start at
+zero. Usage:
+    python scripts/pca_init.py --data cache/data-XXXX --dim 32 --out runs/pca/pca32.pt [--export models/NAME]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model_export.aggregators import build_aggregator
+from model_export.backbones import build_backbone
+from model_export.checkpoint import checkpoint_config, save_checkpoint
+from model_export.export import export_model
+
+STRIDE16_LAYER = 2
+
+
+def principal_directions(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, C, H, W) features → eigenvalues (C,) descending and eigenvectors (C, C) as columns."""
+    vectors = features.transpose(0, 2, 3, 1).reshape(-1, features.shape[1]).astype(np.float64)
+    values, vecs = np.linalg.eigh(vectors.T @ vectors / len(vectors))
+    return values[::-1], vecs[:, ::-1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, required=True, help="a feature cache folder made by posebank train")
+    parser.add_argument("--dim", type=int, default=32)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--export", type=Path, default=None)
+    args = parser.parse_args()
+    templates = np.load(args.data / f"train_template_l{STRIDE16_LAYER}.npy", mmap_mode="r")[::2]
+    queries = np.load(args.data / f"train_query_l{STRIDE16_LAYER}.npy", mmap_mode="r")[::2]
+    values, vecs = principal_directions(np.concatenate([templates, queries]).astype(np.float32))
+    energy = float(values[: args.dim].sum() / values.sum())
+    backbone = build_backbone("effnet-lite0")
+    aggregator = build_aggregator("va", backbone.layer_channels, grid=14, descriptor_dim=args.dim, seed=0)
+    with torch.no_grad():
+        for projection in aggregator.projections:
+            projection.weight.zero_()
+        aggregator.projections[STRIDE16_LAYER].weight[:, :, 1, 1] = torch.from_numpy(
+            np.ascontiguousarray(vecs[:, : args.dim].T)).float()
+    extra = {"init": f"PCA of the stride-16 layer, top {args.dim} directions ({energy:.1%} of the second moment), "
+                     f"from {args.data.name} (synthetic training renders)"}
+    save_checkpoint(args.out, aggregator, checkpoint_config(backbone, aggregator), extra=extra)
+    print(f"wrote {args.out}: {extra['init']}")
+    if args.export:
+        export_model("effnet-lite0", "va", args.export, weights=args.out, descriptor_dim=args.dim, backbone=backbone,
+                     name=args.export.name)
+        print(f"exported {args.export}")
+
+
+if __name__ == "__main__":
+    main()
