@@ -117,14 +117,29 @@ def ensure_objects(client: httpx.Client, headers: dict, build_timeout_s: float) 
         time.sleep(10)
 
 
+QUERY_MODE = {"mode": "full"}
+
+
 def query_request() -> tuple[dict, dict]:
-    """The LM-O scene 2 image 3 with the can's box and the camera K: full image + bbox, as a robot sends."""
+    """The LM-O scene 2 image 3 with the can's box and the camera K: full image + bbox, as a robot sends;
+    or (``--crop``) a 224×224 PNG crop around that box, sent alone (the crop is the query)."""
     scene = LMO / "test" / "000002"
     info = json.loads((scene / "scene_gt_info.json").read_text())["3"]
     gt = json.loads((scene / "scene_gt.json").read_text())["3"]
     bbox = info[next(i for i, g in enumerate(gt) if g["obj_id"] == 5)]["bbox_obj"]
     K = json.loads((scene / "scene_camera.json").read_text())["3"]["cam_K"]
-    files = {"image": ("scene.png", (scene / "rgb" / "000003.png").read_bytes(), "image/png")}
+    image_bytes = (scene / "rgb" / "000003.png").read_bytes()
+    if QUERY_MODE["mode"] == "crop":
+        import cv2
+        import numpy as np
+
+        from service.engine.crop import square_crop
+
+        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(image_bytes, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        crop, _ = square_crop(rgb, np.array(bbox, float), 224, margin=1.0)
+        ok, png = cv2.imencode(".png", cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
+        return {"image": ("crop.png", png.tobytes(), "image/png")}, {}
+    files = {"image": ("scene.png", image_bytes, "image/png")}
     return files, {"bbox": ",".join(map(str, bbox)), "K": json.dumps(K)}
 
 
@@ -181,7 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--phase-time-s", type=float, default=90.0, help="wall-clock cap per phase")
     parser.add_argument("--overload-concurrency", type=int, default=96)
     parser.add_argument("--build-timeout-s", type=float, default=1800.0)
+    parser.add_argument("--crop", action="store_true", help="post 224x224 crops instead of the full 640x480 image")
     args = parser.parse_args(argv)
+    QUERY_MODE["mode"] = "crop" if args.crop else "full"
 
     process = None
     if args.url:

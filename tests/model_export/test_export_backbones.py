@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from conftest import assert_close, normalise, real_crops
+from export_helpers import DEMO_IMAGES, assert_close, normalise, real_crops
 from model_export.backbones import (StableDiffusionBackbone, build_backbone, sd15_unet_config, sd15_vae_config)
 
 
@@ -76,7 +76,6 @@ def test_effnet_pretrained_classifier_is_sensible_on_real_images():
     net = EfficientNet.from_name("efficientnet-lite0", image_size=224)
     net.load_state_dict(torch.load(_lite0_weights(), map_location="cpu", weights_only=True))
     net.eval()
-    from conftest import DEMO_IMAGES
     from PIL import Image
     import numpy as np
 

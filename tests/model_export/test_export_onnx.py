@@ -10,7 +10,7 @@ import onnx
 import pytest
 import torch
 
-from conftest import OrtChain, assert_close, normalise, real_crops
+from export_helpers import REPO_ROOT, OrtChain, assert_close, normalise, real_crops
 from model_export.aggregators import build_aggregator
 from model_export.checkpoint import checkpoint_config, load_checkpoint, read_checkpoint, save_checkpoint
 from model_export.export import export_model, hash_files
@@ -170,7 +170,6 @@ def test_export_cli_reports_missing_weights_folder(tmp_path, capsys):
 def test_committed_models(get_backbone):
     """Every committed model under models/ hash-checks, has a consistent manifest, shares one byte-identical
     backbone graph, and runs in ORT; untrained ones (no checkpoint needed) also match torch."""
-    from conftest import REPO_ROOT
 
     folders = sorted(p for p in (REPO_ROOT / "models").iterdir() if (p / "manifest.json").is_file())
     assert {"default", "effnet-lite0-none"} <= {p.name for p in folders}
