@@ -85,6 +85,9 @@ class FeatureModel:
         options.intra_op_num_threads = intra_threads
         options.inter_op_num_threads = inter_threads
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # Spinning intra-op threads keep burning the cores after each run and starve the numpy matching
+        # that follows in the same request (measured: 2-4x slower /pose on 2 cores).
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         graph_count = len(manifest.get("graphs") or [manifest.get("onnx")])
         try:
             sessions = [ort.InferenceSession(str(f), options, providers=["CPUExecutionProvider"])
