@@ -88,6 +88,13 @@ class PoseEngine:
     def object_ids(self) -> list[str]:
         return list(self._order)
 
+    def bank(self, object_id: str) -> TemplateBank:
+        """The served bank of ``object_id`` (read-only by convention); ObjectNotFound if it is not served."""
+        served = self._served.get(object_id)
+        if served is None:
+            raise ObjectNotFound(f"object {object_id} is not served")
+        return served.bank
+
     @property
     def template_count(self) -> int:
         return len(self._index)

@@ -97,9 +97,6 @@ class Runtime:
         self._render_worker_lock = threading.Lock()
         self._loader: threading.Thread | None = None
         self._pose_limiter: anyio.CapacityLimiter | None = None  # made on the event loop, first /pose
-        # object id → (view_index, inplane_deg) of its templates, for the template image route (the engine
-        # has no accessor for a served bank).
-        self._template_views: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, *, preload_in_background: bool = True) -> None:
@@ -256,7 +253,6 @@ class Runtime:
                 self.jobs.cancel(object_id)
             if object_id in self.engine.object_ids:
                 self.engine.remove(object_id)
-            self._template_views.pop(object_id, None)
             self.repository.delete_object(object_id=object_id)
             self.layout.remove_object(object_id)
         self._refresh_gauges()
@@ -274,8 +270,8 @@ class Runtime:
             raise ObjectNotReady(f"object {object_id} is {record.status}; templates exist once it is ready")
         if not 0 <= index < record.template_count:
             raise ObjectNotFound(f"object {object_id} has templates 0..{record.template_count - 1}, not {index}")
-        view_index, inplane_deg = self._template_views[object_id]
-        view, angle = int(view_index[index]), float(inplane_deg[index])
+        bank = self.engine.bank(object_id)
+        view, angle = int(bank.view_index[index]), float(bank.inplane_deg[index])
         path = self.layout.view_preview_png(object_id, view)
         if not path.is_file():
             raise ObjectNotFound(f"template image {index} of object {object_id} is not on disk")
@@ -288,7 +284,6 @@ class Runtime:
 
     def _serve(self, object_id: str, name: str, bank) -> None:
         self.engine.add_bank(object_id, name, bank)
-        self._template_views[object_id] = (np.asarray(bank.view_index).copy(), np.asarray(bank.inplane_deg).copy())
 
     # ------------------------------------------------------------------ build worker side
     def _worker(self):

@@ -150,6 +150,7 @@ def test_bank_round_trip_serves_the_same_answer(engine, worker, driller, tmp_pat
     reloaded = load_bank(tmp_path / "bank.npz", expected_model_hash=engine.model.hash)
     other = PoseEngine(engine.model, engine.settings)
     other.add_bank("driller", "driller", reloaded)
+    assert other.bank("driller") is reloaded
     rgb, mask = render_query(worker, driller, bank.R_m2c[42], np.array([30.0, -20.0, 900.0]))
     a = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM).best
     b = other.estimate(rgb, bbox=mask_bbox(mask), K=K_LM).best
@@ -159,3 +160,5 @@ def test_bank_round_trip_serves_the_same_answer(engine, worker, driller, tmp_pat
         load_bank(tmp_path / "bank.npz", expected_model_hash="0" * 64)
     other.remove("driller")
     assert other.object_ids == []
+    with pytest.raises(ObjectNotFound):
+        other.bank("driller")
