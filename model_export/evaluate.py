@@ -168,7 +168,7 @@ def expected_identity(config: EvalConfig) -> dict:
         "jitter": config.jitter if config.protocol == "bbox" else None,
         "seed": config.seed,
         "engine_settings": {"crop_margin": settings.crop_margin, "match_threshold": settings.match_threshold,
-                            "shortlist": settings.shortlist, "match_cells": settings.match_cells},
+                            "shortlist": settings.shortlist, "exact_per_object": settings.exact_per_object},
     }
 
 
@@ -434,7 +434,7 @@ def _report(config: EvalConfig, model, spec: TemplateSpec, settings: Settings, o
         "spec": spec.to_dict(),
         "templates_per_object": {o: b["templates"] for o, b in banks.items()},
         "engine_settings": {"crop_margin": settings.crop_margin, "match_threshold": settings.match_threshold,
-                            "shortlist": settings.shortlist, "match_cells": settings.match_cells},
+                            "shortlist": settings.shortlist, "exact_per_object": settings.exact_per_object},
         "banks": banks,
         "timing": {
             "banks_s": round(banks_s, 2),

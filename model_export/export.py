@@ -7,8 +7,10 @@ Layout of ``models/<name>/``::
     aggregator.onnx    inputs "feat0" .. (those it uses) → output "descriptors" (B, D, H, W)
     manifest.json      see docs/architecture.md; "graphs" lists the chain in order
 
-Why two graphs: the frozen backbone file is a pure function of (backbone, input size, opset, torch version),
-so it stays byte-identical across retrainings and git stores it once; only the small aggregator changes.
+Why two graphs: the frozen backbone file is a pure function of (backbone, input size, the layers the
+aggregator reads, opset, torch version), so it stays byte-identical across retrainings and git stores it
+once; only the small aggregator changes. Outputs no aggregator input reads are pruned with the nodes that
+only they need (the 'none' aggregator skips the stride-32 stages).
 The serving engine runs the chain with ONNX Runtime alone, feeding each graph's inputs by name from the
 previous graphs' outputs. The image normalisation is NOT in the graph: the manifest gives mean/std.
 """
@@ -96,6 +98,27 @@ def _export_graph(module: nn.Module, args: tuple, out_path: Path, input_names: l
         return []
 
 
+def _prune_backbone(path: Path, keep: list[str]) -> None:
+    """Drop the backbone outputs the aggregator never reads, and every node only they needed.
+
+    The 'none' aggregator reads one stride-16 map; without this the stride-32 stages would still run on
+    every image (measured on effnet-lite0: see the README's model table)."""
+    import onnx
+    from onnx.utils import Extractor
+
+    model = onnx.load(str(path))
+    if [o.name for o in model.graph.output] == keep:
+        return
+    inputs = [i.name for i in model.graph.input if i.name not in {t.name for t in model.graph.initializer}]
+    pruned = Extractor(model).extract_model(inputs, keep)
+    pruned.doc_string, pruned.producer_name = model.doc_string, model.producer_name
+    pruned.ir_version, pruned.producer_version = model.ir_version, model.producer_version
+    del pruned.opset_import[:]
+    pruned.opset_import.extend(model.opset_import)
+    onnx.checker.check_model(pruned)
+    onnx.save_model(pruned, str(path))
+
+
 def _graph_io(path: Path) -> dict:
     import onnx
 
@@ -180,6 +203,9 @@ def export_model(backbone_name: str, aggregator_kind: str, out_dir: str | Path, 
                                   names, opset, use_external)
     aggregator_data = _export_graph(aggregator, example_maps, out_dir / AGGREGATOR_FILE, names, [OUTPUT_NAME],
                                     opset, external_data=False)
+    used = _graph_io(out_dir / AGGREGATOR_FILE)["inputs"]
+    if not use_external:
+        _prune_backbone(out_dir / BACKBONE_FILE, [n for n in names if n in used])
     hashed = [out_dir / BACKBONE_FILE] + [out_dir / n for n in backbone_data] + \
              [out_dir / AGGREGATOR_FILE] + [out_dir / n for n in aggregator_data]
     graph_io = [_graph_io(out_dir / BACKBONE_FILE), _graph_io(out_dir / AGGREGATOR_FILE)]

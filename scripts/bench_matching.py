@@ -1,7 +1,8 @@
-"""Matching time per query vs number of templates (synthetic unit descriptors, 14x14x16 grid).
+"""Matching time per query vs number of templates (synthetic unit descriptors, 14x14xD grid).
 
-Prints ms/query for 1, 10 and 100 objects x 301 views, without in-plane copies and with the default
-in-plane copies, two-stage (shortlist) and exhaustive. Usage:
+Prints ms/query for 1, 10 and 100 objects with 301 templates, the default template set (views x in-plane
+copies) and 301 views x the default in-plane copies: the per-object cascade (service settings) and
+exhaustive exact scoring. Usage:
     python scripts/bench_matching.py [--objects 1 10 100] [--repeats 30]
 """
 
@@ -15,24 +16,25 @@ import numpy as np
 
 from service.config import Settings
 from service.engine.matching import BankIndex, l2_normalise, match, prepare_bank
+from service.engine.viewpoints import parse_views, view_directions
 
 
-def synthetic_index(objects: int, templates: int, cells: int, dim: int, rng) -> BankIndex:
+def synthetic_index(objects: int, templates: int, dim: int, rng) -> BankIndex:
     entries = []
     for o in range(objects):
         desc = l2_normalise(rng.standard_normal((templates, 14, 14, dim)).astype(np.float32))
         masks = rng.random((templates, 14, 14)) > 0.4
-        entries.append((f"obj{o}", f"obj{o}", prepare_bank(desc, masks, cells)))
-    return BankIndex.build(entries, cells=cells)
+        entries.append((f"obj{o}", f"obj{o}", prepare_bank(desc, masks)))
+    return BankIndex.build(entries)
 
 
-def time_match(index: BankIndex, shortlist: int, repeats: int, rng) -> float:
+def time_match(index: BankIndex, shortlist: int, exact_per_object: int, repeats: int, rng) -> float:
     dim = index.descriptors.shape[2]
     queries = [l2_normalise(rng.standard_normal((14, 14, dim)).astype(np.float32)) for _ in range(repeats)]
-    match(queries[0], index, 5, shortlist=shortlist)
+    match(queries[0], index, 5, shortlist=shortlist, exact_per_object=exact_per_object)
     start = time.perf_counter()
     for q in queries:
-        match(q, index, 5, shortlist=shortlist)
+        match(q, index, 5, shortlist=shortlist, exact_per_object=exact_per_object)
     return (time.perf_counter() - start) / repeats * 1e3
 
 
@@ -47,20 +49,23 @@ def main() -> None:
     dim = args.dim or json.loads((settings.model / "manifest.json").read_text())["descriptor_dim"]
     rng = np.random.default_rng(0)
     copies = int(round(360 / settings.inplane_step_deg))
-    print(f"14x14x{dim} descriptors, cells={settings.match_cells}, shortlist={settings.shortlist}, "
-          f"in-plane copies={copies}")
-    print("| objects | templates/object | total templates | two-stage ms/query | exhaustive ms/query |")
+    hemisphere, level = parse_views(settings.views)
+    default_set = len(view_directions(level, hemisphere)) * copies
+    print(f"14x14x{dim} descriptors, shortlist={settings.shortlist}/object, "
+          f"exact={settings.exact_per_object}/object, in-plane copies={copies}, default set {settings.views} = {default_set}")
+    print("| objects | templates/object | total templates | cascade ms/query | exhaustive ms/query |")
     print("|---|---|---|---|---|")
-    for per_object in (301, 301 * copies):
+    for per_object in (301, default_set, 301 * copies):
         for objects in args.objects:
             total = objects * per_object
             if total > args.max_templates:
                 print(f"| {objects} | {per_object} | {total} | skipped (RAM) | |")
                 continue
-            index = synthetic_index(objects, per_object, settings.match_cells, dim, rng)
-            two_stage = time_match(index, settings.shortlist, args.repeats, rng)
-            exhaustive = time_match(index, 0, max(3, args.repeats // 10), rng) if total <= 60_000 else float("nan")
-            print(f"| {objects} | {per_object} | {total} | {two_stage:.2f} | {exhaustive:.1f} |")
+            index = synthetic_index(objects, per_object, dim, rng)
+            cascade = time_match(index, settings.shortlist, settings.exact_per_object, args.repeats, rng)
+            exhaustive = (time_match(index, 0, 1, max(3, args.repeats // 10), rng)
+                          if total <= 60_000 else float("nan"))
+            print(f"| {objects} | {per_object} | {total} | {cascade:.2f} | {exhaustive:.1f} |")
             del index
 
 

@@ -43,8 +43,10 @@ class Settings(BaseSettings):
 
     # --- matching
     match_threshold: float = Field(0.2, ge=-1.0, lt=1.0)
-    shortlist: int = Field(512, ge=0)
-    match_cells: int = Field(3, ge=1, le=16)
+    # Per object: templates kept by the coarse pre-stage (0 = score every template exactly) and
+    # templates of those scored exactly (service/engine/matching.py; measured in scripts/bench_shortlist.py).
+    shortlist: int = Field(256, ge=0)
+    exact_per_object: int = Field(32, ge=1)
 
     # --- limits
     max_faces: int = Field(1_000_000, ge=1)

@@ -77,7 +77,7 @@ class PoseEngine:
         self._lock = threading.Lock()
         self._served: dict[str, _Served] = {}
         self._order: list[str] = []
-        self._index = BankIndex.build([], cells=self.settings.match_cells)
+        self._index = BankIndex.build([])
 
     # ---------------------------------------------------------------- registry
     @property
@@ -105,7 +105,7 @@ class PoseEngine:
             raise InvalidInput(f"bank for {object_id} was built with another model ({bank.model_hash[:12]})")
         if bank.descriptors.shape[1:3] != self.model.grid:
             raise InvalidInput(f"bank grid {bank.descriptors.shape[1:3]} != model grid {self.model.grid}")
-        prepared = prepare_bank(bank.descriptors, bank.masks, self.settings.match_cells)
+        prepared = prepare_bank(bank.descriptors, bank.masks)
         with self._lock:
             self._served[object_id] = _Served(name, bank, prepared)
             if object_id not in self._order:
@@ -122,7 +122,7 @@ class PoseEngine:
     def _rebuild_index(self) -> None:
         # Readers take a reference to the old index, so swapping it in is atomic for them.
         entries = [(oid, self._served[oid].name, self._served[oid].prepared) for oid in self._order]
-        self._index = BankIndex.build(entries, cells=self.settings.match_cells)
+        self._index = BankIndex.build(entries)
 
     # ---------------------------------------------------------------- registration
     def build_bank(self, mesh, spec: TemplateSpec, worker, progress: Progress | None = None,
@@ -210,7 +210,8 @@ class PoseEngine:
         query = self.model.embed(crop[None])[0]
         t2 = time.perf_counter()
         index = self._index
-        matches = match(query, index, top_k, object_ids, self.settings.match_threshold, self.settings.shortlist)
+        matches = match(query, index, top_k, object_ids, self.settings.match_threshold, self.settings.shortlist,
+                        self.settings.exact_per_object)
         t3 = time.perf_counter()
         R_align = ray_alignment_rotation(K, crop_box.centre) if K is not None else None
         candidates = []

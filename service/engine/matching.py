@@ -3,11 +3,20 @@
 The paper's score (method-spec §4) for query q and template n with grid mask M_n is
 ``s(q, n) = (1/|M_n|) · Σ_{p ∈ M_n} c_p · 1[c_p > τ]``, ``c_p = cos(q(p), t_n(p))``, τ = 0.2.
 
-Two stages keep a query cheap when banks hold tens of thousands of templates (views × in-plane copies):
-1. a shortlist by one matrix–vector product over pooled descriptors: each template's masked descriptors
-   summed over coarse cells and divided by |M_n|, against the query's cell means — the un-thresholded
-   score with descriptors averaged per cell;
-2. the exact paper score on the shortlist only.
+Scoring every template exactly reads N·P·D floats per query (4.7 GB for 10 objects × 5,418 templates at
+112-d), so a cascade picks the few templates worth scoring, **per object** so that no object can crowd
+the others out of the shortlist (a single global shortlist cut class accuracy on real LM-O from 89 % to
+69 %: ``scripts/bench_shortlist.py``):
+
+1. *coarse*: each template's masked descriptors summed over 4×4 cells and divided by |M_n|, projected on
+   the object's first 16 principal directions, against the query's cell means projected the same way —
+   one matrix–vector product per object; keeps ``shortlist`` templates per object;
+2. *fine*: the same over 7×7 cells and 32 directions on those; keeps ``exact_per_object`` per object;
+3. the exact paper score on what is left; the best template overall gives the class.
+
+Both pre-stages are the un-thresholded score with descriptors averaged per cell, so with one location
+per cell and full dimension they equal it exactly (tested). The principal directions come from the
+object's own masked template descriptors, so each object's stages need nothing from any other object.
 ``shortlist=0`` scores every template exactly.
 """
 
@@ -23,44 +32,92 @@ from service.errors import InvalidInput, NoObjects, ObjectNotFound
 DEFAULT_THRESHOLD = 0.2
 
 
+@dataclass(frozen=True)
+class StageShape:
+    """A pre-stage's pooling grid (cells × cells) and projected dimension."""
+
+    cells: int
+    dim: int
+
+
+COARSE_STAGE = StageShape(cells=4, dim=16)
+FINE_STAGE = StageShape(cells=7, dim=32)
+BASIS_SAMPLE = 20_000  # masked patch descriptors used to fit an object's principal directions
+
+
 def l2_normalise(descriptors: np.ndarray, axis: int = -1, eps: float = 1e-6) -> np.ndarray:
     """Unit-length descriptors along ``axis`` (zero vectors stay zero)."""
     norm = np.linalg.norm(descriptors, axis=axis, keepdims=True)
     return descriptors / np.maximum(norm, eps)
 
 
+def _cell_slices(size: int, cells: int) -> list[np.ndarray]:
+    return np.array_split(np.arange(size), min(cells, size))
+
+
 def pool_cells(x: np.ndarray, cells: int) -> np.ndarray:
-    """Sum a (N, H, W, C) grid over ``cells`` × ``cells`` near-equal blocks → (N, cells, cells, C)."""
+    """Sum a (N, H, W, C) grid over ``cells`` × ``cells`` near-equal blocks → (N, cells, cells, C).
+
+    A grid smaller than ``cells`` gets one cell per location along that side.
+    """
     _, height, width, _ = x.shape
-    rows = np.array_split(np.arange(height), cells)
-    cols = np.array_split(np.arange(width), cells)
+    rows, cols = _cell_slices(height, cells), _cell_slices(width, cells)
     row_sums = np.stack([x[:, r].sum(axis=1) for r in rows], axis=1)
     return np.stack([row_sums[:, :, c].sum(axis=2) for c in cols], axis=2)
 
 
-def coarse_template_vectors(descriptors: np.ndarray, masks: np.ndarray, cells: int) -> np.ndarray:
-    """Stage-1 template vectors: masked descriptors summed per cell / |M|.
+def principal_directions(descriptors: np.ndarray, masks: np.ndarray, dim: int, seed: int = 0) -> np.ndarray:
+    """(D, min(dim, D)) orthonormal directions of largest uncentred variance of the masked descriptors.
+
+    Uncentred, because the stages approximate dot products, not distances. A fixed-seed sample of at most
+    ``BASIS_SAMPLE`` masked locations keeps it fast and deterministic.
+    """
+    flat = descriptors.reshape(-1, descriptors.shape[-1])
+    picked = flat[masks.reshape(-1).astype(bool)]
+    if len(picked) == 0:
+        picked = flat
+    if len(picked) > BASIS_SAMPLE:
+        picked = picked[np.random.default_rng(seed).choice(len(picked), BASIS_SAMPLE, replace=False)]
+    _, _, vt = np.linalg.svd(picked.astype(np.float32), full_matrices=False)
+    k = min(dim, descriptors.shape[-1])
+    if len(vt) < k:  # fewer samples than dimensions: complete the basis
+        vt = np.linalg.qr(np.concatenate([vt.T, np.eye(vt.shape[1])], axis=1))[0].T
+    return np.ascontiguousarray(vt[:k].T, dtype=np.float32)
+
+
+def coarse_template_vectors(descriptors: np.ndarray, masks: np.ndarray, cells: int,
+                            basis: np.ndarray | None = None) -> np.ndarray:
+    """Pre-stage template vectors: masked descriptors summed per cell / |M|, optionally projected.
 
     Args:
-        descriptors: (N, H, W, D) L2-normalised. masks: (N, H, W) bool.
+        descriptors: (N, H, W, D) L2-normalised. masks: (N, H, W) bool. basis: (D, d) or None (= identity).
 
     Returns:
-        (N, cells·cells·D) float32.
+        (N, cells·cells·d) float32.
     """
     masked = descriptors.astype(np.float32) * masks[..., None]
     counts = np.maximum(masks.reshape(len(masks), -1).sum(axis=1), 1).astype(np.float32)
-    pooled = pool_cells(masked, cells).reshape(len(masks), -1)
-    return pooled / counts[:, None]
+    pooled = pool_cells(masked, cells)
+    if basis is not None:
+        pooled = pooled @ basis
+    return pooled.reshape(len(masks), -1) / counts[:, None]
 
 
-def coarse_query_vector(query: np.ndarray, cells: int) -> np.ndarray:
-    """Stage-1 query vector: (H, W, D) → per-cell means (cells·cells·D,) float32."""
+def coarse_query_vector(query: np.ndarray, cells: int, basis: np.ndarray | None = None) -> np.ndarray:
+    """Pre-stage query vector: (H, W, D) → per-cell means, optionally projected → (cells·cells·d,) float32."""
+    # float32 on purpose: a float64 vector would make ``coarse @ vector`` upcast the whole template matrix.
+    means = cell_means(query, cells)
+    if basis is not None:
+        means = means @ basis
+    return means.reshape(-1).astype(np.float32)
+
+
+def cell_means(query: np.ndarray, cells: int) -> np.ndarray:
+    """(H, W, D) → (cells, cells, D) float32 means over the same blocks as ``pool_cells``."""
     height, width, _ = query.shape
     sums = pool_cells(query[None].astype(np.float32), cells)[0]
-    cell_sizes = np.outer([len(r) for r in np.array_split(np.arange(height), cells)],
-                          [len(c) for c in np.array_split(np.arange(width), cells)])
-    # float32 on purpose: a float64 vector would make ``coarse @ vector`` upcast the whole template matrix.
-    return (sums / cell_sizes[..., None]).reshape(-1).astype(np.float32)
+    sizes = np.outer([len(r) for r in _cell_slices(height, cells)], [len(c) for c in _cell_slices(width, cells)])
+    return (sums / sizes[..., None]).astype(np.float32)
 
 
 def exact_scores(query: np.ndarray, descriptors: np.ndarray, masks: np.ndarray, threshold: float) -> np.ndarray:
@@ -98,15 +155,22 @@ def score_reference(query: np.ndarray, descriptors: np.ndarray, masks: np.ndarra
 
 @dataclass
 class PreparedBank:
-    """One object's templates in the layout the index scores: (N, P, D) float32, (N, P) bool, (N, G) coarse."""
+    """One object's templates in the layout the index scores.
+
+    Attributes:
+        descriptors: (N, P, D) float32. masks: (N, P) bool.
+        basis: (D, d_fine) the object's principal directions (the coarse stage uses the first d_coarse).
+        coarse: (N, 4·4·d_coarse) and fine: (N, 7·7·d_fine) float32 pre-stage vectors.
+    """
 
     descriptors: np.ndarray
     masks: np.ndarray
+    basis: np.ndarray
     coarse: np.ndarray
-    cells: int
+    fine: np.ndarray
 
 
-def prepare_bank(descriptors: np.ndarray, masks: np.ndarray, cells: int = 4) -> PreparedBank:
+def prepare_bank(descriptors: np.ndarray, masks: np.ndarray) -> PreparedBank:
     """Flatten and upcast a bank once, when it is added, so queries never convert anything.
 
     Args:
@@ -115,11 +179,15 @@ def prepare_bank(descriptors: np.ndarray, masks: np.ndarray, cells: int = 4) -> 
     check_shape(descriptors, ("N", "H", "W", "D"), "descriptors")
     check_shape(masks, descriptors.shape[:3], "masks")
     n, height, width, dim = descriptors.shape
+    masks = masks.astype(bool)
+    basis = principal_directions(descriptors, masks, FINE_STAGE.dim)
+    coarse_basis = basis[:, : COARSE_STAGE.dim]
     return PreparedBank(
         descriptors=np.ascontiguousarray(descriptors.reshape(n, height * width, dim), dtype=np.float32),
-        masks=masks.reshape(n, height * width).astype(bool),
-        coarse=coarse_template_vectors(descriptors, masks, cells),
-        cells=cells,
+        masks=masks.reshape(n, height * width),
+        basis=basis,
+        coarse=coarse_template_vectors(descriptors, masks, COARSE_STAGE.cells, coarse_basis),
+        fine=coarse_template_vectors(descriptors, masks, FINE_STAGE.cells, basis),
     )
 
 
@@ -133,40 +201,41 @@ class ObjectEntry:
 
 @dataclass
 class BankIndex:
-    """All served templates stacked, so one query is scored against everything in one pass.
+    """All served templates stacked, so the exact stage scores any mix of objects in one pass.
 
     Attributes:
         descriptors: (N, P, D) float32 L2-normalised (float32 in memory: numpy's float16→float32 cast
             costs more than the scoring itself). masks: (N, P) bool.
-        coarse: (N, G) float32 stage-1 vectors. template_object: (N,) int row → object slot.
-        objects: one entry per object, rows [start, start + count).
+        coarse, fine: (N, G) float32 pre-stage vectors; bases: one (D, d) per object.
+        template_object: (N,) int row → object slot. objects: one entry per object, rows [start, start + count).
     """
 
-    cells: int
     descriptors: np.ndarray
     masks: np.ndarray
     coarse: np.ndarray
+    fine: np.ndarray
+    bases: list[np.ndarray]
     template_object: np.ndarray
     objects: list[ObjectEntry] = field(default_factory=list)
 
     @classmethod
-    def build(cls, banks: list[tuple[str, str, "PreparedBank"]], cells: int = 4) -> "BankIndex":
+    def build(cls, banks: list[tuple[str, str, "PreparedBank"]]) -> "BankIndex":
         """Stack banks given as (object_id, name, prepare_bank(...)) in one index."""
         if not banks:
-            return cls(cells, np.zeros((0, 0, 0), np.float32), np.zeros((0, 0), bool),
-                       np.zeros((0, 0), np.float32), np.zeros(0, np.int32), [])
+            empty = np.zeros((0, 0), np.float32)
+            return cls(np.zeros((0, 0, 0), np.float32), np.zeros((0, 0), bool), empty, empty, [],
+                       np.zeros(0, np.int32), [])
         objects, start = [], 0
         for object_id, name, prepared in banks:
-            if prepared.cells != cells:
-                raise InvalidInput(f"bank of {object_id} was prepared with {prepared.cells} cells, index uses {cells}")
             objects.append(ObjectEntry(object_id, name, start, len(prepared.descriptors)))
             start += len(prepared.descriptors)
         owner = np.concatenate([np.full(len(p.descriptors), slot, np.int32) for slot, (_, _, p) in enumerate(banks)])
         return cls(
-            cells,
             np.concatenate([p.descriptors for _, _, p in banks]),
             np.concatenate([p.masks for _, _, p in banks]),
             np.concatenate([p.coarse for _, _, p in banks]),
+            np.concatenate([p.fine for _, _, p in banks]),
+            [p.basis for _, _, p in banks],
             owner,
             objects,
         )
@@ -174,15 +243,25 @@ class BankIndex:
     def __len__(self) -> int:
         return len(self.template_object)
 
+    def slots_for(self, object_ids: list[str] | None) -> list[int]:
+        """Object slots of the listed objects (None = all); unknown ids raise ObjectNotFound."""
+        if object_ids is None:
+            return list(range(len(self.objects)))
+        known = {o.object_id: slot for slot, o in enumerate(self.objects)}
+        missing = [i for i in object_ids if i not in known]
+        if missing:
+            raise ObjectNotFound(f"unknown object id(s): {', '.join(missing)}")
+        return [known[i] for i in dict.fromkeys(object_ids)]
+
     def rows_for(self, object_ids: list[str] | None) -> np.ndarray | None:
         """Row indices of the listed objects (None = all rows); unknown ids raise ObjectNotFound."""
         if object_ids is None:
             return None
-        known = {o.object_id: o for o in self.objects}
-        missing = [i for i in object_ids if i not in known]
-        if missing:
-            raise ObjectNotFound(f"unknown object id(s): {', '.join(missing)}")
-        return np.concatenate([np.arange(known[i].start, known[i].start + known[i].count) for i in object_ids])
+        return np.concatenate([self._rows(slot) for slot in self.slots_for(object_ids)])
+
+    def _rows(self, slot: int) -> np.ndarray:
+        entry = self.objects[slot]
+        return np.arange(entry.start, entry.start + entry.count)
 
 
 @dataclass
@@ -193,13 +272,41 @@ class Match:
     score: float
 
 
+def _best(scores: np.ndarray, keep: int) -> np.ndarray:
+    """Indices of the ``keep`` largest scores, unordered."""
+    return np.argpartition(-scores, keep - 1)[:keep]
+
+
+def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortlist: int,
+                   exact_per_object: int) -> np.ndarray:
+    """Rows worth scoring exactly: per object, ``shortlist`` by the coarse stage, then ``exact_per_object``
+    of those by the fine stage (see the module docstring). Objects with few templates pass whole."""
+    coarse_means = cell_means(query, COARSE_STAGE.cells)
+    fine_means = cell_means(query, FINE_STAGE.cells)
+    picked = []
+    for slot in slots:
+        entry = index.objects[slot]
+        rows = np.arange(entry.start, entry.start + entry.count)
+        if entry.count <= exact_per_object:
+            picked.append(rows)
+            continue
+        basis = index.bases[slot]
+        if entry.count > shortlist:
+            vector = (coarse_means @ basis[:, : COARSE_STAGE.dim]).reshape(-1)
+            rows = rows[_best(index.coarse[entry.start : entry.start + entry.count] @ vector, shortlist)]
+        vector = (fine_means @ basis).reshape(-1)
+        picked.append(rows[_best(index.fine[rows] @ vector, exact_per_object)])
+    return np.concatenate(picked)
+
+
 def match(
     query: np.ndarray,
     index: BankIndex,
     top_k: int = 1,
     object_ids: list[str] | None = None,
     threshold: float = DEFAULT_THRESHOLD,
-    shortlist: int = 512,
+    shortlist: int = 256,
+    exact_per_object: int = 32,
 ) -> list[Match]:
     """Best ``top_k`` templates for one query, best first.
 
@@ -207,26 +314,27 @@ def match(
         query: (H, W, D) float32 L2-normalised query descriptors.
         index: the stacked banks.
         object_ids: restrict the search to these objects (None: all).
-        shortlist: templates kept by stage 1 for exact scoring; 0 scores every template exactly.
+        shortlist: templates per object kept by the coarse stage; 0 scores every template exactly.
+        exact_per_object: templates per object kept by the fine stage and scored exactly.
     """
     if len(index) == 0:
         raise NoObjects("no object is registered and ready; register one with POST /objects")
     if top_k < 1:
         raise InvalidInput(f"top_k must be >= 1, got {top_k}")
+    if shortlist < 0 or exact_per_object < 1:
+        raise InvalidInput(f"shortlist must be >= 0 and exact_per_object >= 1, got {shortlist}, {exact_per_object}")
     height, width, dim = query.shape
     if index.descriptors.shape[1:] != (height * width, dim):
         raise InvalidInput(f"query grid {query.shape} does not match the bank grid {index.descriptors.shape[1:]}")
-    rows = index.rows_for(object_ids)
-    candidates = np.arange(len(index)) if rows is None else rows
-    if 0 < shortlist < len(candidates):
-        coarse = index.coarse if rows is None else index.coarse[rows]
-        stage1 = coarse @ coarse_query_vector(query, index.cells)
-        keep = np.argpartition(-stage1, shortlist - 1)[:shortlist]
-        candidates = candidates[keep]
-    flat_query = query.reshape(-1, dim).astype(np.float32)
-    scores = exact_scores(flat_query, index.descriptors[candidates], index.masks[candidates], threshold)
+    query = query.astype(np.float32, copy=False)
+    slots = index.slots_for(object_ids)
+    if shortlist == 0:
+        candidates = np.arange(len(index)) if object_ids is None else index.rows_for(object_ids)
+    else:
+        candidates = shortlist_rows(query, index, slots, shortlist, min(exact_per_object, shortlist))
+    scores = exact_scores(query.reshape(-1, dim), index.descriptors[candidates], index.masks[candidates], threshold)
     k = min(top_k, len(candidates))
-    best = np.argpartition(-scores, k - 1)[:k]
+    best = _best(scores, k)
     best = best[np.argsort(-scores[best], kind="stable")]
     out = []
     for b in best:

@@ -7,14 +7,18 @@ import pytest
 
 from service.engine.checks import ShapeError
 from service.engine.matching import (
+    COARSE_STAGE,
     BankIndex,
+    cell_means,
     coarse_query_vector,
     coarse_template_vectors,
     exact_scores,
     l2_normalise,
     match,
     prepare_bank,
+    principal_directions,
     score_reference,
+    shortlist_rows,
 )
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
 
@@ -31,13 +35,13 @@ def random_masks(rng, n, h=H, w=W, p=0.6) -> np.ndarray:
     return masks
 
 
-def make_index(rng, sizes=(("a", 30), ("b", 20), ("c", 25)), cells=3):
+def make_index(rng, sizes=(("a", 30), ("b", 20), ("c", 25)), d=D):
     banks, raw = [], {}
     for object_id, n in sizes:
-        desc, masks = random_descriptors(rng, n), random_masks(rng, n)
+        desc, masks = random_descriptors(rng, n, d=d), random_masks(rng, n)
         raw[object_id] = (desc, masks)
-        banks.append((object_id, object_id.upper(), prepare_bank(desc, masks, cells)))
-    return BankIndex.build(banks, cells=cells), raw
+        banks.append((object_id, object_id.upper(), prepare_bank(desc, masks)))
+    return BankIndex.build(banks), raw
 
 
 def all_templates(raw):
@@ -188,10 +192,10 @@ def test_shortlist_finds_planted_match(planted):
     n = 400
     desc = random_descriptors(rng, n, d=16)
     masks = random_masks(rng, n)
-    index = BankIndex.build([("obj", "Obj", prepare_bank(desc, masks, cells=3))], cells=3)
+    index = BankIndex.build([("obj", "Obj", prepare_bank(desc, masks))])
     query = l2_normalise(desc[planted] + 0.25 * rng.normal(size=desc[planted].shape)).astype(np.float32)
     exhaustive = match(query, index, top_k=1, shortlist=0)[0]
-    staged = match(query, index, top_k=1, shortlist=16)[0]
+    staged = match(query, index, top_k=1, shortlist=64, exact_per_object=8)[0]
     assert exhaustive.row == planted
     assert staged.row == exhaustive.row
     np.testing.assert_allclose(staged.score, exhaustive.score, atol=1e-6)
@@ -202,12 +206,12 @@ def test_query_equal_to_template_finds_it():
     index, raw = make_index(rng, sizes=(("a", 200), ("b", 150)))
     desc_b, _ = raw["b"]
     for shortlist in (0, 8):
-        out = match(desc_b[77], index, top_k=3, shortlist=shortlist)
+        out = match(desc_b[77], index, top_k=3, shortlist=shortlist, exact_per_object=4)
         assert index.objects[out[0].object_slot].object_id == "b"
         assert out[0].template_index == 77
         np.testing.assert_allclose(out[0].score, 1.0, atol=1e-5)
         assert out[1].score < out[0].score
-        restricted = match(desc_b[77], index, top_k=1, object_ids=["b"], shortlist=shortlist)[0]
+        restricted = match(desc_b[77], index, top_k=1, object_ids=["b"], shortlist=shortlist, exact_per_object=4)[0]
         assert (restricted.row, restricted.template_index) == (out[0].row, 77)
 
 
@@ -216,8 +220,54 @@ def test_shortlist_larger_than_candidates_is_exhaustive():
     index, _ = make_index(rng)
     query = random_descriptors(rng, 1)[0]
     a = match(query, index, top_k=5, shortlist=0)
-    b = match(query, index, top_k=5, shortlist=10_000)
+    b = match(query, index, top_k=5, shortlist=10_000, exact_per_object=10_000)
     assert [m.row for m in a] == [m.row for m in b]
+
+
+def test_shortlist_keeps_candidates_of_every_object():
+    """The cascade is per object: a large object cannot push a small one out of the exact stage."""
+    rng = np.random.default_rng(17)
+    index, _ = make_index(rng, sizes=(("big", 600), ("mid", 40), ("tiny", 3)))
+    query = random_descriptors(rng, 1)[0]
+    rows = shortlist_rows(query, index, [0, 1, 2], shortlist=50, exact_per_object=5)
+    per_object = np.bincount(index.template_object[rows], minlength=3)
+    assert per_object.tolist() == [5, 5, 3]
+    assert len(np.unique(rows)) == len(rows)
+    only_mid = shortlist_rows(query, index, [1], shortlist=50, exact_per_object=5)
+    assert set(index.template_object[only_mid]) == {1}
+
+
+def test_cascade_agrees_with_exhaustive_on_planted_matches_across_objects():
+    rng = np.random.default_rng(18)
+    index, raw = make_index(rng, sizes=(("a", 300), ("b", 300), ("c", 300)), d=32)
+    hits = 0
+    for trial in range(20):
+        object_id = "abc"[trial % 3]
+        planted = int(rng.integers(300))
+        desc = raw[object_id][0][planted]
+        query = l2_normalise(desc + 0.3 * rng.normal(size=desc.shape)).astype(np.float32)
+        exhaustive = match(query, index, top_k=1, shortlist=0)[0]
+        staged = match(query, index, top_k=1, shortlist=64, exact_per_object=8)[0]
+        assert index.objects[exhaustive.object_slot].object_id == object_id
+        hits += staged.row == exhaustive.row
+    assert hits == 20
+
+
+def test_principal_directions_orthonormal_and_deterministic():
+    rng = np.random.default_rng(19)
+    desc, masks = random_descriptors(rng, 20, d=24), random_masks(rng, 20)
+    basis = principal_directions(desc, masks, 16)
+    assert basis.shape == (24, 16) and basis.dtype == np.float32
+    np.testing.assert_allclose(basis.T @ basis, np.eye(16), atol=1e-5)
+    np.testing.assert_array_equal(basis, principal_directions(desc, masks, 16))
+    # the first direction captures the most (uncentred) energy of the masked descriptors
+    picked = desc[masks]
+    energy = np.linalg.norm(picked @ basis, axis=0)
+    assert np.all(np.diff(energy) <= 1e-4)
+    # a dimension above D is capped at D; too few samples still give a full orthonormal basis
+    assert principal_directions(desc, masks, 64).shape == (24, 24)
+    few = principal_directions(desc[:1, :1, :1], np.ones((1, 1, 1), bool), 8)
+    np.testing.assert_allclose(few.T @ few, np.eye(8), atol=1e-5)
 
 
 # --------------------------------------------------------------------------------------- index layout
@@ -226,12 +276,14 @@ def test_shortlist_larger_than_candidates_is_exhaustive():
 def test_prepare_bank_shapes():
     rng = np.random.default_rng(11)
     desc, masks = random_descriptors(rng, 7).astype(np.float16), random_masks(rng, 7)
-    prepared = prepare_bank(desc, masks, cells=3)
+    prepared = prepare_bank(desc, masks)
     assert prepared.descriptors.shape == (7, H * W, D) and prepared.descriptors.dtype == np.float32
     assert prepared.descriptors.flags["C_CONTIGUOUS"]
     assert prepared.masks.shape == (7, H * W) and prepared.masks.dtype == bool
-    assert prepared.coarse.shape == (7, 3 * 3 * D) and prepared.coarse.dtype == np.float32
-    assert prepared.cells == 3
+    # D = 8 caps both projections at 8; the 6x6 grid caps the 7x7 fine cells at 6x6
+    assert prepared.basis.shape == (D, D)
+    assert prepared.coarse.shape == (7, 4 * 4 * D) and prepared.coarse.dtype == np.float32
+    assert prepared.fine.shape == (7, 6 * 6 * D) and prepared.fine.dtype == np.float32
     np.testing.assert_array_equal(prepared.descriptors, desc.astype(np.float32).reshape(7, -1, D))
 
 
@@ -250,20 +302,16 @@ def test_bank_index_build_layout():
     assert len(index) == 75
     assert index.descriptors.shape == (75, H * W, D)
     assert index.masks.shape == (75, H * W)
-    assert index.coarse.shape == (75, 9 * D)
+    assert index.coarse.shape == (75, 4 * 4 * D)
+    assert index.fine.shape == (75, 6 * 6 * D)
+    assert len(index.bases) == 3
     assert [(o.object_id, o.name, o.start, o.count) for o in index.objects] == [
         ("a", "A", 0, 30), ("b", "B", 30, 20), ("c", "C", 50, 25)]
     np.testing.assert_array_equal(index.template_object, np.repeat([0, 1, 2], [30, 20, 25]))
     np.testing.assert_array_equal(index.descriptors[30:50], raw["b"][0].reshape(20, -1, D))
     np.testing.assert_array_equal(index.rows_for(["c", "a"]), np.r_[50:75, 0:30])
     assert index.rows_for(None) is None
-
-
-def test_bank_index_rejects_cells_mismatch():
-    rng = np.random.default_rng(14)
-    prepared = prepare_bank(random_descriptors(rng, 3), random_masks(rng, 3), cells=2)
-    with pytest.raises(InvalidInput):
-        BankIndex.build([("x", "X", prepared)], cells=4)
+    assert index.slots_for(["c", "a", "c"]) == [2, 0]
 
 
 def test_coarse_stage_is_unthresholded_score_when_cells_equal_grid():
@@ -271,8 +319,14 @@ def test_coarse_stage_is_unthresholded_score_when_cells_equal_grid():
     rng = np.random.default_rng(15)
     desc, masks = random_descriptors(rng, 10, h=4, w=4), random_masks(rng, 10, h=4, w=4)
     query = random_descriptors(rng, 1, h=4, w=4)[0]
+    unthresholded = score_reference(query, desc, masks, -2.0)
     coarse = coarse_template_vectors(desc, masks, cells=4) @ coarse_query_vector(query, cells=4)
-    np.testing.assert_allclose(coarse, score_reference(query, desc, masks, -2.0), atol=1e-5)
+    np.testing.assert_allclose(coarse, unthresholded, atol=1e-5)
+    # projecting both sides on a full orthonormal basis changes nothing
+    basis = principal_directions(desc, masks, D)
+    projected = coarse_template_vectors(desc, masks, 4, basis) @ coarse_query_vector(query, 4, basis)
+    np.testing.assert_allclose(projected, unthresholded, atol=1e-5)
+    np.testing.assert_allclose(cell_means(query, COARSE_STAGE.cells).reshape(-1), coarse_query_vector(query, 4))
 
 
 def test_coarse_query_vector_is_cell_means():
@@ -282,3 +336,13 @@ def test_coarse_query_vector_is_cell_means():
     # np.array_split: rows [0:3], [3:5]; cols [0:4], [4:7]
     np.testing.assert_allclose(v[0, 0], query[:3, :4].mean(axis=(0, 1)), atol=1e-6)
     np.testing.assert_allclose(v[1, 1], query[3:, 4:].mean(axis=(0, 1)), atol=1e-6)
+
+
+def test_bad_shortlist_settings_are_refused():
+    rng = np.random.default_rng(20)
+    index, _ = make_index(rng)
+    query = random_descriptors(rng, 1)[0]
+    with pytest.raises(InvalidInput):
+        match(query, index, shortlist=-1)
+    with pytest.raises(InvalidInput):
+        match(query, index, exact_per_object=0)

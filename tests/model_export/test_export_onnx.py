@@ -36,8 +36,11 @@ def test_onnx_runtime_matches_torch_on_real_crops(backbone_name, kind, get_backb
         image = normalise(real_crops(batch, manifest["input_size"], seed=batch), manifest["normalization"])
         values = chain.run(image)
         maps, descriptors = _torch_reference(backbone, manifest, image)
+        read = manifest["graph_io"][1]["inputs"]
+        assert manifest["graph_io"][0]["outputs"] == read  # the backbone exposes exactly what is read
         for index, expected in enumerate(maps):
-            assert_close(values[f"feat{index}"], expected, what=f"{backbone_name} feat{index} batch {batch}")
+            if f"feat{index}" in read:
+                assert_close(values[f"feat{index}"], expected, what=f"{backbone_name} feat{index} batch {batch}")
         assert_close(values["descriptors"], descriptors, what=f"{backbone_name}+{kind} batch {batch}")
         grid = manifest["grid"]
         assert values["descriptors"].shape == (batch, manifest["descriptor_dim"], *grid)
@@ -83,10 +86,17 @@ def test_effnet_graph_sizes(exported):
 
 
 def test_backbone_graph_is_byte_identical_across_aggregators_and_exports(exported, get_backbone, tmp_path):
-    """The reason for two graphs: git must store the frozen backbone once."""
+    """The reason for two graphs: git must store the frozen backbone once (per set of layers read)."""
     digests = {json.loads((exported("effnet-lite0", k) / "manifest.json").read_text())["backbone_hash"]
-               for k in ("va", "na", "cwa", "none")}
+               for k in ("va", "na", "cwa")}
     assert len(digests) == 1
+    # 'none' reads only the stride-16 map: its backbone is pruned of the stride-32 stages
+    none_dir = exported("effnet-lite0", "none")
+    none_manifest = json.loads((none_dir / "manifest.json").read_text())
+    assert none_manifest["graph_io"][0]["outputs"] == ["feat2"]
+    assert none_manifest["backbone_hash"] not in digests
+    full_size = (exported("effnet-lite0", "va") / "backbone.onnx").stat().st_size
+    assert (none_dir / "backbone.onnx").stat().st_size < 0.5 * full_size
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         again = export_model("effnet-lite0", "va", tmp_path / "again", seed=5, backbone=get_backbone("effnet-lite0"))
@@ -169,17 +179,21 @@ def test_export_cli_reports_missing_weights_folder(tmp_path, capsys):
 
 def test_committed_models(get_backbone):
     """Every committed model under models/ hash-checks, has a consistent manifest, shares one byte-identical
-    backbone graph, and runs in ORT; untrained ones (no checkpoint needed) also match torch."""
+    backbone graph with every model reading the same backbone layers, and runs in ORT; untrained ones (no
+    checkpoint needed) also match torch."""
 
     folders = sorted(p for p in (REPO_ROOT / "models").iterdir() if (p / "manifest.json").is_file())
     assert {"default", "effnet-lite0-none"} <= {p.name for p in folders}
-    backbone_bytes = (REPO_ROOT / "models" / "default" / "backbone.onnx").read_bytes()
+    backbone_by_layers: dict[tuple, bytes] = {}
     for model_dir in folders:
         manifest = json.loads((model_dir / "manifest.json").read_text())
+        layers = tuple(manifest["graph_io"][1]["inputs"])
+        assert tuple(manifest["graph_io"][0]["outputs"]) == layers, model_dir.name  # unread layers pruned
         assert manifest["backbone"] == "effnet-lite0" and manifest["input_size"] == 224
         assert manifest["grid"] == [14, 14]
         assert manifest["aggregator_args"].get("descriptor_dim", manifest["descriptor_dim"]) == manifest["descriptor_dim"]
         assert manifest["hash"] == hash_files([model_dir / f for f in manifest["files"]]), model_dir.name
+        backbone_bytes = backbone_by_layers.setdefault(layers, (model_dir / "backbone.onnx").read_bytes())
         assert (model_dir / "backbone.onnx").read_bytes() == backbone_bytes, model_dir.name
         image = normalise(real_crops(2, 224, seed=9), manifest["normalization"])
         descriptors = OrtChain(model_dir).run(image)["descriptors"]

@@ -1,0 +1,92 @@
+"""How often the matching cascade picks the template that exhaustive exact scoring picks, on real crops.
+
+For every GT instance of a BOP dataset (bbox protocol crops, the service's default template set) it
+scores all templates exactly once, then for each (shortlist, exact_per_object) setting reports how often
+the cascade's best template equals the exhaustive best, the class accuracy of both, and the number of
+exactly scored templates per query. Accuracy in degrees is ``posebank eval``'s job; this isolates the
+shortlist. Banks come from (and go to) ``posebank eval``'s cache. Usage:
+    python scripts/bench_shortlist.py --dataset ../shared/data/lmo_bop --objects 1,5,6,8 \\
+        --model models/default [--limit 300] [--settings 256:32 128:16 512:64]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from model_export import bop
+from model_export import evaluate as ev
+from service.engine.crop import square_crop
+from service.engine import matching
+from service.engine.matching import exact_scores
+from service.inference.onnx_model import FeatureModel
+from service.pipeline import PoseEngine
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", type=Path, required=True)
+    parser.add_argument("--objects", default="1,5,6,8")
+    parser.add_argument("--model", type=Path, default=Path("models/default"))
+    parser.add_argument("--min-visib", type=float, default=0.5)
+    parser.add_argument("--limit", type=int, default=None)
+    parser.add_argument("--coarse", default=None, help="coarse stage CELLSxDIM, e.g. 4x16 (default: the engine's)")
+    parser.add_argument("--fine", default=None, help="fine stage CELLSxDIM, e.g. 7x32 (default: the engine's)")
+    parser.add_argument("--settings", nargs="+", default=["64:8", "128:16", "256:16", "256:32", "512:32", "512:64"],
+                        help="shortlist:exact_per_object pairs")
+    args = parser.parse_args()
+    for stage, value in (("COARSE_STAGE", args.coarse), ("FINE_STAGE", args.fine)):
+        if value:
+            cells, dim = (int(v) for v in value.lower().split("x"))
+            setattr(matching, stage, matching.StageShape(cells, dim))
+    objects = ev.parse_objects(args.objects)
+    settings = ev.engine_settings("bbox")
+    model = FeatureModel.load(args.model, intra_threads=settings.ort_intra_threads)
+    engine = PoseEngine(model, settings)
+    spec = ev.template_spec("bbox", settings)
+    workers = ev._LazyWorker(settings.render_backend)
+    try:
+        for obj_id in objects:
+            bank, _ = ev.load_or_build_bank(engine, args.dataset, obj_id, spec, ev.DEFAULT_CACHE_DIR, workers)
+            engine.add_bank(str(obj_id), f"obj_{obj_id:06d}", bank)
+    finally:
+        workers.close()
+    index = engine._index
+    instances = ev.select_evenly(bop.load_instances(args.dataset, objects, args.min_visib), args.limit)
+    crops = [square_crop(bop.read_rgb(i.rgb_path), i.bbox_obj, model.input_size, settings.crop_margin)[0]
+             for i in instances]
+    queries = model.embed(np.stack(crops))
+    truth = np.array([str(i.obj_id) for i in instances])
+    owner = np.array([index.objects[s].object_id for s in index.template_object])
+    dim = queries.shape[-1]
+    started = time.perf_counter()
+    exact = np.stack([exact_scores(q.reshape(-1, dim), index.descriptors, index.masks, settings.match_threshold)
+                      for q in queries])
+    exhaustive_ms = (time.perf_counter() - started) / len(queries) * 1e3
+    best = exact.argmax(axis=1)
+    print(f"coarse {matching.COARSE_STAGE}, fine {matching.FINE_STAGE}")
+    print(f"{model.name}: {len(queries)} queries, {len(index)} templates ({len(objects)} objects); "
+          f"exhaustive class accuracy {np.mean(owner[best] == truth) * 100:.1f} %, {exhaustive_ms:.0f} ms/query")
+    print("| shortlist/object | exact/object | same template as exhaustive | class accuracy | exact scores/query | ms/query |")
+    print("|---|---|---|---|---|---|")
+    slots = list(range(len(index.objects)))
+    for setting in args.settings:
+        shortlist, exact_per_object = (int(v) for v in setting.split(":"))
+        same = right = scored = 0
+        started = time.perf_counter()
+        for qi, query in enumerate(queries):
+            rows = matching.shortlist_rows(query, index, slots, shortlist, min(exact_per_object, shortlist))
+            picked = rows[exact[qi, rows].argmax()]
+            same += picked == best[qi]
+            right += owner[picked] == truth[qi]
+            scored += len(rows)
+        ms = (time.perf_counter() - started) / len(queries) * 1e3
+        print(f"| {shortlist} | {exact_per_object} | {same / len(queries) * 100:.1f} % | "
+              f"{right / len(queries) * 100:.1f} % | {scored / len(queries):.0f} | {ms:.2f} (pre-stages only) |")
+
+
+if __name__ == "__main__":
+    main()
