@@ -1,9 +1,9 @@
 """How often the matching cascade picks the template that exhaustive exact scoring picks, on real crops.
 
 For every GT instance of a BOP dataset (bbox protocol crops, the service's default template set) it
-scores all templates exactly once, then for each (shortlist, exact_per_object) setting reports how often
-the cascade's best template equals the exhaustive best, the class accuracy of both, and the number of
-exactly scored templates per query. Accuracy in degrees is ``posebank eval``'s job; this isolates the
+scores all templates exactly once, then for each (shortlist, exact_per_object, exact_objects) setting
+reports how often the cascade's best template equals the exhaustive best, its class accuracy and its time
+per query (``match`` alone, the features excluded). Accuracy in degrees is ``posebank eval``'s job; this isolates the
 shortlist. Banks come from (and go to) ``posebank eval``'s cache. Usage:
     python scripts/bench_shortlist.py --dataset ../shared/data/lmo_bop --objects 1,5,6,8 \\
         --model models/default [--limit 300] [--settings 256:32 128:16 512:64]
@@ -35,8 +35,8 @@ def main() -> None:
     parser.add_argument("--limit", type=int, default=None)
     parser.add_argument("--coarse", default=None, help="coarse stage CELLSxDIM, e.g. 4x16 (default: the engine's)")
     parser.add_argument("--fine", default=None, help="fine stage CELLSxDIM, e.g. 7x32 (default: the engine's)")
-    parser.add_argument("--settings", nargs="+", default=["64:8", "128:16", "256:16", "256:32", "512:32", "512:64"],
-                        help="shortlist:exact_per_object pairs")
+    parser.add_argument("--settings", nargs="+", default=["128:16", "256:16", "256:32", "512:32", "256:32:2"],
+                        help="shortlist:exact_per_object[:exact_objects] (exact_objects default 8)")
     args = parser.parse_args()
     for stage, value in (("COARSE_STAGE", args.coarse), ("FINE_STAGE", args.fine)):
         if value:
@@ -70,23 +70,19 @@ def main() -> None:
     print(f"coarse {matching.COARSE_STAGE}, fine {matching.FINE_STAGE}")
     print(f"{model.name}: {len(queries)} queries, {len(index)} templates ({len(objects)} objects); "
           f"exhaustive class accuracy {np.mean(owner[best] == truth) * 100:.1f} %, {exhaustive_ms:.0f} ms/query")
-    print("| shortlist/object | exact/object | same template as exhaustive | class accuracy | exact scores/query | ms/query |")
+    print("| shortlist/object | exact/object | exact objects | same template as exhaustive | class accuracy | ms/query |")
     print("|---|---|---|---|---|---|")
-    slots = list(range(len(index.objects)))
     for setting in args.settings:
-        shortlist, exact_per_object = (int(v) for v in setting.split(":"))
-        same = right = scored = 0
+        shortlist, exact_per_object, exact_objects = (int(v) for v in (setting.split(":") + ["8"])[:3])
+        picked = []
         started = time.perf_counter()
-        for qi, query in enumerate(queries):
-            rows = matching.shortlist_rows(query, index, slots, shortlist, min(exact_per_object, shortlist))
-            picked = rows[exact[qi, rows].argmax()]
-            same += picked == best[qi]
-            right += owner[picked] == truth[qi]
-            scored += len(rows)
+        for query in queries:
+            picked.append(matching.match(query, index, 1, None, settings.match_threshold, shortlist,
+                                         exact_per_object, exact_objects)[0].row)
         ms = (time.perf_counter() - started) / len(queries) * 1e3
-        print(f"| {shortlist} | {exact_per_object} | {same / len(queries) * 100:.1f} % | "
-              f"{right / len(queries) * 100:.1f} % | {scored / len(queries):.0f} | {ms:.2f} (pre-stages only) |")
-
+        picked = np.array(picked)
+        print(f"| {shortlist} | {exact_per_object} | {exact_objects} | {np.mean(picked == best) * 100:.1f} % | "
+              f"{np.mean(owner[picked] == truth) * 100:.1f} % | {ms:.2f} |")
 
 if __name__ == "__main__":
     main()

@@ -47,6 +47,7 @@ class Settings(BaseSettings):
     # templates of those scored exactly (service/engine/matching.py; measured in scripts/bench_shortlist.py).
     shortlist: int = Field(256, ge=0)
     exact_per_object: int = Field(32, ge=1)
+    exact_objects: int = Field(3, ge=1)
 
     # --- limits
     max_faces: int = Field(1_000_000, ge=1)

@@ -211,7 +211,7 @@ class PoseEngine:
         t2 = time.perf_counter()
         index = self._index
         matches = match(query, index, top_k, object_ids, self.settings.match_threshold, self.settings.shortlist,
-                        self.settings.exact_per_object)
+                        self.settings.exact_per_object, self.settings.exact_objects)
         t3 = time.perf_counter()
         R_align = ray_alignment_rotation(K, crop_box.centre) if K is not None else None
         candidates = []

@@ -313,10 +313,15 @@ class Runtime:
         if previews is not None:
             _write_view_previews(self.layout, job.object_id, previews)
         save_bank(self.layout.bank_path(job.object_id), bank)
-        self.repository.set_object_status(object_id=job.object_id, status=status.READY, progress=1.0,
-                                          template_count=template_count, model_hash=bank.model_hash)
-        # Served last: if anything above failed the job is marked failed and nothing was ever served.
+        # Served before it is marked ready, so a client that sees "ready" can always /pose it; if marking
+        # fails the object is withdrawn again and the job is marked failed.
         self._serve(job.object_id, job.name, bank)
+        try:
+            self.repository.set_object_status(object_id=job.object_id, status=status.READY, progress=1.0,
+                                              template_count=template_count, model_hash=bank.model_hash)
+        except Exception:
+            self.engine.remove(job.object_id)
+            raise
         return template_count
 
     # ------------------------------------------------------------------ pose

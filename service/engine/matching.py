@@ -8,11 +8,12 @@ Scoring every template exactly reads N·P·D floats per query (4.7 GB for 10 obj
 the others out of the shortlist (a single global shortlist cut class accuracy on real LM-O from 89 % to
 69 %: ``scripts/bench_shortlist.py``):
 
-1. *coarse*: each template's masked descriptors summed over 4×4 cells and divided by |M_n|, projected on
-   the object's first 16 principal directions, against the query's cell means projected the same way —
+1. *coarse*: each template's masked descriptors summed over 7×7 cells and divided by |M_n|, projected on
+   the object's first 8 principal directions, against the query's cell means projected the same way —
    one matrix–vector product per object; keeps ``shortlist`` templates per object;
 2. *fine*: the same over 7×7 cells and 32 directions on those; keeps ``exact_per_object`` per object;
-3. the exact paper score on what is left; the best template overall gives the class.
+3. the exact paper score on what is left (with more than ``exact_objects`` objects, only on the objects
+   whose best few fine candidates score highest exactly); the best template overall gives the class.
 
 Both pre-stages are the un-thresholded score with descriptors averaged per cell, so with one location
 per cell and full dimension they equal it exactly (tested). The principal directions come from the
@@ -40,8 +41,9 @@ class StageShape:
     dim: int
 
 
-COARSE_STAGE = StageShape(cells=4, dim=16)
+COARSE_STAGE = StageShape(cells=7, dim=8)
 FINE_STAGE = StageShape(cells=7, dim=32)
+PROBE = 4  # fine-stage best templates per object scored exactly to pick the objects worth scoring fully
 BASIS_SAMPLE = 20_000  # masked patch descriptors used to fit an object's principal directions
 
 
@@ -95,12 +97,11 @@ def coarse_template_vectors(descriptors: np.ndarray, masks: np.ndarray, cells: i
     Returns:
         (N, cells·cells·d) float32.
     """
-    masked = descriptors.astype(np.float32) * masks[..., None]
+    masked = np.where(masks[..., None], descriptors, np.float32(0)).astype(np.float32, copy=False)
     counts = np.maximum(masks.reshape(len(masks), -1).sum(axis=1), 1).astype(np.float32)
-    pooled = pool_cells(masked, cells)
-    if basis is not None:
-        pooled = pooled @ basis
-    return pooled.reshape(len(masks), -1) / counts[:, None]
+    if basis is not None:  # project first: pooling is linear, and d < D makes the pooling cheaper
+        masked = masked @ basis
+    return pool_cells(masked, cells).reshape(len(masks), -1) / counts[:, None]
 
 
 def coarse_query_vector(query: np.ndarray, cells: int, basis: np.ndarray | None = None) -> np.ndarray:
@@ -160,7 +161,7 @@ class PreparedBank:
     Attributes:
         descriptors: (N, P, D) float32. masks: (N, P) bool.
         basis: (D, d_fine) the object's principal directions (the coarse stage uses the first d_coarse).
-        coarse: (N, 4·4·d_coarse) and fine: (N, 7·7·d_fine) float32 pre-stage vectors.
+        coarse: (N, 7·7·d_coarse) and fine: (N, 7·7·d_fine) float32 pre-stage vectors.
     """
 
     descriptors: np.ndarray
@@ -180,15 +181,14 @@ def prepare_bank(descriptors: np.ndarray, masks: np.ndarray) -> PreparedBank:
     check_shape(masks, descriptors.shape[:3], "masks")
     n, height, width, dim = descriptors.shape
     masks = masks.astype(bool)
-    basis = principal_directions(descriptors, masks, FINE_STAGE.dim)
-    coarse_basis = basis[:, : COARSE_STAGE.dim]
-    return PreparedBank(
-        descriptors=np.ascontiguousarray(descriptors.reshape(n, height * width, dim), dtype=np.float32),
-        masks=masks.reshape(n, height * width),
-        basis=basis,
-        coarse=coarse_template_vectors(descriptors, masks, COARSE_STAGE.cells, coarse_basis),
-        fine=coarse_template_vectors(descriptors, masks, FINE_STAGE.cells, basis),
-    )
+    flat = np.ascontiguousarray(descriptors.reshape(n, height * width, dim), dtype=np.float32)
+    basis = principal_directions(flat, masks.reshape(n, -1), FINE_STAGE.dim)
+    grid = flat.reshape(n, height, width, dim)
+    stages = {}
+    for stage, stage_basis in ((COARSE_STAGE, basis[:, : COARSE_STAGE.dim]), (FINE_STAGE, basis)):
+        stages[stage] = coarse_template_vectors(grid, masks, stage.cells, stage_basis)
+    return PreparedBank(descriptors=flat, masks=masks.reshape(n, height * width), basis=basis,
+                        coarse=stages[COARSE_STAGE], fine=stages[FINE_STAGE])
 
 
 @dataclass
@@ -217,6 +217,14 @@ class BankIndex:
     bases: list[np.ndarray]
     template_object: np.ndarray
     objects: list[ObjectEntry] = field(default_factory=list)
+    stacked_bases: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    basis_columns: list[tuple[int, int]] = field(default_factory=list)  # per slot, columns of stacked_bases
+
+    def __post_init__(self) -> None:
+        if self.bases:
+            self.stacked_bases = np.ascontiguousarray(np.concatenate(self.bases, axis=1), dtype=np.float32)
+            edges = np.cumsum([0] + [b.shape[1] for b in self.bases])
+            self.basis_columns = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
 
     @classmethod
     def build(cls, banks: list[tuple[str, str, "PreparedBank"]]) -> "BankIndex":
@@ -278,25 +286,42 @@ def _best(scores: np.ndarray, keep: int) -> np.ndarray:
 
 
 def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortlist: int,
-                   exact_per_object: int) -> np.ndarray:
-    """Rows worth scoring exactly: per object, ``shortlist`` by the coarse stage, then ``exact_per_object``
-    of those by the fine stage (see the module docstring). Objects with few templates pass whole."""
-    coarse_means = cell_means(query, COARSE_STAGE.cells)
-    fine_means = cell_means(query, FINE_STAGE.cells)
+                   exact_per_object: int) -> list[np.ndarray]:
+    """Rows worth scoring exactly, one array per slot, best fine score first: per object, ``shortlist`` by
+    the coarse stage, then ``exact_per_object`` of those by the fine stage (see the module docstring).
+    Objects with at most ``exact_per_object`` templates pass whole; objects with at most twice
+    ``shortlist`` skip the coarse stage."""
+    # Every object's query vectors in two matmuls against the stacked bases, not two per object.
+    coarse_query = _project_per_object(cell_means(query, COARSE_STAGE.cells), index, slots, COARSE_STAGE.dim)
+    fine_query = _project_per_object(cell_means(query, FINE_STAGE.cells), index, slots, None)
     picked = []
-    for slot in slots:
+    for slot, coarse_vector, fine_vector in zip(slots, coarse_query, fine_query):
         entry = index.objects[slot]
-        rows = np.arange(entry.start, entry.start + entry.count)
-        if entry.count <= exact_per_object:
-            picked.append(rows)
-            continue
-        basis = index.bases[slot]
-        if entry.count > shortlist:
-            vector = (coarse_means @ basis[:, : COARSE_STAGE.dim]).reshape(-1)
-            rows = rows[_best(index.coarse[entry.start : entry.start + entry.count] @ vector, shortlist)]
-        vector = (fine_means @ basis).reshape(-1)
-        picked.append(rows[_best(index.fine[rows] @ vector, exact_per_object)])
-    return np.concatenate(picked)
+        whole = slice(entry.start, entry.start + entry.count)
+        # Gathering rows costs ~3x reading them in order, so a small bank skips the coarse stage.
+        if entry.count > 2 * shortlist:
+            rows = entry.start + _best(index.coarse[whole] @ coarse_vector, shortlist)
+            fine = index.fine[rows] @ fine_vector
+        else:
+            rows = np.arange(entry.start, entry.start + entry.count)
+            fine = index.fine[whole] @ fine_vector
+        keep = _best(fine, min(exact_per_object, len(fine)))
+        picked.append(rows[keep[np.argsort(-fine[keep], kind="stable")]])
+    return picked
+
+
+def _project_per_object(means: np.ndarray, index: BankIndex, slots: list[int], dim: int | None) -> list[np.ndarray]:
+    """(cells, cells, D) query cell means → one flattened projection per slot on its first ``dim`` directions."""
+    projected = means.reshape(-1, means.shape[-1]) @ index.stacked_bases  # (cells², Σ d_o)
+    out = []
+    for slot in slots:
+        start, stop = index.basis_columns[slot]
+        out.append(np.ascontiguousarray(projected[:, start : start + (dim or stop - start)]).reshape(-1))
+    return out
+
+
+def _exact(query: np.ndarray, index: BankIndex, rows: np.ndarray, threshold: float) -> np.ndarray:
+    return exact_scores(query.reshape(-1, query.shape[-1]), index.descriptors[rows], index.masks[rows], threshold)
 
 
 def match(
@@ -307,6 +332,7 @@ def match(
     threshold: float = DEFAULT_THRESHOLD,
     shortlist: int = 256,
     exact_per_object: int = 32,
+    exact_objects: int = 3,
 ) -> list[Match]:
     """Best ``top_k`` templates for one query, best first.
 
@@ -316,13 +342,17 @@ def match(
         object_ids: restrict the search to these objects (None: all).
         shortlist: templates per object kept by the coarse stage; 0 scores every template exactly.
         exact_per_object: templates per object kept by the fine stage and scored exactly.
+        exact_objects: with more objects than this, only the ``exact_objects`` whose best ``PROBE`` fine
+            candidates score highest exactly get all their candidates scored, so the exact stage's cost
+            stops growing with the number of objects.
     """
     if len(index) == 0:
         raise NoObjects("no object is registered and ready; register one with POST /objects")
     if top_k < 1:
         raise InvalidInput(f"top_k must be >= 1, got {top_k}")
-    if shortlist < 0 or exact_per_object < 1:
-        raise InvalidInput(f"shortlist must be >= 0 and exact_per_object >= 1, got {shortlist}, {exact_per_object}")
+    if shortlist < 0 or exact_per_object < 1 or exact_objects < 1:
+        raise InvalidInput(f"shortlist must be >= 0, exact_per_object and exact_objects >= 1, got "
+                           f"{shortlist}, {exact_per_object}, {exact_objects}")
     height, width, dim = query.shape
     if index.descriptors.shape[1:] != (height * width, dim):
         raise InvalidInput(f"query grid {query.shape} does not match the bank grid {index.descriptors.shape[1:]}")
@@ -331,8 +361,14 @@ def match(
     if shortlist == 0:
         candidates = np.arange(len(index)) if object_ids is None else index.rows_for(object_ids)
     else:
-        candidates = shortlist_rows(query, index, slots, shortlist, min(exact_per_object, shortlist))
-    scores = exact_scores(query.reshape(-1, dim), index.descriptors[candidates], index.masks[candidates], threshold)
+        per_object = shortlist_rows(query, index, slots, shortlist, min(exact_per_object, shortlist))
+        if len(per_object) > exact_objects:
+            probe_rows = [rows[:PROBE] for rows in per_object]
+            probe = _exact(query, index, np.concatenate(probe_rows), threshold)
+            owner_best = np.maximum.reduceat(probe, np.cumsum([0] + [len(r) for r in probe_rows[:-1]]))
+            per_object = [per_object[i] for i in _best(owner_best, exact_objects)]
+        candidates = np.concatenate(per_object)
+    scores = _exact(query, index, candidates, threshold)
     k = min(top_k, len(candidates))
     best = _best(scores, k)
     best = best[np.argsort(-scores[best], kind="stable")]

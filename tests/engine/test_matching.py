@@ -8,6 +8,7 @@ import pytest
 from service.engine.checks import ShapeError
 from service.engine.matching import (
     COARSE_STAGE,
+    FINE_STAGE,
     BankIndex,
     cell_means,
     coarse_query_vector,
@@ -42,6 +43,11 @@ def make_index(rng, sizes=(("a", 30), ("b", 20), ("c", 25)), d=D):
         raw[object_id] = (desc, masks)
         banks.append((object_id, object_id.upper(), prepare_bank(desc, masks)))
     return BankIndex.build(banks), raw
+
+
+def stage_width(stage) -> int:
+    """Length of a pre-stage vector on the H×W×D test grid (cells and dims capped by the grid)."""
+    return min(stage.cells, H) * min(stage.cells, W) * min(stage.dim, D)
 
 
 def all_templates(raw):
@@ -229,11 +235,11 @@ def test_shortlist_keeps_candidates_of_every_object():
     rng = np.random.default_rng(17)
     index, _ = make_index(rng, sizes=(("big", 600), ("mid", 40), ("tiny", 3)))
     query = random_descriptors(rng, 1)[0]
-    rows = shortlist_rows(query, index, [0, 1, 2], shortlist=50, exact_per_object=5)
+    rows = np.concatenate(shortlist_rows(query, index, [0, 1, 2], shortlist=50, exact_per_object=5))
     per_object = np.bincount(index.template_object[rows], minlength=3)
     assert per_object.tolist() == [5, 5, 3]
     assert len(np.unique(rows)) == len(rows)
-    only_mid = shortlist_rows(query, index, [1], shortlist=50, exact_per_object=5)
+    only_mid = np.concatenate(shortlist_rows(query, index, [1], shortlist=50, exact_per_object=5))
     assert set(index.template_object[only_mid]) == {1}
 
 
@@ -280,10 +286,10 @@ def test_prepare_bank_shapes():
     assert prepared.descriptors.shape == (7, H * W, D) and prepared.descriptors.dtype == np.float32
     assert prepared.descriptors.flags["C_CONTIGUOUS"]
     assert prepared.masks.shape == (7, H * W) and prepared.masks.dtype == bool
-    # D = 8 caps both projections at 8; the 6x6 grid caps the 7x7 fine cells at 6x6
-    assert prepared.basis.shape == (D, D)
-    assert prepared.coarse.shape == (7, 4 * 4 * D) and prepared.coarse.dtype == np.float32
-    assert prepared.fine.shape == (7, 6 * 6 * D) and prepared.fine.dtype == np.float32
+    # D = 8 caps the projections at 8; the 6x6 grid caps 7x7 cells at 6x6
+    assert prepared.basis.shape == (D, min(FINE_STAGE.dim, D))
+    assert prepared.coarse.shape == (7, stage_width(COARSE_STAGE)) and prepared.coarse.dtype == np.float32
+    assert prepared.fine.shape == (7, stage_width(FINE_STAGE)) and prepared.fine.dtype == np.float32
     np.testing.assert_array_equal(prepared.descriptors, desc.astype(np.float32).reshape(7, -1, D))
 
 
@@ -302,8 +308,8 @@ def test_bank_index_build_layout():
     assert len(index) == 75
     assert index.descriptors.shape == (75, H * W, D)
     assert index.masks.shape == (75, H * W)
-    assert index.coarse.shape == (75, 4 * 4 * D)
-    assert index.fine.shape == (75, 6 * 6 * D)
+    assert index.coarse.shape == (75, stage_width(COARSE_STAGE))
+    assert index.fine.shape == (75, stage_width(FINE_STAGE))
     assert len(index.bases) == 3
     assert [(o.object_id, o.name, o.start, o.count) for o in index.objects] == [
         ("a", "A", 0, 30), ("b", "B", 30, 20), ("c", "C", 50, 25)]
@@ -326,7 +332,7 @@ def test_coarse_stage_is_unthresholded_score_when_cells_equal_grid():
     basis = principal_directions(desc, masks, D)
     projected = coarse_template_vectors(desc, masks, 4, basis) @ coarse_query_vector(query, 4, basis)
     np.testing.assert_allclose(projected, unthresholded, atol=1e-5)
-    np.testing.assert_allclose(cell_means(query, COARSE_STAGE.cells).reshape(-1), coarse_query_vector(query, 4))
+    np.testing.assert_allclose(cell_means(query, 4).reshape(-1), coarse_query_vector(query, 4))
 
 
 def test_coarse_query_vector_is_cell_means():
@@ -346,3 +352,19 @@ def test_bad_shortlist_settings_are_refused():
         match(query, index, shortlist=-1)
     with pytest.raises(InvalidInput):
         match(query, index, exact_per_object=0)
+    with pytest.raises(InvalidInput):
+        match(query, index, exact_objects=0)
+
+
+def test_exact_stage_limited_to_the_best_objects_still_finds_the_planted_one():
+    rng = np.random.default_rng(21)
+    sizes = tuple((f"o{i}", 60) for i in range(12))
+    index, raw = make_index(rng, sizes=sizes, d=16)
+    for object_id in ("o0", "o7", "o11"):
+        desc = raw[object_id][0][13]
+        query = l2_normalise(desc + 0.3 * rng.normal(size=desc.shape)).astype(np.float32)
+        best = match(query, index, top_k=1, shortlist=32, exact_per_object=8, exact_objects=2)[0]
+        assert (index.objects[best.object_slot].object_id, best.template_index) == (object_id, 13)
+    # with top_k above what the limited exact stage scores, fewer candidates come back, never an error
+    out = match(query, index, top_k=100, shortlist=32, exact_per_object=8, exact_objects=2)
+    assert len(out) == 16

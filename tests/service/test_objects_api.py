@@ -43,7 +43,7 @@ def test_register_serve_list_template_delete(app_factory):
 
     # served at once, no restart
     pose = client.post("/pose", files={"image": ("c.png", png_bytes(sample_image()))})
-    assert pose.status_code == 200 and pose.json()["object_id"] == created["id"]
+    assert pose.status_code == 200 and pose.json()["object_id"] == created["id"], pose.text
     assert [o["id"] for o in client.get("/objects", headers=AUTH).json()["objects"]] == [created["id"]]
 
     png = client.get(f"/objects/{created['id']}/templates/3.png", headers=AUTH)
@@ -169,3 +169,22 @@ def test_job_failure_reports_reason(app_factory):
     info = wait_status(client, created["id"])
     assert info["status"] == "failed" and "GL context lost" in info["reason"]
     assert runtime.engine.object_ids == []
+
+
+def test_failure_to_mark_ready_withdraws_the_served_bank(app_factory):
+    """An object is served before it is marked ready; if marking fails it must not stay served."""
+    client = app_factory()
+    runtime = client.app.state.runtime
+    real = runtime.repository.set_object_status
+
+    def refuse_ready(**kwargs):
+        if kwargs.get("status") == "ready":
+            raise OSError("disk full")
+        return real(**kwargs)
+
+    runtime.repository.set_object_status = refuse_ready
+    created = register(client, box_ply(), "unlucky")
+    info = wait_status(client, created["id"])
+    assert info["status"] == "failed" and "disk full" in info["reason"]
+    assert runtime.engine.object_ids == []
+    assert_error(client.post("/pose", files={"image": ("c.png", png_bytes(sample_image()))}), 409, "no_objects")
