@@ -502,8 +502,14 @@ def backbone_model_dir(backbone_name: str, cache_dir: Path) -> Path:
     from model_export.export import export_model
 
     out = Path(cache_dir) / "backbones" / backbone_name
-    if not (out / "manifest.json").is_file():
-        export_model(backbone_name, "none", out)
+    manifest = out / "manifest.json"
+    if manifest.is_file():
+        described = json.loads(manifest.read_text())
+        if len(described["graph_io"][0]["outputs"]) != len(described["backbone_layers"]["channels"]):
+            shutil.rmtree(out)  # a pruned backbone (e.g. copied from a single-layer model) lacks layers
+    if not manifest.is_file():
+        # VA reads every layer, so the exported backbone graph keeps them all (export prunes unread outputs).
+        export_model(backbone_name, "va", out)
     return out
 
 

@@ -53,7 +53,7 @@ def tiny_run(tmp_path_factory):
     args = parser.parse_args(TINY_RUN_ARGS + ["--out", str(root / "run"), "--cache", str(root / "cache")])
     # The frozen backbone graph is a pure function of the backbone; reuse the shipped one (exporting it
     # again costs more than the rest of this run).
-    shipped = Path(__file__).resolve().parents[2] / "models" / "effnet-lite0-none"
+    shipped = Path(__file__).resolve().parents[2] / "models" / "effnet-lite0-va"  # a backbone with every layer
     if (shipped / "manifest.json").is_file():
         shutil.copytree(shipped, root / "cache" / "backbones" / "effnet-lite0")
     opened: list[str] = []
@@ -205,3 +205,25 @@ def test_epoch_batches_cover_every_pair_once():
         assert all(len(b) >= 2 for b in batches)
         if objects_per_batch:
             assert max(len(np.unique(pair_objects[b])) for b in batches) <= objects_per_batch
+
+
+def test_backbone_cache_replaces_a_pruned_backbone(tmp_path, monkeypatch):
+    """The feature cache needs every backbone layer; a single-layer (pruned) model folder there is re-exported."""
+    import model_export.export as export_module
+    from model_export.data import backbone_model_dir
+
+    pruned = Path(__file__).resolve().parents[2] / "models" / "effnet-lite0-none"
+    target = tmp_path / "backbones" / "effnet-lite0"
+    shutil.copytree(pruned, target)
+    calls = []
+
+    def fake_export(backbone_name, kind, out, **kwargs):
+        calls.append((backbone_name, kind))
+        shutil.copytree(Path(__file__).resolve().parents[2] / "models" / "effnet-lite0-va", out)
+        return out
+
+    monkeypatch.setattr(export_module, "export_model", fake_export)
+    out = backbone_model_dir("effnet-lite0", tmp_path)
+    assert calls == [("effnet-lite0", "va")]
+    assert json.loads((out / "manifest.json").read_text())["graph_io"][0]["outputs"] == ["feat0", "feat1", "feat2", "feat3"]
+    assert backbone_model_dir("effnet-lite0", tmp_path) == out and len(calls) == 1  # kept once complete
