@@ -157,7 +157,12 @@ async def run_phase(url: str, concurrency: int, requests: int, time_limit_s: flo
         while issued < requests and time.monotonic() < deadline:
             issued += 1
             started = time.perf_counter()
-            response = await client.post("/pose", files=files, data=data, headers=headers)
+            try:
+                response = await client.post("/pose", files=files, data=data, headers=headers)
+            except httpx.TransportError as exc:  # counted, not fatal: a load test reports what clients saw
+                key = f"transport error: {type(exc).__name__} after {time.perf_counter() - started:.2f} s"
+                statuses[key] = statuses.get(key, 0) + 1
+                continue
             elapsed = time.perf_counter() - started
             statuses[response.status_code] = statuses.get(response.status_code, 0) + 1
             if response.status_code == 200:

@@ -72,8 +72,29 @@ async def _unexpected_error(request: Request, error: Exception) -> JSONResponse:
                         status_code=500)
 
 
+def limit_malloc_arenas(arenas: int) -> bool:
+    """Cap glibc's malloc arenas for arenas created from now on (``mallopt(M_ARENA_MAX)``); False where
+    there is no glibc or ``arenas`` is 0. Called before the request and build threads start."""
+    if arenas <= 0:
+        return False
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+        mallopt = getattr(libc, "mallopt", None)
+    except OSError:
+        mallopt = None
+    if mallopt is None:
+        return False
+    M_ARENA_MAX = -8
+    return bool(mallopt(M_ARENA_MAX, int(arenas)))
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
+    limit_malloc_arenas(settings.malloc_arena_max)
     runtime = Runtime(settings)
 
     @asynccontextmanager

@@ -326,10 +326,14 @@ class Runtime:
 
     # ------------------------------------------------------------------ pose
     @asynccontextmanager
-    async def admit_pose(self):
-        """Bounded admission for /pose: the (limit+1)-th concurrent request gets 503 + Retry-After now."""
+    async def admit_pose(self, before_refusal=None):
+        """Bounded admission for /pose: the (limit+1)-th concurrent request gets 503 + Retry-After now.
+
+        ``before_refusal``: an async callable awaited before refusing (the route drains the upload with it)."""
         if not self.admission.try_enter():
             self.metrics.pose_shed.inc()
+            if before_refusal is not None:
+                await before_refusal()
             raise Overloaded(f"{self.admission.limit} /pose requests are already in flight; retry shortly")
         try:
             yield

@@ -17,7 +17,15 @@ _ERRORS = {code: {"model": ErrorResponse} for code in (401, 403, 404, 409, 413, 
              summary="Orientation (and, with K and bbox, position) of the object in an image crop",
              openapi_extra={"requestBody": POSE_REQUEST_BODY})
 async def estimate_pose(runtime: RuntimeDep, request: Request) -> PoseResponse:
-    # Admission first, before the body is read: an overloaded server refuses in microseconds.
-    async with runtime.admit_pose():
+    # Admission first: an overloaded server refuses without parsing or decoding anything. It still reads the
+    # upload off the socket first: closing a connection with unread bytes makes the kernel send a reset,
+    # and the client then sees a connection error instead of the 503 (seen in scripts/load_test.py).
+    async with runtime.admit_pose(before_refusal=lambda: _discard_body(request)):
         pose_request = await read_pose_request(request, runtime.settings)
         return await runtime.estimate_pose_async(pose_request)
+
+
+async def _discard_body(request: Request) -> None:
+    """Read and drop the request body (its size is already capped by the body-size middleware)."""
+    async for _ in request.stream():
+        pass
