@@ -234,7 +234,7 @@ class EvalConfig:
     extra: dict = field(default_factory=dict)
 
 
-class _LazyWorker:
+class LazyRenderWorker:
     """Creates one RenderWorker on first use (a fully cached run never starts a GL context)."""
 
     def __init__(self, backend: str, worker=None):
@@ -281,7 +281,7 @@ def evaluate(config: EvalConfig, worker=None) -> dict:
     spec = template_spec(config.protocol, settings, config.views, config.inplane_step_deg)
     spec = TemplateSpec(**{**spec.to_dict(), "crop_size": model.input_size})  # what build_bank uses
 
-    workers = _LazyWorker(settings.render_backend, worker)
+    workers = LazyRenderWorker(settings.render_backend, worker)
     banks: dict[str, dict] = {}
     engine_bank_rotations: dict[str, np.ndarray] = {}
     try:

@@ -28,13 +28,15 @@ def synthetic_index(objects: int, templates: int, dim: int, rng) -> BankIndex:
     return BankIndex.build(entries)
 
 
-def time_match(index: BankIndex, shortlist: int, exact_per_object: int, repeats: int, rng) -> float:
+def time_match(index: BankIndex, settings: Settings, repeats: int, rng, exhaustive: bool = False) -> float:
     dim = index.descriptors.shape[2]
     queries = [l2_normalise(rng.standard_normal((14, 14, dim)).astype(np.float32)) for _ in range(repeats)]
-    match(queries[0], index, 5, shortlist=shortlist, exact_per_object=exact_per_object)
+    stages = dict(shortlist=0 if exhaustive else settings.shortlist, exact_per_object=settings.exact_per_object,
+                  exact_objects=settings.exact_objects)
+    match(queries[0], index, 5, **stages)
     start = time.perf_counter()
     for q in queries:
-        match(q, index, 5, shortlist=shortlist, exact_per_object=exact_per_object)
+        match(q, index, 5, **stages)
     return (time.perf_counter() - start) / repeats * 1e3
 
 
@@ -52,7 +54,8 @@ def main() -> None:
     hemisphere, level = parse_views(settings.views)
     default_set = len(view_directions(level, hemisphere)) * copies
     print(f"14x14x{dim} descriptors, shortlist={settings.shortlist}/object, "
-          f"exact={settings.exact_per_object}/object, in-plane copies={copies}, default set {settings.views} = {default_set}")
+          f"exact={settings.exact_per_object}/object on {settings.exact_objects} objects, "
+          f"in-plane copies={copies}, default set {settings.views} = {default_set}")
     print("| objects | templates/object | total templates | cascade ms/query | exhaustive ms/query |")
     print("|---|---|---|---|---|")
     for per_object in (301, default_set, 301 * copies):
@@ -62,8 +65,8 @@ def main() -> None:
                 print(f"| {objects} | {per_object} | {total} | skipped (RAM) | |")
                 continue
             index = synthetic_index(objects, per_object, dim, rng)
-            cascade = time_match(index, settings.shortlist, settings.exact_per_object, args.repeats, rng)
-            exhaustive = (time_match(index, 0, 1, max(3, args.repeats // 10), rng)
+            cascade = time_match(index, settings, args.repeats, rng)
+            exhaustive = (time_match(index, settings, max(3, args.repeats // 10), rng, exhaustive=True)
                           if total <= 60_000 else float("nan"))
             print(f"| {objects} | {per_object} | {total} | {cascade:.2f} | {exhaustive:.1f} |")
             del index

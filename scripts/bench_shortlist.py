@@ -47,14 +47,14 @@ def main() -> None:
     model = FeatureModel.load(args.model, intra_threads=settings.ort_intra_threads)
     engine = PoseEngine(model, settings)
     spec = ev.template_spec("bbox", settings)
-    workers = ev._LazyWorker(settings.render_backend)
+    workers = ev.LazyRenderWorker(settings.render_backend)
     try:
         for obj_id in objects:
             bank, _ = ev.load_or_build_bank(engine, args.dataset, obj_id, spec, ev.DEFAULT_CACHE_DIR, workers)
             engine.add_bank(str(obj_id), f"obj_{obj_id:06d}", bank)
     finally:
         workers.close()
-    index = engine._index
+    index = engine.index
     instances = ev.select_evenly(bop.load_instances(args.dataset, objects, args.min_visib), args.limit)
     crops = [square_crop(bop.read_rgb(i.rgb_path), i.bbox_obj, model.input_size, settings.crop_margin)[0]
              for i in instances]

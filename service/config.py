@@ -61,7 +61,7 @@ class Settings(BaseSettings):
     pose_threads: int = Field(2, ge=1)
     # glibc malloc arenas (0 = leave glibc's default of 8 per core). Each request thread otherwise grows its
     # own arena and the RSS creeps up under repeated load: measured 940 -> 1,102 MB over three load-test
-    # runs with the default, 931 -> 966 MB (flat after the first) with 2. See scripts/load_test.py.
+    # runs with the default, 932 -> 975 -> 979 -> 980 MB with 2. See scripts/load_test.py.
     malloc_arena_max: int = Field(2, ge=0)
 
     @field_validator("views")

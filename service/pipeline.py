@@ -96,6 +96,11 @@ class PoseEngine:
         return served.bank
 
     @property
+    def index(self) -> BankIndex:
+        """The stacked index queries are matched against now (replaced, never mutated, on add/remove)."""
+        return self._index
+
+    @property
     def template_count(self) -> int:
         return len(self._index)
 

@@ -105,7 +105,10 @@ def coarse_template_vectors(descriptors: np.ndarray, masks: np.ndarray, cells: i
 
 
 def coarse_query_vector(query: np.ndarray, cells: int, basis: np.ndarray | None = None) -> np.ndarray:
-    """Pre-stage query vector: (H, W, D) → per-cell means, optionally projected → (cells·cells·d,) float32."""
+    """Pre-stage query vector: (H, W, D) → per-cell means, optionally projected → (cells·cells·d,) float32.
+
+    The one-object form of what ``shortlist_rows`` computes for every object at once (the tests check the
+    stages against the exact score with it)."""
     # float32 on purpose: a float64 vector would make ``coarse @ vector`` upcast the whole template matrix.
     means = cell_means(query, cells)
     if basis is not None:
@@ -184,11 +187,12 @@ def prepare_bank(descriptors: np.ndarray, masks: np.ndarray) -> PreparedBank:
     flat = np.ascontiguousarray(descriptors.reshape(n, height * width, dim), dtype=np.float32)
     basis = principal_directions(flat, masks.reshape(n, -1), FINE_STAGE.dim)
     grid = flat.reshape(n, height, width, dim)
-    stages = {}
-    for stage, stage_basis in ((COARSE_STAGE, basis[:, : COARSE_STAGE.dim]), (FINE_STAGE, basis)):
-        stages[stage] = coarse_template_vectors(grid, masks, stage.cells, stage_basis)
+    # Pooled once per cell grid on the full basis: the coarse stage is its first d_coarse directions.
+    pooled = {cells: coarse_template_vectors(grid, masks, cells, basis).reshape(n, -1, basis.shape[1])
+              for cells in {COARSE_STAGE.cells, FINE_STAGE.cells}}
+    coarse = np.ascontiguousarray(pooled[COARSE_STAGE.cells][..., : COARSE_STAGE.dim]).reshape(n, -1)
     return PreparedBank(descriptors=flat, masks=masks.reshape(n, height * width), basis=basis,
-                        coarse=stages[COARSE_STAGE], fine=stages[FINE_STAGE])
+                        coarse=coarse, fine=pooled[FINE_STAGE.cells].reshape(n, -1))
 
 
 @dataclass
@@ -291,11 +295,14 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
     the coarse stage, then ``exact_per_object`` of those by the fine stage (see the module docstring).
     Objects with at most ``exact_per_object`` templates pass whole; objects with at most twice
     ``shortlist`` skip the coarse stage."""
-    # Every object's query vectors in two matmuls against the stacked bases, not two per object.
-    coarse_query = _project_per_object(cell_means(query, COARSE_STAGE.cells), index, slots, COARSE_STAGE.dim)
-    fine_query = _project_per_object(cell_means(query, FINE_STAGE.cells), index, slots, None)
+    # Every object's query vectors from one matmul per cell grid against the stacked bases, not one per object.
+    projected = {cells: cell_means(query, cells).reshape(-1, query.shape[-1]) @ index.stacked_bases
+                 for cells in {COARSE_STAGE.cells, FINE_STAGE.cells}}  # (cells², Σ_o d_o)
     picked = []
-    for slot, coarse_vector, fine_vector in zip(slots, coarse_query, fine_query):
+    for slot in slots:
+        start, stop = index.basis_columns[slot]
+        coarse_vector = projected[COARSE_STAGE.cells][:, start : start + COARSE_STAGE.dim].ravel()  # a copy
+        fine_vector = projected[FINE_STAGE.cells][:, start:stop].ravel()
         entry = index.objects[slot]
         whole = slice(entry.start, entry.start + entry.count)
         # Gathering rows costs ~3x reading them in order, so a small bank skips the coarse stage.
@@ -308,16 +315,6 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
         keep = _best(fine, min(exact_per_object, len(fine)))
         picked.append(rows[keep[np.argsort(-fine[keep], kind="stable")]])
     return picked
-
-
-def _project_per_object(means: np.ndarray, index: BankIndex, slots: list[int], dim: int | None) -> list[np.ndarray]:
-    """(cells, cells, D) query cell means → one flattened projection per slot on its first ``dim`` directions."""
-    projected = means.reshape(-1, means.shape[-1]) @ index.stacked_bases  # (cells², Σ d_o)
-    out = []
-    for slot in slots:
-        start, stop = index.basis_columns[slot]
-        out.append(np.ascontiguousarray(projected[:, start : start + (dim or stop - start)]).reshape(-1))
-    return out
 
 
 def _exact(query: np.ndarray, index: BankIndex, rows: np.ndarray, threshold: float) -> np.ndarray:

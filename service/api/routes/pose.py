@@ -18,8 +18,9 @@ _ERRORS = {code: {"model": ErrorResponse} for code in (401, 403, 404, 409, 413, 
              openapi_extra={"requestBody": POSE_REQUEST_BODY})
 async def estimate_pose(runtime: RuntimeDep, request: Request) -> PoseResponse:
     # Admission first: an overloaded server refuses without parsing or decoding anything. It still reads the
-    # upload off the socket first: closing a connection with unread bytes makes the kernel send a reset,
-    # and the client then sees a connection error instead of the 503 (seen in scripts/load_test.py).
+    # upload off the socket: closing a connection with unread bytes makes the kernel send a reset, which a
+    # client can see instead of the 503. (This did not remove the rare ReadError of scripts/load_test.py's
+    # overload burst, whose cause is open: see the README.)
     async with runtime.admit_pose(before_refusal=lambda: _discard_body(request)):
         pose_request = await read_pose_request(request, runtime.settings)
         return await runtime.estimate_pose_async(pose_request)
