@@ -35,8 +35,9 @@ def main() -> None:
     parser.add_argument("--limit", type=int, default=None)
     parser.add_argument("--coarse", default=None, help="coarse stage CELLSxDIM, e.g. 4x16 (default: the engine's)")
     parser.add_argument("--fine", default=None, help="fine stage CELLSxDIM, e.g. 7x32 (default: the engine's)")
-    parser.add_argument("--settings", nargs="+", default=["128:16", "256:16", "256:32", "512:32", "256:32:2"],
+    parser.add_argument("--settings", nargs="+", default=["128:32:2", "128:24:2", "96:32:2", "256:32:2", "128:32:8"],
                         help="shortlist:exact_per_object[:exact_objects] (exact_objects default 8)")
+    parser.add_argument("--float32-coarse", action="store_true", help="coarse stage in numpy float32, not 4-bit ORT")
     args = parser.parse_args()
     for stage, value in (("COARSE_STAGE", args.coarse), ("FINE_STAGE", args.fine)):
         if value:
@@ -44,6 +45,8 @@ def main() -> None:
             setattr(matching, stage, matching.StageShape(cells, dim))
     objects = ev.parse_objects(args.objects)
     settings = ev.engine_settings("bbox")
+    if args.float32_coarse:
+        settings.coarse_int4 = False
     model = FeatureModel.load(args.model, intra_threads=settings.ort_intra_threads)
     engine = PoseEngine(model, settings)
     spec = ev.template_spec("bbox", settings)
@@ -67,7 +70,8 @@ def main() -> None:
                       for q in queries])
     exhaustive_ms = (time.perf_counter() - started) / len(queries) * 1e3
     best = exact.argmax(axis=1)
-    print(f"coarse {matching.COARSE_STAGE}, fine {matching.FINE_STAGE}")
+    print(f"coarse {matching.COARSE_STAGE} ({'4-bit' if index.coarse_gemv is not None else 'float32'}), "
+          f"fine {matching.FINE_STAGE}, probe {matching.PROBE}")
     print(f"{model.name}: {len(queries)} queries, {len(index)} templates ({len(objects)} objects); "
           f"exhaustive class accuracy {np.mean(owner[best] == truth) * 100:.1f} %, {exhaustive_ms:.0f} ms/query")
     print("| shortlist/object | exact/object | exact objects | same template as exhaustive | class accuracy | ms/query |")

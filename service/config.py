@@ -45,9 +45,11 @@ class Settings(BaseSettings):
     match_threshold: float = Field(0.2, ge=-1.0, lt=1.0)
     # Per object: templates kept by the coarse pre-stage (0 = score every template exactly) and
     # templates of those scored exactly (service/engine/matching.py; measured in scripts/bench_shortlist.py).
-    shortlist: int = Field(256, ge=0)
+    shortlist: int = Field(128, ge=0)
     exact_per_object: int = Field(32, ge=1)
-    exact_objects: int = Field(3, ge=1)
+    exact_objects: int = Field(2, ge=1)
+    # Coarse stage on 4-bit weights through ONNX Runtime (service/inference/int4_gemv.py); False = float32 numpy.
+    coarse_int4: bool = True
 
     # --- limits
     max_faces: int = Field(1_000_000, ge=1)

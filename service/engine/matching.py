@@ -9,9 +9,13 @@ the others out of the shortlist (a single global shortlist cut class accuracy on
 69 %: ``scripts/bench_shortlist.py``):
 
 1. *coarse*: each template's masked descriptors summed over 7×7 cells and divided by |M_n|, projected on
-   the object's first 8 principal directions, against the query's cell means projected the same way —
-   one matrix–vector product per object; keeps ``shortlist`` templates per object;
-2. *fine*: the same over 7×7 cells and 32 directions on those; keeps ``exact_per_object`` per object;
+   the object's first 16 principal directions, against the query's cell means projected the same way —
+   one matrix–vector product per object, on 4-bit weights through ONNX Runtime when the index is built
+   with ``int4_coarse`` (``service/inference/int4_gemv.py``: the stage is memory-bound, and 4-bit rows are
+   8× smaller than float32); keeps ``shortlist`` templates per object;
+2. *fine*: the same cells on the first 32 directions, for those; keeps ``exact_per_object`` per object.
+   The fine score is the coarse score plus the part of directions 17–32, so only that part is gathered
+   (gathering rows, not arithmetic, is what the pre-stages cost);
 3. the exact paper score on what is left (with more than ``exact_objects`` objects, only on the objects
    whose best few fine candidates score highest exactly); the best template overall gives the class.
 
@@ -25,10 +29,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import logging
+
 import numpy as np
 
 from service.engine.checks import check_shape
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
+from service.inference.int4_gemv import Int4Rows, pack_int4_rows
+
+logger = logging.getLogger(__name__)
 
 DEFAULT_THRESHOLD = 0.2
 
@@ -41,9 +50,9 @@ class StageShape:
     dim: int
 
 
-COARSE_STAGE = StageShape(cells=7, dim=8)
-FINE_STAGE = StageShape(cells=7, dim=32)
-PROBE = 4  # fine-stage best templates per object scored exactly to pick the objects worth scoring fully
+COARSE_STAGE = StageShape(cells=7, dim=16)
+FINE_STAGE = StageShape(cells=7, dim=32)  # same cells as the coarse stage: it extends it by more directions
+PROBE = 2  # fine-stage best templates per object scored exactly to pick the objects worth scoring fully
 BASIS_SAMPLE = 20_000  # masked patch descriptors used to fit an object's principal directions
 
 
@@ -118,7 +127,10 @@ def coarse_query_vector(query: np.ndarray, cells: int, basis: np.ndarray | None 
 
 def cell_means(query: np.ndarray, cells: int) -> np.ndarray:
     """(H, W, D) → (cells, cells, D) float32 means over the same blocks as ``pool_cells``."""
-    height, width, _ = query.shape
+    height, width, dim = query.shape
+    if height % cells == 0 and width % cells == 0:  # equal blocks: one reshape, no Python loop
+        blocks = query.astype(np.float32, copy=False).reshape(cells, height // cells, cells, width // cells, dim)
+        return blocks.mean(axis=(1, 3), dtype=np.float32)
     sums = pool_cells(query[None].astype(np.float32), cells)[0]
     sizes = np.outer([len(r) for r in _cell_slices(height, cells)], [len(c) for c in _cell_slices(width, cells)])
     return (sums / sizes[..., None]).astype(np.float32)
@@ -164,14 +176,17 @@ class PreparedBank:
     Attributes:
         descriptors: (N, P, D) float32. masks: (N, P) bool.
         basis: (D, d_fine) the object's principal directions (the coarse stage uses the first d_coarse).
-        coarse: (N, 7·7·d_coarse) and fine: (N, 7·7·d_fine) float32 pre-stage vectors.
+        coarse: (N, 7·7·d_coarse) float32 pre-stage vectors on the first d_coarse directions;
+        fine_extra: (N, 7·7·(d_fine − d_coarse)) on the others (fine score = coarse + fine_extra score).
+        coarse_int4: ``coarse`` quantised to 4 bits, for indexes built with ``int4_coarse``.
     """
 
     descriptors: np.ndarray
     masks: np.ndarray
     basis: np.ndarray
     coarse: np.ndarray
-    fine: np.ndarray
+    fine_extra: np.ndarray
+    coarse_int4: Int4Rows
 
 
 def prepare_bank(descriptors: np.ndarray, masks: np.ndarray) -> PreparedBank:
@@ -187,12 +202,12 @@ def prepare_bank(descriptors: np.ndarray, masks: np.ndarray) -> PreparedBank:
     flat = np.ascontiguousarray(descriptors.reshape(n, height * width, dim), dtype=np.float32)
     basis = principal_directions(flat, masks.reshape(n, -1), FINE_STAGE.dim)
     grid = flat.reshape(n, height, width, dim)
-    # Pooled once per cell grid on the full basis: the coarse stage is its first d_coarse directions.
-    pooled = {cells: coarse_template_vectors(grid, masks, cells, basis).reshape(n, -1, basis.shape[1])
-              for cells in {COARSE_STAGE.cells, FINE_STAGE.cells}}
-    coarse = np.ascontiguousarray(pooled[COARSE_STAGE.cells][..., : COARSE_STAGE.dim]).reshape(n, -1)
-    return PreparedBank(descriptors=flat, masks=masks.reshape(n, height * width), basis=basis,
-                        coarse=coarse, fine=pooled[FINE_STAGE.cells].reshape(n, -1))
+    pooled = coarse_template_vectors(grid, masks, FINE_STAGE.cells, basis).reshape(n, -1, basis.shape[1])
+    split = min(COARSE_STAGE.dim, basis.shape[1])
+    coarse = np.ascontiguousarray(pooled[..., :split]).reshape(n, -1)
+    return PreparedBank(descriptors=flat, masks=masks.reshape(n, height * width), basis=basis, coarse=coarse,
+                        fine_extra=np.ascontiguousarray(pooled[..., split:]).reshape(n, -1),
+                        coarse_int4=pack_int4_rows(coarse))
 
 
 @dataclass
@@ -210,19 +225,22 @@ class BankIndex:
     Attributes:
         descriptors: (N, P, D) float32 L2-normalised (float32 in memory: numpy's float16→float32 cast
             costs more than the scoring itself). masks: (N, P) bool.
-        coarse, fine: (N, G) float32 pre-stage vectors; bases: one (D, d) per object.
+        coarse, fine_extra: (N, G) float32 pre-stage vectors (``PreparedBank``; coarse is empty when
+            ``coarse_gemv`` scores it); bases: one (D, d) per object.
         template_object: (N,) int row → object slot. objects: one entry per object, rows [start, start + count).
+        coarse_gemv: the coarse stage on 4-bit weights for every object (``Int4Gemv``), or None = float32.
     """
 
     descriptors: np.ndarray
     masks: np.ndarray
     coarse: np.ndarray
-    fine: np.ndarray
+    fine_extra: np.ndarray
     bases: list[np.ndarray]
     template_object: np.ndarray
     objects: list[ObjectEntry] = field(default_factory=list)
     stacked_bases: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     basis_columns: list[tuple[int, int]] = field(default_factory=list)  # per slot, columns of stacked_bases
+    coarse_gemv: object | None = None
 
     def __post_init__(self) -> None:
         if self.bases:
@@ -231,8 +249,12 @@ class BankIndex:
             self.basis_columns = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
 
     @classmethod
-    def build(cls, banks: list[tuple[str, str, "PreparedBank"]]) -> "BankIndex":
-        """Stack banks given as (object_id, name, prepare_bank(...)) in one index."""
+    def build(cls, banks: list[tuple[str, str, "PreparedBank"]], int4_coarse: bool = False,
+              threads: int = 1) -> "BankIndex":
+        """Stack banks given as (object_id, name, prepare_bank(...)) in one index.
+
+        ``int4_coarse`` runs the coarse stage on the 4-bit weights with ``threads`` ORT threads (float32 numpy
+        if ONNX Runtime cannot)."""
         if not banks:
             empty = np.zeros((0, 0), np.float32)
             return cls(np.zeros((0, 0, 0), np.float32), np.zeros((0, 0), bool), empty, empty, [],
@@ -242,14 +264,24 @@ class BankIndex:
             objects.append(ObjectEntry(object_id, name, start, len(prepared.descriptors)))
             start += len(prepared.descriptors)
         owner = np.concatenate([np.full(len(p.descriptors), slot, np.int32) for slot, (_, _, p) in enumerate(banks)])
+        gemv = None
+        if int4_coarse:
+            try:
+                from service.inference.int4_gemv import Int4Gemv
+
+                gemv = Int4Gemv([p.coarse_int4 for _, _, p in banks], threads)
+            except Exception as exc:  # an ORT build without MatMulNBits: the float32 stage gives the same ranking
+                logger.warning("4-bit coarse stage unavailable (%s); using float32", exc)
         return cls(
             np.concatenate([p.descriptors for _, _, p in banks]),
             np.concatenate([p.masks for _, _, p in banks]),
-            np.concatenate([p.coarse for _, _, p in banks]),
-            np.concatenate([p.fine for _, _, p in banks]),
+            # with the 4-bit stage the float32 coarse rows are never read: do not hold a second copy
+            np.concatenate([p.coarse[:0] if gemv is not None else p.coarse for _, _, p in banks]),
+            np.concatenate([p.fine_extra for _, _, p in banks]),
             [p.basis for _, _, p in banks],
             owner,
             objects,
+            coarse_gemv=gemv,
         )
 
     def __len__(self) -> int:
@@ -295,25 +327,33 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
     the coarse stage, then ``exact_per_object`` of those by the fine stage (see the module docstring).
     Objects with at most ``exact_per_object`` templates pass whole; objects with at most twice
     ``shortlist`` skip the coarse stage."""
-    # Every object's query vectors from one matmul per cell grid against the stacked bases, not one per object.
-    projected = {cells: cell_means(query, cells).reshape(-1, query.shape[-1]) @ index.stacked_bases
-                 for cells in {COARSE_STAGE.cells, FINE_STAGE.cells}}  # (cells², Σ_o d_o)
+    # Every object's query vectors from one matmul against the stacked bases, not one per object.
+    projected = cell_means(query, FINE_STAGE.cells).reshape(-1, query.shape[-1]) @ index.stacked_bases
+    splits = [start + min(COARSE_STAGE.dim, stop - start) for start, stop in index.basis_columns]
+    coarse_by_slot = None
+    if index.coarse_gemv is not None:  # every object's coarse scores in one ORT call
+        coarse_by_slot = index.coarse_gemv([projected[:, start:split].ravel()
+                                            for (start, _), split in zip(index.basis_columns, splits)])
     picked = []
     for slot in slots:
         start, stop = index.basis_columns[slot]
-        coarse_vector = projected[COARSE_STAGE.cells][:, start : start + COARSE_STAGE.dim].ravel()  # a copy
-        fine_vector = projected[FINE_STAGE.cells][:, start:stop].ravel()
+        split = splits[slot]
+        extra_vector = projected[:, split:stop].ravel()  # ravel copies: a contiguous vector for the BLAS call
         entry = index.objects[slot]
         whole = slice(entry.start, entry.start + entry.count)
-        # Gathering rows costs ~3x reading them in order, so a small bank skips the coarse stage.
-        if entry.count > 2 * shortlist:
-            rows = entry.start + _best(index.coarse[whole] @ coarse_vector, shortlist)
-            fine = index.fine[rows] @ fine_vector
+        if coarse_by_slot is not None:
+            coarse = coarse_by_slot[slot]
         else:
-            rows = np.arange(entry.start, entry.start + entry.count)
-            fine = index.fine[whole] @ fine_vector
+            coarse = index.coarse[whole] @ projected[:, start:split].ravel()
+        # Gathering rows costs ~3x reading them in order, so a small bank reads every row.
+        if entry.count > 2 * shortlist:
+            local = _best(coarse, shortlist)
+            fine = coarse[local] + index.fine_extra[entry.start + local] @ extra_vector
+        else:
+            local = np.arange(entry.count)
+            fine = coarse + index.fine_extra[whole] @ extra_vector
         keep = _best(fine, min(exact_per_object, len(fine)))
-        picked.append(rows[keep[np.argsort(-fine[keep], kind="stable")]])
+        picked.append(entry.start + local[keep[np.argsort(-fine[keep], kind="stable")]])
     return picked
 
 
@@ -329,7 +369,7 @@ def match(
     threshold: float = DEFAULT_THRESHOLD,
     shortlist: int = 256,
     exact_per_object: int = 32,
-    exact_objects: int = 3,
+    exact_objects: int = 2,
 ) -> list[Match]:
     """Best ``top_k`` templates for one query, best first.
 
@@ -357,15 +397,22 @@ def match(
     slots = index.slots_for(object_ids)
     if shortlist == 0:
         candidates = np.arange(len(index)) if object_ids is None else index.rows_for(object_ids)
+        scores = _exact(query, index, candidates, threshold)
     else:
         per_object = shortlist_rows(query, index, slots, shortlist, min(exact_per_object, shortlist))
-        if len(per_object) > exact_objects:
+        if len(per_object) <= exact_objects:
+            candidates = np.concatenate(per_object)
+            scores = _exact(query, index, candidates, threshold)
+        else:
             probe_rows = [rows[:PROBE] for rows in per_object]
-            probe = _exact(query, index, np.concatenate(probe_rows), threshold)
-            owner_best = np.maximum.reduceat(probe, np.cumsum([0] + [len(r) for r in probe_rows[:-1]]))
-            per_object = [per_object[i] for i in _best(owner_best, exact_objects)]
-        candidates = np.concatenate(per_object)
-    scores = _exact(query, index, candidates, threshold)
+            probe_flat = np.concatenate(probe_rows)
+            probe = _exact(query, index, probe_flat, threshold)
+            starts = np.cumsum([0] + [len(r) for r in probe_rows[:-1]])
+            chosen = _best(np.maximum.reduceat(probe, starts), exact_objects)
+            probed = np.concatenate([np.arange(starts[i], starts[i] + len(probe_rows[i])) for i in chosen])
+            rest = np.concatenate([per_object[i][PROBE:] for i in chosen])  # the probed rows are scored already
+            candidates = np.concatenate([probe_flat[probed], rest])
+            scores = np.concatenate([probe[probed], _exact(query, index, rest, threshold) if len(rest) else probe[:0]])
     k = min(top_k, len(candidates))
     best = _best(scores, k)
     best = best[np.argsort(-scores[best], kind="stable")]

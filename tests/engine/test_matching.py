@@ -36,13 +36,13 @@ def random_masks(rng, n, h=H, w=W, p=0.6) -> np.ndarray:
     return masks
 
 
-def make_index(rng, sizes=(("a", 30), ("b", 20), ("c", 25)), d=D):
+def make_index(rng, sizes=(("a", 30), ("b", 20), ("c", 25)), d=D, int4_coarse=False):
     banks, raw = [], {}
     for object_id, n in sizes:
         desc, masks = random_descriptors(rng, n, d=d), random_masks(rng, n)
         raw[object_id] = (desc, masks)
         banks.append((object_id, object_id.upper(), prepare_bank(desc, masks)))
-    return BankIndex.build(banks), raw
+    return BankIndex.build(banks, int4_coarse=int4_coarse), raw
 
 
 def stage_width(stage) -> int:
@@ -243,9 +243,11 @@ def test_shortlist_keeps_candidates_of_every_object():
     assert set(index.template_object[only_mid]) == {1}
 
 
-def test_cascade_agrees_with_exhaustive_on_planted_matches_across_objects():
+@pytest.mark.parametrize("int4_coarse", [False, True])
+def test_cascade_agrees_with_exhaustive_on_planted_matches_across_objects(int4_coarse):
     rng = np.random.default_rng(18)
-    index, raw = make_index(rng, sizes=(("a", 300), ("b", 300), ("c", 300)), d=32)
+    index, raw = make_index(rng, sizes=(("a", 300), ("b", 300), ("c", 300)), d=32, int4_coarse=int4_coarse)
+    assert (index.coarse_gemv is not None) == int4_coarse
     hits = 0
     for trial in range(20):
         object_id = "abc"[trial % 3]
@@ -289,7 +291,9 @@ def test_prepare_bank_shapes():
     # D = 8 caps the projections at 8; the 6x6 grid caps 7x7 cells at 6x6
     assert prepared.basis.shape == (D, min(FINE_STAGE.dim, D))
     assert prepared.coarse.shape == (7, stage_width(COARSE_STAGE)) and prepared.coarse.dtype == np.float32
-    assert prepared.fine.shape == (7, stage_width(FINE_STAGE)) and prepared.fine.dtype == np.float32
+    extra = min(FINE_STAGE.cells, H) * min(FINE_STAGE.cells, W) * (min(FINE_STAGE.dim, D) - min(COARSE_STAGE.dim, D))
+    assert prepared.fine_extra.shape == (7, extra) and prepared.fine_extra.dtype == np.float32
+    assert (prepared.coarse_int4.rows, prepared.coarse_int4.cols) == prepared.coarse.shape
     np.testing.assert_array_equal(prepared.descriptors, desc.astype(np.float32).reshape(7, -1, D))
 
 
@@ -309,7 +313,7 @@ def test_bank_index_build_layout():
     assert index.descriptors.shape == (75, H * W, D)
     assert index.masks.shape == (75, H * W)
     assert index.coarse.shape == (75, stage_width(COARSE_STAGE))
-    assert index.fine.shape == (75, stage_width(FINE_STAGE))
+    assert index.fine_extra.shape == (75, 0)  # D = 8: the coarse stage already has every direction
     assert len(index.bases) == 3
     assert [(o.object_id, o.name, o.start, o.count) for o in index.objects] == [
         ("a", "A", 0, 30), ("b", "B", 30, 20), ("c", "C", 50, 25)]
@@ -333,6 +337,19 @@ def test_coarse_stage_is_unthresholded_score_when_cells_equal_grid():
     projected = coarse_template_vectors(desc, masks, 4, basis) @ coarse_query_vector(query, 4, basis)
     np.testing.assert_allclose(projected, unthresholded, atol=1e-5)
     np.testing.assert_allclose(cell_means(query, 4).reshape(-1), coarse_query_vector(query, 4))
+
+
+def test_fine_stage_is_coarse_plus_extra_and_unthresholded_score_when_cells_equal_grid():
+    """The fine stage gathers only the directions past the coarse ones; together they are the full score."""
+    rng = np.random.default_rng(19)
+    d = FINE_STAGE.dim
+    desc, masks = random_descriptors(rng, 12, d=d), random_masks(rng, 12)
+    query = random_descriptors(rng, 1, d=d)[0]
+    prepared = prepare_bank(desc, masks)
+    projected = cell_means(query, FINE_STAGE.cells).reshape(-1, d) @ prepared.basis  # 6x6 grid: one location per cell
+    split = COARSE_STAGE.dim
+    fine = prepared.coarse @ projected[:, :split].ravel() + prepared.fine_extra @ projected[:, split:].ravel()
+    np.testing.assert_allclose(fine, score_reference(query, desc, masks, -2.0), atol=1e-5)
 
 
 def test_coarse_query_vector_is_cell_means():
