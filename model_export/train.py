@@ -23,6 +23,7 @@ reduction order, hence the last bits of the weights, depends on the thread count
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import logging
 import shutil
@@ -130,8 +131,18 @@ def embed(aggregator, features: list[np.ndarray], index: np.ndarray | None = Non
     return torch.cat(out)
 
 
-def pair_loss(aggregator, split: SplitArrays, index: np.ndarray, temperature: float) -> tuple[torch.Tensor, float]:
-    """InfoNCE over the pairs ``index`` (one batch) and the in-batch top-1 accuracy."""
+def anchor_distance(descriptors: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """Mean over images and locations of 1 − cos(descriptor, reference descriptor), both (B, D, H, W)."""
+    return 1.0 - (_flat_normalised(descriptors) * _flat_normalised(reference)).sum(-1).mean()
+
+
+def pair_loss(aggregator, split: SplitArrays, index: np.ndarray, temperature: float, reference=None,
+              anchor_weight: float = 0.0) -> tuple[torch.Tensor, float]:
+    """InfoNCE over the pairs ``index`` (one batch) and the in-batch top-1 accuracy.
+
+    With a frozen ``reference`` aggregator, ``anchor_weight`` × ``anchor_distance`` to its descriptors is added:
+    training may then move the descriptors only as far as the contrastive gain pays for (the synthetic renders
+    teach pose cues real photographs lack, so unanchored training lost LM-O pose accuracy)."""
     templates = split.positive[index]
     maps = [torch.cat([q, t]) for q, t in zip(_maps(split.query_features, index),
                                                _maps(split.template_features, templates))]
@@ -139,7 +150,12 @@ def pair_loss(aggregator, split: SplitArrays, index: np.ndarray, temperature: fl
     query, template = descriptors[: len(index)], descriptors[len(index):]
     similarity = masked_similarity(query, template, torch.from_numpy(np.asarray(split.template_mask[templates])))
     accuracy = float((similarity.argmax(1) == torch.arange(len(index))).float().mean())
-    return info_nce(similarity, temperature), accuracy
+    loss = info_nce(similarity, temperature)
+    if reference is not None and anchor_weight > 0:
+        with torch.no_grad():
+            anchored = reference(*maps)
+        loss = loss + anchor_weight * anchor_distance(descriptors, anchored)
+    return loss, accuracy
 
 
 def validation_loss(aggregator, split: SplitArrays, batch_size: int, temperature: float) -> float:
@@ -201,13 +217,15 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
           batch_size: int, lr: float, weight_decay: float, warmup_steps: int, temperature: float, seed: int,
           descriptor_dim: int = 16, context_hidden: int = 0, progress: bool = True, extra_info: dict | None = None,
           baselines: tuple[str, ...] = ("none", "init"), eval_every: int = 0, objects_per_batch: int = 0,
-          init: Path | None = None) -> dict:
+          init: Path | None = None, anchor_weight: float = 0.0) -> dict:
     """Train one aggregator; writes ``epoch_XXX.pt``, ``best.pt`` and ``train_log.json`` under out_dir and
     returns the log dict.
 
     init: an aggregator checkpoint of the same kind and shape to start from (e.g. a PCA projection of the
     backbone's stride-16 layer, ``scripts/pca_init.py``); then the initialisation itself (epoch 0) competes in
     model selection, so training can only be kept when it lowers the synthetic validation loss.
+    anchor_weight: weight of the distance to the initial aggregator's descriptors (``pair_loss``); 0 = none.
+    Model selection still uses the validation InfoNCE alone.
     """
     from tqdm import tqdm
 
@@ -234,6 +252,7 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
                 "weight_decay": weight_decay, "warmup_steps": warmup_steps, "temperature": temperature,
                 "seed": seed, "descriptor_dim": descriptor_dim, "context_hidden": context_hidden,
                 "objects_per_batch": objects_per_batch, "init": str(init) if init else None,
+                "anchor_weight": anchor_weight,
                 "trainable_parameters": count_parameters(aggregator), **(extra_info or {})}
     training_log = {"format_version": LOG_FORMAT_VERSION, "settings": settings,
                     "data": {"train_pairs": len(train_split), "val_queries": len(val_split),
@@ -252,6 +271,10 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
         training_log["baselines"]["init"] = evaluate(aggregator, val_split, batch_size, temperature, retrieval=False)
     log.info("untrained on val: %s", training_log["baselines"])
 
+    reference = None
+    if anchor_weight > 0:
+        reference = copy.deepcopy(aggregator).eval()
+        reference.requires_grad_(False)
     optimizer = torch.optim.Adam(aggregator.parameters(), lr=lr, weight_decay=weight_decay)
     generator = torch.Generator().manual_seed(seed)
     best = {"epoch": None, "loss": float("inf")}
@@ -271,7 +294,7 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
             rate = learning_rate(step, lr, warmup_steps)
             for group in optimizer.param_groups:
                 group["lr"] = rate
-            loss, accuracy = pair_loss(aggregator, train_split, batch, temperature)
+            loss, accuracy = pair_loss(aggregator, train_split, batch, temperature, reference, anchor_weight)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -341,6 +364,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "mostly other poses of the same object; 0: plain shuffled batches")
     parser.add_argument("--dim", type=int, default=16, help="descriptor channels D")
     parser.add_argument("--context-hidden", type=int, default=0, help="hidden width of the CWA weighting MLP")
+    parser.add_argument("--anchor-weight", type=float, default=0.0,
+                        help="weight of the distance to the initial aggregator's descriptors (0 = none)")
     parser.add_argument("--init", type=Path, default=None,
                         help="start from this aggregator checkpoint (same kind/shape), e.g. runs/pca/pca32.pt")
     data = parser.add_argument_group("synthetic data (cached under --cache, keyed by these values)")
@@ -394,7 +419,7 @@ def main(args: argparse.Namespace) -> int:
                          descriptor_dim=args.dim, context_hidden=args.context_hidden,
                          progress=not args.no_progress, extra_info=data_info, eval_every=args.eval_every,
                          baselines=tuple(b for b in args.baselines.split(",") if b),
-                         objects_per_batch=args.objects_per_batch, init=args.init)
+                         objects_per_batch=args.objects_per_batch, init=args.init, anchor_weight=args.anchor_weight)
     best = training_log["best"]
     baseline_text = ", ".join(f"{name} {v['acc15']:.3f}" for name, v in training_log["baselines"].items()
                               if "acc15" in v)

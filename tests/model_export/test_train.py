@@ -227,3 +227,36 @@ def test_backbone_cache_replaces_a_pruned_backbone(tmp_path, monkeypatch):
     assert calls == [("effnet-lite0", "va")]
     assert json.loads((out / "manifest.json").read_text())["graph_io"][0]["outputs"] == ["feat0", "feat1", "feat2", "feat3"]
     assert backbone_model_dir("effnet-lite0", tmp_path) == out and len(calls) == 1  # kept once complete
+
+
+def test_anchor_distance_and_anchored_pair_loss():
+    import copy
+    from types import SimpleNamespace
+
+    from model_export.aggregators import build_aggregator
+    from model_export.train import anchor_distance, pair_loss
+
+    torch.manual_seed(1)
+    x = torch.randn(2, 8, 3, 3)
+    assert float(anchor_distance(x, x)) == pytest.approx(0.0, abs=1e-6)
+    assert float(anchor_distance(x, 3.0 * x)) == pytest.approx(0.0, abs=1e-6)  # cosine: scale-free
+    assert float(anchor_distance(x, -x)) == pytest.approx(2.0, abs=1e-6)
+
+    rng = np.random.default_rng(2)
+    channels, grid, batch = [6, 10], 4, 5
+    split = SimpleNamespace(
+        query_features=[rng.normal(size=(batch, c, grid, grid)).astype(np.float32) for c in channels],
+        template_features=[rng.normal(size=(batch, c, grid, grid)).astype(np.float32) for c in channels],
+        positive=np.arange(batch), template_mask=np.ones((batch, grid, grid), bool))
+    aggregator = build_aggregator("va", channels, grid=grid, descriptor_dim=4, seed=0)
+    reference = copy.deepcopy(aggregator).eval()
+    index = np.arange(batch)
+    plain, _ = pair_loss(aggregator, split, index, 0.1)
+    at_start, _ = pair_loss(aggregator, split, index, 0.1, reference, anchor_weight=5.0)
+    assert float(at_start) == pytest.approx(float(plain), abs=1e-5)  # nothing has moved yet
+    with torch.no_grad():
+        for parameter in aggregator.parameters():
+            parameter.add_(0.5 * torch.randn_like(parameter))
+    moved_plain, _ = pair_loss(aggregator, split, index, 0.1)
+    moved_anchored, _ = pair_loss(aggregator, split, index, 0.1, reference, anchor_weight=5.0)
+    assert float(moved_anchored) > float(moved_plain) + 1e-3
