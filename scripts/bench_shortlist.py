@@ -43,6 +43,8 @@ def main() -> None:
         if value:
             cells, dim = (int(v) for v in value.lower().split("x"))
             setattr(matching, stage, matching.StageShape(cells, dim))
+    if matching.COARSE_STAGE.cells != matching.FINE_STAGE.cells:
+        parser.error("the fine stage extends the coarse one: both need the same cells")
     objects = ev.parse_objects(args.objects)
     settings = ev.engine_settings("bbox")
     if args.float32_coarse:

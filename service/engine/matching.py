@@ -35,7 +35,7 @@ import numpy as np
 
 from service.engine.checks import check_shape
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
-from service.inference.int4_gemv import Int4Rows, pack_int4_rows
+from service.inference.int4_gemv import Int4Gemv, Int4Rows, pack_int4_rows
 
 logger = logging.getLogger(__name__)
 
@@ -267,10 +267,8 @@ class BankIndex:
         gemv = None
         if int4_coarse:
             try:
-                from service.inference.int4_gemv import Int4Gemv
-
                 gemv = Int4Gemv([p.coarse_int4 for _, _, p in banks], threads)
-            except Exception as exc:  # an ORT build without MatMulNBits: the float32 stage gives the same ranking
+            except Exception as exc:  # an ORT build without MatMulNBits: float32 ranks nearly the same
                 logger.warning("4-bit coarse stage unavailable (%s); using float32", exc)
         return cls(
             np.concatenate([p.descriptors for _, _, p in banks]),

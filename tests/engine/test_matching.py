@@ -385,3 +385,17 @@ def test_exact_stage_limited_to_the_best_objects_still_finds_the_planted_one():
     # with top_k above what the limited exact stage scores, fewer candidates come back, never an error
     out = match(query, index, top_k=100, shortlist=32, exact_per_object=8, exact_objects=2)
     assert len(out) == 16
+
+
+def test_index_falls_back_to_float32_when_the_4bit_stage_cannot_be_built(monkeypatch):
+    import service.engine.matching as matching_module
+
+    def unavailable(*args, **kwargs):
+        raise RuntimeError("no MatMulNBits here")
+
+    monkeypatch.setattr(matching_module, "Int4Gemv", unavailable)
+    rng = np.random.default_rng(22)
+    index, raw = make_index(rng, sizes=(("a", 300), ("b", 300)), d=32, int4_coarse=True)
+    assert index.coarse_gemv is None and index.coarse.shape == (600, 6 * 6 * COARSE_STAGE.dim)
+    desc = raw["b"][0][41]
+    assert match(desc, index, top_k=1, shortlist=64, exact_per_object=8)[0].row == 300 + 41
