@@ -36,10 +36,13 @@ def time_match(index: BankIndex, settings: Settings, repeats: int, rng, exhausti
     stages = dict(shortlist=0 if exhaustive else settings.shortlist, exact_per_object=settings.exact_per_object,
                   exact_objects=settings.exact_objects)
     match(queries[0], index, 5, **stages)
-    start = time.perf_counter()
+    times = []
     for q in queries:
+        start = time.perf_counter()
         match(q, index, 5, **stages)
-    return (time.perf_counter() - start) / repeats * 1e3
+        times.append(time.perf_counter() - start)
+    # The median: this shared machine has stalls of several ms that a mean over 60 queries picks up.
+    return float(np.median(times)) * 1e3
 
 
 def main() -> None:
@@ -70,7 +73,7 @@ def main() -> None:
           f"exact={settings.exact_per_object}/object on {settings.exact_objects} objects, "
           f"in-plane copies={copies}, default set {settings.views} = {default_set}, "
           f"coarse stage {matching.COARSE_STAGE} in {'4-bit ORT' if settings.coarse_int4 else 'float32 numpy'}")
-    print("| objects | templates/object | total templates | cascade ms/query | exhaustive ms/query |")
+    print("| objects | templates/object | total templates | cascade ms/query (median) | exhaustive ms/query (median) |")
     print("|---|---|---|---|---|")
     named = {"301": 301, "default": default_set, "301xcopies": 301 * copies}
     for per_object in [named.get(s) or int(s) for s in args.sets]:
