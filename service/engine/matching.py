@@ -27,9 +27,8 @@ object's own masked template descriptors, so each object's stages need nothing f
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import logging
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -241,12 +240,15 @@ class BankIndex:
     stacked_bases: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     basis_columns: list[tuple[int, int]] = field(default_factory=list)  # per slot, columns of stacked_bases
     coarse_gemv: object | None = None
+    # per slot, where its coarse directions end inside basis_columns (the fine stage's extra ones follow)
+    coarse_ends: list[int] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.bases:
             self.stacked_bases = np.ascontiguousarray(np.concatenate(self.bases, axis=1), dtype=np.float32)
             edges = np.cumsum([0] + [b.shape[1] for b in self.bases])
             self.basis_columns = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+            self.coarse_ends = [start + min(COARSE_STAGE.dim, stop - start) for start, stop in self.basis_columns]
 
     @classmethod
     def build(cls, banks: list[tuple[str, str, "PreparedBank"]], int4_coarse: bool = False,
@@ -324,18 +326,17 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
     """Rows worth scoring exactly, one array per slot, best fine score first: per object, ``shortlist`` by
     the coarse stage, then ``exact_per_object`` of those by the fine stage (see the module docstring).
     Objects with at most ``exact_per_object`` templates pass whole; objects with at most twice
-    ``shortlist`` skip the coarse stage."""
+    ``shortlist`` get the fine score of every template (reading rows in order beats gathering them)."""
     # Every object's query vectors from one matmul against the stacked bases, not one per object.
     projected = cell_means(query, FINE_STAGE.cells).reshape(-1, query.shape[-1]) @ index.stacked_bases
-    splits = [start + min(COARSE_STAGE.dim, stop - start) for start, stop in index.basis_columns]
     coarse_by_slot = None
     if index.coarse_gemv is not None:  # every object's coarse scores in one ORT call
         coarse_by_slot = index.coarse_gemv([projected[:, start:split].ravel()
-                                            for (start, _), split in zip(index.basis_columns, splits)])
+                                            for (start, _), split in zip(index.basis_columns, index.coarse_ends)])
     picked = []
     for slot in slots:
         start, stop = index.basis_columns[slot]
-        split = splits[slot]
+        split = index.coarse_ends[slot]
         extra_vector = projected[:, split:stop].ravel()  # ravel copies: a contiguous vector for the BLAS call
         entry = index.objects[slot]
         whole = slice(entry.start, entry.start + entry.count)
@@ -343,7 +344,6 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
             coarse = coarse_by_slot[slot]
         else:
             coarse = index.coarse[whole] @ projected[:, start:split].ravel()
-        # Gathering rows costs ~3x reading them in order, so a small bank reads every row.
         if entry.count > 2 * shortlist:
             local = _best(coarse, shortlist)
             fine = coarse[local] + index.fine_extra[entry.start + local] @ extra_vector
@@ -365,7 +365,7 @@ def match(
     top_k: int = 1,
     object_ids: list[str] | None = None,
     threshold: float = DEFAULT_THRESHOLD,
-    shortlist: int = 256,
+    shortlist: int = 128,
     exact_per_object: int = 32,
     exact_objects: int = 2,
 ) -> list[Match]:
