@@ -10,8 +10,10 @@ Per object:
 - Templates exactly as the engine makes them (``TemplateSpec`` + ``render_setup`` + ``inplane_crops``, the
   function ``iter_template_crops`` uses): origin on the optical axis, silhouette-box crops, in-plane copies
   by image rotation, black background.
-- Queries: the object at a random rotation, distance and image position, rendered with the same renderer;
-  relit (gain, tint, gamma, a shading gradient, since the renderer's lights are fixed), random occluders
+- Queries: the object at a random rotation, distance and image position, rendered with the same renderer,
+  under the templates' camera-fixed light rig or (``query_lights="random"``) a random rig per query — with
+  the templates' rig, a query and its positive share their shading exactly, a cue no photograph has;
+  relit (gain, tint, gamma, a shading gradient), random occluders
   over up to ~30 % of the silhouette, composited through the mask onto a random background, colour
   jitter, blur, noise; then a detector-like box (amodal silhouette box, centre and size jittered by
   ±10 %) cut with the service's own ``square_crop``. The query pose in the crop frame is
@@ -45,6 +47,7 @@ import numpy as np
 from service.engine.crop import mask_bbox, mask_to_grid, square_crop
 from service.engine.geometry import geodesic_deg, ray_alignment_rotation
 from service.engine.mesh import Mesh, load_mesh
+from service.engine.render import LightRig
 from service.engine.templates import TemplateSpec, inplane_crops, iter_template_crops, render_setup
 from service.engine.viewpoints import inplane_angles, template_rotations
 
@@ -360,6 +363,28 @@ def random_polygon(rng: np.random.Generator, centre: np.ndarray, radius: float) 
     return np.round(points).astype(np.int32)
 
 
+QUERY_LIGHTS = ("fixed", "random")
+
+
+def random_light_rig(rng: np.random.Generator) -> LightRig:
+    """A random camera-fixed rig (``LightRig`` axes: GL camera, −z = away from the camera): a key light
+    from anywhere in front of the object, a weaker fill, sometimes a rim light from behind, slightly tinted,
+    and a random ambient level — so the query's shading differs from its template's."""
+    def direction(spread: float, z: float) -> tuple[float, float, float]:
+        vector = np.array([rng.uniform(-spread, spread), rng.uniform(-spread, spread), z])
+        return tuple(float(v) for v in vector / np.linalg.norm(vector))
+
+    def tint() -> tuple[float, float, float]:
+        colour = rng.uniform(0.8, 1.0, 3)
+        return tuple(float(c) for c in colour / colour.max())
+
+    lights = [(direction(1.5, -1.0), float(rng.uniform(1.0, 3.5)), tint()),
+              (direction(2.0, -1.0), float(rng.uniform(0.0, 1.2)), tint())]
+    if rng.random() < 0.3:
+        lights.append((direction(1.0, 1.0), float(rng.uniform(0.3, 1.5)), tint()))
+    return LightRig(float(rng.uniform(0.08, 0.45)), tuple(lights))
+
+
 def relight(rgb: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Vary the object's lighting after rendering (the renderer's lights are fixed): gain, tint, gamma
     and a linear shading gradient across the silhouette. Returns float32 (H, W, 3) in 0..255."""
@@ -531,9 +556,13 @@ class DataConfig:
     grid: int = 14
     seed: int = 0
     version: int = DATA_VERSION
+    query_lights: str = "fixed"  # "fixed": the templates' rig; "random": random_light_rig per query
 
     def key(self, backbone_hash: str) -> str:
-        text = json.dumps({**asdict(self), "backbone_hash": backbone_hash}, sort_keys=True)
+        fields = asdict(self)
+        if fields["query_lights"] == "fixed":  # keeps the keys of datasets cached before the option existed
+            del fields["query_lights"]
+        text = json.dumps({**fields, "backbone_hash": backbone_hash}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def template_spec(self, inplane_step_deg: float) -> TemplateSpec:
@@ -582,7 +611,8 @@ def _object_arrays(source: ObjectSource, config: DataConfig, worker, backgrounds
     crops, R_crop, occluded = [], [], []
     while len(crops) < queries:
         cameras = sample_query_cameras(queries - len(crops), mesh.diameter_mm, size, rng)
-        renders = worker.render_views(mesh, cameras.R_m2c, cameras.t_m2c_mm, cameras.K, size, size)
+        rigs = [random_light_rig(rng) for _ in cameras.R_m2c] if config.query_lights == "random" else None
+        renders = worker.render_views(mesh, cameras.R_m2c, cameras.t_m2c_mm, cameras.K, size, size, lights=rigs)
         for render, R in zip(renders, cameras.R_m2c):
             if render.mask.sum() < 50:  # a sliver is no query; draw again
                 continue

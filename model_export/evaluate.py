@@ -92,6 +92,13 @@ def engine_settings(protocol: str, shortlist: int | None = None) -> Settings:
     return Settings(**overrides)
 
 
+def engine_settings_record(settings: Settings) -> dict:
+    """The engine settings that change answers, as a report records them."""
+    return {key: getattr(settings, key) for key in (
+        "crop_margin", "match_threshold", "shortlist", "exact_per_object", "exact_objects", "coarse_int4",
+        "refine_candidates", "refine_temperature", "refine_radius_deg")}
+
+
 def file_sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as fh:
@@ -167,8 +174,7 @@ def expected_identity(config: EvalConfig) -> dict:
         "limit": config.limit,
         "jitter": config.jitter if config.protocol == "bbox" else None,
         "seed": config.seed,
-        "engine_settings": {"crop_margin": settings.crop_margin, "match_threshold": settings.match_threshold,
-                            "shortlist": settings.shortlist, "exact_per_object": settings.exact_per_object},
+        "engine_settings": engine_settings_record(settings),
     }
 
 
@@ -433,8 +439,7 @@ def _report(config: EvalConfig, model, spec: TemplateSpec, settings: Settings, o
         "seed": config.seed,
         "spec": spec.to_dict(),
         "templates_per_object": {o: b["templates"] for o, b in banks.items()},
-        "engine_settings": {"crop_margin": settings.crop_margin, "match_threshold": settings.match_threshold,
-                            "shortlist": settings.shortlist, "exact_per_object": settings.exact_per_object},
+        "engine_settings": engine_settings_record(settings),
         "banks": banks,
         "timing": {
             "banks_s": round(banks_s, 2),

@@ -50,6 +50,13 @@ class Settings(BaseSettings):
     exact_objects: int = Field(2, ge=1)
     # Coarse stage on 4-bit weights through ONNX Runtime (service/inference/int4_gemv.py); False = float32 numpy.
     coarse_int4: bool = True
+    # Pose refinement between template poses (geometry.refine_rotation): the score-weighted mean of the best
+    # ``refine_candidates`` exact-scored templates of the answer's object within ``refine_radius_deg`` of it
+    # (0 = off, the best template's pose as is). Chosen on synthetic validation renders, not on LM-O
+    # (scripts/tune_refinement.py).
+    refine_candidates: int = Field(10, ge=0, le=100)
+    refine_temperature: float = Field(0.02, gt=0)
+    refine_radius_deg: float = Field(50.0, gt=0, le=180)
 
     # --- limits
     max_faces: int = Field(1_000_000, ge=1)

@@ -18,7 +18,7 @@ import numpy as np
 from service.config import Settings
 from service.engine.bank import TemplateBank
 from service.engine.crop import mask_to_grid, square_crop, validate_box
-from service.engine.geometry import ray_alignment_rotation, rotmat_to_quat, translation_from_boxes
+from service.engine.geometry import ray_alignment_rotation, refine_rotation, rotmat_to_quat, translation_from_boxes
 from service.engine.matching import BankIndex, PreparedBank, match, prepare_bank
 from service.engine.templates import TemplateSpec, iter_template_crops, render_setup
 from service.engine.viewpoints import template_rotations
@@ -216,25 +216,40 @@ class PoseEngine:
         query = self.model.embed(crop[None])[0]
         t2 = time.perf_counter()
         index = self._index
-        matches = match(query, index, top_k, object_ids, self.settings.match_threshold, self.settings.shortlist,
-                        self.settings.exact_per_object, self.settings.exact_objects)
+        matches = match(query, index, max(top_k, self.settings.refine_candidates), object_ids,
+                        self.settings.match_threshold, self.settings.shortlist, self.settings.exact_per_object,
+                        self.settings.exact_objects)
         t3 = time.perf_counter()
         R_align = ray_alignment_rotation(K, crop_box.centre) if K is not None else None
         candidates = []
-        for m in matches:
+        for m in matches[:top_k]:
             entry = index.objects[m.object_slot]
             served = self._served.get(entry.object_id)
             if served is None:  # removed between matching and here
                 continue
-            candidates.append(self._candidate(entry.object_id, served, m.template_index, m.score, box, K, R_align))
+            R_crop = self._refined_rotation(m, matches, served.bank)
+            candidates.append(self._candidate(entry.object_id, served, m.template_index, m.score, box, K, R_align,
+                                              R_crop))
         timings.update(crop=(t1 - t0) * 1e3, features=(t2 - t1) * 1e3, match=(t3 - t2) * 1e3,
                        pose=(time.perf_counter() - t3) * 1e3)
         return PoseEstimate(candidates, {k: round(v, 3) for k, v in timings.items()})
 
+    def _refined_rotation(self, m, matches: list, bank: TemplateBank) -> np.ndarray:
+        """Crop-frame rotation of match ``m``: its template's pose moved towards the poses of the other
+        matched templates of its object (``geometry.refine_rotation``; the template's own pose if off)."""
+        if self.settings.refine_candidates <= 1:
+            return bank.R_m2c[m.template_index]
+        same = [other for other in matches[: self.settings.refine_candidates] if other.object_slot == m.object_slot]
+        if len(same) < 2:
+            return bank.R_m2c[m.template_index]
+        templates = [other.template_index for other in same]
+        return refine_rotation(bank.R_m2c[templates], np.array([other.score for other in same]),
+                               templates.index(m.template_index), self.settings.refine_temperature,
+                               self.settings.refine_radius_deg)
+
     def _candidate(self, object_id: str, served: _Served, template: int, score: float, box: np.ndarray,
-                   K: np.ndarray | None, R_align: np.ndarray | None) -> Candidate:
+                   K: np.ndarray | None, R_align: np.ndarray | None, R_crop: np.ndarray) -> Candidate:
         bank = served.bank
-        R_crop = bank.R_m2c[template]
         translation = None
         if K is None:
             R, frame = R_crop, "crop"

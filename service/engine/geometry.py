@@ -134,6 +134,37 @@ def geodesic_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     return np.rad2deg(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
+def weighted_rotation_mean(R: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """The rotation nearest (Frobenius) to the weighted sum of (N, 3, 3) rotations: the chordal L2 mean.
+
+    Good for rotations within a few tens of degrees of each other (what ``refine_rotation`` feeds it)."""
+    check_shape(R, ("N", 3, 3), "R")
+    total = np.einsum("n,nij->ij", np.asarray(weights, dtype=np.float64), np.asarray(R, dtype=np.float64))
+    U, _, Vt = np.linalg.svd(total)
+    flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ flip @ Vt
+
+
+def refine_rotation(R_candidates: np.ndarray, scores: np.ndarray, anchor: int, temperature: float,
+                    radius_deg: float) -> np.ndarray:
+    """Interpolate between template poses: the score-weighted mean of the candidates within ``radius_deg``
+    of candidate ``anchor``, weights ``exp((score − anchor's score) / temperature)``.
+
+    Templates sit on a grid (the default set leaves up to 13.6° to the nearest), and neighbours of the best
+    template that score almost as well pull the answer towards the true pose between them. Candidates
+    farther than the radius (symmetric flips, other views) are ignored, so the mean stays local.
+
+    Args:
+        R_candidates: (N, 3, 3) scored templates' rotations, one object. scores: (N,). anchor: the one refined.
+    """
+    check_shape(R_candidates, ("N", 3, 3), "R_candidates")
+    scores = np.asarray(scores, dtype=np.float64)
+    near = geodesic_deg(R_candidates, R_candidates[anchor][None]) <= radius_deg
+    near[anchor] = True
+    weights = np.exp((scores[near] - scores[anchor]) / temperature)
+    return weighted_rotation_mean(R_candidates[near], weights)
+
+
 def translation_from_boxes(
     K_query: np.ndarray,
     box_query: np.ndarray,

@@ -49,6 +49,19 @@ _CAMERA_LIGHTS = (
     ((-0.7, 0.1, -1.0), 0.8),
     ((0.1, 0.8, -0.6), 0.4),
 )
+
+
+@dataclass(frozen=True)
+class LightRig:
+    """Camera-fixed lighting: an ambient level and directional lights as (direction the light travels in GL
+    camera axes, intensity, RGB colour). Templates always use ``DEFAULT_RIG``; other rigs exist so that
+    training queries need not share the templates' shading (``model_export.data``)."""
+
+    ambient: float
+    lights: tuple[tuple[tuple[float, float, float], float, tuple[float, float, float]], ...]
+
+
+DEFAULT_RIG = LightRig(_AMBIENT, tuple((d, i, (1.0, 1.0, 1.0)) for d, i in _CAMERA_LIGHTS))
 # Mesh nodes kept uploaded per Renderer; switching between this many objects costs no re-upload.
 _MESH_CACHE_SIZE = 8
 _EGL_PROBE_TIMEOUT_S = 120
@@ -232,14 +245,17 @@ class Renderer:
         self._scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[_AMBIENT] * 3)
         self._camera = pyrender.IntrinsicsCamera(fx=1.0, fy=1.0, cx=0.0, cy=0.0)
         self._scene.add(self._camera, pose=np.eye(4))
+        self._light_nodes = []
         for direction, intensity in _CAMERA_LIGHTS:
             light = pyrender.DirectionalLight(color=np.ones(3), intensity=intensity)
-            self._scene.add(light, pose=_light_pose(np.asarray(direction, dtype=np.float64)))
+            self._light_nodes.append(self._scene.add(light, pose=_light_pose(np.asarray(direction, dtype=np.float64))))
+        self._rig = DEFAULT_RIG
         self._objects: collections.OrderedDict[int, _CachedObject] = collections.OrderedDict()
         self._offscreen = None
         self._open_context()
 
-    def render(self, mesh: Mesh, R_m2c: np.ndarray, t_m2c_mm: np.ndarray, K: np.ndarray) -> RenderResult:
+    def render(self, mesh: Mesh, R_m2c: np.ndarray, t_m2c_mm: np.ndarray, K: np.ndarray,
+               lights: LightRig | None = None) -> RenderResult:
         """Render ``mesh`` at one pose.
 
         Args:
@@ -247,6 +263,7 @@ class Renderer:
             R_m2c: (3, 3) object→camera rotation, OpenCV axes.
             t_m2c_mm: (3,) object→camera translation, millimetres.
             K: (3, 3) pinhole intrinsics in pixels (OpenCV convention; skew ignored).
+            lights: the lighting (None = ``DEFAULT_RIG``, the templates' lighting).
 
         Returns:
             RenderResult at (height, width).
@@ -263,6 +280,7 @@ class Renderer:
         T_m2c[:3, 3] = t_m2c_mm
         self._scene.set_pose(cached.node, pose=_GL_FROM_CV @ T_m2c)
         self._set_camera(K, float(np.linalg.norm(t_m2c_mm)), cached.radius_mm)
+        self._set_lights(lights or DEFAULT_RIG)
         try:
             color, depth = self._offscreen.render(self._scene)
         finally:
@@ -343,6 +361,21 @@ class Renderer:
     def _forget(self, key: int) -> None:
         self._scene.remove_node(self._objects.pop(key).node)
 
+    def _set_lights(self, rig: LightRig) -> None:
+        # Same number of lights every time (unused ones at intensity 0): pyrender compiles one shader per
+        # light count, so a changing count would recompile.
+        if rig == self._rig:
+            return
+        if len(rig.lights) > len(self._light_nodes):
+            raise RenderError(f"a light rig holds at most {len(self._light_nodes)} lights, got {len(rig.lights)}")
+        self._scene.ambient_light = np.full(3, float(rig.ambient))
+        for index, node in enumerate(self._light_nodes):
+            direction, intensity, colour = rig.lights[index] if index < len(rig.lights) else ((0.0, 0.0, -1.0), 0.0, (1.0, 1.0, 1.0))
+            node.light.intensity = float(intensity)
+            node.light.color = np.asarray(colour, dtype=np.float64)
+            self._scene.set_pose(node, pose=_light_pose(np.asarray(direction, dtype=np.float64)))
+        self._rig = rig
+
     def _set_camera(self, K: np.ndarray, distance_mm: float, radius_mm: float) -> None:
         camera = self._camera
         camera.fx, camera.fy = float(K[0, 0]), float(K[1, 1])
@@ -419,6 +452,7 @@ class _Job:
     width: int
     height: int
     events: queue.Queue  # ("progress", float) … then ("done", results) or ("error", exception)
+    lights: list[LightRig | None] | None = None  # one per view; None = the default rig
 
 
 _STOP = object()
@@ -457,6 +491,7 @@ class RenderWorker:
         width: int,
         height: int,
         progress: ProgressCallback | None = None,
+        lights: list[LightRig] | None = None,
     ) -> list[RenderResult]:
         """Render N views of one mesh; blocks until done.
 
@@ -467,6 +502,7 @@ class RenderWorker:
             K: (3, 3) intrinsics in pixels.
             width, height: image size in pixels.
             progress: called in the calling thread with the fraction done, 0..1 (ends with 1.0).
+            lights: one LightRig per view (None: every view lit by ``DEFAULT_RIG``, as templates are).
 
         Returns:
             N RenderResults, in input order.
@@ -483,7 +519,10 @@ class RenderWorker:
         check_shape(t_all, (len(R_m2c), 3), "t_m2c_mm")
         K = np.asarray(K, dtype=np.float64)
         check_shape(K, (3, 3), "K")
-        job = _Job(mesh, R_m2c, t_all, K, int(width), int(height), queue.Queue())
+        if lights is not None and len(lights) != len(R_m2c):
+            raise RenderError(f"{len(lights)} light rigs for {len(R_m2c)} views")
+        job = _Job(mesh, R_m2c, t_all, K, int(width), int(height), queue.Queue(),
+                   None if lights is None else list(lights))
         self._submit(job)
         return self._wait(job, progress)
 
@@ -526,7 +565,8 @@ class RenderWorker:
                         if self.backend == "osmesa" and views_since_recycle >= self.recycle_every:
                             renderer.recycle_context()
                             views_since_recycle = 0
-                        results.append(renderer.render(job.mesh, job.R_m2c[i], job.t_m2c_mm[i], job.K))
+                        rig = None if job.lights is None else job.lights[i]
+                        results.append(renderer.render(job.mesh, job.R_m2c[i], job.t_m2c_mm[i], job.K, rig))
                         views_since_recycle += 1
                         job.events.put(("progress", (i + 1) / len(job.R_m2c)))
                     if not results:

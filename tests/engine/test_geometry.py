@@ -8,6 +8,8 @@ import pytest
 
 from service.engine.checks import ShapeError
 from service.engine.geometry import (
+    refine_rotation,
+    weighted_rotation_mean,
     geodesic_deg,
     look_at_R_m2c,
     quat_to_rotmat,
@@ -346,3 +348,37 @@ def test_translation_from_boxes_recovers_t(K_query, t_query, offset):
 def test_translation_from_boxes_rejects_bad_K():
     with pytest.raises(ShapeError):
         translation_from_boxes(np.eye(2), [0, 0, 10, 10], [0, 0, 10, 10], 100.0, 500.0, [0.0, 0.0])
+
+
+def _axis_angle(axis, deg: float) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis) * np.deg2rad(deg))[0]
+
+
+def test_weighted_rotation_mean_interpolates_and_stays_a_rotation():
+    a, b = _axis_angle([0, 0, 1], 0.0), _axis_angle([0, 0, 1], 20.0)
+    np.testing.assert_allclose(weighted_rotation_mean(np.stack([a, b]), np.array([1.0, 1.0])),
+                               _axis_angle([0, 0, 1], 10.0), atol=1e-9)
+    np.testing.assert_allclose(weighted_rotation_mean(np.stack([a, b]), np.array([0.0, 2.0])), b, atol=1e-9)
+    rng = np.random.default_rng(0)
+    base = _axis_angle(rng.normal(size=3), 70.0)
+    R = np.stack([base @ _axis_angle(rng.normal(size=3), 15.0) for _ in range(6)])
+    mean = weighted_rotation_mean(R, rng.uniform(0.1, 1.0, 6))
+    np.testing.assert_allclose(mean @ mean.T, np.eye(3), atol=1e-9)
+    assert np.linalg.det(mean) == pytest.approx(1.0)
+    assert float(geodesic_deg(mean, base)) < 15.0
+
+
+def test_refine_rotation_weights_near_candidates_by_score_and_ignores_far_ones():
+    truth = _axis_angle([1, 2, 3], 40.0)
+    # The best template 8 deg off on one side, a neighbour 12 deg off on the other, a symmetric flip far away.
+    best, neighbour = truth @ _axis_angle([0, 0, 1], -8.0), truth @ _axis_angle([0, 0, 1], 12.0)
+    flip = truth @ _axis_angle([1, 0, 0], 180.0)
+    R = np.stack([best, neighbour, flip])
+    refined = refine_rotation(R, np.array([0.50, 0.49, 0.50]), anchor=0, temperature=0.02, radius_deg=50.0)
+    assert float(geodesic_deg(refined, truth)) < 8.0 - 3.0   # pulled towards the truth between the two
+    assert float(geodesic_deg(refined, flip)) > 150.0          # the flip took no part
+    # A cold temperature or a radius smaller than the spacing leaves the anchor's pose.
+    np.testing.assert_allclose(refine_rotation(R, np.array([0.5, 0.3, 0.5]), 0, 0.001, 50.0), best, atol=1e-6)
+    np.testing.assert_allclose(refine_rotation(R, np.array([0.5, 0.5, 0.5]), 0, 0.02, 5.0), best, atol=1e-9)
+    with pytest.raises(ShapeError):
+        refine_rotation(R[0], np.array([1.0]), 0, 0.02, 50.0)

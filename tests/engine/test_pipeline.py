@@ -9,7 +9,7 @@ import pytest
 
 from service.config import Settings
 from service.engine.bank import load_bank, save_bank
-from service.engine.crop import mask_bbox
+from service.engine.crop import mask_bbox, square_box
 from service.engine.geometry import geodesic_deg, look_at_R_m2c, quat_to_rotmat, ray_alignment_rotation, rot_z_deg
 from service.engine.mesh import load_mesh
 from service.engine.render import RenderWorker
@@ -97,6 +97,39 @@ def test_held_out_poses_are_recovered(engine, worker, driller):
     # The template grid alone allows up to ~20 deg (upper-1, 30 deg in-plane); untrained features on clean renders.
     assert np.mean(errors < 20) >= 0.8, errors.round(1)
     assert np.median(errors) < 15, errors.round(1)
+
+
+def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine, worker, driller):
+    """Held-out poses: with refinement off the answer is the best template's pose exactly; with it on (the
+    default) the answer moves off the template grid and, over these poses, closer to the truth."""
+    rng = np.random.default_rng(11)
+    queries = []
+    for _ in range(12):
+        R = upper_view_rotation(rng)
+        rgb, mask = render_query(worker, driller, R, np.array([0.0, 0.0, rng.uniform(700, 1000)]))
+        queries.append((R, rgb, mask))
+    bank = engine._served["driller"].bank
+    default = engine.settings
+    assert default.refine_candidates > 1
+    errors = {}
+    try:
+        for refine in (0, default.refine_candidates):
+            engine.settings = default.model_copy(update={"refine_candidates": refine})
+            errors[refine] = []
+            for R, rgb, mask in queries:
+                box = mask_bbox(mask)
+                best = engine.estimate(rgb, bbox=box, K=K_LM).best
+                crop = square_box(box, default.crop_margin)
+                R_align = ray_alignment_rotation(K_LM, np.array([crop.x0 + crop.side / 2, crop.y0 + crop.side / 2]))
+                R_template = R_align.T @ bank.R_m2c[best.template_index]
+                off_grid = float(geodesic_deg(best.R_m2c, R_template))
+                assert (off_grid < 1e-3) if refine == 0 else (off_grid < default.refine_radius_deg), (refine, off_grid)
+                errors[refine].append(float(geodesic_deg(best.R_m2c, R)))
+    finally:
+        engine.settings = default
+    plain, refined = np.array(errors[0]), np.array(errors[default.refine_candidates])
+    assert np.mean(refined) < np.mean(plain), (plain.round(1), refined.round(1))
+    assert not np.allclose(plain, refined)
 
 
 def test_off_axis_correction_and_translation(engine, worker, driller):

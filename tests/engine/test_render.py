@@ -16,7 +16,7 @@ import trimesh
 from service.engine import render as render_module
 from service.engine.checks import ShapeError
 from service.engine.mesh import load_mesh
-from service.engine.render import Renderer, RenderWorker, active_backend, clip_planes
+from service.engine.render import DEFAULT_RIG, LightRig, Renderer, RenderWorker, active_backend, clip_planes
 from service.errors import RenderError
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -218,6 +218,34 @@ def test_worker_serves_two_threads(worker, cube, sphere):
         thread.join(60)
     assert not errors
     assert got == expected
+
+
+def test_light_rigs_change_shading_not_geometry_and_the_default_comes_back(worker, sphere):
+    from_the_left = LightRig(0.1, (((1.0, 0.0, -1.0), 3.0, (1.0, 1.0, 1.0)),))
+    from_the_right = LightRig(0.1, (((-1.0, 0.0, -1.0), 3.0, (1.0, 1.0, 1.0)),))
+    poses = view_rotations(1).repeat(4, axis=0)
+    plain, left, right, default = worker.render_views(
+        sphere, poses, [0, 0, 400.0], K, WIDTH, HEIGHT, lights=[None, from_the_left, from_the_right, DEFAULT_RIG])
+    again = worker.render_views(sphere, poses[:1], [0, 0, 400.0], K, WIDTH, HEIGHT)[0]
+    for result in (left, right, default, again):
+        np.testing.assert_array_equal(result.mask, plain.mask)
+    np.testing.assert_array_equal(default.rgb, plain.rgb)
+    np.testing.assert_array_equal(again.rgb, plain.rgb)  # a rig applies to its own views only
+    ys, xs = np.nonzero(plain.mask)
+    centre = xs.mean()
+    brightness = lambda r, side: r.rgb[ys[side], xs[side]].astype(float).mean()  # noqa: E731
+    left_half, right_half = xs < centre, xs > centre
+    # A light travelling towards +x (from the camera's left) brightens the sphere's left side.
+    assert brightness(left, left_half) > brightness(left, right_half) + 20
+    assert brightness(right, right_half) > brightness(right, left_half) + 20
+
+
+def test_light_rigs_are_checked(worker, renderer, sphere):
+    with pytest.raises(RenderError, match="light rigs for"):
+        worker.render_views(sphere, view_rotations(2), [0, 0, 400.0], K, WIDTH, HEIGHT, lights=[DEFAULT_RIG])
+    too_many = LightRig(0.2, tuple(((0.0, 0.0, -1.0), 1.0, (1.0, 1.0, 1.0)) for _ in range(9)))
+    with pytest.raises(RenderError, match="at most"):
+        renderer.render(sphere, np.eye(3), np.array([0.0, 0.0, 400.0]), K, too_many)
 
 
 def test_worker_changes_size_between_jobs(worker, cube):

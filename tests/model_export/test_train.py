@@ -23,6 +23,8 @@ from model_export.data import (
     image_sources,
     make_query,
     nearest_template,
+    DataConfig,
+    random_light_rig,
     random_rotations,
     split_objects,
     training_object_sources,
@@ -35,7 +37,7 @@ TINY_RUN_ARGS = [
     "--aggregator", "va", "--epochs", "3", "--batch-size", "4", "--lr", "3e-3", "--warmup-steps", "2",
     "--objects", "3", "--val-objects", "1", "--queries-per-object", "4", "--val-queries-per-object", "4",
     "--views", "full-0", "--inplane-step", "45", "--val-inplane-step", "90", "--render-size", "128",
-    "--objects-per-batch", "2", "--baselines", "none", "--no-progress",
+    "--objects-per-batch", "2", "--baselines", "none", "--no-progress", "--query-lights", "random",
 ]
 
 
@@ -180,6 +182,22 @@ def test_query_augmentation_gives_valid_crops():
         image = backgrounds.sample(size, rng)
         assert image.dtype == np.uint8 and image.shape == (size, size, 3)
         assert add_occluders(image, mask, rng, backgrounds) <= 0.3 + 1e-9
+
+
+def test_random_light_rigs_and_the_dataset_key():
+    rng = np.random.default_rng(3)
+    rigs = [random_light_rig(rng) for _ in range(200)]
+    for rig in rigs:
+        assert 0.0 < rig.ambient < 0.5 and 2 <= len(rig.lights) <= 3
+        for direction, intensity, colour in rig.lights:
+            assert np.linalg.norm(direction) == pytest.approx(1.0) and intensity >= 0.0
+            assert max(colour) == pytest.approx(1.0) and min(colour) >= 0.8
+        assert rig.lights[0][0][2] < 0  # the key light shines from the camera's side onto the object
+    assert len({rig.lights[0][0] for rig in rigs}) == len(rigs)
+    assert any(len(rig.lights) == 3 and rig.lights[2][0][2] > 0 for rig in rigs)  # some rim lights
+    # The option is part of the cache key, and the default keeps the key datasets had before it existed.
+    assert DataConfig().key("h") != DataConfig(query_lights="random").key("h")
+    assert DataConfig().key("e5aa0b995b23908915a094cd9e21b677e047d260423b153eb3d3af6583e8035d") == "bcfc56013d3ed6e0"
 
 
 def test_masked_similarity_and_info_nce():
