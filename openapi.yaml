@@ -649,6 +649,8 @@ components:
         template_index:
           type: integer
           title: Template Index
+          description: the best-matching template; the rotation is its pose refined towards its best-scoring
+            neighbours (setting refine_candidates; 0 returns the template's pose as is)
       type: object
       required:
       - object_id
@@ -682,6 +684,8 @@ components:
         template_index:
           type: integer
           title: Template Index
+          description: the best-matching template; the rotation is its pose refined towards its best-scoring
+            neighbours (setting refine_candidates; 0 returns the template's pose as is)
         candidates:
           items:
             $ref: '#/components/schemas/PoseCandidate'

@@ -2,7 +2,8 @@
 
 Registration: mesh → views → renders (RenderWorker) → in-plane crops → ONNX descriptors → TemplateBank.
 Query: image + box → square crop → ONNX descriptors → masked matching against every served template →
-template pose → off-axis correction (with K) → rotation, quaternion and translation.
+template pose, refined between the best templates → off-axis correction (with K) → rotation, quaternion and
+translation.
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ class Candidate:
     Attributes:
         R_m2c: (3, 3) object→camera rotation, OpenCV axes. ``frame`` says which camera: ``"camera"`` (the
             full image's, when K was given) or ``"crop"`` (a virtual camera looking through the crop centre).
+            It is template ``template_index``'s pose refined towards its best-scoring neighbours
+            (``geometry.refine_rotation``), or that pose as is with ``refine_candidates`` 0.
         quaternion: (4,) (w, x, y, z) of R_m2c.
         translation_mm: (3,) t_m2c in mm in the full camera frame, only when K was given.
     """

@@ -29,7 +29,9 @@ class PoseCandidate(BaseModel):
     score: float
     rotation: Rotation
     translation_mm: list[float] | None = Field(description="object origin in camera coordinates; needs K and bbox")
-    template_index: int
+    template_index: int = Field(
+        description="the best-matching template; the rotation is its pose refined towards its best-scoring "
+                    "neighbours (setting refine_candidates; 0 returns the template's pose as is)")
 
 
 class ModelInfo(BaseModel):
