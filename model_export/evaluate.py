@@ -347,6 +347,9 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
         centre = square_box(box, engine.settings.crop_margin)
         R_align = ray_alignment_rotation(inst.K, np.array([centre.x0 + centre.side / 2, centre.y0 + centre.side / 2]))
         record["oracle_error_deg"] = oracle_rotation_error_deg(R_align.T @ gt_object_R, inst.R_m2c, sym)
+        if int(best.object_id) == inst.obj_id:  # the answer's template pose before refinement
+            record["template_error_deg"] = rotation_error_deg(R_align.T @ gt_object_R[best.template_index],
+                                                              inst.R_m2c, sym)
     else:
         crop = gt_pose_crop(image, inst.K, inst.R_m2c, inst.t_m2c_mm, engine.model.input_size, PAPER_BOX_MM)
         t1 = time.perf_counter()
@@ -356,10 +359,13 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
         view_gt = pose_view_direction(inst.R_m2c, inst.t_m2c_mm)
         record["error_deg"] = viewpoint_error_deg(template_view_direction(best.R_m2c), view_gt, sym)
         record["oracle_error_deg"] = oracle_viewpoint_error_deg(-gt_object_R[:, 2, :], view_gt, sym)
+        if int(best.object_id) == inst.obj_id:
+            record["template_error_deg"] = viewpoint_error_deg(template_view_direction(gt_object_R[best.template_index]),
+                                                               view_gt, sym)
     record.update(pred_obj=int(best.object_id), score=round(best.score, 5), template=best.template_index,
                   prep_ms=round((t1 - t0) * 1e3, 3), engine_ms=round((t2 - t1) * 1e3, 3),
                   engine_timing_ms=estimate.timing_ms)
-    for key in ("error_deg", "viewpoint_error_deg", "oracle_error_deg"):
+    for key in ("error_deg", "viewpoint_error_deg", "oracle_error_deg", "template_error_deg"):
         if key in record:
             record[key] = round(float(record[key]), 4)
     return record
@@ -399,6 +405,7 @@ def _report(config: EvalConfig, model, spec: TemplateSpec, settings: Settings, o
     prep_ms = np.array([r["prep_ms"] for r in records])
     stages = sorted({k for r in records for k in r["engine_timing_ms"]})
     oracle = np.array([r["oracle_error_deg"] for r in records])
+    template_errors = np.array([r.get("template_error_deg", np.inf) for r in records])  # inf: wrong class
     curve = accuracy_curve(errors, pred == gt, CURVE_THRESHOLDS_DEG)
     curves_per_object = {str(o): accuracy_curve(errors[gt == o], pred[gt == o] == o, CURVE_THRESHOLDS_DEG).tolist()
                          for o in objects}
@@ -407,7 +414,7 @@ def _report(config: EvalConfig, model, spec: TemplateSpec, settings: Settings, o
         "protocol": config.protocol,
         "error": ("full 3-DoF geodesic angle between predicted and GT R_m2c (camera frame, K given)"
                   if config.protocol == "bbox" else
-                  "viewpoint angle between the predicted template's and the GT's view directions"),
+                  "viewpoint angle between the predicted pose's and the GT's view directions"),
         "threshold_deg": threshold,
         "accuracy_rule": "class-and-pose: error < threshold AND predicted object == GT object; symmetry-aware "
                          "(min over models_info symmetries, continuous ones every 1 deg); percentages 0-100",
@@ -424,7 +431,10 @@ def _report(config: EvalConfig, model, spec: TemplateSpec, settings: Settings, o
         "oracle_acc15": float(100.0 * np.mean(oracle < threshold)),
         "oracle_acc15_per_object": {str(o): float(100.0 * np.mean(oracle[gt == o] < threshold)) for o in objects},
         "oracle_note": "share of queries whose best template of the right object is within the threshold: "
-                       "the cap the template grid puts on Acc15 (a perfect matcher's score)",
+                       "the cap the template grid puts on template_acc15 (a perfect matcher's score); the "
+                       "refined answer (acc15) can exceed it",
+        "template_acc15": float(100.0 * np.mean(template_errors < threshold)),
+        "template_acc15_note": "class-and-pose Acc15 of the best template's own pose, before pose refinement",
         "confusion": {"labels": objects, "rows_true_cols_pred": confusion_matrix(pred, gt, objects).tolist()},
         "accuracy_curve": {"thresholds_deg": CURVE_THRESHOLDS_DEG.tolist(), "acc": curve.tolist(),
                            "per_object": curves_per_object},

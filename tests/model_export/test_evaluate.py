@@ -154,12 +154,17 @@ def _check_schema(report: dict, protocol: str) -> None:
     assert np.all(np.diff(curve["acc"]) >= 0)
     assert report["timing"]["per_query_ms_mean"] > 0
     assert "|" in markdown_table(report)
-    # a right-class query within 15° means some template of that object is within 15°: the engine's answer
-    # is one of its bank poses (off-axis corrected the same way here), so Acc15 can never beat the oracle
-    assert report["acc15"] <= report["oracle_acc15"] + 1e-9
+    # a right-class template within 15° means some template of that object is within 15°: the best template
+    # is one of its bank poses (off-axis corrected the same way here), so its Acc15 can never beat the
+    # oracle; the refined answer may (it moves off the grid), but never by more than the refinement radius
+    assert report["template_acc15"] <= report["oracle_acc15"] + 1e-9
+    radius = report["engine_settings"]["refine_radius_deg"]
     for r in records:
         if r["pred_obj"] == r["obj_id"]:
-            assert r["oracle_error_deg"] <= r["error_deg"] + 1e-3, r
+            assert r["oracle_error_deg"] <= r["template_error_deg"] + 1e-3, r
+            assert abs(r["error_deg"] - r["template_error_deg"]) <= radius + 1e-3, r
+        else:
+            assert "template_error_deg" not in r
 
 
 @pytest.mark.slow
