@@ -243,6 +243,8 @@ class PoseEngine:
         if self.settings.refine_candidates <= 1:
             return bank.R_m2c[m.template_index]
         same = [other for other in matches[: self.settings.refine_candidates] if other.object_slot == m.object_slot]
+        if m not in same:  # a candidate ranked below the refinement pool (top_k > refine_candidates)
+            same.insert(0, m)
         if len(same) < 2:
             return bank.R_m2c[m.template_index]
         templates = [other.template_index for other in same]

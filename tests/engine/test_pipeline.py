@@ -127,6 +127,11 @@ def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine
                 errors[refine].append(float(geodesic_deg(best.R_m2c, R)))
     finally:
         engine.settings = default
+    # More candidates than the refinement pool: the ones ranked below it are refined against the pool.
+    R, rgb, mask = queries[0]
+    many = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM, top_k=default.refine_candidates + 5).candidates
+    assert len(many) == default.refine_candidates + 5
+    assert all(np.isclose(np.linalg.det(c.R_m2c), 1.0) for c in many)
     plain, refined = np.array(errors[0]), np.array(errors[default.refine_candidates])
     assert np.mean(refined) < np.mean(plain), (plain.round(1), refined.round(1))
     assert not np.allclose(plain, refined)
