@@ -345,7 +345,7 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
         record["viewpoint_error_deg"] = viewpoint_error_deg(pose_view_direction(best.R_m2c, inst.t_m2c_mm),
                                                             pose_view_direction(inst.R_m2c, inst.t_m2c_mm), sym)
         centre = square_box(box, engine.settings.crop_margin)
-        R_align = ray_alignment_rotation(inst.K, np.array([centre.x0 + centre.side / 2, centre.y0 + centre.side / 2]))
+        R_align = ray_alignment_rotation(inst.K, centre.centre)
         record["oracle_error_deg"] = oracle_rotation_error_deg(R_align.T @ gt_object_R, inst.R_m2c, sym)
         if int(best.object_id) == inst.obj_id:  # the answer's template pose before refinement
             record["template_error_deg"] = rotation_error_deg(R_align.T @ gt_object_R[best.template_index],

@@ -18,20 +18,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.engine.geometry import geodesic_deg
+# nearest_rotation lives with the engine's geometry (refinement uses it too) and is re-exported here:
+# ground truth from annotation tools is not exactly orthonormal (LM-O: up to 1% off), and the
+# geodesic angle's arccos turns a cosine off by 0.005 into ~6°, so GT rotations are projected first.
+from service.engine.geometry import geodesic_deg, nearest_rotation  # noqa: F401
 
 DEFAULT_THRESHOLD_DEG = 15.0
-
-
-def nearest_rotation(M: np.ndarray) -> np.ndarray:
-    """The rotation (3, 3) closest to ``M`` in the Frobenius norm (SVD projection onto SO(3)).
-
-    Ground truth from annotation tools is not exactly orthonormal (LM-O: up to 1% off), and the
-    geodesic angle's arccos turns a cosine off by 0.005 into ~6°, so GT rotations are projected first.
-    """
-    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=np.float64))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
 
 
 def axis_angle_rotation(axis: np.ndarray, angle_deg: float | np.ndarray) -> np.ndarray:

@@ -242,14 +242,10 @@ class PoseEngine:
         matched templates of its object (``geometry.refine_rotation``; the template's own pose if off)."""
         if self.settings.refine_candidates <= 1:
             return bank.R_m2c[m.template_index]
-        same = [other for other in matches[: self.settings.refine_candidates] if other.object_slot == m.object_slot]
-        if m not in same:  # a candidate ranked below the refinement pool (top_k > refine_candidates)
-            same.insert(0, m)
-        if len(same) < 2:
-            return bank.R_m2c[m.template_index]
-        templates = [other.template_index for other in same]
-        return refine_rotation(bank.R_m2c[templates], np.array([other.score for other in same]),
-                               templates.index(m.template_index), self.settings.refine_temperature,
+        pool = [m] + [other for other in matches[: self.settings.refine_candidates]
+                      if other.object_slot == m.object_slot and other is not m]
+        return refine_rotation(bank.R_m2c[[other.template_index for other in pool]],
+                               np.array([other.score for other in pool]), 0, self.settings.refine_temperature,
                                self.settings.refine_radius_deg)
 
     def _candidate(self, object_id: str, served: _Served, template: int, score: float, box: np.ndarray,

@@ -134,15 +134,20 @@ def geodesic_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     return np.rad2deg(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation (3, 3) closest to ``M`` in the Frobenius norm (SVD projection onto SO(3))."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=np.float64))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
 def weighted_rotation_mean(R: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """The rotation nearest (Frobenius) to the weighted sum of (N, 3, 3) rotations: the chordal L2 mean.
 
     Good for rotations within a few tens of degrees of each other (what ``refine_rotation`` feeds it)."""
     check_shape(R, ("N", 3, 3), "R")
-    total = np.einsum("n,nij->ij", np.asarray(weights, dtype=np.float64), np.asarray(R, dtype=np.float64))
-    U, _, Vt = np.linalg.svd(total)
-    flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ flip @ Vt
+    return nearest_rotation(np.einsum("n,nij->ij", np.asarray(weights, dtype=np.float64),
+                                      np.asarray(R, dtype=np.float64)))
 
 
 def refine_rotation(R_candidates: np.ndarray, scores: np.ndarray, anchor: int, temperature: float,

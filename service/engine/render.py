@@ -62,6 +62,7 @@ class LightRig:
 
 
 DEFAULT_RIG = LightRig(_AMBIENT, tuple((d, i, (1.0, 1.0, 1.0)) for d, i in _CAMERA_LIGHTS))
+_UNUSED_LIGHT = ((0.0, 0.0, -1.0), 0.0, (1.0, 1.0, 1.0))  # fills a rig with fewer lights than the scene holds
 # Mesh nodes kept uploaded per Renderer; switching between this many objects costs no re-upload.
 _MESH_CACHE_SIZE = 8
 _EGL_PROBE_TIMEOUT_S = 120
@@ -242,12 +243,12 @@ class Renderer:
         self.width = int(width)
         self.height = int(height)
         pyrender = _pyrender()
-        self._scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[_AMBIENT] * 3)
+        self._scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[DEFAULT_RIG.ambient] * 3)
         self._camera = pyrender.IntrinsicsCamera(fx=1.0, fy=1.0, cx=0.0, cy=0.0)
         self._scene.add(self._camera, pose=np.eye(4))
         self._light_nodes = []
-        for direction, intensity in _CAMERA_LIGHTS:
-            light = pyrender.DirectionalLight(color=np.ones(3), intensity=intensity)
+        for direction, intensity, colour in DEFAULT_RIG.lights:
+            light = pyrender.DirectionalLight(color=np.asarray(colour), intensity=intensity)
             self._light_nodes.append(self._scene.add(light, pose=_light_pose(np.asarray(direction, dtype=np.float64))))
         self._rig = DEFAULT_RIG
         self._objects: collections.OrderedDict[int, _CachedObject] = collections.OrderedDict()
@@ -370,7 +371,7 @@ class Renderer:
             raise RenderError(f"a light rig holds at most {len(self._light_nodes)} lights, got {len(rig.lights)}")
         self._scene.ambient_light = np.full(3, float(rig.ambient))
         for index, node in enumerate(self._light_nodes):
-            direction, intensity, colour = rig.lights[index] if index < len(rig.lights) else ((0.0, 0.0, -1.0), 0.0, (1.0, 1.0, 1.0))
+            direction, intensity, colour = rig.lights[index] if index < len(rig.lights) else _UNUSED_LIGHT
             node.light.intensity = float(intensity)
             node.light.color = np.asarray(colour, dtype=np.float64)
             self._scene.set_pose(node, pose=_light_pose(np.asarray(direction, dtype=np.float64)))

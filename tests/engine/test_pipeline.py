@@ -120,7 +120,7 @@ def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine
                 box = mask_bbox(mask)
                 best = engine.estimate(rgb, bbox=box, K=K_LM).best
                 crop = square_box(box, default.crop_margin)
-                R_align = ray_alignment_rotation(K_LM, np.array([crop.x0 + crop.side / 2, crop.y0 + crop.side / 2]))
+                R_align = ray_alignment_rotation(K_LM, crop.centre)
                 R_template = R_align.T @ bank.R_m2c[best.template_index]
                 off_grid = float(geodesic_deg(best.R_m2c, R_template))
                 assert (off_grid < 1e-3) if refine == 0 else (off_grid < default.refine_radius_deg), (refine, off_grid)
