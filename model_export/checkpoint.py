@@ -90,3 +90,36 @@ def load_checkpoint(path: str | Path) -> tuple[Aggregator, dict]:
     aggregator = build_aggregator(config["aggregator"], seed=None, **config["aggregator_args"])
     aggregator.load_state_dict(payload["state_dict"], strict=True)
     return aggregator.eval(), config
+
+
+def interpolate_state_dicts(start: dict, end: dict, alpha: float) -> dict:
+    """``(1 − alpha) · start + alpha · end`` for every tensor (WiSE-FT, Wortsman et al., CVPR 2022).
+
+    Both must come from the same architecture (same keys and shapes). For the VA aggregator, which is linear in
+    its weights, this is the same as interpolating the descriptors before their L2 normalisation.
+    """
+    if not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+    if start.keys() != end.keys():
+        raise ValueError(f"the checkpoints hold different tensors: {sorted(start.keys() ^ end.keys())}")
+    mixed = {}
+    for key, a in start.items():
+        b = end[key]
+        if a.shape != b.shape:
+            raise ValueError(f"{key}: shapes differ, {tuple(a.shape)} vs {tuple(b.shape)}")
+        mixed[key] = a if not a.is_floating_point() else (1.0 - alpha) * a + alpha * b
+    return mixed
+
+
+def interpolate_checkpoints(start_path: str | Path, end_path: str | Path, alpha: float) -> tuple[Aggregator, dict]:
+    """The aggregator whose weights are ``interpolate_state_dicts(start, end, alpha)`` (eval mode) and its config.
+
+    Typically ``start`` is the initialisation a run was fine-tuned from (its ``epoch_000.pt``) and ``end`` the
+    fine-tuned ``best.pt``; alpha 0 gives the initialisation back, 1 the fine-tuned model."""
+    start, end = read_checkpoint(start_path), read_checkpoint(end_path)
+    for key in ("backbone", "input_size", "aggregator", "aggregator_args"):
+        if start["config"][key] != end["config"][key]:
+            raise ValueError(f"{key} differs: {start['config'][key]!r} vs {end['config'][key]!r}")
+    aggregator = build_aggregator(end["config"]["aggregator"], seed=None, **end["config"]["aggregator_args"])
+    aggregator.load_state_dict(interpolate_state_dicts(start["state_dict"], end["state_dict"], alpha), strict=True)
+    return aggregator.eval(), dict(end["config"])

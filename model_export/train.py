@@ -63,9 +63,26 @@ def masked_similarity(query: torch.Tensor, template: torch.Tensor, template_mask
     return torch.einsum("ipd,jpd->ij", q, t) / mask.sum(1).clamp(min=1.0)[None, :]
 
 
-def info_nce(similarity: torch.Tensor, temperature: float = 0.1) -> torch.Tensor:
-    """Cross-entropy over rows of S/τ with the diagonal as positives."""
-    return F.cross_entropy(similarity / temperature, torch.arange(len(similarity)))
+def info_nce(similarity: torch.Tensor, temperature: float = 0.1, targets: torch.Tensor | None = None) -> torch.Tensor:
+    """Cross-entropy over rows of S/τ with the diagonal as positives, or with ``targets`` (rows of
+    probabilities over the batch's templates) when given."""
+    return F.cross_entropy(similarity / temperature, torch.arange(len(similarity)) if targets is None else targets)
+
+
+def pose_soft_targets(query_R: np.ndarray, template_R: np.ndarray, query_object: np.ndarray,
+                      template_object: np.ndarray, sigma_deg: float) -> torch.Tensor:
+    """(B, B) target rows ∝ exp(−½ (d_ij / σ)²) over the batch's templates of the query's own object, d_ij the
+    geodesic distance (deg) between query i's pose and template j's.
+
+    With one object per batch, another query's positive can lie a few degrees from this query's pose; hard
+    InfoNCE pushes it away like any far pose. Soft targets count it as nearly right, so scores fall off
+    smoothly with pose distance, which is what the refinement between the best templates averages over."""
+    from service.engine.geometry import geodesic_deg
+
+    distance = geodesic_deg(query_R[:, None], template_R[None, :])
+    weights = np.exp(-0.5 * (distance / sigma_deg) ** 2) * (query_object[:, None] == template_object[None, :])
+    np.fill_diagonal(weights, np.maximum(np.diag(weights), 1e-12))  # the own positive always counts
+    return torch.from_numpy(weights / weights.sum(axis=1, keepdims=True)).float()
 
 
 def thresholded_scores(query: torch.Tensor, templates: torch.Tensor, masks: torch.Tensor,
@@ -137,8 +154,10 @@ def anchor_distance(descriptors: torch.Tensor, reference: torch.Tensor) -> torch
 
 
 def pair_loss(aggregator, split: SplitArrays, index: np.ndarray, temperature: float, reference=None,
-              anchor_weight: float = 0.0) -> tuple[torch.Tensor, float]:
+              anchor_weight: float = 0.0, soft_positives_deg: float = 0.0) -> tuple[torch.Tensor, float]:
     """InfoNCE over the pairs ``index`` (one batch) and the in-batch top-1 accuracy.
+
+    ``soft_positives_deg`` σ > 0 replaces the one-hot targets by ``pose_soft_targets`` with that σ.
 
     With a frozen ``reference`` aggregator, ``anchor_weight`` × ``anchor_distance`` to its descriptors is added:
     training may then move the descriptors only as far as the contrastive gain pays for (the synthetic renders
@@ -150,7 +169,11 @@ def pair_loss(aggregator, split: SplitArrays, index: np.ndarray, temperature: fl
     query, template = descriptors[: len(index)], descriptors[len(index):]
     similarity = masked_similarity(query, template, torch.from_numpy(np.asarray(split.template_mask[templates])))
     accuracy = float((similarity.argmax(1) == torch.arange(len(index))).float().mean())
-    loss = info_nce(similarity, temperature)
+    targets = None
+    if soft_positives_deg > 0:
+        targets = pose_soft_targets(split.query_R[index], split.template_R[templates], split.query_object[index],
+                                    split.query_object[index], soft_positives_deg)
+    loss = info_nce(similarity, temperature, targets)
     if reference is not None and anchor_weight > 0:
         with torch.no_grad():
             anchored = reference(*maps)
@@ -217,7 +240,7 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
           batch_size: int, lr: float, weight_decay: float, warmup_steps: int, temperature: float, seed: int,
           descriptor_dim: int = 16, context_hidden: int = 0, progress: bool = True, extra_info: dict | None = None,
           baselines: tuple[str, ...] = ("none", "init"), eval_every: int = 0, objects_per_batch: int = 0,
-          init: Path | None = None, anchor_weight: float = 0.0) -> dict:
+          init: Path | None = None, anchor_weight: float = 0.0, soft_positives_deg: float = 0.0) -> dict:
     """Train one aggregator; writes ``epoch_XXX.pt``, ``best.pt`` and ``train_log.json`` under out_dir and
     returns the log dict.
 
@@ -225,6 +248,8 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
     backbone's stride-16 layer, ``scripts/pca_init.py``); then the initialisation itself (epoch 0) competes in
     model selection, so training can only be kept when it lowers the synthetic validation loss.
     anchor_weight: weight of the distance to the initial aggregator's descriptors (``pair_loss``); 0 = none.
+    soft_positives_deg: σ of the pose-soft training targets (``pose_soft_targets``); 0 = one-hot InfoNCE.
+    Validation (model selection) always uses the one-hot loss, so runs stay comparable.
     Model selection still uses the validation InfoNCE alone.
     """
     from tqdm import tqdm
@@ -252,7 +277,7 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
                 "weight_decay": weight_decay, "warmup_steps": warmup_steps, "temperature": temperature,
                 "seed": seed, "descriptor_dim": descriptor_dim, "context_hidden": context_hidden,
                 "objects_per_batch": objects_per_batch, "init": str(init) if init else None,
-                "anchor_weight": anchor_weight,
+                "anchor_weight": anchor_weight, "soft_positives_deg": soft_positives_deg,
                 "trainable_parameters": count_parameters(aggregator), **(extra_info or {})}
     training_log = {"format_version": LOG_FORMAT_VERSION, "settings": settings,
                     "data": {"train_pairs": len(train_split), "val_queries": len(val_split),
@@ -294,7 +319,8 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
             rate = learning_rate(step, lr, warmup_steps)
             for group in optimizer.param_groups:
                 group["lr"] = rate
-            loss, accuracy = pair_loss(aggregator, train_split, batch, temperature, reference, anchor_weight)
+            loss, accuracy = pair_loss(aggregator, train_split, batch, temperature, reference, anchor_weight,
+                                       soft_positives_deg)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -366,6 +392,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--context-hidden", type=int, default=0, help="hidden width of the CWA weighting MLP")
     parser.add_argument("--anchor-weight", type=float, default=0.0,
                         help="weight of the distance to the initial aggregator's descriptors (0 = none)")
+    parser.add_argument("--soft-positives", type=float, default=0.0, metavar="DEG",
+                        help="pose-soft InfoNCE targets with this sigma in degrees (0 = one-hot)")
     parser.add_argument("--init", type=Path, default=None,
                         help="start from this aggregator checkpoint (same kind/shape), e.g. runs/pca/pca32.pt")
     data = parser.add_argument_group("synthetic data (cached under --cache, keyed by these values)")
@@ -422,7 +450,8 @@ def main(args: argparse.Namespace) -> int:
                          descriptor_dim=args.dim, context_hidden=args.context_hidden,
                          progress=not args.no_progress, extra_info=data_info, eval_every=args.eval_every,
                          baselines=tuple(b for b in args.baselines.split(",") if b),
-                         objects_per_batch=args.objects_per_batch, init=args.init, anchor_weight=args.anchor_weight)
+                         objects_per_batch=args.objects_per_batch, init=args.init, anchor_weight=args.anchor_weight,
+                         soft_positives_deg=args.soft_positives)
     best = training_log["best"]
     baseline_text = ", ".join(f"{name} {v['acc15']:.3f}" for name, v in training_log["baselines"].items()
                               if "acc15" in v)

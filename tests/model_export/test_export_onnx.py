@@ -12,7 +12,13 @@ import torch
 
 from export_helpers import REPO_ROOT, OrtChain, assert_close, normalise, real_crops
 from model_export.aggregators import build_aggregator
-from model_export.checkpoint import checkpoint_config, load_checkpoint, read_checkpoint, save_checkpoint
+from model_export.checkpoint import (
+    checkpoint_config,
+    interpolate_checkpoints,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
 from model_export.export import export_model, hash_files
 
 PAIRS = [("effnet-lite0", "va"), ("effnet-lite0", "na"), ("effnet-lite0", "cwa"), ("effnet-lite0", "none"),
@@ -202,3 +208,25 @@ def test_committed_models(get_backbone):
         if not manifest["trained"]:
             _, expected = _torch_reference(get_backbone("effnet-lite0"), manifest, image)
             assert_close(descriptors, expected, what=model_dir.name)
+
+
+def test_weight_interpolation_mixes_a_linear_aggregator_s_descriptors(tmp_path):
+    """WiSE-FT between two VA checkpoints: the ends come back exactly, and because VA is linear in its
+    weights the midpoint's descriptors are the mean of the two ends' descriptors."""
+    config = {"backbone": "effnet-lite0", "input_size": 224, "aggregator": "va"}
+    start, end = (build_aggregator("va", [8, 16], grid=4, descriptor_dim=6, seed=seed) for seed in (1, 2))
+    paths = [save_checkpoint(tmp_path / f"{name}.pt", model, {**config, "aggregator_args": model.constructor_args})
+             for name, model in (("start", start), ("end", end))]
+    maps = (torch.randn(2, 8, 8, 8), torch.randn(2, 16, 4, 4))
+    with torch.no_grad():
+        ends = [model(*maps) for model in (start, end)]
+        for alpha, expected in ((0.0, ends[0]), (1.0, ends[1]), (0.5, (ends[0] + ends[1]) / 2)):
+            mixed, mixed_config = interpolate_checkpoints(*paths, alpha)
+            assert not mixed.training and mixed_config["aggregator"] == "va"
+            torch.testing.assert_close(mixed(*maps), expected, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="alpha"):
+        interpolate_checkpoints(*paths, 1.5)
+    other = build_aggregator("va", [8, 16], grid=4, descriptor_dim=5, seed=3)
+    other_path = save_checkpoint(tmp_path / "other.pt", other, {**config, "aggregator_args": other.constructor_args})
+    with pytest.raises(ValueError, match="aggregator_args differs"):
+        interpolate_checkpoints(paths[0], other_path, 0.5)

@@ -29,7 +29,7 @@ from model_export.data import (
     split_objects,
     training_object_sources,
 )
-from model_export.train import add_arguments, epoch_batches, info_nce, main, masked_similarity
+from model_export.train import add_arguments, epoch_batches, info_nce, main, masked_similarity, pose_soft_targets
 from service.engine.geometry import geodesic_deg
 from service.engine.viewpoints import inplane_angles, template_rotations, view_directions, view_rotations
 
@@ -213,6 +213,28 @@ def test_masked_similarity_and_info_nce():
     perfect = info_nce(torch.eye(4), temperature=0.1)
     uniform = info_nce(torch.zeros(4, 4), temperature=0.1)
     assert perfect < uniform and uniform == pytest.approx(np.log(4), rel=1e-5)
+
+
+def test_pose_soft_targets_weight_near_poses_of_the_same_object():
+    from service.engine.geometry import rot_z_deg
+
+    base = random_rotations(1, np.random.default_rng(4))[0]
+    # templates at 0°, 5°, 30° and 90° from query 0's pose; template 4 is as near as template 1 but another object
+    angles = [0.0, 5.0, 30.0, 90.0, 5.0]
+    template_R = np.stack([rot_z_deg(a) @ base for a in angles])
+    query_R = template_R.copy()
+    objects = np.array([0, 0, 0, 0, 1])
+    targets = pose_soft_targets(query_R, template_R, objects, objects, sigma_deg=10.0).numpy()
+    assert np.allclose(targets.sum(axis=1), 1.0)
+    row = targets[0]
+    assert row[0] > row[1] > row[2] > row[3] >= 0 and row[4] == 0.0
+    assert row[3] < 1e-6  # 9 sigma away
+    assert targets[4, 4] == pytest.approx(1.0)  # alone of its object: one-hot
+    # a tiny sigma is one-hot InfoNCE again
+    sharp = pose_soft_targets(query_R, template_R, objects, objects, sigma_deg=0.01)
+    similarity = torch.randn(5, 5)
+    assert torch.allclose(sharp, torch.eye(5), atol=1e-6)
+    assert info_nce(similarity, 0.1, sharp) == pytest.approx(float(info_nce(similarity, 0.1)), rel=1e-5)
 
 
 def test_epoch_batches_cover_every_pair_once():

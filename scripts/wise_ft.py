@@ -1,0 +1,71 @@
+"""Weight-space ensembling of a fine-tuned aggregator with its initialisation (WiSE-FT).
+
+Wortsman et al., "Robust fine-tuning of zero-shot models" (CVPR 2022): fine-tuning a robust pretrained model
+on a narrow distribution raises accuracy there and can lower it under distribution shift; the weights
+``(1 − α) · θ_init + α · θ_tuned`` often keep most of the in-distribution gain and recover the robustness.
+Our case fits: a VA trained on synthetic renders from the untrained features (identity init, ``--init``) wins
+on synthetic validation and not on real photographs. The paper's recommended α = 0.5 is the default here, fixed
+before looking at any real image; ``--alphas`` only prints synthetic-validation numbers for a grid.
+
+Usage:
+    python scripts/wise_ft.py runs/NAME [--alpha 0.5] [--alphas 0 0.25 0.5 0.75 1] [--export models/OUT]
+
+``runs/NAME`` is a ``posebank train --init ...`` run: ``epoch_000.pt`` (the initialisation) and ``best.pt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from model_export.checkpoint import checkpoint_config, interpolate_checkpoints, save_checkpoint
+
+
+def validation_metrics(run: Path, alphas: list[float]) -> list[dict]:
+    """Synthetic-validation retrieval metrics of the interpolated aggregator for each alpha."""
+    from model_export.data import load_split
+    from model_export.train import evaluate
+
+    log = json.loads((run / "train_log.json").read_text())
+    data_dir = Path(log["settings"]["data_dir"])
+    layers = len(json.loads((data_dir / "meta.json").read_text())["layer_shapes"])
+    split = load_split(data_dir, "val", layers)
+    rows = []
+    for alpha in alphas:
+        aggregator, _ = interpolate_checkpoints(run / "epoch_000.pt", run / "best.pt", alpha)
+        metrics = evaluate(aggregator, split, log["settings"]["batch_size"], log["settings"]["temperature"])
+        rows.append({"alpha": alpha, **metrics})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="a posebank train run folder trained with --init")
+    parser.add_argument("--alpha", type=float, default=0.5, help="weight of the fine-tuned model (WiSE-FT: 0.5)")
+    parser.add_argument("--alphas", type=float, nargs="*", default=[],
+                        help="print synthetic-validation metrics for these alphas")
+    parser.add_argument("--export", type=Path, default=None, help="export the alpha model (ONNX + manifest) here")
+    args = parser.parse_args()
+    if args.alphas:
+        print("| alpha | val loss | val Acc15 (%) | val pose Acc15 (%) | val class acc (%) |")
+        print("|---|---|---|---|---|")
+        for row in validation_metrics(args.run, args.alphas):
+            print(f"| {row['alpha']:g} | {row['loss']:.4f} | {100 * row['acc15']:.1f} | {100 * row['pose_acc15']:.1f} "
+                  f"| {100 * row['object_acc']:.1f} |")
+    if args.export:
+        from model_export.backbones import build_backbone
+        from model_export.export import export_model
+
+        aggregator, config = interpolate_checkpoints(args.run / "epoch_000.pt", args.run / "best.pt", args.alpha)
+        backbone = build_backbone(config["backbone"])
+        weights = save_checkpoint(args.run / f"wise_{args.alpha:g}.pt", aggregator, checkpoint_config(backbone, aggregator),
+                                  extra={"wise_ft": {"alpha": args.alpha, "start": str(args.run / "epoch_000.pt"),
+                                                     "end": str(args.run / "best.pt")}})
+        export_model(config["backbone"], config["aggregator"], args.export, weights=weights,
+                     descriptor_dim=aggregator.descriptor_dim, backbone=backbone, name=args.export.name)
+        print(f"wrote {weights} and exported {args.export}")
+
+
+if __name__ == "__main__":
+    main()
