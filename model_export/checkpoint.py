@@ -123,3 +123,28 @@ def interpolate_checkpoints(start_path: str | Path, end_path: str | Path, alpha:
     aggregator = build_aggregator(end["config"]["aggregator"], seed=None, **end["config"]["aggregator_args"])
     aggregator.load_state_dict(interpolate_state_dicts(start["state_dict"], end["state_dict"], alpha), strict=True)
     return aggregator.eval(), dict(end["config"])
+
+
+def concatenate_va_checkpoints(paths: list[str | Path]) -> tuple[Aggregator, dict]:
+    """One VA whose descriptor stacks the descriptors of several VA checkpoints (an output-space ensemble).
+
+    VA is a sum of per-layer convolutions, so stacking the output channels of each layer's conv gives exactly
+    the concatenated descriptors; their cosine is then the norm-weighted mean of the members' cosines."""
+    payloads = [read_checkpoint(path) for path in paths]
+    first = payloads[0]["config"]
+    for payload in payloads[1:]:
+        config = payload["config"]
+        for key in ("backbone", "input_size", "aggregator"):
+            if config[key] != first[key]:
+                raise ValueError(f"{key} differs: {first[key]!r} vs {config[key]!r}")
+        if {k: v for k, v in config["aggregator_args"].items() if k != "descriptor_dim"} != \
+                {k: v for k, v in first["aggregator_args"].items() if k != "descriptor_dim"}:
+            raise ValueError("the checkpoints read different backbone layers or grids")
+    if first["aggregator"] != "va":
+        raise ValueError(f"only VA checkpoints can be concatenated, not {first['aggregator']!r}")
+    args = dict(first["aggregator_args"])
+    args["descriptor_dim"] = sum(p["config"]["aggregator_args"]["descriptor_dim"] for p in payloads)
+    aggregator = build_aggregator("va", seed=None, **args)
+    stacked = {key: torch.cat([p["state_dict"][key] for p in payloads], dim=0) for key in payloads[0]["state_dict"]}
+    aggregator.load_state_dict(stacked, strict=True)
+    return aggregator.eval(), {**first, "aggregator_args": aggregator.constructor_args}

@@ -7,8 +7,12 @@ Our case fits: a VA trained on synthetic renders from the untrained features (id
 on synthetic validation and not on real photographs. The paper's recommended α = 0.5 is the default here, fixed
 before looking at any real image; ``--alphas`` only prints synthetic-validation numbers for a grid.
 
+``--concat`` builds the output-space ensemble instead: one VA whose descriptor is the initialisation's and the
+fine-tuned model's stacked (twice the dimension; its cosine is the mean of the two models' cosines).
+
 Usage:
     python scripts/wise_ft.py runs/NAME [--alpha 0.5] [--alphas 0 0.25 0.5 0.75 1] [--export models/OUT]
+    python scripts/wise_ft.py runs/NAME --concat --export models/OUT
 
 ``runs/NAME`` is a ``posebank train --init ...`` run: ``epoch_000.pt`` (the initialisation) and ``best.pt``.
 """
@@ -19,7 +23,12 @@ import argparse
 import json
 from pathlib import Path
 
-from model_export.checkpoint import checkpoint_config, interpolate_checkpoints, save_checkpoint
+from model_export.checkpoint import (
+    checkpoint_config,
+    concatenate_va_checkpoints,
+    interpolate_checkpoints,
+    save_checkpoint,
+)
 
 
 def validation_metrics(run: Path, alphas: list[float]) -> list[dict]:
@@ -45,6 +54,8 @@ def main() -> None:
     parser.add_argument("--alpha", type=float, default=0.5, help="weight of the fine-tuned model (WiSE-FT: 0.5)")
     parser.add_argument("--alphas", type=float, nargs="*", default=[],
                         help="print synthetic-validation metrics for these alphas")
+    parser.add_argument("--concat", action="store_true",
+                        help="export the stacked (init, fine-tuned) descriptors instead of the alpha interpolation")
     parser.add_argument("--export", type=Path, default=None, help="export the alpha model (ONNX + manifest) here")
     args = parser.parse_args()
     if args.alphas:
@@ -57,11 +68,16 @@ def main() -> None:
         from model_export.backbones import build_backbone
         from model_export.export import export_model
 
-        aggregator, config = interpolate_checkpoints(args.run / "epoch_000.pt", args.run / "best.pt", args.alpha)
+        members = [str(args.run / "epoch_000.pt"), str(args.run / "best.pt")]
+        if args.concat:
+            aggregator, config = concatenate_va_checkpoints(members)
+            name, extra = "concat.pt", {"concatenated": members}
+        else:
+            aggregator, config = interpolate_checkpoints(*members, args.alpha)
+            name, extra = f"wise_{args.alpha:g}.pt", {"wise_ft": {"alpha": args.alpha, "start": members[0],
+                                                                  "end": members[1]}}
         backbone = build_backbone(config["backbone"])
-        weights = save_checkpoint(args.run / f"wise_{args.alpha:g}.pt", aggregator, checkpoint_config(backbone, aggregator),
-                                  extra={"wise_ft": {"alpha": args.alpha, "start": str(args.run / "epoch_000.pt"),
-                                                     "end": str(args.run / "best.pt")}})
+        weights = save_checkpoint(args.run / name, aggregator, checkpoint_config(backbone, aggregator), extra=extra)
         export_model(config["backbone"], config["aggregator"], args.export, weights=weights,
                      descriptor_dim=aggregator.descriptor_dim, backbone=backbone, name=args.export.name)
         print(f"wrote {weights} and exported {args.export}")

@@ -14,6 +14,7 @@ from export_helpers import REPO_ROOT, OrtChain, assert_close, normalise, real_cr
 from model_export.aggregators import build_aggregator
 from model_export.checkpoint import (
     checkpoint_config,
+    concatenate_va_checkpoints,
     interpolate_checkpoints,
     load_checkpoint,
     read_checkpoint,
@@ -230,3 +231,24 @@ def test_weight_interpolation_mixes_a_linear_aggregator_s_descriptors(tmp_path):
     other_path = save_checkpoint(tmp_path / "other.pt", other, {**config, "aggregator_args": other.constructor_args})
     with pytest.raises(ValueError, match="aggregator_args differs"):
         interpolate_checkpoints(paths[0], other_path, 0.5)
+
+
+def test_concatenated_va_checkpoints_stack_the_members_descriptors(tmp_path):
+    config = {"backbone": "effnet-lite0", "input_size": 224, "aggregator": "va"}
+    members = [build_aggregator("va", [8, 16], grid=4, descriptor_dim=dim, seed=seed) for seed, dim in ((1, 6), (2, 3))]
+    paths = [save_checkpoint(tmp_path / f"m{i}.pt", m, {**config, "aggregator_args": m.constructor_args})
+             for i, m in enumerate(members)]
+    stacked, stacked_config = concatenate_va_checkpoints(paths)
+    assert stacked.descriptor_dim == 9 and stacked_config["aggregator_args"]["descriptor_dim"] == 9
+    maps = (torch.randn(2, 8, 8, 8), torch.randn(2, 16, 4, 4))
+    with torch.no_grad():
+        torch.testing.assert_close(stacked(*maps), torch.cat([m(*maps) for m in members], dim=1))
+    other = build_aggregator("va", [8, 16], grid=5, descriptor_dim=6, seed=3)
+    other_path = save_checkpoint(tmp_path / "other.pt", other, {**config, "aggregator_args": other.constructor_args})
+    with pytest.raises(ValueError, match="layers or grids"):
+        concatenate_va_checkpoints([paths[0], other_path])
+    cwa = build_aggregator("cwa", [8, 16], grid=4, seed=0)
+    cwa_path = save_checkpoint(tmp_path / "cwa.pt", cwa, {**config, "aggregator": "cwa",
+                                                          "aggregator_args": cwa.constructor_args})
+    with pytest.raises(ValueError, match="differs|only VA"):
+        concatenate_va_checkpoints([cwa_path, cwa_path])
