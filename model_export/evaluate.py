@@ -363,6 +363,7 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
             record["template_error_deg"] = viewpoint_error_deg(template_view_direction(gt_object_R[best.template_index]),
                                                                view_gt, sym)
     record.update(pred_obj=int(best.object_id), score=round(best.score, 5), template=best.template_index,
+                  R_m2c=np.round(best.R_m2c, 4).ravel().tolist(),  # the report keeps 4 decimals
                   prep_ms=round((t1 - t0) * 1e3, 3), engine_ms=round((t2 - t1) * 1e3, 3),
                   engine_timing_ms=estimate.timing_ms)
     for key in ("error_deg", "viewpoint_error_deg", "oracle_error_deg", "template_error_deg"):

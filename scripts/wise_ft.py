@@ -31,8 +31,8 @@ from model_export.checkpoint import (
 )
 
 
-def validation_metrics(run: Path, alphas: list[float]) -> list[dict]:
-    """Synthetic-validation retrieval metrics of the interpolated aggregator for each alpha."""
+def validation_metrics(run: Path, models: list[tuple[str, object]]) -> list[dict]:
+    """Synthetic-validation retrieval metrics of each (label, aggregator)."""
     from model_export.data import load_split
     from model_export.train import evaluate
 
@@ -41,10 +41,9 @@ def validation_metrics(run: Path, alphas: list[float]) -> list[dict]:
     layers = len(json.loads((data_dir / "meta.json").read_text())["layer_shapes"])
     split = load_split(data_dir, "val", layers)
     rows = []
-    for alpha in alphas:
-        aggregator, _ = interpolate_checkpoints(run / "epoch_000.pt", run / "best.pt", alpha)
+    for label, aggregator in models:
         metrics = evaluate(aggregator, split, log["settings"]["batch_size"], log["settings"]["temperature"])
-        rows.append({"alpha": alpha, **metrics})
+        rows.append({"model": label, **metrics})
     return rows
 
 
@@ -58,17 +57,21 @@ def main() -> None:
                         help="export the stacked (init, fine-tuned) descriptors instead of the alpha interpolation")
     parser.add_argument("--export", type=Path, default=None, help="export the alpha model (ONNX + manifest) here")
     args = parser.parse_args()
-    if args.alphas:
-        print("| alpha | val loss | val Acc15 (%) | val pose Acc15 (%) | val class acc (%) |")
+    members = [args.run / "epoch_000.pt", args.run / "best.pt"]
+    models = [(f"alpha {alpha:g}", interpolate_checkpoints(*members, alpha)[0]) for alpha in args.alphas]
+    if args.concat:
+        models.append(("concat", concatenate_va_checkpoints(members)[0]))
+    if models:
+        print("| model | val loss | val Acc15 (%) | val pose Acc15 (%) | val class acc (%) |")
         print("|---|---|---|---|---|")
-        for row in validation_metrics(args.run, args.alphas):
-            print(f"| {row['alpha']:g} | {row['loss']:.4f} | {100 * row['acc15']:.1f} | {100 * row['pose_acc15']:.1f} "
+        for row in validation_metrics(args.run, models):
+            print(f"| {row['model']} | {row['loss']:.4f} | {100 * row['acc15']:.1f} | {100 * row['pose_acc15']:.1f} "
                   f"| {100 * row['object_acc']:.1f} |")
     if args.export:
         from model_export.backbones import build_backbone
         from model_export.export import export_model
 
-        members = [str(args.run / "epoch_000.pt"), str(args.run / "best.pt")]
+        members = [str(m) for m in members]
         if args.concat:
             aggregator, config = concatenate_va_checkpoints(members)
             name, extra = "concat.pt", {"concatenated": members}

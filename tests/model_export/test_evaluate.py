@@ -160,6 +160,8 @@ def _check_schema(report: dict, protocol: str) -> None:
     assert report["template_acc15"] <= report["oracle_acc15"] + 1e-9
     radius = report["engine_settings"]["refine_radius_deg"]
     for r in records:
+        R = np.array(r["R_m2c"]).reshape(3, 3)  # the answer itself (4 decimals), for error analyses
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-3) and np.linalg.det(R) == pytest.approx(1.0, abs=1e-3)
         if r["pred_obj"] == r["obj_id"]:
             assert r["oracle_error_deg"] <= r["template_error_deg"] + 1e-3, r
             assert abs(r["error_deg"] - r["template_error_deg"]) <= radius + 1e-3, r
