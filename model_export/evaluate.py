@@ -173,6 +173,7 @@ def expected_identity(config: EvalConfig) -> dict:
         "min_visib": config.min_visib,
         "limit": config.limit,
         "jitter": config.jitter if config.protocol == "bbox" else None,
+        "class_from": str(config.class_from) if config.class_from else None,
         "seed": config.seed,
         "engine_settings": engine_settings_record(settings),
     }
@@ -189,6 +190,7 @@ def report_identity(report: dict) -> dict:
         "min_visib": report.get("min_visib"),
         "limit": report.get("limit"),
         "jitter": report.get("jitter"),
+        "class_from": report.get("class_from"),
         "seed": report.get("seed"),
         "engine_settings": report.get("engine_settings"),
     }
@@ -237,6 +239,7 @@ class EvalConfig:
     shortlist: int | None = None
     threshold_deg: float = DEFAULT_THRESHOLD_DEG
     keep_queries: bool = True
+    class_from: Path | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -306,6 +309,7 @@ def evaluate(config: EvalConfig, worker=None) -> dict:
         raise InvalidInput(f"no GT instance of objects {objects} with visib_fract >= {config.min_visib} in {dataset}")
     symmetries = {o: symmetry_rotations(models_info[o]) for o in objects}
     template_R = {o: engine_bank_rotations[str(o)] for o in objects}
+    given_class = classes_from_report(config.class_from, instances, config.protocol) if config.class_from else {}
     rng = np.random.default_rng(config.seed)
     records = []
     image_cache: dict[Path, np.ndarray] = {}
@@ -315,7 +319,8 @@ def evaluate(config: EvalConfig, worker=None) -> dict:
             image_cache.clear()  # instances are sorted by frame: keep only the current image
             image_cache[inst.rgb_path] = bop.read_rgb(inst.rgb_path)
         image = image_cache[inst.rgb_path]
-        records.append(_score_query(engine, inst, image, config, symmetries, rng, template_R[inst.obj_id]))
+        records.append(_score_query(engine, inst, image, config, symmetries, rng, template_R[inst.obj_id],
+                                    given_class.get(inst.key)))
         if (number + 1) % 100 == 0:
             logger.info("%s/%s: %d/%d queries", model.name, config.protocol, number + 1, len(instances))
     query_s = time.perf_counter() - query_started
@@ -324,9 +329,23 @@ def evaluate(config: EvalConfig, worker=None) -> dict:
     return report
 
 
+def classes_from_report(path: Path, instances: list, protocol: str) -> dict[str, int]:
+    """Query key → the class another report predicted for it (``--class-from``), for every instance here."""
+    report = json.loads(Path(path).read_text())
+    if report.get("protocol") != protocol or not report.get("queries"):
+        raise InvalidInput(f"--class-from {path}: needs a {protocol}-protocol report with per-query records")
+    predicted = {q["key"]: int(q["pred_obj"]) for q in report["queries"]}
+    missing = [inst.key for inst in instances if inst.key not in predicted]
+    if missing:
+        raise InvalidInput(f"--class-from {path}: no record for {len(missing)} of these queries (e.g. {missing[0]})")
+    return predicted
+
+
 def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalConfig, symmetries: dict,
-                 rng: np.random.Generator, gt_object_R: np.ndarray) -> dict:
+                 rng: np.random.Generator, gt_object_R: np.ndarray, given_class: int | None = None) -> dict:
     """One GT instance → the engine's top-1 answer and its error (degrees) under the protocol.
+
+    ``given_class``: search only this object's templates (the class another model predicted).
 
     Also ``oracle_error_deg``: the error of the best template of the right object (what a perfect matcher
     would get from this template grid), with ``gt_object_R`` (N, 3, 3) that object's template poses.
@@ -334,10 +353,11 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
     t0 = time.perf_counter()
     sym = symmetries[inst.obj_id]
     record = {"key": inst.key, "obj_id": inst.obj_id, "visib_fract": round(inst.visib_fract, 4)}
+    restrict = None if given_class is None else [str(given_class)]
     if config.protocol == "bbox":
         box = jitter_box(inst.bbox_obj, config.jitter, rng)
         t1 = time.perf_counter()
-        estimate = engine.estimate(image, bbox=box, K=inst.K)
+        estimate = engine.estimate(image, bbox=box, K=inst.K, object_ids=restrict)
         t2 = time.perf_counter()
         best = estimate.best
         record["error_deg"] = rotation_error_deg(best.R_m2c, inst.R_m2c, sym)
@@ -353,7 +373,7 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
     else:
         crop = gt_pose_crop(image, inst.K, inst.R_m2c, inst.t_m2c_mm, engine.model.input_size, PAPER_BOX_MM)
         t1 = time.perf_counter()
-        estimate = engine.estimate(crop, bbox=None, K=None)
+        estimate = engine.estimate(crop, bbox=None, K=None, object_ids=restrict)
         t2 = time.perf_counter()
         best = estimate.best
         view_gt = pose_view_direction(inst.R_m2c, inst.t_m2c_mm)
@@ -447,6 +467,7 @@ def _report(config: EvalConfig, model, spec: TemplateSpec, settings: Settings, o
         "min_visib": config.min_visib,
         "limit": config.limit,
         "jitter": config.jitter if config.protocol == "bbox" else None,
+        "class_from": str(config.class_from) if config.class_from else None,
         "seed": config.seed,
         "spec": spec.to_dict(),
         "templates_per_object": {o: b["templates"] for o, b in banks.items()},
@@ -567,6 +588,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rebuild-banks", action="store_true", help="rebuild banks even when cached")
     parser.add_argument("--no-queries", action="store_true", help="leave per-query records out of the report")
     parser.add_argument("--plot", type=Path, default=None, help="PNG plot path (default: the report path with .png)")
+    parser.add_argument("--class-from", type=Path, default=None, metavar="REPORT",
+                        help="take each query's class from this earlier report (another model's predictions, same "
+                             "protocol and queries) and estimate only the pose among that object's templates")
     parser.add_argument("--out", type=Path, required=True, help="report.json path")
 
 
@@ -575,7 +599,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
                       min_visib=args.min_visib, limit=args.limit, jitter=args.jitter, views=args.views,
                       inplane_step_deg=args.inplane_step, seed=args.seed,
                       cache_dir=None if args.no_cache else args.cache_dir, rebuild_banks=args.rebuild_banks,
-                      shortlist=args.shortlist, keep_queries=not args.no_queries)
+                      shortlist=args.shortlist, keep_queries=not args.no_queries, class_from=args.class_from)
 
 
 def write_outputs(report: dict, out: Path, plot: Path | None = None) -> Path | None:

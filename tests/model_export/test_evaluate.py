@@ -189,6 +189,25 @@ def test_bbox_protocol_small_real_evaluation_meets_the_measured_floor_and_reruns
     assert [q["error_deg"] for q in rerun["queries"]] == [q["error_deg"] for q in report["queries"]]
     assert rerun["acc15"] == report["acc15"]
 
+    # --class-from: each query's class comes from another report, and only that object's templates are searched.
+    # Relabel every query as object 8: every answer must then be object 8, and queries of 8 that were already
+    # classified 8 keep their best template (the cascade ranks each object's templates on their own; the
+    # refined pose may move a little, as its pool no longer holds other objects' candidates).
+    relabelled = {**report, "queries": [{**q, "pred_obj": 8} for q in report["queries"]]}
+    (tmp_path / "all-8.json").write_text(json.dumps(relabelled))
+    given = _run_eval(tmp_path, "given", "--protocol", "bbox", "--views", "full-0", "--inplane-step", "45",
+                      "--class-from", str(tmp_path / "all-8.json"))
+    assert given["class_from"] == str(tmp_path / "all-8.json")
+    assert {q["pred_obj"] for q in given["queries"]} == {8}
+    for before, after in zip(report["queries"], given["queries"]):
+        if before["obj_id"] == before["pred_obj"] == 8:
+            assert after["template"] == before["template"], (before, after)
+    (tmp_path / "short.json").write_text(json.dumps({**report, "queries": report["queries"][:3]}))
+    assert cli_main(["eval", "--dataset", str(LMO), "--objects", SMALL_OBJECTS, "--model", str(BASELINE_MODEL),
+                     "--limit", str(SMALL_QUERIES), "--cache-dir", str(tmp_path / "banks"), "--views", "full-0",
+                     "--inplane-step", "45", "--class-from", str(tmp_path / "short.json"),
+                     "--out", str(tmp_path / "x.json")]) == 2
+
     # scripts/compare_models.py finds this report again (same model hash, spec and selection) and tables it
     capsys.readouterr()
     compare = _load_compare_models()
