@@ -10,7 +10,11 @@ before looking at any real image; ``--alphas`` only prints synthetic-validation 
 ``--concat`` builds the output-space ensemble instead: one VA whose descriptor is the initialisation's and the
 fine-tuned model's stacked (twice the dimension; its cosine is the mean of the two models' cosines).
 
+``--soup runs/OTHER`` averages two fine-tuned runs of the same initialisation instead (a uniform "model soup",
+Wortsman et al., ICML 2022: ``best.pt`` of both, α = 0.5), which evens out what one run to the next varies.
+
 Usage:
+    python scripts/wise_ft.py runs/NAME --soup runs/OTHER --export models/OUT
     python scripts/wise_ft.py runs/NAME [--alpha 0.5] [--alphas 0 0.25 0.5 0.75 1] [--export models/OUT]
     python scripts/wise_ft.py runs/NAME --concat --export models/OUT
 
@@ -55,9 +59,13 @@ def main() -> None:
                         help="print synthetic-validation metrics for these alphas")
     parser.add_argument("--concat", action="store_true",
                         help="export the stacked (init, fine-tuned) descriptors instead of the alpha interpolation")
+    parser.add_argument("--soup", type=Path, default=None,
+                        help="another fine-tuned run of the same init: interpolate the two best.pt instead")
     parser.add_argument("--export", type=Path, default=None, help="export the alpha model (ONNX + manifest) here")
     args = parser.parse_args()
     members = [args.run / "epoch_000.pt", args.run / "best.pt"]
+    if args.soup:
+        members = [args.run / "best.pt", args.soup / "best.pt"]
     models = [(f"alpha {alpha:g}", interpolate_checkpoints(*members, alpha)[0]) for alpha in args.alphas]
     if args.concat:
         models.append(("concat", concatenate_va_checkpoints(members)[0]))
@@ -77,8 +85,9 @@ def main() -> None:
             name, extra = "concat.pt", {"concatenated": members}
         else:
             aggregator, config = interpolate_checkpoints(*members, args.alpha)
-            name, extra = f"wise_{args.alpha:g}.pt", {"wise_ft": {"alpha": args.alpha, "start": members[0],
-                                                                  "end": members[1]}}
+            kind = "soup" if args.soup else "wise"
+            name = f"{kind}_{args.soup.name}_{args.alpha:g}.pt" if args.soup else f"wise_{args.alpha:g}.pt"
+            extra = {kind: {"alpha": args.alpha, "start": members[0], "end": members[1]}}
         backbone = build_backbone(config["backbone"])
         weights = save_checkpoint(args.run / name, aggregator, checkpoint_config(backbone, aggregator), extra=extra)
         export_model(config["backbone"], config["aggregator"], args.export, weights=weights,
