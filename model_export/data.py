@@ -13,6 +13,8 @@ Per object:
 - Queries: the object at a random rotation, distance and image position, rendered with the same renderer,
   under the templates' camera-fixed light rig or (``query_lights="random"``) a random rig per query — with
   the templates' rig, a query and its positive share their shading exactly, a cue no photograph has;
+  with ``query_appearance="perturbed"``, rendered from the mesh with ``perturbed_appearance``'s colours
+  (a smooth field over the surface, tint, exposure, desaturation) for the same reason;
   relit (gain, tint, gamma, a shading gradient), random occluders
   over up to ~30 % of the silhouette, composited through the mask onto a random background, colour
   jitter, blur, noise; then a detector-like box (amodal silhouette box, centre and size jittered by
@@ -237,6 +239,35 @@ def load_training_mesh(source: ObjectSource) -> Mesh:
     return mesh if _has_colour_variation(mesh.trimesh) else _paint(mesh, rng)
 
 
+def perturbed_appearance(mesh: Mesh, rng: np.random.Generator) -> Mesh:
+    """The same geometry with its colours changed the way a photograph's differ from a scan's render.
+
+    A scanned mesh's colours are the object's, but not exactly what a camera sees: white balance, exposure,
+    baked-in shading and fine texture differ. Queries rendered from the template's own colours match them
+    exactly, a cue no photograph offers. Here the colours (a texture is first sampled at the vertices, which
+    also drops its finest detail) get a smooth multiplicative field over the surface (a few random sinusoids
+    of the position, up to ±~35 %), a global tint and exposure, and partial desaturation.
+    """
+    import trimesh
+
+    tm = mesh.trimesh
+    visual = tm.visual.to_color() if tm.visual.kind == "texture" else tm.visual
+    rgb = np.asarray(visual.vertex_colors, dtype=np.float64)[:, :3] / 255.0
+    if len(rgb) != len(tm.vertices):  # face colours only: nothing to perturb per vertex
+        return mesh
+    position = (tm.vertices - tm.vertices.mean(axis=0)) / max(mesh.diameter_mm, 1e-6)
+    field = np.zeros((len(position), 3))
+    for _ in range(4):
+        frequency = rng.normal(size=3) * rng.uniform(1.0, 4.0) * 2 * np.pi
+        field += rng.uniform(0.0, 0.12, 3) * np.sin(position @ frequency + rng.uniform(0, 2 * np.pi))[:, None]
+    rgb = rgb * np.exp(field) * rng.uniform(0.8, 1.2, 3) * rng.uniform(0.75, 1.25)
+    grey = rgb.mean(axis=1, keepdims=True)
+    rgb = grey + (rgb - grey) * rng.uniform(0.5, 1.0)
+    rgba = np.concatenate([np.clip(rgb, 0, 1) * 255, np.full((len(rgb), 1), 255.0)], axis=1).astype(np.uint8)
+    recoloured = trimesh.Trimesh(tm.vertices, tm.faces, vertex_colors=rgba, process=False)
+    return Mesh(trimesh=recoloured, diameter_mm=mesh.diameter_mm, source_units=mesh.source_units, name=mesh.name)
+
+
 # ------------------------------------------------------------------------------------------------ queries
 def random_rotations(count: int, rng: np.random.Generator) -> np.ndarray:
     """(count, 3, 3) rotations uniform on SO(3) (normalised Gaussian quaternions)."""
@@ -364,6 +395,7 @@ def random_polygon(rng: np.random.Generator, centre: np.ndarray, radius: float) 
 
 
 QUERY_LIGHTS = ("fixed", "random")
+QUERY_APPEARANCES = ("same", "perturbed")
 
 
 def random_light_rig(rng: np.random.Generator) -> LightRig:
@@ -557,11 +589,13 @@ class DataConfig:
     seed: int = 0
     version: int = DATA_VERSION
     query_lights: str = "fixed"  # "fixed": the templates' rig; "random": random_light_rig per query
+    query_appearance: str = "same"  # "same": the template's colours; "perturbed": perturbed_appearance per object
 
     def key(self, backbone_hash: str) -> str:
         fields = asdict(self)
-        if fields["query_lights"] == "fixed":  # keeps the keys of datasets cached before the option existed
-            del fields["query_lights"]
+        for name, default in (("query_lights", "fixed"), ("query_appearance", "same")):
+            if fields[name] == default:  # keeps the keys of datasets cached before the option existed
+                del fields[name]
         text = json.dumps({**fields, "backbone_hash": backbone_hash}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -609,10 +643,14 @@ def _object_arrays(source: ObjectSource, config: DataConfig, worker, backgrounds
     R_templates = template_rotations(setup.R_m2c, angles)
     size = config.render_size
     crops, R_crop, occluded = [], [], []
+    # its own generator, so the queries' poses are those of the "same" dataset
+    query_mesh = (perturbed_appearance(mesh, np.random.default_rng(source.seed + 11))
+                  if config.query_appearance == "perturbed" else mesh)
     while len(crops) < queries:
         cameras = sample_query_cameras(queries - len(crops), mesh.diameter_mm, size, rng)
         rigs = [random_light_rig(rng) for _ in cameras.R_m2c] if config.query_lights == "random" else None
-        renders = worker.render_views(mesh, cameras.R_m2c, cameras.t_m2c_mm, cameras.K, size, size, lights=rigs)
+        renders = worker.render_views(query_mesh, cameras.R_m2c, cameras.t_m2c_mm, cameras.K, size, size,
+                                      lights=rigs)
         for render, R in zip(renders, cameras.R_m2c):
             if render.mask.sum() < 50:  # a sliver is no query; draw again
                 continue

@@ -38,7 +38,7 @@ import torch.nn.functional as F
 
 from model_export.aggregators import build_aggregator, count_parameters, default_layer_for_none
 from model_export.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
-from model_export.data import QUERY_LIGHTS, DataConfig, Dataset, SplitArrays, build_dataset, load_dataset
+from model_export.data import QUERY_APPEARANCES, QUERY_LIGHTS, DataConfig, Dataset, SplitArrays, build_dataset, load_dataset
 
 log = logging.getLogger(__name__)
 
@@ -408,6 +408,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="in-plane step (deg) of the validation template bank")
     data.add_argument("--render-size", type=int, default=defaults.render_size)
     data.add_argument("--data-seed", type=int, default=defaults.seed, help="object choice / rendering seed")
+    data.add_argument("--query-appearance", choices=QUERY_APPEARANCES, default=defaults.query_appearance,
+                      help="query colours: the template's (same) or perturbed_appearance's per object (perturbed)")
     data.add_argument("--query-lights", choices=QUERY_LIGHTS, default=defaults.query_lights,
                       help="query lighting: the templates' rig (fixed) or a random rig per query")
     data.add_argument("--cache", type=Path, default=Path("cache"), help="feature cache folder (default cache/)")
@@ -424,7 +426,7 @@ def data_config(args: argparse.Namespace, input_size: int) -> DataConfig:
                       val_queries_per_object=args.val_queries_per_object, views=args.views,
                       inplane_step_deg=args.inplane_step, val_inplane_step_deg=args.val_inplane_step,
                       render_size=args.render_size, crop_size=input_size, seed=args.data_seed,
-                      query_lights=args.query_lights)
+                      query_lights=args.query_lights, query_appearance=args.query_appearance)
 
 
 def main(args: argparse.Namespace) -> int:

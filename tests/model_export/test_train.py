@@ -24,6 +24,7 @@ from model_export.data import (
     make_query,
     nearest_template,
     DataConfig,
+    perturbed_appearance,
     random_light_rig,
     random_rotations,
     split_objects,
@@ -198,6 +199,32 @@ def test_random_light_rigs_and_the_dataset_key():
     # The option is part of the cache key, and the default keeps the key datasets had before it existed.
     assert DataConfig().key("h") != DataConfig(query_lights="random").key("h")
     assert DataConfig().key("e5aa0b995b23908915a094cd9e21b677e047d260423b153eb3d3af6583e8035d") == "bcfc56013d3ed6e0"
+
+
+def test_perturbed_appearance_changes_colours_smoothly_and_keeps_the_shape():
+    import trimesh
+
+    from service.engine.mesh import Mesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=50.0)  # ~2 mm edges, like a scanned mesh
+    sphere.visual.vertex_colors = np.tile([120, 90, 60, 255], (len(sphere.vertices), 1)).astype(np.uint8)
+    mesh = Mesh(trimesh=sphere, diameter_mm=100.0, source_units="mm", name="ball")
+    changed = perturbed_appearance(mesh, np.random.default_rng(0))
+    assert np.array_equal(changed.trimesh.vertices, sphere.vertices) and np.array_equal(changed.trimesh.faces,
+                                                                                        sphere.faces)
+    before = sphere.visual.vertex_colors[:, :3].astype(float)
+    after = changed.trimesh.visual.vertex_colors[:, :3].astype(float)
+    assert np.abs(after - before).mean() > 3.0  # the colours really change...
+    ratio = (after + 1) / (before + 1)
+    assert ratio.max() < 2.5 and ratio.min() > 0.35  # ...by a bounded factor
+    # ...and smoothly: neighbouring vertices change alike, unlike independent noise
+    edges = sphere.edges_unique
+    neighbour_step = np.abs(after[edges[:, 0]] - after[edges[:, 1]]).mean()
+    shuffled = np.abs(after[edges[:, 0]] - after[np.random.default_rng(1).permutation(len(after))[edges[:, 1]]]).mean()
+    assert neighbour_step < 0.5 * shuffled
+    again = perturbed_appearance(mesh, np.random.default_rng(0))
+    assert np.array_equal(again.trimesh.visual.vertex_colors, changed.trimesh.visual.vertex_colors)  # seeded
+    assert DataConfig().key("h") != DataConfig(query_appearance="perturbed").key("h")
 
 
 def test_masked_similarity_and_info_nce():
