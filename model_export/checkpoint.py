@@ -86,10 +86,20 @@ def load_checkpoint(path: str | Path) -> tuple[Aggregator, dict]:
     """Rebuild the aggregator from the checkpoint's config and load its weights (strict). Returns
     (aggregator in eval mode, config). ``read_checkpoint(path)["extra"]`` gives the extra dict."""
     payload = read_checkpoint(path)
-    config = payload["config"]
+    return _aggregator_from(payload["config"], payload["state_dict"]), payload["config"]
+
+
+def _aggregator_from(config: dict, state_dict: dict) -> Aggregator:
     aggregator = build_aggregator(config["aggregator"], seed=None, **config["aggregator_args"])
-    aggregator.load_state_dict(payload["state_dict"], strict=True)
-    return aggregator.eval(), config
+    aggregator.load_state_dict(state_dict, strict=True)
+    return aggregator.eval()
+
+
+def _check_same(configs: list[dict], keys: tuple[str, ...]) -> None:
+    for config in configs[1:]:
+        for key in keys:
+            if config[key] != configs[0][key]:
+                raise ValueError(f"{key} differs: {configs[0][key]!r} vs {config[key]!r}")
 
 
 def interpolate_state_dicts(start: dict, end: dict, alpha: float) -> dict:
@@ -117,12 +127,9 @@ def interpolate_checkpoints(start_path: str | Path, end_path: str | Path, alpha:
     Typically ``start`` is the initialisation a run was fine-tuned from (its ``epoch_000.pt``) and ``end`` the
     fine-tuned ``best.pt``; alpha 0 gives the initialisation back, 1 the fine-tuned model."""
     start, end = read_checkpoint(start_path), read_checkpoint(end_path)
-    for key in ("backbone", "input_size", "aggregator", "aggregator_args"):
-        if start["config"][key] != end["config"][key]:
-            raise ValueError(f"{key} differs: {start['config'][key]!r} vs {end['config'][key]!r}")
-    aggregator = build_aggregator(end["config"]["aggregator"], seed=None, **end["config"]["aggregator_args"])
-    aggregator.load_state_dict(interpolate_state_dicts(start["state_dict"], end["state_dict"], alpha), strict=True)
-    return aggregator.eval(), dict(end["config"])
+    _check_same([start["config"], end["config"]], REQUIRED_CONFIG_KEYS)
+    mixed = interpolate_state_dicts(start["state_dict"], end["state_dict"], alpha)
+    return _aggregator_from(end["config"], mixed), dict(end["config"])
 
 
 def concatenate_va_checkpoints(paths: list[str | Path]) -> tuple[Aggregator, dict]:
@@ -131,20 +138,15 @@ def concatenate_va_checkpoints(paths: list[str | Path]) -> tuple[Aggregator, dic
     VA is a sum of per-layer convolutions, so stacking the output channels of each layer's conv gives exactly
     the concatenated descriptors; their cosine is then the norm-weighted mean of the members' cosines."""
     payloads = [read_checkpoint(path) for path in paths]
-    first = payloads[0]["config"]
-    for payload in payloads[1:]:
-        config = payload["config"]
-        for key in ("backbone", "input_size", "aggregator"):
-            if config[key] != first[key]:
-                raise ValueError(f"{key} differs: {first[key]!r} vs {config[key]!r}")
-        if {k: v for k, v in config["aggregator_args"].items() if k != "descriptor_dim"} != \
-                {k: v for k, v in first["aggregator_args"].items() if k != "descriptor_dim"}:
-            raise ValueError("the checkpoints read different backbone layers or grids")
-    if first["aggregator"] != "va":
-        raise ValueError(f"only VA checkpoints can be concatenated, not {first['aggregator']!r}")
-    args = dict(first["aggregator_args"])
-    args["descriptor_dim"] = sum(p["config"]["aggregator_args"]["descriptor_dim"] for p in payloads)
-    aggregator = build_aggregator("va", seed=None, **args)
+    configs = [p["config"] for p in payloads]
+    _check_same(configs, ("backbone", "input_size", "aggregator"))
+    readers = [{k: v for k, v in c["aggregator_args"].items() if k != "descriptor_dim"} for c in configs]
+    if any(r != readers[0] for r in readers):
+        raise ValueError("the checkpoints read different backbone layers or grids")
+    if configs[0]["aggregator"] != "va":
+        raise ValueError(f"only VA checkpoints can be concatenated, not {configs[0]['aggregator']!r}")
+    dim = sum(c["aggregator_args"]["descriptor_dim"] for c in configs)
+    config = {**configs[0], "aggregator_args": {**configs[0]["aggregator_args"], "descriptor_dim": dim}}
     stacked = {key: torch.cat([p["state_dict"][key] for p in payloads], dim=0) for key in payloads[0]["state_dict"]}
-    aggregator.load_state_dict(stacked, strict=True)
-    return aggregator.eval(), {**first, "aggregator_args": aggregator.constructor_args}
+    aggregator = _aggregator_from(config, stacked)
+    return aggregator, {**config, "aggregator_args": aggregator.constructor_args}

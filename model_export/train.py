@@ -38,7 +38,15 @@ import torch.nn.functional as F
 
 from model_export.aggregators import build_aggregator, count_parameters, default_layer_for_none
 from model_export.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
-from model_export.data import QUERY_APPEARANCES, QUERY_LIGHTS, DataConfig, Dataset, SplitArrays, build_dataset, load_dataset
+from model_export.data import (
+    QUERY_APPEARANCES,
+    QUERY_LIGHTS,
+    DataConfig,
+    Dataset,
+    SplitArrays,
+    build_dataset,
+    load_dataset,
+)
 
 log = logging.getLogger(__name__)
 
@@ -69,18 +77,17 @@ def info_nce(similarity: torch.Tensor, temperature: float = 0.1, targets: torch.
     return F.cross_entropy(similarity / temperature, torch.arange(len(similarity)) if targets is None else targets)
 
 
-def pose_soft_targets(query_R: np.ndarray, template_R: np.ndarray, query_object: np.ndarray,
-                      template_object: np.ndarray, sigma_deg: float) -> torch.Tensor:
+def pose_soft_targets(query_R: np.ndarray, template_R: np.ndarray, objects: np.ndarray,
+                      sigma_deg: float) -> torch.Tensor:
     """(B, B) target rows ∝ exp(−½ (d_ij / σ)²) over the batch's templates of the query's own object, d_ij the
-    geodesic distance (deg) between query i's pose and template j's.
+    geodesic distance (deg) between query i's pose and template j's; template j is query j's positive, so both
+    are of ``objects[j]``.
 
     With one object per batch, another query's positive can lie a few degrees from this query's pose; hard
     InfoNCE pushes it away like any far pose. Soft targets count it as nearly right, so scores fall off
     smoothly with pose distance, which is what the refinement between the best templates averages over."""
-    from service.engine.geometry import geodesic_deg
-
-    distance = geodesic_deg(query_R[:, None], template_R[None, :])
-    weights = np.exp(-0.5 * (distance / sigma_deg) ** 2) * (query_object[:, None] == template_object[None, :])
+    distance = _geodesic_deg(query_R[:, None], template_R[None, :])
+    weights = np.exp(-0.5 * (distance / sigma_deg) ** 2) * (objects[:, None] == objects[None, :])
     np.fill_diagonal(weights, np.maximum(np.diag(weights), 1e-12))  # the own positive always counts
     return torch.from_numpy(weights / weights.sum(axis=1, keepdims=True)).float()
 
@@ -172,7 +179,7 @@ def pair_loss(aggregator, split: SplitArrays, index: np.ndarray, temperature: fl
     targets = None
     if soft_positives_deg > 0:
         targets = pose_soft_targets(split.query_R[index], split.template_R[templates], split.query_object[index],
-                                    split.query_object[index], soft_positives_deg)
+                                    soft_positives_deg)
     loss = info_nce(similarity, temperature, targets)
     if reference is not None and anchor_weight > 0:
         with torch.no_grad():
@@ -249,8 +256,7 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
     model selection, so training can only be kept when it lowers the synthetic validation loss.
     anchor_weight: weight of the distance to the initial aggregator's descriptors (``pair_loss``); 0 = none.
     soft_positives_deg: σ of the pose-soft training targets (``pose_soft_targets``); 0 = one-hot InfoNCE.
-    Validation (model selection) always uses the one-hot loss, so runs stay comparable.
-    Model selection still uses the validation InfoNCE alone.
+    Model selection still uses the one-hot validation InfoNCE alone, so runs stay comparable.
     """
     from tqdm import tqdm
 

@@ -251,14 +251,14 @@ def test_pose_soft_targets_weight_near_poses_of_the_same_object():
     template_R = np.stack([rot_z_deg(a) @ base for a in angles])
     query_R = template_R.copy()
     objects = np.array([0, 0, 0, 0, 1])
-    targets = pose_soft_targets(query_R, template_R, objects, objects, sigma_deg=10.0).numpy()
+    targets = pose_soft_targets(query_R, template_R, objects, sigma_deg=10.0).numpy()
     assert np.allclose(targets.sum(axis=1), 1.0)
     row = targets[0]
     assert row[0] > row[1] > row[2] > row[3] >= 0 and row[4] == 0.0
     assert row[3] < 1e-6  # 9 sigma away
     assert targets[4, 4] == pytest.approx(1.0)  # alone of its object: one-hot
     # a tiny sigma is one-hot InfoNCE again
-    sharp = pose_soft_targets(query_R, template_R, objects, objects, sigma_deg=0.01)
+    sharp = pose_soft_targets(query_R, template_R, objects, sigma_deg=0.01)
     similarity = torch.randn(5, 5)
     assert torch.allclose(sharp, torch.eye(5), atol=1e-6)
     assert info_nce(similarity, 0.1, sharp) == pytest.approx(float(info_nce(similarity, 0.1)), rel=1e-5)
