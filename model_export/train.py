@@ -413,6 +413,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     data.add_argument("--val-inplane-step", type=float, default=defaults.val_inplane_step_deg,
                       help="in-plane step (deg) of the validation template bank")
     data.add_argument("--render-size", type=int, default=defaults.render_size)
+    data.add_argument("--grid", type=int, default=defaults.grid,
+                      help="descriptor grid side (default 14 = the stride-16 layer's own; 28 keeps the stride-8 "
+                           "layer at its resolution)")
     data.add_argument("--data-seed", type=int, default=defaults.seed, help="object choice / rendering seed")
     data.add_argument("--query-appearance", choices=QUERY_APPEARANCES, default=defaults.query_appearance,
                       help="query colours: the template's (same) or perturbed_appearance's per object (perturbed)")
@@ -431,7 +434,7 @@ def data_config(args: argparse.Namespace, input_size: int) -> DataConfig:
     return DataConfig(objects=args.objects, val_objects=args.val_objects, queries_per_object=args.queries_per_object,
                       val_queries_per_object=args.val_queries_per_object, views=args.views,
                       inplane_step_deg=args.inplane_step, val_inplane_step_deg=args.val_inplane_step,
-                      render_size=args.render_size, crop_size=input_size, seed=args.data_seed,
+                      render_size=args.render_size, crop_size=input_size, grid=args.grid, seed=args.data_seed,
                       query_lights=args.query_lights, query_appearance=args.query_appearance)
 
 

@@ -37,13 +37,14 @@ def main() -> None:
     parser.add_argument("--dim", type=int, default=32)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--export", type=Path, default=None)
+    parser.add_argument("--grid", type=int, default=14, help="descriptor grid side: the --grid of the training data")
     args = parser.parse_args()
     templates = np.load(args.data / f"train_template_l{STRIDE16_LAYER}.npy", mmap_mode="r")[::2]
     queries = np.load(args.data / f"train_query_l{STRIDE16_LAYER}.npy", mmap_mode="r")[::2]
     values, vecs = principal_directions(np.concatenate([templates, queries]).astype(np.float32))
     energy = float(values[: args.dim].sum() / values.sum())
     backbone = build_backbone("effnet-lite0")
-    aggregator = build_aggregator("va", backbone.layer_channels, grid=14, descriptor_dim=args.dim, seed=0)
+    aggregator = build_aggregator("va", backbone.layer_channels, grid=args.grid, descriptor_dim=args.dim, seed=0)
     with torch.no_grad():
         for projection in aggregator.projections:
             projection.weight.zero_()

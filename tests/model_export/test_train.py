@@ -30,7 +30,15 @@ from model_export.data import (
     split_objects,
     training_object_sources,
 )
-from model_export.train import add_arguments, epoch_batches, info_nce, main, masked_similarity, pose_soft_targets
+from model_export.train import (
+    add_arguments,
+    data_config,
+    epoch_batches,
+    info_nce,
+    main,
+    masked_similarity,
+    pose_soft_targets,
+)
 from service.engine.geometry import geodesic_deg
 from service.engine.viewpoints import inplane_angles, template_rotations, view_directions, view_rotations
 
@@ -199,6 +207,15 @@ def test_random_light_rigs_and_the_dataset_key():
     # The option is part of the cache key, and the default keeps the key datasets had before it existed.
     assert DataConfig().key("h") != DataConfig(query_lights="random").key("h")
     assert DataConfig().key("e5aa0b995b23908915a094cd9e21b677e047d260423b153eb3d3af6583e8035d") == "bcfc56013d3ed6e0"
+
+
+def test_grid_option_reaches_the_dataset_and_its_key():
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    default = data_config(parser.parse_args(["--aggregator", "va", "--out", "x"]), 224)
+    fine = data_config(parser.parse_args(["--aggregator", "va", "--out", "x", "--grid", "28"]), 224)
+    assert default == DataConfig() and fine.grid == 28
+    assert fine.key("h") != default.key("h")
 
 
 def test_perturbed_appearance_changes_colours_smoothly_and_keeps_the_shape():
