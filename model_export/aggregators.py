@@ -235,6 +235,35 @@ def build_aggregator(kind: str, layer_channels: list[int], grid=14, descriptor_d
     return module.eval()
 
 
+def direct_convs(aggregator: Aggregator) -> list[nn.Conv2d]:
+    """Per layer, the 3×3 conv that maps it straight to the descriptor: VA's projection, NA/CWA's shortcut."""
+    if isinstance(aggregator, VanillaAggregator):
+        return list(aggregator.projections)
+    if isinstance(aggregator, NonlinearAggregator):
+        return [extractor.shortcut for extractor in aggregator.extractors]
+    raise ValueError(f"a {aggregator.kind!r} aggregator has no per-layer convs")
+
+
+@torch.no_grad()
+def start_as_projection(aggregator: Aggregator, layer: int, basis: torch.Tensor) -> Aggregator:
+    """Make a VA, NA or CWA start as ``basis`` (D, C_layer) applied to one layer, in place.
+
+    The layer's direct conv gets ``basis`` as its centre tap and every other layer's direct conv is zeroed.
+    NA/CWA's bottleneck branches end in a zero conv, so they add nothing yet; CWA's uniform fusion weights
+    scale the result by 1/L, which the cosine ignores. Training then starts from the untrained features (with
+    an orthogonal D = C basis, exactly their cosines) and can reach every layer.
+    """
+    convs = direct_convs(aggregator)
+    if tuple(basis.shape) != (aggregator.descriptor_dim, aggregator.layer_channels[layer]):
+        raise ValueError(f"basis shape {tuple(basis.shape)} is not (descriptor_dim, channels of layer {layer}) = "
+                         f"({aggregator.descriptor_dim}, {aggregator.layer_channels[layer]})")
+    for conv in convs:
+        conv.weight.zero_()
+    centre = convs[layer].kernel_size[0] // 2
+    convs[layer].weight[:, :, centre, centre] = basis.to(convs[layer].weight.dtype)
+    return aggregator
+
+
 def count_parameters(module: nn.Module) -> int:
     """Number of trainable scalars."""
     return sum(p.numel() for p in module.parameters() if p.requires_grad)

@@ -1,10 +1,10 @@
-"""A PCA-initialised VA aggregator: project the stride-16 effnet-lite0 layer onto its top-D directions.
+"""A PCA-initialised VA (or NA / CWA) aggregator: project the stride-16 effnet-lite0 layer onto its top-D directions.
 
 Fitted on the cached backbone features of the synthetic training renders (``posebank train`` builds the
 cache; never real or evaluation images). The directions are the eigenvectors of the uncentred second
 moment of the per-location 112-d features, which best preserve the dot products (and so the cosines)
-that matching uses. The VA's stride-16 3×3 conv gets them as its centre tap; the other layers start at
-zero. Usage:
+that matching uses. The stride-16 layer's direct 3×3 conv (VA: its projection; NA/CWA: its shortcut) gets them
+as its centre tap; the other layers start at zero (``start_as_projection``). Usage:
     python scripts/pca_init.py --data cache/data-XXXX --dim 32 --out runs/pca/pca32.pt [--export models/NAME]
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model_export.aggregators import build_aggregator
+from model_export.aggregators import build_aggregator, start_as_projection
 from model_export.backbones import build_backbone
 from model_export.checkpoint import checkpoint_config, save_checkpoint
 from model_export.export import export_model
@@ -37,6 +37,8 @@ def main() -> None:
     parser.add_argument("--dim", type=int, default=32)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--export", type=Path, default=None)
+    parser.add_argument("--aggregator", choices=("va", "na", "cwa"), default="va",
+                        help="the aggregator to initialise (NA/CWA: their shortcuts; their branches start at zero)")
     parser.add_argument("--grid", type=int, default=14, help="descriptor grid side: the --grid of the training data")
     args = parser.parse_args()
     templates = np.load(args.data / f"train_template_l{STRIDE16_LAYER}.npy", mmap_mode="r")[::2]
@@ -44,18 +46,15 @@ def main() -> None:
     values, vecs = principal_directions(np.concatenate([templates, queries]).astype(np.float32))
     energy = float(values[: args.dim].sum() / values.sum())
     backbone = build_backbone("effnet-lite0")
-    aggregator = build_aggregator("va", backbone.layer_channels, grid=args.grid, descriptor_dim=args.dim, seed=0)
-    with torch.no_grad():
-        for projection in aggregator.projections:
-            projection.weight.zero_()
-        aggregator.projections[STRIDE16_LAYER].weight[:, :, 1, 1] = torch.from_numpy(
-            np.ascontiguousarray(vecs[:, : args.dim].T)).float()
+    aggregator = build_aggregator(args.aggregator, backbone.layer_channels, grid=args.grid, descriptor_dim=args.dim,
+                                  seed=0)
+    start_as_projection(aggregator, STRIDE16_LAYER, torch.from_numpy(np.ascontiguousarray(vecs[:, : args.dim].T)))
     extra = {"init": f"PCA of the stride-16 layer, top {args.dim} directions ({energy:.1%} of the second moment), "
                      f"from {args.data.name} (synthetic training renders)"}
     save_checkpoint(args.out, aggregator, checkpoint_config(backbone, aggregator), extra=extra)
     print(f"wrote {args.out}: {extra['init']}")
     if args.export:
-        export_model("effnet-lite0", "va", args.export, weights=args.out, descriptor_dim=args.dim, backbone=backbone,
+        export_model("effnet-lite0", args.aggregator, args.export, weights=args.out, descriptor_dim=args.dim, backbone=backbone,
                      name=args.export.name)
         print(f"exported {args.export}")
 

@@ -5,7 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model_export.aggregators import build_aggregator, count_parameters, default_layer_for_none
+from model_export.aggregators import (
+    build_aggregator,
+    count_parameters,
+    default_layer_for_none,
+    direct_convs,
+    start_as_projection,
+)
 from model_export.params import parameter_counts
 
 EFFNET_CHANNELS = [24, 40, 112, 320]
@@ -38,6 +44,28 @@ def test_none_aggregator_selects_and_resizes_one_layer():
     assert torch.equal(coarse(*maps), expected)
     with pytest.raises(ValueError, match="layer"):
         build_aggregator("none", EFFNET_CHANNELS)
+
+
+@pytest.mark.parametrize("kind,scale", [("va", 1.0), ("na", 1.0), ("cwa", 0.25)])
+def test_start_as_projection_reproduces_one_projected_layer(kind, scale):
+    basis = torch.linalg.qr(torch.randn(112, 112, generator=torch.Generator().manual_seed(1)))[0]  # orthogonal
+    aggregator = start_as_projection(build_aggregator(kind, EFFNET_CHANNELS, grid=14, descriptor_dim=112), 2, basis)
+    maps = _maps()
+    with torch.no_grad():
+        out = aggregator(*maps)
+    expected = scale * torch.einsum("dc,bchw->bdhw", basis, maps[2])
+    assert torch.allclose(out, expected, atol=1e-4)
+    cosines = torch.nn.functional.cosine_similarity(out[0], out[1], dim=0)  # the untrained features' cosines
+    assert torch.allclose(cosines, torch.nn.functional.cosine_similarity(maps[2][0], maps[2][1], dim=0), atol=1e-4)
+    # the zeroed layers are not dead: their direct convs get gradient, so training can bring them in
+    aggregator.train()
+    aggregator(*_maps()).square().sum().backward()
+    for conv in direct_convs(aggregator):
+        assert conv.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="basis shape"):
+        start_as_projection(build_aggregator(kind, EFFNET_CHANNELS, grid=14, descriptor_dim=16), 2, basis)
+    with pytest.raises(ValueError, match="no per-layer convs"):
+        start_as_projection(build_aggregator("none", EFFNET_CHANNELS, layer=2), 2, basis)
 
 
 def test_inputs_are_checked():
