@@ -6,6 +6,7 @@ moment of the per-location 112-d features, which best preserve the dot products 
 that matching uses. The stride-16 layer's direct 3×3 conv (VA: its projection; NA/CWA: its shortcut) gets them
 as its centre tap; the other layers start at zero (``start_as_projection``). Usage:
     python scripts/pca_init.py --data cache/data-XXXX --dim 32 --out runs/pca/pca32.pt [--export models/NAME]
+        [--aggregator va|na|cwa] [--grid 14|28]
 """
 
 from __future__ import annotations
@@ -54,8 +55,8 @@ def main() -> None:
     save_checkpoint(args.out, aggregator, checkpoint_config(backbone, aggregator), extra=extra)
     print(f"wrote {args.out}: {extra['init']}")
     if args.export:
-        export_model("effnet-lite0", args.aggregator, args.export, weights=args.out, descriptor_dim=args.dim, backbone=backbone,
-                     name=args.export.name)
+        export_model("effnet-lite0", args.aggregator, args.export, weights=args.out, descriptor_dim=args.dim,
+                     backbone=backbone, name=args.export.name)
         print(f"exported {args.export}")
 
 
