@@ -25,30 +25,31 @@ MAX_BBOX_SCALE = 4.0
 Image.MAX_IMAGE_PIXELS = None
 
 
-def _open_header(data: bytes, what: str, max_pixels: int) -> Image.Image:
+def _open_header(data: bytes, what: str, max_pixels: int, error: type[InvalidInput] = InvalidImage) -> Image.Image:
+    """Open ``data``'s header; unreadable data raises ``error`` (the image's or the mask's code)."""
     if not data:
-        raise InvalidImage(f"{what} is empty")
+        raise error(f"{what} is empty")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
             image = Image.open(io.BytesIO(data), formats=ACCEPTED_IMAGE_FORMATS)  # reads the header only
     except UnidentifiedImageError:
-        raise InvalidImage(f"{what} is not a PNG or JPEG image") from None
+        raise error(f"{what} is not a PNG or JPEG image") from None
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
-        raise InvalidImage(f"{what} could not be read: {exc}") from None
+        raise error(f"{what} could not be read: {exc}") from None
     width, height = image.size
     if width <= 0 or height <= 0:
-        raise InvalidImage(f"{what} has zero size ({width}×{height})")
+        raise error(f"{what} has zero size ({width}×{height})")
     if width * height > max_pixels:
         raise ImageTooLarge(f"{what} is {width}×{height} = {width * height} pixels; the limit is {max_pixels}")
     return image
 
 
-def _load(image: Image.Image, what: str) -> Image.Image:
+def _load(image: Image.Image, what: str, error: type[InvalidInput] = InvalidImage) -> Image.Image:
     try:
         image.load()
     except (OSError, ValueError, SyntaxError, EOFError) as exc:  # truncated / corrupt data
-        raise InvalidImage(f"{what} is truncated or corrupt: {exc}") from None
+        raise error(f"{what} is truncated or corrupt: {exc}") from None
     return image
 
 
@@ -62,12 +63,12 @@ def decode_image(data: bytes, *, max_pixels: int) -> np.ndarray:
 
 def decode_mask(data: bytes, *, image_shape: tuple[int, int], max_pixels: int) -> np.ndarray:
     """PNG bytes → (H, W) bool of the image's size. An alpha channel is the mask if present, else gray > 0."""
-    image = _open_header(data, "mask", max_pixels)
+    image = _open_header(data, "mask", max_pixels, InvalidMask)
     if image.format != "PNG":
         raise InvalidMask("mask must be a PNG")
     if (image.height, image.width) != tuple(image_shape):
         raise InvalidMask(f"mask is {image.width}×{image.height} but the image is {image_shape[1]}×{image_shape[0]}")
-    image = _load(image, "mask")
+    image = _load(image, "mask", InvalidMask)
     if "A" in image.getbands():
         values = np.asarray(image.getchannel("A"))
     else:
