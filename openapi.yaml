@@ -68,7 +68,7 @@ paths:
                   items:
                     type: string
                   type: array
-                  description: restrict to these objects; comma list or repeated field
+                  description: 'restrict to these objects; comma list or repeated field (empty: all objects)'
                 top_k:
                   type: integer
                   maximum: 100.0
@@ -121,6 +121,7 @@ paths:
                   - type: string
                   - type: 'null'
                   title: Object Ids
+                  description: 'restrict to these objects (empty: all objects)'
                 top_k:
                   type: integer
                   maximum: 100.0

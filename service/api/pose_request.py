@@ -127,7 +127,7 @@ _MULTIPART_SCHEMA = {
         "K": {"type": "string", "description": "camera intrinsics: 9 numbers row-major, comma list or JSON",
               "example": "572.4,0,325.3,0,573.6,242.0,0,0,1"},
         "object_ids": {"type": "array", "items": {"type": "string"},
-                       "description": "restrict to these objects; comma list or repeated field"},
+                       "description": "restrict to these objects; comma list or repeated field (empty: all objects)"},
         "top_k": {"type": "integer", "minimum": 1, "maximum": inputs.MAX_TOP_K, "default": 1},
     },
 }

@@ -54,7 +54,7 @@ class PoseJsonRequest(BaseModel):
     bbox: list[float] | str | None = Field(None, description="[x, y, w, h] in pixels of the image")
     K: list[list[float]] | list[float] | str | None = Field(None, description="3×3 intrinsics or 9 numbers row-major")
     mask_base64: str | None = Field(None, description="PNG mask of the image's size, base64")
-    object_ids: list[str] | str | None = None
+    object_ids: list[str] | str | None = Field(None, description="restrict to these objects (empty: all objects)")
     top_k: int = Field(1, ge=1, le=100)
 
 
