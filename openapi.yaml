@@ -461,7 +461,8 @@ components:
           - type: string
           - type: 'null'
           title: Views
-          description: viewpoint set, e.g. upper-2 or full-2
+          description: viewpoint set, e.g. upper-2 or full-2; views × in-plane copies may not exceed max_templates_per_object
+            (20,000 by default)
         inplane_step_deg:
           anyOf:
           - type: number

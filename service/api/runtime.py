@@ -23,7 +23,7 @@ from service.api import inputs
 from service.api.errors import ObjectNotReady, QueueFull
 from service.config import Settings
 from service.engine.mesh import load_mesh
-from service.engine.viewpoints import inplane_angles, parse_views
+from service.engine.viewpoints import count_templates
 from service.errors import (
     BankMismatch,
     EmptyMesh,
@@ -214,9 +214,12 @@ class Runtime:
         if units is not None and units not in UNITS:
             raise InvalidInput(f"units must be one of {UNITS}, got {units!r}")
         views = views or self.settings.views
-        parse_views(views)
         step = float(self.settings.inplane_step_deg if inplane_step_deg is None else inplane_step_deg)
-        inplane_angles(step)
+        templates = count_templates(views, step)
+        if templates > self.settings.max_templates_per_object:
+            raise InvalidInput(f"views {views} with an in-plane step of {step:g}° make {templates} templates; the "
+                               f"limit is {self.settings.max_templates_per_object} (POSEBANK_MAX_TEMPLATES_PER_OBJECT)"
+                               f": use fewer views or a larger step")
         if self.jobs.depth >= self.settings.job_queue_size:  # refuse before doing any work
             raise QueueFull(f"the build queue is full ({self.settings.job_queue_size} jobs); retry later")
         # Parse now so a garbage file is a 422 in this response rather than a failed job later.

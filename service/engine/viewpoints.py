@@ -78,6 +78,12 @@ def inplane_angles(step_deg: float) -> np.ndarray:
     return np.arange(0.0, 360.0 - 1e-9, step_deg)
 
 
+def count_templates(views: str, inplane_step_deg: float) -> int:
+    """Templates a viewpoint set and in-plane step make (views × in-plane copies), without rendering any."""
+    hemisphere, level = parse_views(views)
+    return len(view_directions(level, hemisphere)) * len(inplane_angles(inplane_step_deg))
+
+
 def template_rotations(view_R_m2c: np.ndarray, angles_deg: np.ndarray) -> np.ndarray:
     """Poses of views × in-plane copies, view-major: index = view * len(angles) + k.
 

@@ -8,6 +8,7 @@ import pytest
 
 from service.engine.geometry import rot_z_deg
 from service.engine.viewpoints import (
+    count_templates,
     inplane_angles,
     parse_views,
     template_rotations,
@@ -82,6 +83,16 @@ def test_inplane_angles():
     angles = inplane_angles(7.0)
     assert angles[0] == 0.0 and angles[-1] == 357.0 and len(angles) == 52
     assert len(inplane_angles(120.0)) == 3 and inplane_angles(120.0)[-1] == 240.0
+
+
+def test_count_templates():
+    assert count_templates("full-1", 20.0) == 162 * 18 == 2916  # the default set
+    assert count_templates("upper-2", 360.0) == 301
+    assert count_templates("full-2", 30.0) == 642 * 12
+    with pytest.raises(InvalidInput):
+        count_templates("full-9", 20.0)
+    with pytest.raises(InvalidInput):
+        count_templates("full-1", 0.0)
 
 
 @pytest.mark.parametrize("step", [0.0, -10.0, 360.5, float("nan"), float("inf")])

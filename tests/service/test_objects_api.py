@@ -78,6 +78,7 @@ BAD_MESHES = {
     "bad views": ("m.ply", box_ply(), {"views": "sideways-9"}, 422, "invalid_input"),
     "bad units": ("m.ply", box_ply(), {"units": "furlong"}, 422, "validation_error"),
     "bad inplane": ("m.ply", box_ply(), {"inplane_step_deg": "0"}, 422, "validation_error"),
+    "too many templates": ("m.ply", box_ply(), {"views": "full-4", "inplane_step_deg": "1"}, 422, "invalid_input"),
     "empty name": ("m.ply", box_ply(), {"name": ""}, 422, "validation_error"),
 }
 
@@ -91,6 +92,16 @@ def test_bad_mesh_upload_is_4xx_and_changes_nothing(app_factory, case, tmp_path)
         assert error["code"] in ("not_a_mesh", "empty_mesh", "invalid_mesh", "zero_extent"), error
     assert client.get("/objects", headers=AUTH).json() == {"objects": []}
     assert list(client.app.state.runtime.layout.objects_dir.iterdir()) == []
+
+
+def test_template_limit_names_the_count_and_the_setting(app_factory):
+    client = app_factory(max_templates_per_object=1000)
+    error = assert_error(_mesh_upload(client, "m.ply", box_ply(), views="full-1", inplane_step_deg="20"), 422,
+                         "invalid_input")
+    assert "2916 templates" in error["message"] and "1000" in error["message"]
+    assert client.get("/objects", headers=AUTH).json() == {"objects": []}
+    created = _mesh_upload(client, "m.ply", box_ply(), views="full-1", inplane_step_deg="360")  # 162: fits
+    assert created.status_code == 202, created.text
 
 
 def test_mesh_over_size_limit_is_413(app_factory):

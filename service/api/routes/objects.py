@@ -10,6 +10,9 @@ from fastapi.responses import Response
 from service.api.deps import AdminDep, RuntimeDep
 from service.api.schemas import ErrorResponse, ObjectCreated, ObjectInfo, ObjectList
 
+VIEWS_DESCRIPTION = ("viewpoint set, e.g. upper-2 or full-2; views × in-plane copies may not exceed "
+                     "max_templates_per_object (20,000 by default)")
+
 router = APIRouter(prefix="/objects", tags=["objects"], dependencies=[AdminDep],
                    responses={401: {"model": ErrorResponse}, 403: {"model": ErrorResponse}})
 
@@ -23,7 +26,7 @@ def register_object(
     mesh: Annotated[UploadFile, File(description="PLY, OBJ, STL, GLB or GLTF; the extension picks the parser")],
     name: Annotated[str, Form(min_length=1, max_length=200)],
     units: Annotated[Literal["mm", "cm", "m"] | None, Form(description="file units; inferred if omitted")] = None,
-    views: Annotated[str | None, Form(description="viewpoint set, e.g. upper-2 or full-2")] = None,
+    views: Annotated[str | None, Form(description=VIEWS_DESCRIPTION)] = None,
     inplane_step_deg: Annotated[float | None, Form(gt=0, le=360, description="360 = no in-plane copies")] = None,
 ) -> ObjectCreated:
     record = runtime.register_object(filename=mesh.filename, stream=mesh.file, name=name, units=units, views=views,
