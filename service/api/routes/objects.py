@@ -9,9 +9,11 @@ from fastapi.responses import Response
 
 from service.api.deps import AdminDep, RuntimeDep
 from service.api.schemas import ErrorResponse, ObjectCreated, ObjectInfo, ObjectList
+from service.config import Settings
 
 VIEWS_DESCRIPTION = ("viewpoint set, e.g. upper-2 or full-2; views × in-plane copies may not exceed "
-                     "max_templates_per_object (20,000 by default)")
+                     f"max_templates_per_object ({Settings.model_fields['max_templates_per_object'].default:,} "
+                     "by default)")
 
 router = APIRouter(prefix="/objects", tags=["objects"], dependencies=[AdminDep],
                    responses={401: {"model": ErrorResponse}, 403: {"model": ErrorResponse}})
