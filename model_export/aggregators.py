@@ -11,6 +11,8 @@ Every aggregator first resizes each input layer bilinearly (align_corners=False)
   pooled, the L vectors concatenated, an MLP gives L logits (Linear(L·D→L) with weight 0 and bias 1, as the
   paper code, so the weights start uniform), softmax over layers, per-image weighted sum.
 - ``none``: no parameters; one backbone layer resized to the grid (the untrained baseline), D = its channels.
+- ``tail``: the backbone's own later blocks on one cached layer, initialised with their pretrained weights and
+  fine-tuned (:class:`BackboneTailAggregator`); D = the last block's channels.
 
 Construct with :func:`build_aggregator`; ``aggregator.constructor_args`` holds every argument needed to
 rebuild it (it goes into checkpoints and the model manifest).
@@ -18,11 +20,13 @@ rebuild it (it goes into checkpoints and the model manifest).
 
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-AGGREGATORS = ("va", "na", "cwa", "none")
+AGGREGATORS = ("va", "na", "cwa", "none", "tail")
 
 
 def _resize(feature_map: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
@@ -199,8 +203,65 @@ class SingleLayerSelector(Aggregator):
         return _resize(maps[self.layer], self.grid)
 
 
+class BackboneTailAggregator(Aggregator):
+    """The backbone's own blocks ``first_block``..``last_block`` (inclusive), trainable, on one cached layer.
+
+    Fine-tunes the end of a frozen backbone the way template-pose fine-tunes its whole backbone, while the
+    feature cache and the engine stay as they are: the cached ``input_layer`` map (the output of block
+    ``first_block − 1``) goes through copies of the pretrained blocks, so at the start the output is
+    exactly the backbone's own later layer (for effnet-lite0, blocks 5-10 take the 40-ch stride-8 map to the
+    112-ch stride-16 one: the untrained baseline's layer). Batch norm keeps its running statistics in
+    training, as the frozen backbone does. Output (B, C_last, H, W), resized to the grid.
+    """
+
+    kind = "tail"
+
+    def __init__(self, layer_channels, grid=14, descriptor_dim: int | None = None, backbone: str = "effnet-lite0",
+                 input_layer: int = 1, first_block: int = 5, last_block: int = 10):
+        from model_export.backbones import build_backbone
+
+        source = build_backbone(backbone)
+        if not 0 <= input_layer < len(source.output_blocks) or source.output_blocks[input_layer] != first_block - 1:
+            raise ValueError(f"layer {input_layer} of {backbone} is not the output of block {first_block - 1} "
+                             f"(its layers end at blocks {source.output_blocks})")
+        if not first_block <= last_block < len(source.blocks):
+            raise ValueError(f"blocks {first_block}..{last_block} are not within {backbone}'s {len(source.blocks)}")
+        blocks = copy.deepcopy(source.blocks[first_block:last_block + 1])
+        channels = int(blocks[-1]._block_args.output_filters)
+        if descriptor_dim is not None and int(descriptor_dim) != channels:
+            raise ValueError(f"blocks {first_block}..{last_block} output {channels} channels; "
+                             f"descriptor_dim {descriptor_dim} cannot differ (use --dim {channels})")
+        super().__init__(layer_channels, grid, channels)
+        self.backbone_name, self.input_layer = backbone, int(input_layer)
+        self.first_block, self.last_block = int(first_block), int(last_block)
+        self.blocks = blocks
+        for parameter in self.blocks.parameters():
+            parameter.requires_grad_(True)
+
+    @property
+    def constructor_args(self) -> dict:
+        return {**super().constructor_args, "backbone": self.backbone_name, "input_layer": self.input_layer,
+                "first_block": self.first_block, "last_block": self.last_block}
+
+    def train(self, mode: bool = True):  # noqa: D401 - nn.Module API
+        """Train the weights, but keep batch norm on its running statistics (the backbone's own)."""
+        super().train(mode)
+        for module in self.modules():
+            if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                module.eval()
+        return self
+
+    def forward(self, *maps: torch.Tensor) -> torch.Tensor:
+        """maps: L tensors → (B, C_last, H, W)."""
+        self._check_inputs(maps)
+        x = maps[self.input_layer]
+        for block in self.blocks:
+            x = block(x)
+        return _resize(x, self.grid)
+
+
 _KINDS = {"va": VanillaAggregator, "na": NonlinearAggregator, "cwa": ContextWeightedAggregator,
-          "none": SingleLayerSelector}
+          "none": SingleLayerSelector, "tail": BackboneTailAggregator}
 
 
 def default_layer_for_none(layer_strides: list[int]) -> int:
@@ -227,6 +288,8 @@ def build_aggregator(kind: str, layer_channels: list[int], grid=14, descriptor_d
             torch.manual_seed(int(seed))
         if kind == "none":
             module = SingleLayerSelector(layer_channels, grid, descriptor_dim=None, **kwargs)
+        elif kind == "tail":
+            module = BackboneTailAggregator(layer_channels, grid, descriptor_dim=descriptor_dim, **kwargs)
         else:
             module = _KINDS[kind](layer_channels, grid, 16 if descriptor_dim is None else descriptor_dim, **kwargs)
     finally:

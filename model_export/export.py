@@ -184,6 +184,8 @@ def export_model(backbone_name: str, aggregator_kind: str, out_dir: str | Path, 
             extra_args["layer"] = default_layer_for_none(backbone.layer_strides) if layer is None else layer
         elif aggregator_kind == "cwa":
             extra_args["context_hidden"] = context_hidden
+        elif aggregator_kind == "tail":
+            descriptor_dim = None  # the blocks' own output channels
         aggregator = build_aggregator(aggregator_kind, backbone.layer_channels, grid=grid,
                                       descriptor_dim=descriptor_dim, seed=seed, **extra_args)
     if list(aggregator.layer_channels) != list(backbone.layer_channels):

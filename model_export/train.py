@@ -50,7 +50,7 @@ from model_export.data import (
 
 log = logging.getLogger(__name__)
 
-TRAINABLE = ("va", "na", "cwa")
+TRAINABLE = ("va", "na", "cwa", "tail")
 MATCH_THRESHOLD = 0.2  # the paper's test-time cosine threshold (method-spec §4); training uses none
 SELECTION_METRIC = "loss"  # validation InfoNCE, lower is better
 LOG_FORMAT_VERSION = 1

@@ -183,3 +183,44 @@ def test_params_cli(capsys):
     assert main(["params", "--backbone", "effnet-lite0"]) == 0
     out = capsys.readouterr().out
     assert "cwa" in out and "166,980" in out and "71,424" in out
+
+
+def test_tail_aggregator_starts_as_the_backbones_own_layer_and_trains(get_backbone, tmp_path):
+    from export_helpers import OrtChain, assert_close
+    from model_export.checkpoint import checkpoint_config, load_checkpoint, save_checkpoint
+    from model_export.export import export_model
+
+    backbone = get_backbone("effnet-lite0")
+    image = torch.randn(2, 3, 224, 224, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        maps = backbone(image)
+    tail = build_aggregator("tail", backbone.layer_channels, grid=14, descriptor_dim=112)
+    assert tail.descriptor_dim == 112 and count_parameters(tail) > 0
+    with torch.no_grad():
+        assert torch.allclose(tail(*maps), maps[2], atol=1e-5)  # blocks 5-10 on the stride-8 map = stride-16 layer
+    # training moves the weights, batch norm keeps its running statistics, the frozen backbone is untouched
+    tail.train()
+    norms = [m for m in tail.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    assert norms and not any(m.training for m in norms)
+    running = norms[0].running_mean.clone()
+    optimiser = torch.optim.SGD(tail.parameters(), lr=0.1)
+    tail(*maps).mean().backward()
+    optimiser.step()
+    assert torch.equal(norms[0].running_mean, running)
+    with torch.no_grad():
+        moved = tail.eval()(*maps)
+        assert not torch.allclose(moved, maps[2], atol=1e-3)
+        assert torch.equal(backbone(image)[2], maps[2])
+    # a checkpoint rebuilds it, and its ONNX export reads only the stride-8 map and matches torch
+    save_checkpoint(tmp_path / "tail.pt", tail, checkpoint_config(backbone, tail))
+    loaded, _ = load_checkpoint(tmp_path / "tail.pt")
+    with torch.no_grad():
+        assert torch.allclose(loaded(*maps), moved, atol=1e-6)
+    out = export_model("effnet-lite0", "tail", tmp_path / "model", weights=tmp_path / "tail.pt", backbone=backbone)
+    chain = OrtChain(out)
+    assert [i.name for i in chain.sessions[-1].get_inputs()] == ["feat1"]
+    assert_close(chain.run(image.numpy())["descriptors"], moved.numpy(), rel=1e-4, what="tail ONNX")
+    with pytest.raises(ValueError, match="descriptor_dim"):
+        build_aggregator("tail", backbone.layer_channels, descriptor_dim=16)
+    with pytest.raises(ValueError, match="not the output of block"):
+        build_aggregator("tail", backbone.layer_channels, descriptor_dim=None, input_layer=0)
