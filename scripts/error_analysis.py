@@ -15,30 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
+from model_export import bop
+from service.engine.geometry import rotmat_to_quat
+
 BINS = [0, 15, 30, 60, 120, 181]
 AXIS_TOLERANCE_DEG = 25.0
 
 
-def rotation_axis_angle(R: np.ndarray) -> tuple[np.ndarray, float]:
-    """Unit axis and angle (degrees) of a rotation; for angles near 180° the axis comes from R + I."""
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
-    if angle > 170.0:
-        column = (R + np.eye(3))[:, int(np.argmax(np.diag(R)))]
-        return column / np.linalg.norm(column), angle
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    norm = np.linalg.norm(axis)
-    return (axis / norm if norm > 1e-9 else np.array([0.0, 0.0, 1.0])), angle
-
-
-def ground_truth(dataset: Path) -> dict[str, np.ndarray]:
-    """'scene/image/instance' → (3, 3) GT object→camera rotation."""
-    out = {}
-    for path in sorted((dataset / "test").glob("*/scene_gt.json")):
-        scene = int(path.parent.name)
-        for image, instances in json.loads(path.read_text()).items():
-            for index, instance in enumerate(instances):
-                out[f"{scene}/{int(image)}/{index}"] = np.array(instance["cam_R_m2c"], float).reshape(3, 3)
-    return out
+def rotation_axis(R: np.ndarray) -> np.ndarray:
+    """Unit axis of a rotation, from its quaternion (well defined up to 180°; identity: +z)."""
+    vector = rotmat_to_quat(R)[1:]
+    norm = np.linalg.norm(vector)
+    return vector / norm if norm > 1e-9 else np.array([0.0, 0.0, 1.0])
 
 
 def main() -> None:
@@ -49,7 +37,7 @@ def main() -> None:
     report = json.loads(args.report.read_text())
     if report["protocol"] != "bbox" or "R_m2c" not in report["queries"][0]:
         raise SystemExit("needs a bbox-protocol report with per-query rotations (posebank eval, this version)")
-    gt = ground_truth(args.dataset)
+    gt = {inst.key: inst.R_m2c for inst in bop.load_instances(args.dataset)}
     right = [q for q in report["queries"] if q["pred_obj"] == q["obj_id"]]
     print(f"{args.report.name}: {len(report['queries'])} queries, {len(right)} with the right class")
     print("| object | right class | " + " | ".join(f"{a}–{b}°" for a, b in zip(BINS[:-1], BINS[1:])) +
@@ -62,7 +50,7 @@ def main() -> None:
         for q in mine:
             if q["error_deg"] < 120:
                 continue
-            axis, _ = rotation_axis_angle(gt[q["key"]].T @ np.array(q["R_m2c"]).reshape(3, 3))
+            axis = rotation_axis(gt[q["key"]].T @ np.array(q["R_m2c"]).reshape(3, 3))
             closest = int(np.argmax(np.abs(axis)))
             if np.degrees(np.arccos(min(1.0, abs(axis[closest])))) <= AXIS_TOLERANCE_DEG:
                 about[closest] += 1
