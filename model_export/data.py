@@ -26,8 +26,8 @@ Per object:
 The frozen backbone's features of every crop are cached on disk (float16) by :func:`build_dataset`, so an
 epoch only runs the small aggregator. Each map larger than the aggregator grid is resized to the grid
 before caching with the very call the aggregators make first (bilinear, align_corners=False); maps at or
-below the grid are cached at native size and the aggregator resizes them itself, so training sees the
-same numbers as the exported graph, up to float16 rounding.
+below the grid, and the ``native_layers`` of the config, are cached at native size and the aggregator
+resizes them itself, so training sees the same numbers as the exported graph, up to float16 rounding.
 """
 
 from __future__ import annotations
@@ -514,9 +514,10 @@ def nearest_template(R_query: np.ndarray, R_templates: np.ndarray) -> tuple[int,
 # ------------------------------------------------------------------------------------------------ features
 class BackboneFeatures:
     """The frozen backbone as ONNX Runtime runs it in the service (its exported ``backbone.onnx``), with
-    the maps larger than the aggregator grid resized to the grid exactly as the aggregators do first."""
+    the maps larger than the aggregator grid resized to the grid exactly as the aggregators do first, except
+    the ``native_layers``, which keep their own resolution."""
 
-    def __init__(self, model_dir: Path, grid: int, threads: int = 2):
+    def __init__(self, model_dir: Path, grid: int, threads: int = 2, native_layers: tuple[int, ...] = ()):
         import onnxruntime as ort
 
         self.manifest = json.loads((Path(model_dir) / "manifest.json").read_text())
@@ -530,15 +531,19 @@ class BackboneFeatures:
         self.std = np.asarray(self.manifest["normalization"]["std"], np.float32)
         self.input_size = int(self.manifest["input_size"])
         size = self.input_size
+        channels_strides = list(zip(self.manifest["backbone_layers"]["channels"],
+                                    self.manifest["backbone_layers"]["strides"]))
+        unknown = [layer for layer in native_layers if not 0 <= layer < len(channels_strides)]
+        if unknown:
+            raise ValueError(f"native layers {unknown}: the backbone has layers 0..{len(channels_strides) - 1}")
         self.layer_shapes = []
-        for channels, stride in zip(self.manifest["backbone_layers"]["channels"],
-                                    self.manifest["backbone_layers"]["strides"]):
+        for layer, (channels, stride) in enumerate(channels_strides):
             native = int(round(size / stride))
-            side = min(native, grid)
+            side = native if layer in native_layers else min(native, grid)
             self.layer_shapes.append((int(channels), side, side))
 
     def __call__(self, crops: np.ndarray, batch_size: int = 32) -> list[np.ndarray]:
-        """(N, S, S, 3) uint8 → per layer (N, C, h, w) float16 (h = min(native, grid))."""
+        """(N, S, S, 3) uint8 → per layer (N, C, h, w) float16 (h = min(native, grid), or native for ``native_layers``)."""
         import torch
 
         from model_export.aggregators import _resize
@@ -548,7 +553,7 @@ class BackboneFeatures:
             x = (crops[start : start + batch_size].astype(np.float32) / 255.0 - self.mean) / self.std
             maps = self.session.run(None, {self.manifest["input_name"]: np.ascontiguousarray(x.transpose(0, 3, 1, 2))})
             for index, feature_map in enumerate(maps):
-                if feature_map.shape[-1] > self.grid[-1]:
+                if feature_map.shape[-1] > self.layer_shapes[index][-1]:
                     feature_map = _resize(torch.from_numpy(feature_map), self.grid).numpy()
                 outputs[index].append(feature_map.astype(np.float16))
         return [np.concatenate(o) for o in outputs]
@@ -590,10 +595,13 @@ class DataConfig:
     version: int = DATA_VERSION
     query_lights: str = "fixed"  # "fixed": the templates' rig; "random": random_light_rig per query
     query_appearance: str = "same"  # "same": the template's colours; "perturbed": perturbed_appearance per object
+    # layers cached at their own resolution even where it is finer than the grid (an aggregator that reads
+    # them, like "tail", then sees the backbone's map itself; the others resize it to the grid as before)
+    native_layers: tuple[int, ...] = ()
 
     def key(self, backbone_hash: str) -> str:
         fields = asdict(self)
-        for name, default in (("query_lights", "fixed"), ("query_appearance", "same")):
+        for name, default in (("query_lights", "fixed"), ("query_appearance", "same"), ("native_layers", ())):
             if fields[name] == default:  # keeps the keys of datasets cached before the option existed
                 del fields[name]
         text = json.dumps({**fields, "backbone_hash": backbone_hash}, sort_keys=True)
@@ -767,7 +775,7 @@ def build_dataset(config: DataConfig, cache_dir: str | Path = "cache", backbone_
     started = time.perf_counter()
     sources = training_object_sources(config.objects, config.seed)
     train_sources, val_sources = split_objects(sources, config.val_objects, config.seed)
-    features = BackboneFeatures(model_dir, config.grid)
+    features = BackboneFeatures(model_dir, config.grid, native_layers=tuple(config.native_layers))
     backgrounds = BackgroundSource()
     worker = RenderWorker(backend=render_backend)
     try:

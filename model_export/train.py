@@ -416,6 +416,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     data.add_argument("--grid", type=int, default=defaults.grid,
                       help="descriptor grid side (default 14 = the stride-16 layer's own; 28 keeps the stride-8 "
                            "layer at its resolution)")
+    data.add_argument("--native-layers", default="", metavar="L[,L...]",
+                      help="backbone layers cached at their own resolution, not resized to the grid (e.g. 1 for "
+                           "--aggregator tail on the 14x14 grid: the stride-8 map it starts from)")
     data.add_argument("--data-seed", type=int, default=defaults.seed, help="object choice / rendering seed")
     data.add_argument("--query-appearance", choices=QUERY_APPEARANCES, default=defaults.query_appearance,
                       help="query colours: the template's (same) or perturbed_appearance's per object (perturbed)")
@@ -435,7 +438,8 @@ def data_config(args: argparse.Namespace, input_size: int) -> DataConfig:
                       val_queries_per_object=args.val_queries_per_object, views=args.views,
                       inplane_step_deg=args.inplane_step, val_inplane_step_deg=args.val_inplane_step,
                       render_size=args.render_size, crop_size=input_size, grid=args.grid, seed=args.data_seed,
-                      query_lights=args.query_lights, query_appearance=args.query_appearance)
+                      query_lights=args.query_lights, query_appearance=args.query_appearance,
+                      native_layers=tuple(int(x) for x in args.native_layers.split(",") if x.strip()))
 
 
 def main(args: argparse.Namespace) -> int:

@@ -216,6 +216,29 @@ def test_grid_option_reaches_the_dataset_and_its_key():
     fine = data_config(parser.parse_args(["--aggregator", "va", "--out", "x", "--grid", "28"]), 224)
     assert default == DataConfig() and fine.grid == 28
     assert fine.key("h") != default.key("h")
+    native = data_config(parser.parse_args(["--aggregator", "tail", "--out", "x", "--native-layers", "1"]), 224)
+    assert native.native_layers == (1,) and native.key("h") not in {default.key("h"), fine.key("h")}
+
+
+def test_native_layers_keep_their_resolution_and_resize_to_the_same_numbers():
+    from model_export.aggregators import _resize
+    from model_export.data import BackboneFeatures
+
+    shipped = Path(__file__).resolve().parents[2] / "models" / "effnet-lite0-va"  # a backbone with every layer
+    crops = np.random.default_rng(0).integers(0, 256, (2, 224, 224, 3), dtype=np.uint8)
+    pooled = BackboneFeatures(shipped, 14, threads=1)(crops)
+    features = BackboneFeatures(shipped, 14, threads=1, native_layers=(1,))
+    native = features(crops)
+    assert features.layer_shapes[1] == (40, 28, 28) and native[1].shape == (2, 40, 28, 28)
+    assert pooled[1].shape == (2, 40, 14, 14)
+    assert len(native) == len(pooled) == 4
+    for layer in (0, 2, 3):
+        assert np.array_equal(native[layer], pooled[layer])
+    # an aggregator resizes the native map itself, to what the pooled cache held (up to float16 rounding)
+    resized = _resize(torch.from_numpy(native[1].astype(np.float32)), (14, 14)).numpy()
+    np.testing.assert_allclose(resized, pooled[1].astype(np.float32), atol=2e-2, rtol=1e-2)
+    with pytest.raises(ValueError, match="native layers"):
+        BackboneFeatures(shipped, 14, native_layers=(7,))
 
 
 def test_perturbed_appearance_changes_colours_smoothly_and_keeps_the_shape():
