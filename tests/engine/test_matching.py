@@ -93,6 +93,10 @@ def test_exact_scores_equal_reference(threshold):
     assert fast.shape == (n,) and fast.dtype == np.float32
     np.testing.assert_allclose(fast, slow, atol=1e-5)
     assert fast[3] == 0.0
+    rows = np.array([7, 3, 5, 5, 0])  # scored in place, in this order, repeats allowed
+    picked = exact_scores(query.reshape(-1, D), desc.reshape(n, -1, D), masks.reshape(n, -1), threshold, rows)
+    assert picked.shape == (5,) and picked.dtype == np.float32
+    np.testing.assert_allclose(picked, slow[rows], atol=1e-5)
 
 
 def test_exact_scores_accepts_float16_descriptors():
@@ -241,6 +245,29 @@ def test_shortlist_keeps_candidates_of_every_object():
     assert len(np.unique(rows)) == len(rows)
     only_mid = np.concatenate(shortlist_rows(query, index, [1], shortlist=50, exact_per_object=5))
     assert set(index.template_object[only_mid]) == {1}
+
+
+def test_shortlist_ranks_objects_of_any_sizes_together_as_one_at_a_time():
+    """The stages rank all objects in one array; banks of different sizes (padded) and small banks (fine
+    score of everything) must give what ranking each object on its own gives."""
+    rng = np.random.default_rng(23)
+    index, raw = make_index(rng, sizes=(("big", 600), ("small", 40), ("mid", 450)), d=32)
+    shortlist, keep = 50, 6
+    for trial in range(5):
+        query = random_descriptors(rng, 1, d=32)[0]
+        got = shortlist_rows(query, index, [2, 0, 1], shortlist=shortlist, exact_per_object=keep)
+        for rows, slot in zip(got, [2, 0, 1]):
+            entry = index.objects[slot]
+            desc, masks = raw[entry.object_id]
+            basis = index.bases[slot]
+            # the stages' scores from their definitions: pooled cells on the first 16 / all 32 directions
+            pooled = coarse_template_vectors(desc, masks, FINE_STAGE.cells, basis).reshape(len(desc), -1, 32)
+            cells = coarse_query_vector(query, FINE_STAGE.cells, basis).reshape(-1, 32)
+            coarse = np.einsum("ncd,cd->n", pooled[..., :COARSE_STAGE.dim], cells[:, :COARSE_STAGE.dim])
+            fine = np.einsum("ncd,cd->n", pooled, cells)
+            candidates = np.argsort(-coarse)[:shortlist] if len(desc) > 2 * shortlist else np.arange(len(desc))
+            expected = candidates[np.argsort(-fine[candidates])[:keep]]
+            assert rows.tolist() == (entry.start + expected).tolist(), (trial, entry.object_id)
 
 
 @pytest.mark.parametrize("int4_coarse", [False, True])
