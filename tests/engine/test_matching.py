@@ -251,10 +251,18 @@ def test_shortlist_ranks_objects_of_any_sizes_together_as_one_at_a_time():
     """The stages rank all objects in one array; banks of different sizes (padded) and small banks (fine
     score of everything) must give what ranking each object on its own gives."""
     rng = np.random.default_rng(23)
-    index, raw = make_index(rng, sizes=(("big", 600), ("small", 40), ("mid", 450)), d=32)
+    common = random_descriptors(rng, 1, d=32)[0]
+    raw, banks = {}, []
+    for object_id, n in (("big", 600), ("small", 40), ("mid", 450)):
+        # descriptors around a shared direction: a query opposite to it scores every template below zero,
+        # so a padding that ranked anywhere but last would be picked
+        desc = l2_normalise(random_descriptors(rng, n, d=32) + 2 * common).astype(np.float32)
+        raw[object_id] = (desc, random_masks(rng, n))
+        banks.append((object_id, object_id, prepare_bank(*raw[object_id])))
+    index = BankIndex.build(banks)
     shortlist, keep = 50, 6
-    for trial in range(5):
-        query = random_descriptors(rng, 1, d=32)[0]
+    for trial in range(6):
+        query = l2_normalise(random_descriptors(rng, 1, d=32)[0] + 2 * common * (-1) ** trial).astype(np.float32)
         got = shortlist_rows(query, index, [2, 0, 1], shortlist=shortlist, exact_per_object=keep)
         for rows, slot in zip(got, [2, 0, 1]):
             entry = index.objects[slot]
