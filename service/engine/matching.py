@@ -334,49 +334,34 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
                    exact_per_object: int) -> list[np.ndarray]:
     """Rows worth scoring exactly, one array per slot, best fine score first: per object, ``shortlist`` by
     the coarse stage, then ``exact_per_object`` of those by the fine stage (see the module docstring).
-    Objects with at most twice ``shortlist`` templates get the fine score of every template.
-
-    The objects are ranked together, as rows of one (objects × templates) array: a numpy call per object
-    and stage cost more than the ranking itself."""
+    Objects with at most ``exact_per_object`` templates pass whole; objects with at most twice
+    ``shortlist`` get the fine score of every template (reading rows in order beats gathering them)."""
     # Every object's query vectors from one matmul against the stacked bases, not one per object.
     projected = cell_means(query, FINE_STAGE.cells).reshape(-1, query.shape[-1]) @ index.stacked_bases
-    coarse_vectors = [projected[:, start:split].ravel() for (start, _), split in zip(index.basis_columns,
-                                                                                     index.coarse_ends)]
+    coarse_by_slot = None
     if index.coarse_gemv is not None:  # every object's coarse scores in one ORT call
-        coarse_by_slot = index.coarse_gemv(coarse_vectors)
-    else:
-        coarse_by_slot = {slot: index.coarse[index.objects[slot].start:][:index.objects[slot].count]
-                          @ coarse_vectors[slot] for slot in slots}
-    picked = {}
-    large = [slot for slot in slots if index.objects[slot].count > 2 * shortlist]
-    if large:
-        counts = [index.objects[slot].count for slot in large]
-        coarse = np.full((len(large), max(counts)), -np.inf, np.float32)  # padding ranks last
-        for row, slot in zip(coarse, large):
-            row[:len(coarse_by_slot[slot])] = coarse_by_slot[slot]
-        local = np.argpartition(-coarse, shortlist - 1, axis=1)[:, :shortlist]
-        picked.update(zip(large, _fine_best(index, projected, large, local, np.take_along_axis(coarse, local, 1),
-                                            exact_per_object)))
+        coarse_by_slot = index.coarse_gemv([projected[:, start:split].ravel()
+                                            for (start, _), split in zip(index.basis_columns, index.coarse_ends)])
+    picked = []
     for slot in slots:
-        if slot not in picked:
-            local = np.arange(index.objects[slot].count)[None]
-            picked[slot] = _fine_best(index, projected, [slot], local, coarse_by_slot[slot][None],
-                                      exact_per_object)[0]
-    return [picked[slot] for slot in slots]
-
-
-def _fine_best(index: BankIndex, projected: np.ndarray, slots: list[int], local: np.ndarray, coarse: np.ndarray,
-               keep: int) -> list[np.ndarray]:
-    """The fine stage for candidates ``local`` (S, n) (indices within each slot's bank) with coarse scores
-    ``coarse`` (S, n): per slot, the rows of its best ``keep`` fine scores, best first."""
-    starts = np.array([index.objects[slot].start for slot in slots])
-    extra = np.stack([projected[:, index.coarse_ends[slot]:index.basis_columns[slot][1]].ravel() for slot in slots])
-    rows = starts[:, None] + local
-    fine = coarse + np.einsum("snk,sk->sn", index.fine_extra[rows], extra)
-    keep = min(keep, fine.shape[1])
-    best = np.argpartition(-fine, keep - 1, axis=1)[:, :keep]
-    best = np.take_along_axis(best, np.argsort(-np.take_along_axis(fine, best, 1), axis=1, kind="stable"), 1)
-    return list(np.take_along_axis(rows, best, 1))
+        start, stop = index.basis_columns[slot]
+        split = index.coarse_ends[slot]
+        extra_vector = projected[:, split:stop].ravel()  # ravel copies: a contiguous vector for the BLAS call
+        entry = index.objects[slot]
+        whole = slice(entry.start, entry.start + entry.count)
+        if coarse_by_slot is not None:
+            coarse = coarse_by_slot[slot]
+        else:
+            coarse = index.coarse[whole] @ projected[:, start:split].ravel()
+        if entry.count > 2 * shortlist:
+            local = _best(coarse, shortlist)
+            fine = coarse[local] + index.fine_extra[entry.start + local] @ extra_vector
+        else:
+            local = np.arange(entry.count)
+            fine = coarse + index.fine_extra[whole] @ extra_vector
+        keep = _best(fine, min(exact_per_object, len(fine)))
+        picked.append(entry.start + local[keep[np.argsort(-fine[keep], kind="stable")]])
+    return picked
 
 
 def _exact(query: np.ndarray, index: BankIndex, rows: np.ndarray, threshold: float) -> np.ndarray:
