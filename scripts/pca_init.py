@@ -1,17 +1,19 @@
-"""A PCA-initialised VA (or NA / CWA) aggregator: project the stride-16 effnet-lite0 layer onto its top-D directions.
+"""A PCA-initialised VA (or NA / CWA) aggregator: project the backbone's stride-16 layer onto its top-D directions.
 
 Fitted on the cached backbone features of the synthetic training renders (``posebank train`` builds the
 cache; never real or evaluation images). The directions are the eigenvectors of the uncentred second
-moment of the per-location 112-d features, which best preserve the dot products (and so the cosines)
+moment of the per-location features (112-d for effnet-lite0), which best preserve the dot products (and so the cosines)
 that matching uses. The stride-16 layer's direct 3×3 conv (VA: its projection; NA/CWA: its shortcut) gets them
 as its centre tap; the other layers start at zero (``start_as_projection``). Usage:
     python scripts/pca_init.py --data cache/data-XXXX --dim 32 --out runs/pca/pca32.pt [--export models/NAME]
         [--aggregator va|na|cwa] [--grid 14|28]
+The backbone is the one the cache was built with (its ``meta.json``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +48,8 @@ def main() -> None:
     queries = np.load(args.data / f"train_query_l{STRIDE16_LAYER}.npy", mmap_mode="r")[::2]
     values, vecs = principal_directions(np.concatenate([templates, queries]).astype(np.float32))
     energy = float(values[: args.dim].sum() / values.sum())
-    backbone = build_backbone("effnet-lite0")
+    backbone_name = json.loads((args.data / "meta.json").read_text())["backbone"]
+    backbone = build_backbone(backbone_name)
     aggregator = build_aggregator(args.aggregator, backbone.layer_channels, grid=args.grid, descriptor_dim=args.dim,
                                   seed=0)
     start_as_projection(aggregator, STRIDE16_LAYER, torch.from_numpy(np.ascontiguousarray(vecs[:, : args.dim].T)))
@@ -55,7 +58,7 @@ def main() -> None:
     save_checkpoint(args.out, aggregator, checkpoint_config(backbone, aggregator), extra=extra)
     print(f"wrote {args.out}: {extra['init']}")
     if args.export:
-        export_model("effnet-lite0", args.aggregator, args.export, weights=args.out, descriptor_dim=args.dim,
+        export_model(backbone_name, args.aggregator, args.export, weights=args.out, descriptor_dim=args.dim,
                      backbone=backbone, name=args.export.name)
         print(f"exported {args.export}")
 
