@@ -543,7 +543,8 @@ class BackboneFeatures:
             self.layer_shapes.append((int(channels), side, side))
 
     def __call__(self, crops: np.ndarray, batch_size: int = 32) -> list[np.ndarray]:
-        """(N, S, S, 3) uint8 → per layer (N, C, h, w) float16 (h = min(native, grid), or native for ``native_layers``)."""
+        """(N, S, S, 3) uint8 → per layer (N, C, h, w) float16: h = min(native, grid), or native for
+        ``native_layers``."""
         import torch
 
         from model_export.aggregators import _resize

@@ -378,6 +378,11 @@ def _write_json(path: Path, payload: dict) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ CLI
+def _layer_list(text: str) -> tuple[int, ...]:
+    """'1' or '0,1' → (1,) / (0, 1); argparse turns the ValueError into a usage error."""
+    return tuple(int(part) for part in text.split(",") if part.strip())
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = DataConfig()
     parser.add_argument("--backbone", default="effnet-lite0", help="frozen backbone (default effnet-lite0)")
@@ -416,7 +421,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     data.add_argument("--grid", type=int, default=defaults.grid,
                       help="descriptor grid side (default 14 = the stride-16 layer's own; 28 keeps the stride-8 "
                            "layer at its resolution)")
-    data.add_argument("--native-layers", default="", metavar="L[,L...]",
+    data.add_argument("--native-layers", type=_layer_list, default=(), metavar="L[,L...]",
                       help="backbone layers cached at their own resolution, not resized to the grid (e.g. 1 for "
                            "--aggregator tail on the 14x14 grid: the stride-8 map it starts from)")
     data.add_argument("--data-seed", type=int, default=defaults.seed, help="object choice / rendering seed")
@@ -439,7 +444,7 @@ def data_config(args: argparse.Namespace, input_size: int) -> DataConfig:
                       inplane_step_deg=args.inplane_step, val_inplane_step_deg=args.val_inplane_step,
                       render_size=args.render_size, crop_size=input_size, grid=args.grid, seed=args.data_seed,
                       query_lights=args.query_lights, query_appearance=args.query_appearance,
-                      native_layers=tuple(int(x) for x in args.native_layers.split(",") if x.strip()))
+                      native_layers=args.native_layers)
 
 
 def main(args: argparse.Namespace) -> int:

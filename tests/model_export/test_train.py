@@ -218,6 +218,8 @@ def test_grid_option_reaches_the_dataset_and_its_key():
     assert fine.key("h") != default.key("h")
     native = data_config(parser.parse_args(["--aggregator", "tail", "--out", "x", "--native-layers", "1"]), 224)
     assert native.native_layers == (1,) and native.key("h") not in {default.key("h"), fine.key("h")}
+    with pytest.raises(SystemExit):  # a usage error, not a traceback
+        parser.parse_args(["--aggregator", "tail", "--out", "x", "--native-layers", "1,x"])
 
 
 def test_native_layers_keep_their_resolution_and_resize_to_the_same_numbers():
