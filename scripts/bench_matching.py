@@ -17,7 +17,7 @@ import numpy as np
 from service.config import Settings
 from service.engine import matching
 from service.engine.matching import BankIndex, l2_normalise, match, prepare_bank
-from service.engine.viewpoints import parse_views, view_directions
+from service.engine.viewpoints import count_templates
 
 
 def synthetic_index(objects: int, templates: int, dim: int, rng, int4_coarse: bool = True,
@@ -67,8 +67,7 @@ def main() -> None:
     dim = args.dim or json.loads((settings.model / "manifest.json").read_text())["descriptor_dim"]
     rng = np.random.default_rng(0)
     copies = int(round(360 / settings.inplane_step_deg))
-    hemisphere, level = parse_views(settings.views)
-    default_set = len(view_directions(level, hemisphere)) * copies
+    default_set = count_templates(settings.views, settings.inplane_step_deg)
     print(f"14x14x{dim} descriptors, shortlist={settings.shortlist}/object, "
           f"exact={settings.exact_per_object}/object on {settings.exact_objects} objects, "
           f"in-plane copies={copies}, default set {settings.views} = {default_set}, "

@@ -1,13 +1,13 @@
-"""A PCA-initialised VA (or NA / CWA) aggregator: project the backbone's stride-16 layer onto its top-D directions.
+"""A PCA-initialised VA, NA or CWA: project the backbone's stride-16 layer onto its top-D directions.
 
 Fitted on the cached backbone features of the synthetic training renders (``posebank train`` builds the
 cache; never real or evaluation images). The directions are the eigenvectors of the uncentred second
-moment of the per-location features (112-d for effnet-lite0), which best preserve the dot products (and so the cosines)
-that matching uses. The stride-16 layer's direct 3×3 conv (VA: its projection; NA/CWA: its shortcut) gets them
+moment of the per-location features (112-d for effnet-lite0), which best preserve the dot products (and so
+the cosines) that matching uses. The stride-16 layer's direct 3×3 conv (VA: its projection; NA/CWA: its shortcut) gets them
 as its centre tap; the other layers start at zero (``start_as_projection``). Usage:
     python scripts/pca_init.py --data cache/data-XXXX --dim 32 --out runs/pca/pca32.pt [--export models/NAME]
         [--aggregator va|na|cwa] [--grid 14|28]
-The backbone is the one the cache was built with (its ``meta.json``).
+The backbone, and by default the grid, are the ones the cache was built with (its ``meta.json``).
 """
 
 from __future__ import annotations
@@ -42,16 +42,18 @@ def main() -> None:
     parser.add_argument("--export", type=Path, default=None)
     parser.add_argument("--aggregator", choices=("va", "na", "cwa"), default="va",
                         help="the aggregator to initialise (NA/CWA: their shortcuts; their branches start at zero)")
-    parser.add_argument("--grid", type=int, default=14, help="descriptor grid side: the --grid of the training data")
+    parser.add_argument("--grid", type=int, default=None,
+                        help="descriptor grid side (default: the cache's; the directions do not depend on it)")
     args = parser.parse_args()
     templates = np.load(args.data / f"train_template_l{STRIDE16_LAYER}.npy", mmap_mode="r")[::2]
     queries = np.load(args.data / f"train_query_l{STRIDE16_LAYER}.npy", mmap_mode="r")[::2]
     values, vecs = principal_directions(np.concatenate([templates, queries]).astype(np.float32))
     energy = float(values[: args.dim].sum() / values.sum())
-    backbone_name = json.loads((args.data / "meta.json").read_text())["backbone"]
+    meta = json.loads((args.data / "meta.json").read_text())
+    backbone_name = meta["backbone"]
     backbone = build_backbone(backbone_name)
-    aggregator = build_aggregator(args.aggregator, backbone.layer_channels, grid=args.grid, descriptor_dim=args.dim,
-                                  seed=0)
+    grid = meta["config"]["grid"] if args.grid is None else args.grid
+    aggregator = build_aggregator(args.aggregator, backbone.layer_channels, grid=grid, descriptor_dim=args.dim, seed=0)
     start_as_projection(aggregator, STRIDE16_LAYER, torch.from_numpy(np.ascontiguousarray(vecs[:, : args.dim].T)))
     extra = {"init": f"PCA of the stride-16 layer, top {args.dim} directions ({energy:.1%} of the second moment), "
                      f"from {args.data.name} (synthetic training renders)"}

@@ -247,15 +247,15 @@ def test_shortlist_keeps_candidates_of_every_object():
     assert set(index.template_object[only_mid]) == {1}
 
 
-def test_shortlist_ranks_objects_of_any_sizes_together_as_one_at_a_time():
-    """The stages rank all objects in one array; banks of different sizes (padded) and small banks (fine
-    score of everything) must give what ranking each object on its own gives."""
+def test_shortlist_equals_the_stage_definitions_for_banks_of_any_size():
+    """Per object, the shortlist is what the stages' definitions give: the coarse top ``shortlist`` (or, for a
+    bank of at most twice that, every template), then the fine top ``exact_per_object``, best first."""
     rng = np.random.default_rng(23)
     common = random_descriptors(rng, 1, d=32)[0]
     raw, banks = {}, []
     for object_id, n in (("big", 600), ("small", 40), ("mid", 450)):
-        # descriptors around a shared direction: a query opposite to it scores every template below zero,
-        # so a padding that ranked anywhere but last would be picked
+        # descriptors around a shared direction; queries alternate along and against it, so the scores are
+        # all above or all below zero (an implementation that confused a missing score with 0 would fail)
         desc = l2_normalise(random_descriptors(rng, n, d=32) + 2 * common).astype(np.float32)
         raw[object_id] = (desc, random_masks(rng, n))
         banks.append((object_id, object_id, prepare_bank(*raw[object_id])))
