@@ -142,19 +142,14 @@ def exact_scores(query: np.ndarray, descriptors: np.ndarray, masks: np.ndarray, 
     Args:
         query: (P, D) float32 L2-normalised.
         descriptors: (N, P, D) L2-normalised (any float dtype). masks: (N, P) bool.
-        rows: score only these templates, in this order (None: all). Each row is read in place:
-            gathering them first would copy ~90 KB per template, which costs more than the arithmetic.
+        rows: score only these templates, in this order (None: all).
 
     Returns:
         (N,) or (len(rows),) float32 scores.
     """
-    if rows is None:
-        cos = np.einsum("npd,pd->np", descriptors.astype(np.float32, copy=False), query, optimize=True)
-    else:
-        cos = np.empty((len(rows), descriptors.shape[1]), np.float32)
-        for out, row in zip(cos, rows):
-            np.einsum("pd,pd->p", descriptors[row], query, out=out)
-        masks = masks[rows]
+    if rows is not None:
+        descriptors, masks = descriptors[rows], masks[rows]
+    cos = np.einsum("npd,pd->np", descriptors.astype(np.float32, copy=False), query, optimize=True)
     kept = np.where((cos > threshold) & masks, cos, 0.0)
     counts = np.maximum(masks.sum(axis=1), 1)
     return (kept.sum(axis=1) / counts).astype(np.float32)
