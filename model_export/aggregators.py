@@ -10,6 +10,8 @@ Every aggregator first resizes each input layer bilinearly (align_corners=False)
 - ``cwa`` (context-aware weighted aggregation, Arch. c): NA's extractors; each layer's D-map is average-
   pooled, the L vectors concatenated, an MLP gives L logits (Linear(L·D→L) with weight 0 and bias 1, as the
   paper code, so the weights start uniform), softmax over layers, per-image weighted sum.
+- VA, NA and CWA read every backbone layer unless given ``layers`` (a subset, e.g. up to stride 16 so the
+  exported backbone stops there).
 - ``none``: no parameters; one backbone layer resized to the grid (the untrained baseline), D = its channels.
 - ``tail``: the backbone's own later blocks on one cached layer, initialised with their pretrained weights and
   fine-tuned (:class:`BackboneTailAggregator`); D = the last block's channels.
@@ -67,21 +69,55 @@ class Aggregator(nn.Module):
                                  f"got {tuple(feature_map.shape)}")
 
 
-class VanillaAggregator(Aggregator):
-    """Sum over layers of a 3×3 conv C_l → D (no bias, like the paper's convs). Output (B, D, H, W)."""
+def _read_layers(layer_channels: list[int], layers) -> list[int]:
+    """The backbone layers an aggregator reads: ``None`` = all, else distinct in-range indices, ascending."""
+    count = len(layer_channels)
+    if layers is None:
+        return list(range(count))
+    chosen = sorted({int(i) for i in layers})
+    if not chosen or len(chosen) != len(list(layers)) or chosen[0] < 0 or chosen[-1] >= count:
+        raise ValueError(f"layers must be distinct indices into the backbone's {count} layers, got {list(layers)}")
+    return chosen
+
+
+class LayerSubsetAggregator(Aggregator):
+    """Base of VA/NA/CWA: reads the backbone layers ``layers`` (default all), ignores the others.
+
+    Unread layers are still passed in (the cache and the backbone graph give all of them), so export drops
+    them from the aggregator graph's inputs and prunes the backbone after the last layer read; reading only
+    up to stride 16 skips the backbone's stride-32 stage.
+    """
+
+    def __init__(self, layer_channels, grid, descriptor_dim, layers=None):
+        super().__init__(layer_channels, grid, descriptor_dim)
+        self.layers = _read_layers(self.layer_channels, layers)
+
+    @property
+    def constructor_args(self) -> dict:
+        args = super().constructor_args
+        if len(self.layers) != len(self.layer_channels):  # all layers: the args (and manifests) as before
+            args["layers"] = list(self.layers)
+        return args
+
+    def _read(self, maps) -> list[torch.Tensor]:
+        self._check_inputs(maps)
+        return [maps[i] for i in self.layers]
+
+
+class VanillaAggregator(LayerSubsetAggregator):
+    """Sum over the layers read of a 3×3 conv C_l → D (no bias, like the paper's convs). Output (B, D, H, W)."""
 
     kind = "va"
 
-    def __init__(self, layer_channels, grid=14, descriptor_dim=16):
-        super().__init__(layer_channels, grid, descriptor_dim)
+    def __init__(self, layer_channels, grid=14, descriptor_dim=16, layers=None):
+        super().__init__(layer_channels, grid, descriptor_dim, layers)
         self.projections = nn.ModuleList(
-            nn.Conv2d(c, self.descriptor_dim, 3, padding=1, bias=False) for c in self.layer_channels)
+            nn.Conv2d(self.layer_channels[i], self.descriptor_dim, 3, padding=1, bias=False) for i in self.layers)
 
     def forward(self, *maps: torch.Tensor) -> torch.Tensor:
         """maps: L tensors (B, C_l, h_l, w_l) → (B, D, H, W)."""
-        self._check_inputs(maps)
         out = None
-        for feature_map, projection in zip(maps, self.projections):
+        for feature_map, projection in zip(self._read(maps), self.projections):
             term = projection(_resize(feature_map, self.grid))
             out = term if out is None else out + term
         return out
@@ -110,19 +146,19 @@ class BottleneckExtractor(nn.Module):
         return branch + self.shortcut(x)
 
 
-class NonlinearAggregator(Aggregator):
-    """Sum over layers of a :class:`BottleneckExtractor`. Output (B, D, H, W)."""
+class NonlinearAggregator(LayerSubsetAggregator):
+    """Sum over the layers read of a :class:`BottleneckExtractor`. Output (B, D, H, W)."""
 
     kind = "na"
 
-    def __init__(self, layer_channels, grid=14, descriptor_dim=16):
-        super().__init__(layer_channels, grid, descriptor_dim)
-        self.extractors = nn.ModuleList(BottleneckExtractor(c, self.descriptor_dim) for c in self.layer_channels)
+    def __init__(self, layer_channels, grid=14, descriptor_dim=16, layers=None):
+        super().__init__(layer_channels, grid, descriptor_dim, layers)
+        self.extractors = nn.ModuleList(
+            BottleneckExtractor(self.layer_channels[i], self.descriptor_dim) for i in self.layers)
 
     def layer_descriptors(self, maps) -> list[torch.Tensor]:
-        """L maps → L extracted (B, D, H, W) maps."""
-        self._check_inputs(maps)
-        return [extractor(_resize(m, self.grid)) for m, extractor in zip(maps, self.extractors)]
+        """L maps → one extracted (B, D, H, W) map per layer read."""
+        return [extractor(_resize(m, self.grid)) for m, extractor in zip(self._read(maps), self.extractors)]
 
     def forward(self, *maps: torch.Tensor) -> torch.Tensor:
         """maps: L tensors (B, C_l, h_l, w_l) → (B, D, H, W)."""
@@ -142,12 +178,11 @@ class ContextWeightedAggregator(NonlinearAggregator):
 
     kind = "cwa"
 
-    def __init__(self, layer_channels, grid=14, descriptor_dim=16, context_hidden: int = 0):
-        super().__init__(layer_channels, grid, descriptor_dim)
+    def __init__(self, layer_channels, grid=14, descriptor_dim=16, context_hidden: int = 0, layers=None):
+        super().__init__(layer_channels, grid, descriptor_dim, layers)
         self.context_hidden = int(context_hidden)
-        layers = len(self.layer_channels)
-        context_dim = layers * self.descriptor_dim
-        final = nn.Linear(self.context_hidden or context_dim, layers)
+        context_dim = len(self.layers) * self.descriptor_dim
+        final = nn.Linear(self.context_hidden or context_dim, len(self.layers))
         nn.init.zeros_(final.weight)
         nn.init.ones_(final.bias)
         if self.context_hidden:
@@ -278,7 +313,8 @@ def build_aggregator(kind: str, layer_channels: list[int], grid=14, descriptor_d
     """Build an aggregator from its constructor args (the manifest's ``aggregator_args``).
 
     kind: one of :data:`AGGREGATORS`. seed: initialise under ``torch.manual_seed(seed)`` (None: current RNG).
-    kwargs: ``context_hidden`` (cwa), ``layer`` (none, required).
+    kwargs: ``layers`` (va/na/cwa: backbone layers read, default all), ``context_hidden`` (cwa),
+    ``layer`` (none, required).
     """
     if kind not in _KINDS:
         raise ValueError(f"unknown aggregator {kind!r}; choose one of {', '.join(AGGREGATORS)}")
@@ -299,7 +335,7 @@ def build_aggregator(kind: str, layer_channels: list[int], grid=14, descriptor_d
 
 
 def direct_convs(aggregator: Aggregator) -> list[nn.Conv2d]:
-    """Per layer, the 3×3 conv that maps it straight to the descriptor: VA's projection, NA/CWA's shortcut."""
+    """Per layer read, the 3×3 conv that maps it straight to the descriptor: VA's projection, NA/CWA's shortcut."""
     if isinstance(aggregator, VanillaAggregator):
         return list(aggregator.projections)
     if isinstance(aggregator, NonlinearAggregator):
@@ -309,7 +345,7 @@ def direct_convs(aggregator: Aggregator) -> list[nn.Conv2d]:
 
 @torch.no_grad()
 def start_as_projection(aggregator: Aggregator, layer: int, basis: torch.Tensor) -> Aggregator:
-    """Make a VA, NA or CWA start as ``basis`` (D, C_layer) applied to one layer, in place.
+    """Make a VA, NA or CWA start as ``basis`` (D, C_layer) applied to backbone layer ``layer``, in place.
 
     The layer's direct conv gets ``basis`` as its centre tap and every other layer's direct conv is zeroed.
     NA/CWA's bottleneck branches end in a zero conv, so they add nothing yet; CWA's uniform fusion weights
@@ -317,13 +353,16 @@ def start_as_projection(aggregator: Aggregator, layer: int, basis: torch.Tensor)
     an orthogonal D = C basis, exactly their cosines) and can reach every layer.
     """
     convs = direct_convs(aggregator)
+    if layer not in aggregator.layers:
+        raise ValueError(f"the aggregator does not read backbone layer {layer} (it reads {aggregator.layers})")
     if tuple(basis.shape) != (aggregator.descriptor_dim, aggregator.layer_channels[layer]):
         raise ValueError(f"basis shape {tuple(basis.shape)} is not (descriptor_dim, channels of layer {layer}) = "
                          f"({aggregator.descriptor_dim}, {aggregator.layer_channels[layer]})")
     for conv in convs:
         conv.weight.zero_()
-    centre = convs[layer].kernel_size[0] // 2
-    convs[layer].weight[:, :, centre, centre] = basis.to(convs[layer].weight.dtype)
+    target = convs[aggregator.layers.index(layer)]
+    centre = target.kernel_size[0] // 2
+    target.weight[:, :, centre, centre] = basis.to(target.weight.dtype)
     return aggregator
 
 

@@ -247,7 +247,8 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
           batch_size: int, lr: float, weight_decay: float, warmup_steps: int, temperature: float, seed: int,
           descriptor_dim: int = 16, context_hidden: int = 0, progress: bool = True, extra_info: dict | None = None,
           baselines: tuple[str, ...] = ("none", "init"), eval_every: int = 0, objects_per_batch: int = 0,
-          init: Path | None = None, anchor_weight: float = 0.0, soft_positives_deg: float = 0.0) -> dict:
+          init: Path | None = None, anchor_weight: float = 0.0, soft_positives_deg: float = 0.0,
+          layers: tuple[int, ...] | None = None) -> dict:
     """Train one aggregator; writes ``epoch_XXX.pt``, ``best.pt`` and ``train_log.json`` under out_dir and
     returns the log dict.
 
@@ -257,6 +258,7 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
     anchor_weight: weight of the distance to the initial aggregator's descriptors (``pair_loss``); 0 = none.
     soft_positives_deg: σ of the pose-soft training targets (``pose_soft_targets``); 0 = one-hot InfoNCE.
     Model selection still uses the one-hot validation InfoNCE alone, so runs stay comparable.
+    layers: the backbone layers a VA/NA/CWA reads (default all); the cache keeps every layer either way.
     """
     from tqdm import tqdm
 
@@ -269,6 +271,10 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
     layer_channels = [int(s[0]) for s in dataset.meta["layer_shapes"]]
     grid = int(dataset.meta["config"]["grid"])
     extra_args = {"context_hidden": context_hidden} if kind == "cwa" else {}
+    if layers is not None:
+        if kind == "tail":
+            raise ValueError("--layers is for va/na/cwa; the tail reads one layer (--native-layers)")
+        extra_args["layers"] = list(layers)
     aggregator = build_aggregator(kind, layer_channels, grid=grid, descriptor_dim=descriptor_dim, seed=seed,
                                   **extra_args)
     if init is not None:
@@ -284,6 +290,7 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
                 "seed": seed, "descriptor_dim": descriptor_dim, "context_hidden": context_hidden,
                 "objects_per_batch": objects_per_batch, "init": str(init) if init else None,
                 "anchor_weight": anchor_weight, "soft_positives_deg": soft_positives_deg,
+                "layers": list(layers) if layers is not None else None,
                 "trainable_parameters": count_parameters(aggregator), **(extra_info or {})}
     training_log = {"format_version": LOG_FORMAT_VERSION, "settings": settings,
                     "data": {"train_pairs": len(train_split), "val_queries": len(val_split),
@@ -378,7 +385,7 @@ def _write_json(path: Path, payload: dict) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ CLI
-def _layer_list(text: str) -> tuple[int, ...]:
+def parse_layers(text: str) -> tuple[int, ...]:
     """'1' or '0,1' → (1,) / (0, 1); argparse turns the ValueError into a usage error."""
     return tuple(int(part) for part in text.split(",") if part.strip())
 
@@ -401,6 +408,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "mostly other poses of the same object; 0: plain shuffled batches")
     parser.add_argument("--dim", type=int, default=16, help="descriptor channels D")
     parser.add_argument("--context-hidden", type=int, default=0, help="hidden width of the CWA weighting MLP")
+    parser.add_argument("--layers", type=parse_layers, default=None, metavar="L[,L...]",
+                        help="backbone layers a va/na/cwa reads (default all); e.g. 0,1,2 stops the exported "
+                             "backbone at stride 16")
     parser.add_argument("--anchor-weight", type=float, default=0.0,
                         help="weight of the distance to the initial aggregator's descriptors (0 = none)")
     parser.add_argument("--soft-positives", type=float, default=0.0, metavar="DEG",
@@ -421,7 +431,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     data.add_argument("--grid", type=int, default=defaults.grid,
                       help="descriptor grid side (default 14 = the stride-16 layer's own; 28 keeps the stride-8 "
                            "layer at its resolution)")
-    data.add_argument("--native-layers", type=_layer_list, default=(), metavar="L[,L...]",
+    data.add_argument("--native-layers", type=parse_layers, default=(), metavar="L[,L...]",
                       help="backbone layers cached at their own resolution, not resized to the grid (e.g. 1 for "
                            "--aggregator tail on the 14x14 grid: the stride-8 map it starts from)")
     data.add_argument("--data-seed", type=int, default=defaults.seed, help="object choice / rendering seed")
@@ -471,7 +481,7 @@ def main(args: argparse.Namespace) -> int:
                          progress=not args.no_progress, extra_info=data_info, eval_every=args.eval_every,
                          baselines=tuple(b for b in args.baselines.split(",") if b),
                          objects_per_batch=args.objects_per_batch, init=args.init, anchor_weight=args.anchor_weight,
-                         soft_positives_deg=args.soft_positives)
+                         soft_positives_deg=args.soft_positives, layers=args.layers)
     best = training_log["best"]
     baseline_text = ", ".join(f"{name} {v['acc15']:.3f}" for name, v in training_log["baselines"].items()
                               if "acc15" in v)

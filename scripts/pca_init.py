@@ -6,7 +6,7 @@ moment of the per-location features (112-d for effnet-lite0), which best preserv
 the cosines) that matching uses. The stride-16 layer's direct 3×3 conv (VA: its projection; NA/CWA: its shortcut) gets them
 as its centre tap; the other layers start at zero (``start_as_projection``). Usage:
     python scripts/pca_init.py --data cache/data-XXXX --dim 32 --out runs/pca/pca32.pt [--export models/NAME]
-        [--aggregator va|na|cwa] [--grid 14|28]
+        [--aggregator va|na|cwa] [--grid 14|28] [--layers 0,1,2]
 The backbone, and by default the grid, are the ones the cache was built with (its ``meta.json``).
 """
 
@@ -23,6 +23,7 @@ from model_export.aggregators import build_aggregator, start_as_projection
 from model_export.backbones import build_backbone
 from model_export.checkpoint import checkpoint_config, save_checkpoint
 from model_export.export import export_model
+from model_export.train import parse_layers
 
 STRIDE16_LAYER = 2
 
@@ -44,6 +45,8 @@ def main() -> None:
                         help="the aggregator to initialise (NA/CWA: their shortcuts; their branches start at zero)")
     parser.add_argument("--grid", type=int, default=None,
                         help="descriptor grid side (default: the cache's; the directions do not depend on it)")
+    parser.add_argument("--layers", type=parse_layers, default=None, metavar="L[,L...]",
+                        help="backbone layers the aggregator reads (default all; must include 2), as train --layers")
     args = parser.parse_args()
     templates = np.load(args.data / f"train_template_l{STRIDE16_LAYER}.npy", mmap_mode="r")[::2]
     queries = np.load(args.data / f"train_query_l{STRIDE16_LAYER}.npy", mmap_mode="r")[::2]
@@ -53,7 +56,9 @@ def main() -> None:
     backbone_name = meta["backbone"]
     backbone = build_backbone(backbone_name)
     grid = meta["config"]["grid"] if args.grid is None else args.grid
-    aggregator = build_aggregator(args.aggregator, backbone.layer_channels, grid=grid, descriptor_dim=args.dim, seed=0)
+    layers = {} if args.layers is None else {"layers": list(args.layers)}
+    aggregator = build_aggregator(args.aggregator, backbone.layer_channels, grid=grid, descriptor_dim=args.dim, seed=0,
+                                  **layers)
     start_as_projection(aggregator, STRIDE16_LAYER, torch.from_numpy(np.ascontiguousarray(vecs[:, : args.dim].T)))
     extra = {"init": f"PCA of the stride-16 layer, top {args.dim} directions ({energy:.1%} of the second moment), "
                      f"from {args.data.name} (synthetic training renders)"}

@@ -224,3 +224,36 @@ def test_tail_aggregator_starts_as_the_backbones_own_layer_and_trains(get_backbo
         build_aggregator("tail", backbone.layer_channels, descriptor_dim=16)
     with pytest.raises(ValueError, match="not the output of block"):
         build_aggregator("tail", backbone.layer_channels, descriptor_dim=None, input_layer=0)
+
+
+@pytest.mark.parametrize("kind", ["va", "na", "cwa"])
+def test_a_layer_subset_reads_only_its_layers(kind):
+    full = build_aggregator(kind, EFFNET_CHANNELS, grid=14, descriptor_dim=16)
+    assert "layers" not in full.constructor_args  # all layers: the same args (and manifests) as before
+    subset = build_aggregator(kind, EFFNET_CHANNELS, grid=14, descriptor_dim=16, layers=[2, 0, 1])
+    assert subset.layers == [0, 1, 2] and subset.constructor_args["layers"] == [0, 1, 2]
+    assert len(direct_convs(subset)) == 3 and count_parameters(subset) < count_parameters(full)
+    maps = _maps()
+    changed = list(maps)
+    changed[3] = torch.randn_like(maps[3])
+    with torch.no_grad():
+        out = subset(*maps)
+        assert out.shape == (3, 16, 14, 14) and torch.equal(out, subset(*changed))
+        assert not torch.equal(full(*maps), full(*changed))  # the full one does read the stride-32 layer
+        rebuilt = build_aggregator(kind, seed=None, **subset.constructor_args)
+        rebuilt.load_state_dict(subset.state_dict())
+        assert torch.equal(rebuilt(*maps), out)
+    for bad in ([], [0, 0], [4], [-1]):
+        with pytest.raises(ValueError, match="layers must be"):
+            build_aggregator(kind, EFFNET_CHANNELS, layers=bad)
+
+
+def test_start_as_projection_on_a_layer_subset():
+    basis = torch.linalg.qr(torch.randn(112, 112, generator=torch.Generator().manual_seed(2)))[0]
+    aggregator = build_aggregator("va", EFFNET_CHANNELS, grid=14, descriptor_dim=112, layers=[1, 2])
+    start_as_projection(aggregator, 2, basis)
+    maps = _maps()
+    with torch.no_grad():
+        assert torch.allclose(aggregator(*maps), torch.einsum("dc,bchw->bdhw", basis, maps[2]), atol=1e-4)
+    with pytest.raises(ValueError, match="does not read backbone layer 3"):
+        start_as_projection(aggregator, 3, basis)

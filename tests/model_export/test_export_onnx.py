@@ -146,6 +146,24 @@ def test_checkpoint_round_trip_and_trained_export(tmp_path, get_backbone, export
         export_model("dinov2-tiny", "va", tmp_path / "wrong", weights=path, backbone=backbone)
 
 
+def test_a_va_that_stops_at_stride_16_exports_a_pruned_backbone(tmp_path, get_backbone, exported):
+    """A VA reading layers 0-2 skips the stride-32 stage in the exported chain, and ORT still matches torch."""
+    backbone = get_backbone("effnet-lite0")
+    aggregator = build_aggregator("va", backbone.layer_channels, grid=14, descriptor_dim=16, seed=4, layers=[0, 1, 2])
+    path = save_checkpoint(tmp_path / "va012.pt", aggregator, checkpoint_config(backbone, aggregator))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        out = export_model("effnet-lite0", "va", tmp_path / "va012", weights=path, backbone=backbone)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["aggregator_args"]["layers"] == [0, 1, 2]
+    assert manifest["graph_io"][0]["outputs"] == ["feat0", "feat1", "feat2"]
+    assert (out / "backbone.onnx").stat().st_size < 0.5 * (exported("effnet-lite0", "va") / "backbone.onnx").stat().st_size
+    image = normalise(real_crops(2, 224), manifest["normalization"])
+    with torch.no_grad():
+        expected = aggregator(*backbone(torch.from_numpy(image))).numpy()
+    assert_close(OrtChain(out).run(image)["descriptors"], expected, what="stride-16 VA export")
+
+
 def test_checkpoint_rejects_bad_input(tmp_path):
     aggregator = build_aggregator("va", [8, 16])
     with pytest.raises(ValueError, match="lacks"):

@@ -127,6 +127,24 @@ def test_checkpoints_are_written_and_reload(tiny_run):
     assert not torch.equal(trained_weight, initial.projections[0].weight), "training did not move the weights"
 
 
+def test_layers_option_trains_an_aggregator_on_a_layer_subset(tiny_run):
+    """--layers 0,1,2 trains from the same cache and its checkpoints rebuild the 3-layer VA."""
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    out = tiny_run["run"].parent / "run-layers"
+    args = parser.parse_args(TINY_RUN_ARGS + ["--epochs", "1", "--layers", "0,1,2", "--baselines", "",
+                                              "--out", str(out), "--cache", str(tiny_run["cache"])])
+    assert args.layers == (0, 1, 2) and main(args) == 0
+    aggregator, config = load_checkpoint(out / "best.pt")
+    assert aggregator.layers == [0, 1, 2] and config["aggregator_args"]["layers"] == [0, 1, 2]
+    assert len(aggregator.projections) == 3
+    assert json.loads((out / "train_log.json").read_text())["settings"]["layers"] == [0, 1, 2]
+    tail = parser.parse_args(["--aggregator", "tail", "--layers", "1", "--out", str(out / "tail"),
+                              "--cache", str(tiny_run["cache"])] + TINY_RUN_ARGS[2:])
+    with pytest.raises(ValueError, match="--layers is for va/na/cwa"):
+        main(tail)
+
+
 def test_no_evaluation_data_is_ever_opened(tiny_run):
     opened = tiny_run["opened"]
     assert any("pybullet_data" in p for p in opened), "the check is vacuous: no training mesh was opened"
