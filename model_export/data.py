@@ -700,6 +700,33 @@ def _object_arrays(source: ObjectSource, config: DataConfig, worker, backgrounds
             "template_mask": grid_masks, "faces": len(mesh.trimesh.faces), "diameter_mm": mesh.diameter_mm}
 
 
+def calibration_crops(count: int, crop_size: int = 224, seed: int = 0, objects: int = 8,
+                      render_backend: str = "egl") -> np.ndarray:
+    """``count`` (N, S, S, 3) uint8 synthetic crops for int8 calibration (``model_export/quantize.py``).
+
+    Queries of ``objects`` training objects (``posebank train``'s recipe: random backgrounds, occluders, box
+    jitter) alternating with their positive templates (black background), so the activation ranges cover
+    both kinds of crop the service embeds. Never evaluation data.
+    """
+    from service.engine.render import RenderWorker
+
+    if count < 1:
+        raise ValueError(f"need at least one calibration crop, got {count}")
+    config = DataConfig(crop_size=crop_size, seed=seed)
+    sources = training_object_sources(objects, seed)
+    per_object = -(-count // (2 * len(sources)))
+    backgrounds = BackgroundSource()
+    worker = RenderWorker(backend=render_backend)
+    crops = []
+    try:
+        for source in sources:
+            arrays = _object_arrays(source, config, worker, backgrounds, per_object, full_bank=False)
+            crops += [crop for pair in zip(arrays["query_crops"], arrays["template_crops"]) for crop in pair]
+    finally:
+        worker.close()
+    return np.stack(crops[:count])
+
+
 def _build_split(sources: list[ObjectSource], config: DataConfig, queries: int, full_bank: bool, worker,
                  features: BackboneFeatures, backgrounds: BackgroundSource, out_dir: Path, prefix: str,
                  progress: bool) -> dict:

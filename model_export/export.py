@@ -31,7 +31,7 @@ from torch import nn
 
 from model_export.aggregators import AGGREGATORS, Aggregator, build_aggregator, default_layer_for_none
 from model_export.backbones import BACKBONES, Backbone, build_backbone
-from service.inference.onnx_model import hash_files
+from service.inference.onnx_model import describe_model_dir, hash_files
 
 log = logging.getLogger(__name__)
 
@@ -272,8 +272,6 @@ def main(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as exc:
         print(f"posebank export: {exc}", file=sys.stderr)
         return 2
-    manifest = json.loads((out / "manifest.json").read_text())
-    sizes = ", ".join(f"{f} {(out / f).stat().st_size / 1e6:.1f} MB" for f in manifest["files"])
-    print(f"wrote {out} ({sizes}); hash {manifest['hash']}")
+    print(describe_model_dir(out))
     return 0
 

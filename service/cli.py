@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "params": ("model_export.params", "print aggregator parameter counts (needs the export extra)"),
     "train": ("model_export.train", "train an aggregator on synthetic renders (needs the train extra)"),
     "eval": ("model_export.evaluate", "evaluate a model on a BOP dataset"),
+    "quantize": ("model_export.quantize", "an int8 copy of a model's backbone graph (needs the export extra)"),
 }
 
 

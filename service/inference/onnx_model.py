@@ -35,6 +35,13 @@ def hash_files(paths: list[Path]) -> str:
     return digest.hexdigest()
 
 
+def describe_model_dir(model_dir: Path) -> str:
+    """One line for the CLIs that write a model folder: its files with sizes, and its hash."""
+    manifest = json.loads((Path(model_dir) / "manifest.json").read_text())
+    sizes = ", ".join(f"{f} {(Path(model_dir) / f).stat().st_size / 1e6:.1f} MB" for f in manifest["files"])
+    return f"wrote {model_dir} ({sizes}); hash {manifest['hash']}"
+
+
 def _graph_files(model_dir: Path, manifest: dict) -> list[Path]:
     names = manifest.get("graphs") or ([manifest["onnx"]] if "onnx" in manifest else [])
     if not names:
