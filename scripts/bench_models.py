@@ -3,6 +3,8 @@
     .venv/bin/python scripts/bench_models.py [--pairs effnet-lite0:cwa,...] [--repeats 20] [--opt-level all]
 
 Each pair is exported to a temporary folder with the seeded initialisation (weights do not change the cost).
+``--models models/default,models/effnet-lite0-none --pairs ''`` times existing model folders instead (an int8 one
+too), through the service's FeatureModel.
 Prints median and best wall ms/image over `repeats` timed runs after 3 warm-up runs (the best is the less
 noisy figure on a shared machine, the median what a caller sees), the CPU ms/image divided by the thread
 count (an estimate of the idle-machine wall time when the machine is loaded), and the best ORT wall time of
@@ -51,6 +53,9 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--opt-level", choices=OPT_LEVELS, default="all", help="ORT graph optimisation level")
+    parser.add_argument("--models", default="",
+                        help="comma-separated model folders (e.g. models/default), timed as the service runs them: "
+                             "FeatureModel.embed, preprocessing and L2 norm included, its own ORT options")
     args = parser.parse_args()
 
     import numpy as np
@@ -69,9 +74,19 @@ def main() -> int:
              f"{'torch median':>13s} {'torch best':>11s} {'torch cpu/thr':>14s}  {'ORT backbone/agg':>17s}"
     print(header)
     print("-" * len(header))
+    for model_path in filter(None, args.models.split(",")):
+        from service.inference.onnx_model import FeatureModel
+
+        model = FeatureModel.load(model_path, intra_threads=args.threads)
+        size = model.input_size
+        for batch in batches:
+            crops = np.random.default_rng(0).integers(0, 256, (batch, size, size, 3), dtype=np.uint8)
+            median, best, cpu = _time_ms(lambda: model.embed(crops, batch), args.repeats)
+            print(f"{Path(model_path).name:20s} {batch:5d} {median / batch:11.2f} {best / batch:9.2f} "
+                  f"{cpu / args.threads / batch:12.2f} {'-':>13s} {'-':>11s} {'-':>14s}", flush=True)
     backbones = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for pair in args.pairs.split(","):
+        for pair in filter(None, args.pairs.split(",")):
             backbone_name, kind = pair.split(":")
             if backbone_name not in backbones:
                 backbones[backbone_name] = build_backbone(backbone_name)

@@ -204,29 +204,46 @@ def test_export_cli_reports_missing_weights_folder(tmp_path, capsys):
 
 def test_committed_models(get_backbone):
     """Every committed model under models/ hash-checks, has a consistent manifest, shares one byte-identical
-    backbone graph with every model reading the same backbone layers, and runs in ORT; untrained ones (no
-    checkpoint needed) also match torch."""
+    backbone graph with every float model reading the same layers of the same backbone, and runs in ORT;
+    untrained ones (no checkpoint needed) also match torch, and an int8 one stays close to its committed
+    float32 source (same aggregator graph)."""
 
     folders = sorted(p for p in (REPO_ROOT / "models").iterdir() if (p / "manifest.json").is_file())
     assert {"default", "effnet-lite0-none"} <= {p.name for p in folders}
+    manifests = {p: json.loads((p / "manifest.json").read_text()) for p in folders}
+    by_hash = {m["hash"]: p for p, m in manifests.items()}
     backbone_by_layers: dict[tuple, bytes] = {}
-    for model_dir in folders:
-        manifest = json.loads((model_dir / "manifest.json").read_text())
+    image = real_crops(2, 224, seed=9)
+    for model_dir, manifest in manifests.items():
         layers = tuple(manifest["graph_io"][1]["inputs"])
         assert tuple(manifest["graph_io"][0]["outputs"]) == layers, model_dir.name  # unread layers pruned
-        assert manifest["backbone"] == "effnet-lite0" and manifest["input_size"] == 224
+        assert manifest["backbone"] in ("effnet-lite0", "effnet-lite2") and manifest["input_size"] == 224
         assert manifest["grid"] == [14, 14]
         assert manifest["aggregator_args"].get("descriptor_dim", manifest["descriptor_dim"]) == manifest["descriptor_dim"]
         assert manifest["hash"] == hash_files([model_dir / f for f in manifest["files"]]), model_dir.name
-        backbone_bytes = backbone_by_layers.setdefault(layers, (model_dir / "backbone.onnx").read_bytes())
-        assert (model_dir / "backbone.onnx").read_bytes() == backbone_bytes, model_dir.name
-        image = normalise(real_crops(2, 224, seed=9), manifest["normalization"])
-        descriptors = OrtChain(model_dir).run(image)["descriptors"]
+        normalised = normalise(image, manifest["normalization"])
+        descriptors = OrtChain(model_dir).run(normalised)["descriptors"]
         assert descriptors.shape == (2, manifest["descriptor_dim"], 14, 14)
         assert np.isfinite(descriptors).all() and np.abs(descriptors).max() > 0
+        quantization = manifest.get("quantization")
+        if quantization:
+            source = by_hash[quantization["from_model"]]  # the float32 model it was made from is committed
+            assert (model_dir / "aggregator.onnx").read_bytes() == (source / "aggregator.onnx").read_bytes()
+            reference = OrtChain(source).run(normalised)["descriptors"]
+            cosines = (normalise_rows(descriptors) * normalise_rows(reference)).sum(axis=1)
+            assert cosines.mean() > 0.97, (model_dir.name, cosines.mean())
+            continue
+        key = (manifest["backbone"], layers)
+        backbone_bytes = backbone_by_layers.setdefault(key, (model_dir / "backbone.onnx").read_bytes())
+        assert (model_dir / "backbone.onnx").read_bytes() == backbone_bytes, model_dir.name
         if not manifest["trained"]:
-            _, expected = _torch_reference(get_backbone("effnet-lite0"), manifest, image)
+            _, expected = _torch_reference(get_backbone(manifest["backbone"]), manifest, normalised)
             assert_close(descriptors, expected, what=model_dir.name)
+
+
+def normalise_rows(descriptors: np.ndarray) -> np.ndarray:
+    """(B, D, H, W) → unit length along D (the matcher's cosine)."""
+    return descriptors / np.maximum(np.linalg.norm(descriptors, axis=1, keepdims=True), 1e-6)
 
 
 def test_weight_interpolation_mixes_a_linear_aggregator_s_descriptors(tmp_path):
