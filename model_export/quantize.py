@@ -59,6 +59,7 @@ def quantize_model(model_dir: str | Path, out_dir: str | Path, images: np.ndarra
 
     images: (N, S, S, 3) uint8 RGB calibration crops at the model's input size.
     """
+    import onnxruntime
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -94,7 +95,8 @@ def quantize_model(model_dir: str | Path, out_dir: str | Path, images: np.ndarra
         "backbone_hash": hash_files([out_dir / backbone_file]),
         "quantization": {"format": "int8 static QDQ (per-channel int8 weights, uint8 activations)",
                          "graphs": [backbone_file], "from_model": manifest["hash"],
-                         "calibration_images": int(len(images)), "calibration": calibration_note},
+                         "calibration_images": int(len(images)), "calibration": calibration_note,
+                         "onnxruntime": onnxruntime.__version__},
         "created": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
     }
     tmp_manifest = out_dir / "manifest.json.tmp"
