@@ -53,11 +53,13 @@ def calibration_batches(model: FeatureModel, images: np.ndarray, batch_size: int
     return Reader()
 
 
-def quantize_model(model_dir: str | Path, out_dir: str | Path, images: np.ndarray, name: str | None = None,
-                   calibration_note: str = "") -> Path:
+def quantize_model(model_dir: str | Path, out_dir: str | Path, images: np.ndarray | None = None,
+                   name: str | None = None, calibration_images: int = DEFAULT_CALIBRATION_IMAGES,
+                   seed: int = 0) -> Path:
     """Write ``out_dir``: ``model_dir`` with its backbone graph quantised to int8 (static QDQ). Returns out_dir.
 
-    images: (N, S, S, 3) uint8 RGB calibration crops at the model's input size.
+    images: (N, S, S, 3) uint8 RGB calibration crops at the model's input size; None renders
+    ``calibration_images`` of them (``calibration_crops`` with ``seed``) once the model has been checked.
     """
     import onnxruntime
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
@@ -72,10 +74,17 @@ def quantize_model(model_dir: str | Path, out_dir: str | Path, images: np.ndarra
     if len(graphs) != 2 or any(io.get("external_data") for io in manifest["graph_io"]):
         raise ValueError(f"{model_dir}: only two-graph models without external data can be quantised "
                          f"(a backbone graph over ~1.8 GB, e.g. sd15, is out of scope)")
-    if len(images) == 0:
-        raise ValueError("quantisation needs at least one calibration image")
     if out_dir.resolve() == model_dir.resolve():
         raise ValueError("--out must differ from the model folder")
+    if images is None:
+        from model_export.data import calibration_crops
+
+        images = calibration_crops(calibration_images, model.input_size, seed=seed)
+        calibration_note = f"calibration_crops(seed={seed}): synthetic training renders"
+    else:
+        calibration_note = "crops given by the caller"
+    if len(images) == 0:
+        raise ValueError("quantisation needs at least one calibration image")
     backbone_file, aggregator_file = graphs
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
@@ -117,16 +126,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from model_export.data import calibration_crops
-
     if args.calibration_images < 1:
         print("posebank quantize: --calibration-images must be >= 1", file=sys.stderr)
         return 2
     try:
-        size = FeatureModel.load(args.model).input_size
-        images = calibration_crops(args.calibration_images, size, seed=args.seed)
-        out = quantize_model(args.model, args.out, images, name=args.name,
-                             calibration_note=f"calibration_crops(seed={args.seed}): synthetic training renders")
+        out = quantize_model(args.model, args.out, name=args.name, calibration_images=args.calibration_images,
+                             seed=args.seed)
     except (FileNotFoundError, ValueError, PosebankError) as exc:
         print(f"posebank quantize: {exc}", file=sys.stderr)
         return 2

@@ -65,6 +65,7 @@ def main() -> int:
     from model_export.aggregators import build_aggregator
     from model_export.backbones import build_backbone
     from model_export.export import export_model
+    from service.inference.onnx_model import FeatureModel
 
     torch.set_num_threads(args.threads)
     batches = [int(b) for b in args.batches.split(",")]
@@ -75,8 +76,6 @@ def main() -> int:
     print(header)
     print("-" * len(header))
     for model_path in filter(None, args.models.split(",")):
-        from service.inference.onnx_model import FeatureModel
-
         model = FeatureModel.load(model_path, intra_threads=args.threads)
         size = model.input_size
         for batch in batches:

@@ -2,7 +2,7 @@
 # Rebuild the embedded default model from synthetic training renders (no real images, no LM-O):
 #   models/effnet-lite2-va  a VA on effnet-lite2's layers 0-2 (strides 4, 8, 16), 120-d, float32;
 #   models/default          the same with its backbone graph quantised to int8 (posebank quantize).
-# On this project's 2-core machine: data build ~6 min (once; cached under cache/), training ~4-9 min,
+# On this project's 2-core machine: data build ~6 min (once; cached under cache/), training 1.5-9 min (94 s idle, up to 9 min with other jobs),
 # quantisation ~30 s. Training and quantisation are seeded. Usage:
 #   bash scripts/build_default_model.sh [MODELS_DIR]     (default: models; run files go to runs/default-model)
 set -euo pipefail

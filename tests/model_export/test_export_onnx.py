@@ -21,6 +21,7 @@ from model_export.checkpoint import (
     save_checkpoint,
 )
 from model_export.export import export_model, hash_files
+from service.engine.matching import l2_normalise
 
 PAIRS = [("effnet-lite0", "va"), ("effnet-lite0", "na"), ("effnet-lite0", "cwa"), ("effnet-lite0", "none"),
          ("sd15-tiny", "cwa"), ("dinov2-tiny", "cwa")]
@@ -230,7 +231,7 @@ def test_committed_models(get_backbone):
             source = by_hash[quantization["from_model"]]  # the float32 model it was made from is committed
             assert (model_dir / "aggregator.onnx").read_bytes() == (source / "aggregator.onnx").read_bytes()
             reference = OrtChain(source).run(normalised)["descriptors"]
-            cosines = (normalise_rows(descriptors) * normalise_rows(reference)).sum(axis=1)
+            cosines = (l2_normalise(descriptors, axis=1) * l2_normalise(reference, axis=1)).sum(axis=1)
             assert cosines.mean() > 0.97, (model_dir.name, cosines.mean())
             continue
         key = (manifest["backbone"], layers)
@@ -239,11 +240,6 @@ def test_committed_models(get_backbone):
         if not manifest["trained"]:
             _, expected = _torch_reference(get_backbone(manifest["backbone"]), manifest, normalised)
             assert_close(descriptors, expected, what=model_dir.name)
-
-
-def normalise_rows(descriptors: np.ndarray) -> np.ndarray:
-    """(B, D, H, W) → unit length along D (the matcher's cosine)."""
-    return descriptors / np.maximum(np.linalg.norm(descriptors, axis=1, keepdims=True), 1e-6)
 
 
 def test_weight_interpolation_mixes_a_linear_aggregator_s_descriptors(tmp_path):

@@ -34,7 +34,7 @@ def test_calibration_crops_mix_queries_and_templates(crops):
 
 
 def test_quantized_model_loads_and_stays_close_to_the_float_model(crops, tmp_path):
-    out = quantize_model(FLOAT_MODEL, tmp_path / "int8", crops, calibration_note="test")
+    out = quantize_model(FLOAT_MODEL, tmp_path / "int8", crops)
     manifest = json.loads((out / "manifest.json").read_text())
     source = json.loads((FLOAT_MODEL / "manifest.json").read_text())
     assert manifest["quantization"]["from_model"] == source["hash"]
