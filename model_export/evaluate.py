@@ -95,7 +95,7 @@ def engine_settings(protocol: str, shortlist: int | None = None) -> Settings:
 def engine_settings_record(settings: Settings) -> dict:
     """The engine settings that change answers, as a report records them."""
     return {key: getattr(settings, key) for key in (
-        "crop_margin", "match_threshold", "shortlist", "exact_per_object", "exact_objects", "coarse_int4",
+        "crop_margin", "match_threshold", "shortlist", "exact_per_object", "exact_objects", "coarse_int8",
         "refine_candidates", "refine_temperature", "refine_radius_deg")}
 
 

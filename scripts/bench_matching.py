@@ -20,18 +20,18 @@ from service.engine.matching import BankIndex, l2_normalise, match, prepare_bank
 from service.engine.viewpoints import count_templates
 
 
-def synthetic_index(objects: int, templates: int, dim: int, rng, int4_coarse: bool = True,
+def synthetic_index(objects: int, templates: int, dim: int, rng, int8_coarse: bool = True,
                     threads: int = 2) -> BankIndex:
     entries = []
     for o in range(objects):
         desc = l2_normalise(rng.standard_normal((templates, 14, 14, dim)).astype(np.float32))
         masks = rng.random((templates, 14, 14)) > 0.4
         entries.append((f"obj{o}", f"obj{o}", prepare_bank(desc, masks)))
-    return BankIndex.build(entries, int4_coarse=int4_coarse, threads=threads)
+    return BankIndex.build(entries, int8_coarse=int8_coarse, threads=threads)
 
 
 def time_match(index: BankIndex, settings: Settings, repeats: int, rng, exhaustive: bool = False) -> float:
-    dim = index.descriptors.shape[2]
+    dim = index.masked.grid[1]
     queries = [l2_normalise(rng.standard_normal((14, 14, dim)).astype(np.float32)) for _ in range(repeats)]
     stages = dict(shortlist=0 if exhaustive else settings.shortlist, exact_per_object=settings.exact_per_object,
                   exact_objects=settings.exact_objects)
@@ -53,17 +53,17 @@ def main() -> None:
     parser.add_argument("--dim", type=int, default=None, help="descriptor dim (default: the default model's)")
     parser.add_argument("--float32-coarse", action="store_true", help="coarse stage in numpy float32, not 4-bit ORT")
     parser.add_argument("--shortlist", type=int, default=None, help="templates per object kept by the coarse stage")
-    parser.add_argument("--coarse-dim", type=int, default=None, help="coarse stage directions (default: the engine's)")
+    parser.add_argument("--coarse-rank", type=int, default=None, help="coarse stage directions (default: the engine's)")
     parser.add_argument("--sets", nargs="+", default=["301", "default", "301xcopies"],
                         help="templates per object: 301, default (the default set), 301xcopies, or a number")
     args = parser.parse_args()
     settings = Settings()
     if args.float32_coarse:
-        settings.coarse_int4 = False
+        settings.coarse_int8 = False
     if args.shortlist is not None:
         settings.shortlist = args.shortlist
-    if args.coarse_dim is not None:
-        matching.COARSE_STAGE = matching.StageShape(matching.COARSE_STAGE.cells, args.coarse_dim)
+    if args.coarse_rank is not None:
+        matching.COARSE_RANK = args.coarse_rank
     dim = args.dim or json.loads((settings.model / "manifest.json").read_text())["descriptor_dim"]
     rng = np.random.default_rng(0)
     copies = int(round(360 / settings.inplane_step_deg))
@@ -71,7 +71,8 @@ def main() -> None:
     print(f"14x14x{dim} descriptors, shortlist={settings.shortlist}/object, "
           f"exact={settings.exact_per_object}/object on {settings.exact_objects} objects, "
           f"in-plane copies={copies}, default set {settings.views} = {default_set}, "
-          f"coarse stage {matching.COARSE_STAGE} in {'4-bit ORT' if settings.coarse_int4 else 'float32 numpy'}")
+          f"pooled vectors {matching.FINE_STAGE}, coarse rank {matching.COARSE_RANK} in "
+          f"{'8-bit ORT' if settings.coarse_int8 else 'float32 numpy'}")
     print("| objects | templates/object | total templates | cascade ms/query (median) | exhaustive ms/query (median) |")
     print("|---|---|---|---|---|")
     named = {"301": 301, "default": default_set, "301xcopies": 301 * copies}
@@ -81,7 +82,7 @@ def main() -> None:
             if total > args.max_templates:
                 print(f"| {objects} | {per_object} | {total} | skipped (RAM) | |")
                 continue
-            index = synthetic_index(objects, per_object, dim, rng, settings.coarse_int4, settings.ort_intra_threads)
+            index = synthetic_index(objects, per_object, dim, rng, settings.coarse_int8, settings.ort_intra_threads)
             cascade = time_match(index, settings, args.repeats, rng)
             exhaustive = (time_match(index, settings, max(3, args.repeats // 10), rng, exhaustive=True)
                           if total <= 60_000 else float("nan"))

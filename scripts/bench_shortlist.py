@@ -21,7 +21,6 @@ from model_export import bop
 from model_export import evaluate as ev
 from service.engine.crop import square_crop
 from service.engine import matching
-from service.engine.matching import exact_scores
 from service.inference.onnx_model import FeatureModel
 from service.pipeline import PoseEngine
 
@@ -33,22 +32,21 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=Path("models/default"))
     parser.add_argument("--min-visib", type=float, default=0.5)
     parser.add_argument("--limit", type=int, default=None)
-    parser.add_argument("--coarse", default=None, help="coarse stage CELLSxDIM, e.g. 4x16 (default: the engine's)")
-    parser.add_argument("--fine", default=None, help="fine stage CELLSxDIM, e.g. 7x32 (default: the engine's)")
+    parser.add_argument("--coarse-rank", type=int, default=None, help="coarse stage directions (default: the engine's)")
+    parser.add_argument("--fine", default=None, help="pooled vectors CELLSxDIM, e.g. 7x32 (default: the engine's)")
     parser.add_argument("--settings", nargs="+", default=["128:32:2", "128:24:2", "96:32:2", "256:32:2", "128:32:8"],
                         help="shortlist:exact_per_object[:exact_objects] (exact_objects default 8)")
     parser.add_argument("--float32-coarse", action="store_true", help="coarse stage in numpy float32, not 4-bit ORT")
     args = parser.parse_args()
-    for stage, value in (("COARSE_STAGE", args.coarse), ("FINE_STAGE", args.fine)):
-        if value:
-            cells, dim = (int(v) for v in value.lower().split("x"))
-            setattr(matching, stage, matching.StageShape(cells, dim))
-    if matching.COARSE_STAGE.cells != matching.FINE_STAGE.cells:
-        parser.error("the fine stage extends the coarse one: both need the same cells")
+    if args.fine:
+        cells, dim = (int(v) for v in args.fine.lower().split("x"))
+        matching.FINE_STAGE = matching.StageShape(cells, dim)
+    if args.coarse_rank is not None:
+        matching.COARSE_RANK = args.coarse_rank
     objects = ev.parse_objects(args.objects)
     settings = ev.engine_settings("bbox")
     if args.float32_coarse:
-        settings.coarse_int4 = False
+        settings.coarse_int8 = False
     model = FeatureModel.load(args.model, intra_threads=settings.ort_intra_threads)
     engine = PoseEngine(model, settings)
     spec = ev.template_spec("bbox", settings)
@@ -68,12 +66,12 @@ def main() -> None:
     owner = np.array([index.objects[s].object_id for s in index.template_object])
     dim = queries.shape[-1]
     started = time.perf_counter()
-    exact = np.stack([exact_scores(q.reshape(-1, dim), index.descriptors, index.masks, settings.match_threshold)
+    exact = np.stack([index.masked.scores(q.reshape(-1, dim), settings.match_threshold)
                       for q in queries])
     exhaustive_ms = (time.perf_counter() - started) / len(queries) * 1e3
     best = exact.argmax(axis=1)
-    print(f"coarse {matching.COARSE_STAGE} ({'4-bit' if index.coarse_gemv is not None else 'float32'}), "
-          f"fine {matching.FINE_STAGE}, probe {matching.PROBE}")
+    print(f"pooled vectors {matching.FINE_STAGE}, coarse rank {matching.COARSE_RANK} "
+          f"({'8-bit' if index.coarse_gemv is not None else 'float32'}), probe {matching.PROBE}")
     print(f"{model.name}: {len(queries)} queries, {len(index)} templates ({len(objects)} objects); "
           f"exhaustive class accuracy {np.mean(owner[best] == truth) * 100:.1f} %, {exhaustive_ms:.0f} ms/query")
     print("| shortlist/object | exact/object | exact objects | same template as exhaustive | class accuracy | ms/query |")

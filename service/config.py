@@ -48,8 +48,8 @@ class Settings(BaseSettings):
     shortlist: int = Field(128, ge=0)
     exact_per_object: int = Field(32, ge=1)
     exact_objects: int = Field(2, ge=1)
-    # Coarse stage on 4-bit weights through ONNX Runtime (service/inference/int4_gemv.py); False = float32 numpy.
-    coarse_int4: bool = True
+    # Coarse stage on 8-bit weights through ONNX Runtime (service/inference/quantised_gemv.py); False = float32 numpy.
+    coarse_int8: bool = True
     # Pose refinement between template poses (geometry.refine_rotation): the score-weighted mean of the best
     # ``refine_candidates`` exact-scored templates of the answer's object within ``refine_radius_deg`` of it
     # (0 = off, the best template's pose as is). Chosen on synthetic validation renders, not on LM-O

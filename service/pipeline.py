@@ -130,7 +130,7 @@ class PoseEngine:
     def _rebuild_index(self) -> None:
         # Readers take a reference to the old index, so swapping it in is atomic for them.
         entries = [(oid, self._served[oid].name, self._served[oid].prepared) for oid in self._order]
-        self._index = BankIndex.build(entries, int4_coarse=self.settings.coarse_int4,
+        self._index = BankIndex.build(entries, int8_coarse=self.settings.coarse_int8,
                                       threads=self.settings.ort_intra_threads)
 
     # ---------------------------------------------------------------- registration

@@ -3,26 +3,26 @@
 The paper's score (method-spec §4) for query q and template n with grid mask M_n is
 ``s(q, n) = (1/|M_n|) · Σ_{p ∈ M_n} c_p · 1[c_p > τ]``, ``c_p = cos(q(p), t_n(p))``, τ = 0.2.
 
-Scoring every template exactly reads N·P·D floats per query (4.7 GB for 10 objects × 5,418 templates at
-112-d), so a cascade picks the few templates worth scoring, **per object** so that no object can crowd
+Scoring every template exactly reads N·P·D floats per query (5 GB for 10 objects × 5,418 templates at
+120-d), so a cascade picks the few templates worth scoring, **per object** so that no object can crowd
 the others out of the shortlist (a single global shortlist cut class accuracy on real LM-O from 89 % to
-69 %: ``scripts/bench_shortlist.py``):
+69 %: ``scripts/bench_shortlist.py``). Both pre-stages score the *pooled vector* of a template: its masked
+descriptors projected on the object's first 32 principal directions, summed over 7×7 cells and divided by
+|M_n| (7·7·32 = 1,568 values), against the query's cell means projected the same way.
 
-1. *coarse*: each template's masked descriptors summed over 7×7 cells and divided by |M_n|, projected on
-   the object's first 16 principal directions, against the query's cell means projected the same way —
-   one matrix–vector product per object, on 4-bit weights through ONNX Runtime when the index is built
-   with ``int4_coarse`` (``service/inference/int4_gemv.py``: the stage is memory-bound, and 4-bit rows are
-   8× smaller than float32); keeps ``shortlist`` templates per object;
-2. *fine*: the same cells on the first 32 directions, for those; keeps ``exact_per_object`` per object.
-   The fine score is the coarse score plus the part of directions 17–32, so only that part is gathered
-   (gathering rows, not arithmetic, is what the pre-stages cost);
+1. *coarse*: that score on the pooled vectors' first 96 principal directions *across the object's
+   templates* — the query's pooled vector is projected on them, then one matrix–vector product scores every
+   template, both on 8-bit weights through ONNX Runtime when the index is built with ``int8_coarse``
+   (``service/inference/quantised_gemv.py``; the stage is memory-bound, and 96 int8 values are 65× fewer
+   bytes than the 1,568 float32 ones). Keeps ``shortlist`` templates per object;
+2. *fine*: the full pooled score for those, from pooled vectors stored as int8 with one scale per row;
+   keeps ``exact_per_object`` per object;
 3. the exact paper score on what is left (with more than ``exact_objects`` objects, only on the objects
    whose best few fine candidates score highest exactly); the best template overall gives the class.
 
-Both pre-stages are the un-thresholded score with descriptors averaged per cell, so with one location
-per cell and full dimension they equal it exactly (tested). The principal directions come from the
-object's own masked template descriptors, so each object's stages need nothing from any other object.
-``shortlist=0`` scores every template exactly.
+The pre-stages are the un-thresholded score with descriptors averaged per cell, so with one location per
+cell and full dimension they equal it exactly (tested). An object's directions come from its own templates,
+so each object's stages need nothing from any other object. ``shortlist=0`` scores every template exactly.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ import numpy as np
 
 from service.engine.checks import check_shape
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
-from service.inference.int4_gemv import Int4Gemv, Int4Rows, pack_int4_rows
+from service.inference.quantised_gemv import QuantisedGemv, quantise_rows
 
 logger = logging.getLogger(__name__)
 
@@ -49,8 +49,8 @@ class StageShape:
     dim: int
 
 
-COARSE_STAGE = StageShape(cells=7, dim=16)
-FINE_STAGE = StageShape(cells=7, dim=32)  # same cells as the coarse stage: it extends it by more directions
+FINE_STAGE = StageShape(cells=7, dim=32)  # the pooled vectors both pre-stages score
+COARSE_RANK = 96  # principal directions of an object's pooled template vectors that the coarse stage keeps
 PROBE = 2  # fine-stage best templates per object scored exactly to pick the objects worth scoring fully
 BASIS_SAMPLE = 20_000  # masked patch descriptors used to fit an object's principal directions
 
@@ -95,9 +95,9 @@ def principal_directions(descriptors: np.ndarray, masks: np.ndarray, dim: int, s
     return np.ascontiguousarray(vt[:k].T, dtype=np.float32)
 
 
-def coarse_template_vectors(descriptors: np.ndarray, masks: np.ndarray, cells: int,
+def pooled_template_vectors(descriptors: np.ndarray, masks: np.ndarray, cells: int,
                             basis: np.ndarray | None = None) -> np.ndarray:
-    """Pre-stage template vectors: masked descriptors summed per cell / |M|, optionally projected.
+    """Pooled template vectors: masked descriptors summed per cell / |M|, optionally projected.
 
     Args:
         descriptors: (N, H, W, D) L2-normalised. masks: (N, H, W) bool. basis: (D, d) or None (= identity).
@@ -112,8 +112,8 @@ def coarse_template_vectors(descriptors: np.ndarray, masks: np.ndarray, cells: i
     return pool_cells(masked, cells).reshape(len(masks), -1) / counts[:, None]
 
 
-def coarse_query_vector(query: np.ndarray, cells: int, basis: np.ndarray | None = None) -> np.ndarray:
-    """Pre-stage query vector: (H, W, D) → per-cell means, optionally projected → (cells·cells·d,) float32.
+def pooled_query_vector(query: np.ndarray, cells: int, basis: np.ndarray | None = None) -> np.ndarray:
+    """Pooled query vector: (H, W, D) → per-cell means, optionally projected → (cells·cells·d,) float32.
 
     The one-object form of what ``shortlist_rows`` computes for every object at once (the tests check the
     stages against the exact score with it)."""
@@ -172,28 +172,121 @@ def score_reference(query: np.ndarray, descriptors: np.ndarray, masks: np.ndarra
     return scores
 
 
+EXACT_CHUNK = 1024  # templates per pass when every template is scored exactly (bounds the gathered copy)
+
+
+@dataclass
+class MaskedDescriptors:
+    """Templates' descriptors at their mask's locations only, template after template.
+
+    The exact score reads nothing else, so this layout holds (and reads per query) only the masked share of
+    the grid — 42 % of it in the LM-O banks.
+
+    Attributes:
+        values: (K, D) float32, template n's masked descriptors in rows [offsets[n], offsets[n + 1]), in
+            grid order. locations: (K,) int16, each row's location p on the flattened H·W grid.
+        offsets: (N + 1,) int64. grid: (P, D), the dense shape of one template.
+    """
+
+    values: np.ndarray
+    locations: np.ndarray
+    offsets: np.ndarray
+    grid: tuple[int, int]
+
+    @classmethod
+    def from_dense(cls, descriptors: np.ndarray, masks: np.ndarray) -> "MaskedDescriptors":
+        """(N, P, D) descriptors and (N, P) bool masks → their masked rows."""
+        n, locations, dim = descriptors.shape
+        masks = masks.astype(bool)
+        offsets = np.concatenate([[0], np.cumsum(masks.sum(axis=1))]).astype(np.int64)
+        return cls(np.ascontiguousarray(descriptors[masks], dtype=np.float32),
+                   np.nonzero(masks)[1].astype(np.int16), offsets, (locations, dim))
+
+    @classmethod
+    def concatenate(cls, parts: list["MaskedDescriptors"]) -> "MaskedDescriptors":
+        offsets = [parts[0].offsets[:1]]
+        for part, base in zip(parts, np.cumsum([0] + [len(p.values) for p in parts[:-1]])):
+            offsets.append(part.offsets[1:] + base)
+        return cls(np.concatenate([p.values for p in parts]), np.concatenate([p.locations for p in parts]),
+                   np.concatenate(offsets), parts[0].grid)
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    def mask_sizes(self) -> np.ndarray:
+        return np.diff(self.offsets)
+
+    def scores(self, query: np.ndarray, threshold: float, rows: np.ndarray | None = None) -> np.ndarray:
+        """The paper's thresholded masked cosine score of these templates against (P, D) ``query``.
+
+        Args:
+            query: (P, D) float32 L2-normalised.
+            rows: score only these templates, in this order (None: all, in chunks of ``EXACT_CHUNK``).
+
+        Returns:
+            (N,) or (len(rows),) float32 scores (0 for a template with an empty mask).
+        """
+        if rows is None:
+            all_rows = np.arange(len(self))
+            return np.concatenate([self.scores(query, threshold, all_rows[i:i + EXACT_CHUNK])
+                                   for i in range(0, len(self), EXACT_CHUNK)] or [np.zeros(0, np.float32)])
+        sizes = self.offsets[rows + 1] - self.offsets[rows]
+        # the rows' values, template after template: one arange shifted per template to its offset
+        segment_starts = np.cumsum(sizes) - sizes
+        picked = np.arange(int(sizes.sum())) + np.repeat(self.offsets[rows] - segment_starts, sizes)
+        cos = np.einsum("kd,kd->k", self.values[picked], query[self.locations[picked]])
+        kept = np.where(cos > threshold, cos, np.float32(0))
+        sums = np.bincount(np.repeat(np.arange(len(rows)), sizes), weights=kept, minlength=len(rows))
+        return (sums / np.maximum(sizes, 1)).astype(np.float32)
+
+
 @dataclass
 class PreparedBank:
     """One object's templates in the layout the index scores.
 
     Attributes:
-        descriptors: (N, P, D) float32. masks: (N, P) bool.
-        basis: (D, d_fine) the object's principal directions (the coarse stage uses the first d_coarse).
-        coarse: (N, 7·7·d_coarse) float32 pre-stage vectors on the first d_coarse directions;
-        fine_extra: (N, 7·7·(d_fine − d_coarse)) on the others (fine score = coarse + fine_extra score).
-        coarse_int4: ``coarse`` quantised to 4 bits, for indexes built with ``int4_coarse``.
+        masked: the descriptors at each template's mask (``MaskedDescriptors``), for the exact stage.
+        basis: (D, d) the object's per-location principal directions (d = FINE_STAGE.dim, capped by D).
+        fine_codes: (N, G) int8 and fine_scales: (N,) float32, the pooled vectors (G = 7·7·d values) as
+            ``codes · scale`` per row (int8: a quarter of the bytes the fine stage gathers, same ranking).
+        coarse_basis: (G, r) the pooled vectors' first r principal directions across the templates.
+        coarse: (N, r) float32, the pooled vectors projected on them.
     """
 
-    descriptors: np.ndarray
-    masks: np.ndarray
+    masked: MaskedDescriptors
     basis: np.ndarray
+    fine_codes: np.ndarray
+    fine_scales: np.ndarray
+    coarse_basis: np.ndarray
     coarse: np.ndarray
-    fine_extra: np.ndarray
-    coarse_int4: Int4Rows
+
+
+def template_directions(vectors: np.ndarray, rank: int) -> np.ndarray:
+    """(G, min(rank, N, G)) orthonormal directions of largest uncentred variance of (N, G) ``vectors``.
+
+    Uncentred, because the coarse stage approximates dot products. Computed exactly (no sampling), from
+    the smaller of the two Gram matrices, so it is deterministic.
+    """
+    n, width = vectors.shape
+    k = min(rank, n, width)
+    vectors = vectors.astype(np.float32, copy=False)
+    if n < width:  # few templates: the right singular vectors directly
+        _, _, vt = np.linalg.svd(vectors, full_matrices=False)
+        return np.ascontiguousarray(vt[:k].T, dtype=np.float32)
+    _, eigenvectors = np.linalg.eigh(vectors.T @ vectors)  # ascending eigenvalues
+    return np.ascontiguousarray(eigenvectors[:, ::-1][:, :k], dtype=np.float32)
+
+
+def quantise_per_row(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, G) float → (N, G) int8 codes and (N,) float32 scales with ``vectors ≈ codes · scales[:, None]``."""
+    scales = np.abs(vectors).max(axis=1) / 127.0
+    scales[scales == 0] = 1.0
+    codes = np.clip(np.round(vectors / scales[:, None]), -127, 127).astype(np.int8)
+    return codes, scales.astype(np.float32)
 
 
 def prepare_bank(descriptors: np.ndarray, masks: np.ndarray) -> PreparedBank:
-    """Flatten and upcast a bank once, when it is added, so queries never convert anything.
+    """Flatten, upcast and pool a bank once, when it is added, so queries never convert anything.
 
     Args:
         descriptors: (N, H, W, D) L2-normalised. masks: (N, H, W) bool.
@@ -204,13 +297,12 @@ def prepare_bank(descriptors: np.ndarray, masks: np.ndarray) -> PreparedBank:
     masks = masks.astype(bool)
     flat = np.ascontiguousarray(descriptors.reshape(n, height * width, dim), dtype=np.float32)
     basis = principal_directions(flat, masks.reshape(n, -1), FINE_STAGE.dim)
-    grid = flat.reshape(n, height, width, dim)
-    pooled = coarse_template_vectors(grid, masks, FINE_STAGE.cells, basis).reshape(n, -1, basis.shape[1])
-    split = min(COARSE_STAGE.dim, basis.shape[1])
-    coarse = np.ascontiguousarray(pooled[..., :split]).reshape(n, -1)
-    return PreparedBank(descriptors=flat, masks=masks.reshape(n, height * width), basis=basis, coarse=coarse,
-                        fine_extra=np.ascontiguousarray(pooled[..., split:]).reshape(n, -1),
-                        coarse_int4=pack_int4_rows(coarse))
+    pooled = pooled_template_vectors(flat.reshape(n, height, width, dim), masks, FINE_STAGE.cells, basis)
+    coarse_basis = template_directions(pooled, COARSE_RANK)
+    fine_codes, fine_scales = quantise_per_row(pooled)
+    return PreparedBank(masked=MaskedDescriptors.from_dense(flat, masks.reshape(n, height * width)), basis=basis,
+                        fine_codes=fine_codes, fine_scales=fine_scales, coarse_basis=coarse_basis,
+                        coarse=np.ascontiguousarray(pooled @ coarse_basis, dtype=np.float32))
 
 
 @dataclass
@@ -226,62 +318,67 @@ class BankIndex:
     """All served templates stacked, so the exact stage scores any mix of objects in one pass.
 
     Attributes:
-        descriptors: (N, P, D) float32 L2-normalised (float32 in memory: numpy's float16→float32 cast
-            costs more than the scoring itself). masks: (N, P) bool.
-        coarse, fine_extra: (N, G) float32 pre-stage vectors (``PreparedBank``; coarse is empty when
-            ``coarse_gemv`` scores it); bases: one (D, d) per object.
+        masked: every template's masked descriptors (``MaskedDescriptors``), float32 L2-normalised
+            (float32 in memory: numpy's float16→float32 cast costs more than the scoring itself).
+        fine_codes, fine_scales: (N, G) int8 and (N,) float32 pooled vectors (``PreparedBank``).
+        coarse: (N, r_max) float32 coarse vectors, zero-padded past each object's own rank;
+        coarse_bases: one (G, r) per object; bases: one (D, d) per object.
         template_object: (N,) int row → object slot. objects: one entry per object, rows [start, start + count).
-        coarse_gemv: the coarse stage on 4-bit weights for every object (``Int4Gemv``), or None = float32.
+        coarse_gemv: the coarse stage on 8-bit weights for every object (``QuantisedGemv``), or None = float32.
     """
 
-    descriptors: np.ndarray
-    masks: np.ndarray
+    masked: MaskedDescriptors
+    fine_codes: np.ndarray
+    fine_scales: np.ndarray
     coarse: np.ndarray
-    fine_extra: np.ndarray
+    coarse_bases: list[np.ndarray]
     bases: list[np.ndarray]
     template_object: np.ndarray
     objects: list[ObjectEntry] = field(default_factory=list)
     stacked_bases: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     basis_columns: list[tuple[int, int]] = field(default_factory=list)  # per slot, columns of stacked_bases
     coarse_gemv: object | None = None
-    # per slot, where its coarse directions end inside basis_columns (the fine stage's extra ones follow)
-    coarse_ends: list[int] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.bases:
             self.stacked_bases = np.ascontiguousarray(np.concatenate(self.bases, axis=1), dtype=np.float32)
             edges = np.cumsum([0] + [b.shape[1] for b in self.bases])
             self.basis_columns = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
-            self.coarse_ends = [start + min(COARSE_STAGE.dim, stop - start) for start, stop in self.basis_columns]
 
     @classmethod
-    def build(cls, banks: list[tuple[str, str, "PreparedBank"]], int4_coarse: bool = False,
+    def build(cls, banks: list[tuple[str, str, "PreparedBank"]], int8_coarse: bool = False,
               threads: int = 1) -> "BankIndex":
         """Stack banks given as (object_id, name, prepare_bank(...)) in one index.
 
-        ``int4_coarse`` runs the coarse stage on the 4-bit weights with ``threads`` ORT threads (float32 numpy
+        ``int8_coarse`` runs the coarse stage on 8-bit weights with ``threads`` ORT threads (float32 numpy
         if ONNX Runtime cannot)."""
         if not banks:
-            empty = np.zeros((0, 0), np.float32)
-            return cls(np.zeros((0, 0, 0), np.float32), np.zeros((0, 0), bool), empty, empty, [],
-                       np.zeros(0, np.int32), [])
+            nothing = MaskedDescriptors(np.zeros((0, 0), np.float32), np.zeros(0, np.int16), np.zeros(1, np.int64),
+                                        (0, 0))
+            return cls(nothing, np.zeros((0, 0), np.int8),
+                       np.zeros(0, np.float32), np.zeros((0, 0), np.float32), [], [], np.zeros(0, np.int32), [])
         objects, start = [], 0
         for object_id, name, prepared in banks:
-            objects.append(ObjectEntry(object_id, name, start, len(prepared.descriptors)))
-            start += len(prepared.descriptors)
-        owner = np.concatenate([np.full(len(p.descriptors), slot, np.int32) for slot, (_, _, p) in enumerate(banks)])
+            objects.append(ObjectEntry(object_id, name, start, len(prepared.masked)))
+            start += len(prepared.masked)
+        owner = np.concatenate([np.full(len(p.masked), slot, np.int32) for slot, (_, _, p) in enumerate(banks)])
+        rank = max(p.coarse.shape[1] for _, _, p in banks)
+        coarse = np.zeros((start, rank), np.float32)
+        for entry, (_, _, p) in zip(objects, banks):
+            coarse[entry.start:entry.start + entry.count, :p.coarse.shape[1]] = p.coarse
         gemv = None
-        if int4_coarse:
+        if int8_coarse:
             try:
-                gemv = Int4Gemv([p.coarse_int4 for _, _, p in banks], threads)
+                gemv = QuantisedGemv([[quantise_rows(p.coarse_basis.T), quantise_rows(p.coarse)] for _, _, p in banks],
+                                     threads)
             except Exception as exc:  # an ORT build without MatMulNBits: float32 ranks nearly the same
-                logger.warning("4-bit coarse stage unavailable (%s); using float32", exc)
+                logger.warning("8-bit coarse stage unavailable (%s); using float32", exc)
         return cls(
-            np.concatenate([p.descriptors for _, _, p in banks]),
-            np.concatenate([p.masks for _, _, p in banks]),
-            # with the 4-bit stage the float32 coarse rows are never read: do not hold a second copy
-            np.concatenate([p.coarse[:0] if gemv is not None else p.coarse for _, _, p in banks]),
-            np.concatenate([p.fine_extra for _, _, p in banks]),
+            MaskedDescriptors.concatenate([p.masked for _, _, p in banks]),
+            np.concatenate([p.fine_codes for _, _, p in banks]),
+            np.concatenate([p.fine_scales for _, _, p in banks]),
+            coarse,
+            [p.coarse_basis for _, _, p in banks],
             [p.basis for _, _, p in banks],
             owner,
             objects,
@@ -331,36 +428,34 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
     the coarse stage, then ``exact_per_object`` of those by the fine stage (see the module docstring).
     Objects with at most ``exact_per_object`` templates pass whole; objects with at most twice
     ``shortlist`` get the fine score of every template (reading rows in order beats gathering them)."""
-    # Every object's query vectors from one matmul against the stacked bases, not one per object.
+    # Every object's pooled query vector from one matmul against the stacked bases, not one per object;
+    # ascontiguousarray: contiguous vectors for the BLAS and ORT calls.
     projected = cell_means(query, FINE_STAGE.cells).reshape(-1, query.shape[-1]) @ index.stacked_bases
-    coarse_by_slot = None
-    if index.coarse_gemv is not None:  # every object's coarse scores in one ORT call
-        coarse_by_slot = index.coarse_gemv([projected[:, start:split].ravel()
-                                            for (start, _), split in zip(index.basis_columns, index.coarse_ends)])
+    pooled = [np.ascontiguousarray(projected[:, start:stop]).ravel() for start, stop in index.basis_columns]
+    coarse_by_slot = index.coarse_gemv(pooled) if index.coarse_gemv is not None else None  # one ORT call
     picked = []
     for slot in slots:
-        start, stop = index.basis_columns[slot]
-        split = index.coarse_ends[slot]
-        extra_vector = projected[:, split:stop].ravel()  # ravel copies: a contiguous vector for the BLAS call
         entry = index.objects[slot]
         whole = slice(entry.start, entry.start + entry.count)
         if coarse_by_slot is not None:
             coarse = coarse_by_slot[slot]
         else:
-            coarse = index.coarse[whole] @ projected[:, start:split].ravel()
+            coarse_basis = index.coarse_bases[slot]
+            coarse = index.coarse[whole, :coarse_basis.shape[1]] @ (pooled[slot] @ coarse_basis)
         if entry.count > 2 * shortlist:
-            local = _best(coarse, shortlist)
-            fine = coarse[local] + index.fine_extra[entry.start + local] @ extra_vector
+            rows = entry.start + _best(coarse, shortlist)
+            codes = index.fine_codes[rows]
         else:
-            local = np.arange(entry.count)
-            fine = coarse + index.fine_extra[whole] @ extra_vector
+            rows = np.arange(entry.start, entry.start + entry.count)
+            codes = index.fine_codes[whole]
+        fine = (codes.astype(np.float32) @ pooled[slot]) * index.fine_scales[rows]
         keep = _best(fine, min(exact_per_object, len(fine)))
-        picked.append(entry.start + local[keep[np.argsort(-fine[keep], kind="stable")]])
+        picked.append(rows[keep[np.argsort(-fine[keep], kind="stable")]])
     return picked
 
 
 def _exact(query: np.ndarray, index: BankIndex, rows: np.ndarray, threshold: float) -> np.ndarray:
-    return exact_scores(query.reshape(-1, query.shape[-1]), index.descriptors, index.masks, threshold, rows)
+    return index.masked.scores(query.reshape(-1, query.shape[-1]), threshold, rows)
 
 
 def match(
@@ -393,8 +488,8 @@ def match(
         raise InvalidInput(f"shortlist must be >= 0, exact_per_object and exact_objects >= 1, got "
                            f"{shortlist}, {exact_per_object}, {exact_objects}")
     height, width, dim = query.shape
-    if index.descriptors.shape[1:] != (height * width, dim):
-        raise InvalidInput(f"query grid {query.shape} does not match the bank grid {index.descriptors.shape[1:]}")
+    if index.masked.grid != (height * width, dim):
+        raise InvalidInput(f"query grid {query.shape} does not match the bank grid {index.masked.grid}")
     query = query.astype(np.float32, copy=False)
     slots = index.slots_for(object_ids)
     if shortlist == 0:

@@ -7,19 +7,22 @@ import pytest
 
 from service.engine.checks import ShapeError
 from service.engine.matching import (
-    COARSE_STAGE,
+    COARSE_RANK,
     FINE_STAGE,
     BankIndex,
+    MaskedDescriptors,
     cell_means,
-    coarse_query_vector,
-    coarse_template_vectors,
     exact_scores,
     l2_normalise,
     match,
+    pooled_query_vector,
+    pooled_template_vectors,
     prepare_bank,
     principal_directions,
+    quantise_per_row,
     score_reference,
     shortlist_rows,
+    template_directions,
 )
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
 
@@ -36,18 +39,18 @@ def random_masks(rng, n, h=H, w=W, p=0.6) -> np.ndarray:
     return masks
 
 
-def make_index(rng, sizes=(("a", 30), ("b", 20), ("c", 25)), d=D, int4_coarse=False):
+def make_index(rng, sizes=(("a", 30), ("b", 20), ("c", 25)), d=D, int8_coarse=False):
     banks, raw = [], {}
     for object_id, n in sizes:
         desc, masks = random_descriptors(rng, n, d=d), random_masks(rng, n)
         raw[object_id] = (desc, masks)
         banks.append((object_id, object_id.upper(), prepare_bank(desc, masks)))
-    return BankIndex.build(banks, int4_coarse=int4_coarse), raw
+    return BankIndex.build(banks, int8_coarse=int8_coarse), raw
 
 
-def stage_width(stage) -> int:
-    """Length of a pre-stage vector on the H×W×D test grid (cells and dims capped by the grid)."""
-    return min(stage.cells, H) * min(stage.cells, W) * min(stage.dim, D)
+def pooled_width() -> int:
+    """Length of a pooled vector on the H×W×D test grid (cells and dims capped by the grid)."""
+    return min(FINE_STAGE.cells, H) * min(FINE_STAGE.cells, W) * min(FINE_STAGE.dim, D)
 
 
 def all_templates(raw):
@@ -107,6 +110,43 @@ def test_exact_scores_accepts_float16_descriptors():
     fast16 = exact_scores(query.reshape(-1, D), desc.astype(np.float16).reshape(6, -1, D), masks.reshape(6, -1), -1.0)
     fast32 = exact_scores(query.reshape(-1, D), desc.reshape(6, -1, D), masks.reshape(6, -1), -1.0)
     np.testing.assert_allclose(fast16, fast32, atol=2e-3)
+
+
+def test_masked_descriptors_score_like_the_dense_definition():
+    """The masked-rows layout gives the dense score for any rows, in their order, for all templates at once
+    (in chunks), for empty masks (0) and after concatenation (offsets shifted)."""
+    rng = np.random.default_rng(25)
+    n = 40
+    desc, masks = random_descriptors(rng, n), random_masks(rng, n)
+    masks[5] = False  # an empty mask scores 0, like the dense definition
+    masks[6] = True
+    flat_desc, flat_masks = desc.reshape(n, -1, D), masks.reshape(n, -1)
+    query = random_descriptors(rng, 1)[0].reshape(-1, D)
+    masked = MaskedDescriptors.from_dense(flat_desc, flat_masks)
+    assert masked.locations.dtype == np.int16 and len(masked) == n
+    rows = np.array([7, 5, 39, 0, 7, 6])
+    for threshold in (0.2, -1.0):
+        dense = exact_scores(query, flat_desc, flat_masks, threshold)
+        np.testing.assert_allclose(masked.scores(query, threshold, rows), dense[rows], atol=1e-6)
+        np.testing.assert_allclose(masked.scores(query, threshold), dense, atol=1e-6)
+    assert masked.scores(query, 0.2, rows)[1] == 0.0
+    assert masked.scores(query, 0.2, np.zeros(0, np.int64)).shape == (0,)
+    second = MaskedDescriptors.from_dense(flat_desc[::-1].copy(), flat_masks[::-1].copy())
+    both = MaskedDescriptors.concatenate([masked, second])
+    assert len(both) == 2 * n and both.offsets[-1] == 2 * masks.sum()
+    dense = exact_scores(query, flat_desc, flat_masks, 0.2)
+    np.testing.assert_allclose(both.scores(query, 0.2, np.array([n, 2 * n - 1, 3])), dense[[n - 1, 0, 3]], atol=1e-6)
+
+
+def test_scoring_every_masked_template_goes_in_chunks(monkeypatch):
+    import service.engine.matching as matching_module
+
+    monkeypatch.setattr(matching_module, "EXACT_CHUNK", 7)
+    rng = np.random.default_rng(26)
+    desc, masks = random_descriptors(rng, 30).reshape(30, -1, D), random_masks(rng, 30).reshape(30, -1)
+    query = random_descriptors(rng, 1)[0].reshape(-1, D)
+    masked = MaskedDescriptors.from_dense(desc, masks)
+    np.testing.assert_allclose(masked.scores(query, 0.2), exact_scores(query, desc, masks, 0.2), atol=1e-6)
 
 
 def test_exact_score_semantics_by_hand():
@@ -249,11 +289,12 @@ def test_shortlist_keeps_candidates_of_every_object():
 
 def test_shortlist_equals_the_stage_definitions_for_banks_of_any_size():
     """Per object, the shortlist is what the stages' definitions give: the coarse top ``shortlist`` (or, for a
-    bank of at most twice that, every template), then the fine top ``exact_per_object``, best first."""
+    bank of at most twice that, every template), then the fine top ``exact_per_object``, best first.
+    One bank has more templates than the coarse rank, so its coarse stage is an approximation."""
     rng = np.random.default_rng(23)
     common = random_descriptors(rng, 1, d=32)[0]
     raw, banks = {}, []
-    for object_id, n in (("big", 600), ("small", 40), ("mid", 450)):
+    for object_id, n in (("big", 600), ("small", 40), ("mid", 450), ("rank", COARSE_RANK + 60)):
         # descriptors around a shared direction; queries alternate along and against it, so the scores are
         # all above or all below zero (an implementation that confused a missing score with 0 would fail)
         desc = l2_normalise(random_descriptors(rng, n, d=32) + 2 * common).astype(np.float32)
@@ -263,26 +304,28 @@ def test_shortlist_equals_the_stage_definitions_for_banks_of_any_size():
     shortlist, keep = 50, 6
     for trial in range(6):
         query = l2_normalise(random_descriptors(rng, 1, d=32)[0] + 2 * common * (-1) ** trial).astype(np.float32)
-        got = shortlist_rows(query, index, [2, 0, 1], shortlist=shortlist, exact_per_object=keep)
-        for rows, slot in zip(got, [2, 0, 1]):
+        got = shortlist_rows(query, index, [2, 0, 3, 1], shortlist=shortlist, exact_per_object=keep)
+        for rows, slot in zip(got, [2, 0, 3, 1]):
             entry = index.objects[slot]
             desc, masks = raw[entry.object_id]
-            basis = index.bases[slot]
-            # the stages' scores from their definitions: pooled cells on the first 16 / all 32 directions
-            pooled = coarse_template_vectors(desc, masks, FINE_STAGE.cells, basis).reshape(len(desc), -1, 32)
-            cells = coarse_query_vector(query, FINE_STAGE.cells, basis).reshape(-1, 32)
-            coarse = np.einsum("ncd,cd->n", pooled[..., :COARSE_STAGE.dim], cells[:, :COARSE_STAGE.dim])
-            fine = np.einsum("ncd,cd->n", pooled, cells)
+            # the stages' scores from their definitions: the pooled vectors on the object's first COARSE_RANK
+            # directions across its templates, then the pooled vectors as int8 codes times a scale per row
+            pooled = pooled_template_vectors(desc, masks, FINE_STAGE.cells, index.bases[slot])
+            vector = pooled_query_vector(query, FINE_STAGE.cells, index.bases[slot])
+            directions = template_directions(pooled, COARSE_RANK)
+            coarse = (pooled @ directions) @ (vector @ directions)
+            codes, scales = quantise_per_row(pooled)
+            fine = (codes.astype(np.float32) * scales[:, None]) @ vector
             candidates = np.argsort(-coarse)[:shortlist] if len(desc) > 2 * shortlist else np.arange(len(desc))
             expected = candidates[np.argsort(-fine[candidates])[:keep]]
             assert rows.tolist() == (entry.start + expected).tolist(), (trial, entry.object_id)
 
 
-@pytest.mark.parametrize("int4_coarse", [False, True])
-def test_cascade_agrees_with_exhaustive_on_planted_matches_across_objects(int4_coarse):
+@pytest.mark.parametrize("int8_coarse", [False, True])
+def test_cascade_agrees_with_exhaustive_on_planted_matches_across_objects(int8_coarse):
     rng = np.random.default_rng(18)
-    index, raw = make_index(rng, sizes=(("a", 300), ("b", 300), ("c", 300)), d=32, int4_coarse=int4_coarse)
-    assert (index.coarse_gemv is not None) == int4_coarse
+    index, raw = make_index(rng, sizes=(("a", 300), ("b", 300), ("c", 300)), d=32, int8_coarse=int8_coarse)
+    assert (index.coarse_gemv is not None) == int8_coarse
     hits = 0
     for trial in range(20):
         object_id = "abc"[trial % 3]
@@ -320,16 +363,22 @@ def test_prepare_bank_shapes():
     rng = np.random.default_rng(11)
     desc, masks = random_descriptors(rng, 7).astype(np.float16), random_masks(rng, 7)
     prepared = prepare_bank(desc, masks)
-    assert prepared.descriptors.shape == (7, H * W, D) and prepared.descriptors.dtype == np.float32
-    assert prepared.descriptors.flags["C_CONTIGUOUS"]
-    assert prepared.masks.shape == (7, H * W) and prepared.masks.dtype == bool
+    masked = prepared.masked
+    assert masked.values.shape == (masks.sum(), D) and masked.values.dtype == np.float32
+    assert masked.values.flags["C_CONTIGUOUS"] and masked.grid == (H * W, D)
+    np.testing.assert_array_equal(masked.mask_sizes(), masks.reshape(7, -1).sum(axis=1))
     # D = 8 caps the projections at 8; the 6x6 grid caps 7x7 cells at 6x6
     assert prepared.basis.shape == (D, min(FINE_STAGE.dim, D))
-    assert prepared.coarse.shape == (7, stage_width(COARSE_STAGE)) and prepared.coarse.dtype == np.float32
-    extra = min(FINE_STAGE.cells, H) * min(FINE_STAGE.cells, W) * (min(FINE_STAGE.dim, D) - min(COARSE_STAGE.dim, D))
-    assert prepared.fine_extra.shape == (7, extra) and prepared.fine_extra.dtype == np.float32
-    assert (prepared.coarse_int4.rows, prepared.coarse_int4.cols) == prepared.coarse.shape
-    np.testing.assert_array_equal(prepared.descriptors, desc.astype(np.float32).reshape(7, -1, D))
+    assert prepared.fine_codes.shape == (7, pooled_width()) and prepared.fine_codes.dtype == np.int8
+    assert prepared.fine_scales.shape == (7,) and prepared.fine_scales.dtype == np.float32
+    # 7 templates cap the coarse rank at 7
+    assert prepared.coarse_basis.shape == (pooled_width(), 7) and prepared.coarse_basis.dtype == np.float32
+    assert prepared.coarse.shape == (7, 7) and prepared.coarse.dtype == np.float32
+    np.testing.assert_array_equal(masked.values, desc.astype(np.float32)[masks])
+    # the int8 rows stand for the pooled vectors within half a step
+    pooled = pooled_template_vectors(desc.astype(np.float32), masks, FINE_STAGE.cells, prepared.basis)
+    restored = prepared.fine_codes.astype(np.float32) * prepared.fine_scales[:, None]
+    assert np.all(np.abs(restored - pooled) <= prepared.fine_scales[:, None] / 2 + 1e-7)
 
 
 def test_prepare_bank_rejects_bad_shapes():
@@ -345,52 +394,76 @@ def test_bank_index_build_layout():
     rng = np.random.default_rng(13)
     index, raw = make_index(rng)
     assert len(index) == 75
-    assert index.descriptors.shape == (75, H * W, D)
-    assert index.masks.shape == (75, H * W)
-    assert index.coarse.shape == (75, stage_width(COARSE_STAGE))
-    assert index.fine_extra.shape == (75, 0)  # D = 8: the coarse stage already has every direction
+    assert len(index.masked) == 75 and index.masked.grid == (H * W, D)
+    assert index.fine_codes.shape == (75, pooled_width()) and index.fine_scales.shape == (75,)
+    # each object's coarse rank is capped by its templates (30, 20, 25); shorter rows are zero-padded
+    assert index.coarse.shape == (75, 30)
+    assert [b.shape[1] for b in index.coarse_bases] == [30, 20, 25]
+    np.testing.assert_array_equal(index.coarse[30:50, 20:], 0.0)
     assert len(index.bases) == 3
     assert [(o.object_id, o.name, o.start, o.count) for o in index.objects] == [
         ("a", "A", 0, 30), ("b", "B", 30, 20), ("c", "C", 50, 25)]
     np.testing.assert_array_equal(index.template_object, np.repeat([0, 1, 2], [30, 20, 25]))
-    np.testing.assert_array_equal(index.descriptors[30:50], raw["b"][0].reshape(20, -1, D))
+    b_desc, b_masks = raw["b"]
+    b_values = index.masked.values[index.masked.offsets[30]:index.masked.offsets[50]]
+    np.testing.assert_array_equal(b_values, b_desc[b_masks])
+    np.testing.assert_array_equal(index.masked.mask_sizes()[30:50], b_masks.reshape(20, -1).sum(axis=1))
     np.testing.assert_array_equal(index.rows_for(["c", "a"]), np.r_[50:75, 0:30])
     assert index.rows_for(None) is None
     assert index.slots_for(["c", "a", "c"]) == [2, 0]
 
 
-def test_coarse_stage_is_unthresholded_score_when_cells_equal_grid():
-    """With one location per cell the stage-1 dot product is exactly the score without threshold."""
+def test_pooled_score_is_unthresholded_score_when_cells_equal_grid():
+    """With one location per cell the pooled vectors' dot product is exactly the score without threshold."""
     rng = np.random.default_rng(15)
     desc, masks = random_descriptors(rng, 10, h=4, w=4), random_masks(rng, 10, h=4, w=4)
     query = random_descriptors(rng, 1, h=4, w=4)[0]
     unthresholded = score_reference(query, desc, masks, -2.0)
-    coarse = coarse_template_vectors(desc, masks, cells=4) @ coarse_query_vector(query, cells=4)
+    coarse = pooled_template_vectors(desc, masks, cells=4) @ pooled_query_vector(query, cells=4)
     np.testing.assert_allclose(coarse, unthresholded, atol=1e-5)
     # projecting both sides on a full orthonormal basis changes nothing
     basis = principal_directions(desc, masks, D)
-    projected = coarse_template_vectors(desc, masks, 4, basis) @ coarse_query_vector(query, 4, basis)
+    projected = pooled_template_vectors(desc, masks, 4, basis) @ pooled_query_vector(query, 4, basis)
     np.testing.assert_allclose(projected, unthresholded, atol=1e-5)
-    np.testing.assert_allclose(cell_means(query, 4).reshape(-1), coarse_query_vector(query, 4))
+    np.testing.assert_allclose(cell_means(query, 4).reshape(-1), pooled_query_vector(query, 4))
 
 
-def test_fine_stage_is_coarse_plus_extra_and_unthresholded_score_when_cells_equal_grid():
-    """The fine stage gathers only the directions past the coarse ones; together they are the full score."""
+def test_both_stages_are_the_unthresholded_score_when_cells_equal_grid():
+    """With one location per cell and full dimension, the fine stage is the score without threshold up to int8
+    rounding, and the coarse stage is it exactly while the object has at most ``COARSE_RANK`` templates (its
+    directions then span every pooled vector)."""
     rng = np.random.default_rng(19)
     d = FINE_STAGE.dim
     desc, masks = random_descriptors(rng, 12, d=d), random_masks(rng, 12)
     query = random_descriptors(rng, 1, d=d)[0]
     prepared = prepare_bank(desc, masks)
-    projected = cell_means(query, FINE_STAGE.cells).reshape(-1, d) @ prepared.basis  # 6x6 grid: one location per cell
-    split = COARSE_STAGE.dim
-    fine = prepared.coarse @ projected[:, :split].ravel() + prepared.fine_extra @ projected[:, split:].ravel()
-    np.testing.assert_allclose(fine, score_reference(query, desc, masks, -2.0), atol=1e-5)
+    unthresholded = score_reference(query, desc, masks, -2.0)
+    vector = pooled_query_vector(query, FINE_STAGE.cells, prepared.basis)  # 6x6 grid: one location per cell
+    np.testing.assert_allclose(prepared.coarse @ (vector @ prepared.coarse_basis), unthresholded, atol=1e-5)
+    fine = (prepared.fine_codes.astype(np.float32) @ vector) * prepared.fine_scales
+    np.testing.assert_allclose(fine, unthresholded, atol=0.01)
+
+
+def test_template_directions_are_orthonormal_ordered_and_deterministic():
+    rng = np.random.default_rng(24)
+    for n, width, rank in ((200, 40, 16), (15, 40, 16), (10, 40, 64)):  # both Gram sides; rank capped by n
+        vectors = (rng.normal(size=(n, width)) * np.linspace(3, 0.1, width)).astype(np.float32)
+        directions = template_directions(vectors, rank)
+        k = min(rank, n, width)
+        assert directions.shape == (width, k) and directions.dtype == np.float32
+        np.testing.assert_allclose(directions.T @ directions, np.eye(k), atol=1e-4)
+        np.testing.assert_array_equal(directions, template_directions(vectors, rank))
+        energy = np.linalg.norm(vectors @ directions, axis=0)
+        assert np.all(np.diff(energy) <= 1e-3)
+        # no other k directions keep more energy: the best rank-k subspace is the top singular vectors
+        top = np.linalg.svd(vectors, compute_uv=False)[:k]
+        np.testing.assert_allclose(np.sort(energy)[::-1], top, rtol=1e-3)
 
 
 def test_coarse_query_vector_is_cell_means():
     rng = np.random.default_rng(16)
     query = rng.normal(size=(5, 7, 3)).astype(np.float32)
-    v = coarse_query_vector(query, cells=2).reshape(2, 2, 3)
+    v = pooled_query_vector(query, cells=2).reshape(2, 2, 3)
     # np.array_split: rows [0:3], [3:5]; cols [0:4], [4:7]
     np.testing.assert_allclose(v[0, 0], query[:3, :4].mean(axis=(0, 1)), atol=1e-6)
     np.testing.assert_allclose(v[1, 1], query[3:, 4:].mean(axis=(0, 1)), atol=1e-6)
@@ -422,15 +495,15 @@ def test_exact_stage_limited_to_the_best_objects_still_finds_the_planted_one():
     assert len(out) == 16
 
 
-def test_index_falls_back_to_float32_when_the_4bit_stage_cannot_be_built(monkeypatch):
+def test_index_falls_back_to_float32_when_the_8bit_stage_cannot_be_built(monkeypatch):
     import service.engine.matching as matching_module
 
     def unavailable(*args, **kwargs):
         raise RuntimeError("no MatMulNBits here")
 
-    monkeypatch.setattr(matching_module, "Int4Gemv", unavailable)
+    monkeypatch.setattr(matching_module, "QuantisedGemv", unavailable)
     rng = np.random.default_rng(22)
-    index, raw = make_index(rng, sizes=(("a", 300), ("b", 300)), d=32, int4_coarse=True)
-    assert index.coarse_gemv is None and index.coarse.shape == (600, 6 * 6 * COARSE_STAGE.dim)
+    index, raw = make_index(rng, sizes=(("a", 300), ("b", 300)), d=32, int8_coarse=True)
+    assert index.coarse_gemv is None and index.coarse.shape == (600, COARSE_RANK)
     desc = raw["b"][0][41]
     assert match(desc, index, top_k=1, shortlist=64, exact_per_object=8)[0].row == 300 + 41

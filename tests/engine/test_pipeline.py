@@ -68,7 +68,7 @@ def test_bank_shapes_and_progress(engine, driller, worker):
     assert bank.descriptors.shape[1:3] == engine.model.grid
     assert bank.masks.any(axis=(1, 2)).all(), "every template needs a non-empty matching mask"
     assert np.allclose(np.linalg.det(bank.R_m2c), 1.0)
-    assert engine.index.coarse_gemv is not None, "the default coarse stage runs on 4-bit weights"
+    assert engine.index.coarse_gemv is not None, "the default coarse stage runs on 8-bit weights"
     assert engine.previews.shape == (71, 224, 224, 3)
     stages = []
     small = TemplateSpec(views="upper-0", inplane_step_deg=180)
