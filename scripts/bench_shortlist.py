@@ -74,6 +74,7 @@ def main() -> None:
           f"({'8-bit' if index.coarse_gemv is not None else 'float32'}), probe {matching.PROBE}")
     print(f"{model.name}: {len(queries)} queries, {len(index)} templates ({len(objects)} objects); "
           f"exhaustive class accuracy {np.mean(owner[best] == truth) * 100:.1f} %, {exhaustive_ms:.0f} ms/query")
+    print(f"index arrays: {index.nbytes / 1e6:.0f} MB ({index.nbytes / len(index) / 1e3:.1f} kB per template)")
     print("| shortlist/object | exact/object | exact objects | same template as exhaustive | class accuracy | ms/query |")
     print("|---|---|---|---|---|---|")
     for setting in args.settings:

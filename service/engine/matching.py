@@ -388,6 +388,13 @@ class BankIndex:
     def __len__(self) -> int:
         return len(self.template_object)
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays the index holds in numpy (the 8-bit coarse weights live in its ORT session)."""
+        arrays = [self.masked.values, self.masked.locations, self.masked.offsets, self.fine_codes, self.fine_scales,
+                  self.coarse, self.template_object, self.stacked_bases, *self.coarse_bases, *self.bases]
+        return sum(a.nbytes for a in arrays)
+
     def slots_for(self, object_ids: list[str] | None) -> list[int]:
         """Object slots of the listed objects (None = all); unknown ids raise ObjectNotFound."""
         if object_ids is None:
