@@ -172,7 +172,7 @@ def score_reference(query: np.ndarray, descriptors: np.ndarray, masks: np.ndarra
     return scores
 
 
-EXACT_CHUNK = 1024  # templates per pass when every template is scored exactly (bounds the gathered copy)
+EXACT_CHUNK = 32_768  # masked rows per pass when every template is scored exactly (bounds the query copy)
 
 
 @dataclass
@@ -221,15 +221,19 @@ class MaskedDescriptors:
 
         Args:
             query: (P, D) float32 L2-normalised.
-            rows: score only these templates, in this order (None: all, in chunks of ``EXACT_CHUNK``).
+            rows: score only these templates, in this order (None: all, reading the values in place).
 
         Returns:
             (N,) or (len(rows),) float32 scores (0 for a template with an empty mask).
         """
-        if rows is None:
-            all_rows = np.arange(len(self))
-            return np.concatenate([self.scores(query, threshold, all_rows[i:i + EXACT_CHUNK])
-                                   for i in range(0, len(self), EXACT_CHUNK)] or [np.zeros(0, np.float32)])
+        if rows is None:  # every row in order: no gather, the values are read where they are
+            cos = np.empty(len(self.values), np.float32)
+            for start in range(0, len(cos), EXACT_CHUNK):
+                stop = start + EXACT_CHUNK
+                np.einsum("kd,kd->k", self.values[start:stop], query[self.locations[start:stop]], out=cos[start:stop])
+            totals = np.concatenate([[0.0], np.cumsum(np.where(cos > threshold, cos, 0), dtype=np.float64)])
+            sizes = self.mask_sizes()
+            return ((totals[self.offsets[1:]] - totals[self.offsets[:-1]]) / np.maximum(sizes, 1)).astype(np.float32)
         sizes = self.offsets[rows + 1] - self.offsets[rows]
         # the rows' values, template after template: one arange shifted per template to its offset
         segment_starts = np.cumsum(sizes) - sizes

@@ -138,10 +138,10 @@ def test_masked_descriptors_score_like_the_dense_definition():
     np.testing.assert_allclose(both.scores(query, 0.2, np.array([n, 2 * n - 1, 3])), dense[[n - 1, 0, 3]], atol=1e-6)
 
 
-def test_scoring_every_masked_template_goes_in_chunks(monkeypatch):
+def test_scoring_every_masked_template_in_chunks_of_rows(monkeypatch):
     import service.engine.matching as matching_module
 
-    monkeypatch.setattr(matching_module, "EXACT_CHUNK", 7)
+    monkeypatch.setattr(matching_module, "EXACT_CHUNK", 7)  # masked rows per pass: chunks end inside templates
     rng = np.random.default_rng(26)
     desc, masks = random_descriptors(rng, 30).reshape(30, -1, D), random_masks(rng, 30).reshape(30, -1)
     query = random_descriptors(rng, 1)[0].reshape(-1, D)
