@@ -1,9 +1,9 @@
-"""Matching time per query vs number of templates (synthetic unit descriptors, 14x14xD grid).
+"""Matching time per query vs number of templates (synthetic unit descriptors, 14x14xD grid, LM-O-like masks).
 
 Prints ms/query for 1, 10 and 100 objects with 301 templates, the default template set (views x in-plane
 copies) and 301 views x the default in-plane copies: the per-object cascade (service settings) and
 exhaustive exact scoring. Usage:
-    python scripts/bench_matching.py [--objects 1 10 100] [--repeats 30]
+    python scripts/bench_matching.py [--objects 1 10 100] [--repeats 30] [--masks blob|random]
 """
 
 from __future__ import annotations
@@ -20,12 +20,24 @@ from service.engine.matching import BankIndex, l2_normalise, match, prepare_bank
 from service.engine.viewpoints import count_templates
 
 
+def synthetic_masks(rng, templates: int, kind: str = "blob") -> np.ndarray:
+    """(templates, 14, 14) template masks. ``blob``: an ellipse near the centre, 42 % of the grid on average
+    like the LM-O banks' masks (the exact stage reads only masked locations, so coverage sets its cost);
+    ``random``: each location on with probability 0.6."""
+    if kind == "random":
+        return rng.random((templates, 14, 14)) > 0.4
+    rows, cols = np.mgrid[0:14, 0:14]
+    half_h, half_w = (rng.uniform(3.4, 6.9, templates)[:, None, None] for _ in range(2))
+    centre_y, centre_x = (6.5 + rng.uniform(-1, 1, templates)[:, None, None] for _ in range(2))
+    return ((rows - centre_y) / half_h) ** 2 + ((cols - centre_x) / half_w) ** 2 <= 1
+
+
 def synthetic_index(objects: int, templates: int, dim: int, rng, int8_coarse: bool = True,
-                    threads: int = 2) -> BankIndex:
+                    threads: int = 2, masks: str = "blob") -> BankIndex:
     entries = []
     for o in range(objects):
         desc = l2_normalise(rng.standard_normal((templates, 14, 14, dim)).astype(np.float32))
-        masks = rng.random((templates, 14, 14)) > 0.4
+        masks = synthetic_masks(rng, templates, masks)
         entries.append((f"obj{o}", f"obj{o}", prepare_bank(desc, masks)))
     return BankIndex.build(entries, int8_coarse=int8_coarse, threads=threads)
 
@@ -53,6 +65,8 @@ def main() -> None:
     parser.add_argument("--dim", type=int, default=None, help="descriptor dim (default: the default model's)")
     parser.add_argument("--float32-coarse", action="store_true", help="coarse stage in numpy float32, not 4-bit ORT")
     parser.add_argument("--shortlist", type=int, default=None, help="templates per object kept by the coarse stage")
+    parser.add_argument("--masks", choices=["blob", "random"], default="blob",
+                        help="synthetic template masks: LM-O-like ellipses (42 %% of the grid) or random 60 %%")
     parser.add_argument("--coarse-rank", type=int, default=None, help="coarse stage directions (default: the engine's)")
     parser.add_argument("--sets", nargs="+", default=["301", "default", "301xcopies"],
                         help="templates per object: 301, default (the default set), 301xcopies, or a number")
@@ -72,7 +86,7 @@ def main() -> None:
           f"exact={settings.exact_per_object}/object on {settings.exact_objects} objects, "
           f"in-plane copies={copies}, default set {settings.views} = {default_set}, "
           f"pooled vectors {matching.FINE_STAGE}, coarse rank {matching.COARSE_RANK} in "
-          f"{'8-bit ORT' if settings.coarse_int8 else 'float32 numpy'}")
+          f"{'8-bit ORT' if settings.coarse_int8 else 'float32 numpy'}, {args.masks} masks")
     print("| objects | templates/object | total templates | cascade ms/query (median) | exhaustive ms/query (median) |")
     print("|---|---|---|---|---|")
     named = {"301": 301, "default": default_set, "301xcopies": 301 * copies}
@@ -82,7 +96,8 @@ def main() -> None:
             if total > args.max_templates:
                 print(f"| {objects} | {per_object} | {total} | skipped (RAM) | |")
                 continue
-            index = synthetic_index(objects, per_object, dim, rng, settings.coarse_int8, settings.ort_intra_threads)
+            index = synthetic_index(objects, per_object, dim, rng, settings.coarse_int8, settings.ort_intra_threads,
+                                    args.masks)
             cascade = time_match(index, settings, args.repeats, rng)
             exhaustive = (time_match(index, settings, max(3, args.repeats // 10), rng, exhaustive=True)
                           if total <= 60_000 else float("nan"))
