@@ -33,11 +33,11 @@ def synthetic_masks(rng, templates: int, kind: str = "blob") -> np.ndarray:
 
 
 def synthetic_index(objects: int, templates: int, dim: int, rng, int8_coarse: bool = True,
-                    threads: int = 2, masks: str = "blob") -> BankIndex:
+                    threads: int = 2, mask_kind: str = "blob") -> BankIndex:
     entries = []
     for o in range(objects):
         desc = l2_normalise(rng.standard_normal((templates, 14, 14, dim)).astype(np.float32))
-        masks = synthetic_masks(rng, templates, masks)
+        masks = synthetic_masks(rng, templates, mask_kind)
         entries.append((f"obj{o}", f"obj{o}", prepare_bank(desc, masks)))
     return BankIndex.build(entries, int8_coarse=int8_coarse, threads=threads)
 
