@@ -13,8 +13,9 @@ descriptors projected on the object's first 32 principal directions, summed over
 1. *coarse*: that score on the pooled vectors' first 96 principal directions *across the object's
    templates* — the query's pooled vector is projected on them, then one matrix–vector product scores every
    template, both on 8-bit weights through ONNX Runtime when the index is built with ``int8_coarse``
-   (``service/inference/quantised_gemv.py``; the stage is memory-bound, and 96 int8 values are 65× fewer
-   bytes than the 1,568 float32 ones). Keeps ``shortlist`` templates per object;
+   (``service/inference/quantised_gemv.py``; the stage is memory-bound, and a template costs 108 bytes
+   there — 96 codes and 3 scales — against 6,272 for its float32 pooled vector). Keeps ``shortlist``
+   templates per object;
 2. *fine*: the full pooled score for those, from pooled vectors stored as int8 with one scale per row;
    keeps ``exact_per_object`` per object;
 3. the exact paper score on what is left (with more than ``exact_objects`` objects, only on the objects
@@ -184,7 +185,8 @@ class MaskedDescriptors:
 
     Attributes:
         values: (K, D) float32, template n's masked descriptors in rows [offsets[n], offsets[n + 1]), in
-            grid order. locations: (K,) int16, each row's location p on the flattened H·W grid.
+            grid order. locations: (K,) int16 (int32 above 32,767 locations), each row's location p on
+            the flattened H·W grid.
         offsets: (N + 1,) int64. grid: (P, D), the dense shape of one template.
     """
 
@@ -199,8 +201,9 @@ class MaskedDescriptors:
         n, locations, dim = descriptors.shape
         masks = masks.astype(bool)
         offsets = np.concatenate([[0], np.cumsum(masks.sum(axis=1))]).astype(np.int64)
+        location_type = np.int16 if locations <= np.iinfo(np.int16).max else np.int32
         return cls(np.ascontiguousarray(descriptors[masks], dtype=np.float32),
-                   np.nonzero(masks)[1].astype(np.int16), offsets, (locations, dim))
+                   np.nonzero(masks)[1].astype(location_type), offsets, (locations, dim))
 
     @classmethod
     def concatenate(cls, parts: list["MaskedDescriptors"]) -> "MaskedDescriptors":
@@ -325,7 +328,8 @@ class BankIndex:
         masked: every template's masked descriptors (``MaskedDescriptors``), float32 L2-normalised
             (float32 in memory: numpy's float16→float32 cast costs more than the scoring itself).
         fine_codes, fine_scales: (N, G) int8 and (N,) float32 pooled vectors (``PreparedBank``).
-        coarse: (N, r_max) float32 coarse vectors, zero-padded past each object's own rank;
+        coarse: (N, r_max) float32 coarse vectors, zero-padded past each object's own rank (what the float32
+            fallback scores; 1 % of the index's bytes, kept so that the index does not depend on ORT);
         coarse_bases: one (G, r) per object; bases: one (D, d) per object.
         template_object: (N,) int row → object slot. objects: one entry per object, rows [start, start + count).
         coarse_gemv: the coarse stage on 8-bit weights for every object (``QuantisedGemv``), or None = float32.

@@ -6,7 +6,8 @@ float32. ``MatMulNBits`` with ``accuracy_level=4`` runs the products with int8 d
 products per object (query → the object's coarse directions → every template) are chained inside one ORT
 session, so a query costs one ``run`` for every object. Measured on this project's 2-core machine: 10
 objects × 5,418 templates × 96 coarse values (after a 1,568 → 96 projection) take 0.5 ms per query on 2
-threads. The products are approximate (blockwise 8-bit weights, int8 inputs); the coarse stage only ranks
+threads when called alone, and 1.7 ms inside the matcher's query loop in a slow window, where the other
+stages have pushed its weights out of cache. The products are approximate (blockwise 8-bit weights, int8 inputs); the coarse stage only ranks
 candidates for the exact score, which is why that is acceptable (``scripts/bench_shortlist.py`` measures
 agreement with exhaustive scoring).
 """

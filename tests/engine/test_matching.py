@@ -138,6 +138,13 @@ def test_masked_descriptors_score_like_the_dense_definition():
     np.testing.assert_allclose(both.scores(query, 0.2, np.array([n, 2 * n - 1, 3])), dense[[n - 1, 0, 3]], atol=1e-6)
 
 
+def test_masked_locations_widen_past_int16_grids():
+    small = MaskedDescriptors.from_dense(np.ones((1, 4, 1), np.float32), np.ones((1, 4), bool))
+    large = MaskedDescriptors.from_dense(np.ones((1, 40_000, 1), np.float32), np.ones((1, 40_000), bool))
+    assert small.locations.dtype == np.int16 and large.locations.dtype == np.int32
+    assert large.locations[-1] == 39_999
+
+
 def test_scoring_every_masked_template_in_chunks_of_rows(monkeypatch):
     import service.engine.matching as matching_module
 
