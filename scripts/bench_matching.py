@@ -63,7 +63,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--max-templates", type=int, default=120_000, help="skip configs above this (RAM)")
     parser.add_argument("--dim", type=int, default=None, help="descriptor dim (default: the default model's)")
-    parser.add_argument("--float32-coarse", action="store_true", help="coarse stage in numpy float32, not 4-bit ORT")
+    parser.add_argument("--float32-coarse", action="store_true", help="coarse stage in numpy float32, not 8-bit ORT")
     parser.add_argument("--shortlist", type=int, default=None, help="templates per object kept by the coarse stage")
     parser.add_argument("--masks", choices=["blob", "random"], default="blob",
                         help="synthetic template masks: LM-O-like ellipses (42 %% of the grid) or random 60 %%")

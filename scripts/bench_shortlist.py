@@ -36,7 +36,7 @@ def main() -> None:
     parser.add_argument("--fine", default=None, help="pooled vectors CELLSxDIM, e.g. 7x32 (default: the engine's)")
     parser.add_argument("--settings", nargs="+", default=["128:32:2", "128:24:2", "96:32:2", "256:32:2", "128:32:8"],
                         help="shortlist:exact_per_object[:exact_objects] (exact_objects default 8)")
-    parser.add_argument("--float32-coarse", action="store_true", help="coarse stage in numpy float32, not 4-bit ORT")
+    parser.add_argument("--float32-coarse", action="store_true", help="coarse stage in numpy float32, not 8-bit ORT")
     args = parser.parse_args()
     if args.fine:
         cells, dim = (int(v) for v in args.fine.lower().split("x"))

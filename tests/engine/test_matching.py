@@ -467,7 +467,7 @@ def test_template_directions_are_orthonormal_ordered_and_deterministic():
         np.testing.assert_allclose(np.sort(energy)[::-1], top, rtol=1e-3)
 
 
-def test_coarse_query_vector_is_cell_means():
+def test_pooled_query_vector_is_cell_means():
     rng = np.random.default_rng(16)
     query = rng.normal(size=(5, 7, 3)).astype(np.float32)
     v = pooled_query_vector(query, cells=2).reshape(2, 2, 3)
