@@ -35,7 +35,7 @@ import numpy as np
 
 from service.engine.checks import check_shape
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
-from service.inference.quantised_gemv import QuantisedGemv, quantise_rows
+from service.inference.quantised_gemv import ZERO_POINT, QuantisedGemv, QuantisedRows, quantise_rows
 
 logger = logging.getLogger(__name__)
 
@@ -77,6 +77,22 @@ def pool_cells(x: np.ndarray, cells: int) -> np.ndarray:
     return np.stack([row_sums[:, :, c].sum(axis=2) for c in cols], axis=2)
 
 
+def top_directions(vectors: np.ndarray, rank: int) -> np.ndarray:
+    """(G, min(rank, N, G)) orthonormal directions of largest uncentred variance of (N, G) ``vectors``.
+
+    Uncentred, because the pre-stages approximate dot products, not distances. Computed exactly, from the
+    smaller of the two Gram matrices, so it is deterministic.
+    """
+    n, width = vectors.shape
+    k = min(rank, n, width)
+    vectors = vectors.astype(np.float32, copy=False)
+    if n < width:  # few templates: the right singular vectors directly
+        _, _, vt = np.linalg.svd(vectors, full_matrices=False)
+        return np.ascontiguousarray(vt[:k].T, dtype=np.float32)
+    _, eigenvectors = np.linalg.eigh(vectors.T @ vectors)  # ascending eigenvalues
+    return np.ascontiguousarray(eigenvectors[:, ::-1][:, :k], dtype=np.float32)
+
+
 def principal_directions(descriptors: np.ndarray, masks: np.ndarray, dim: int, seed: int = 0) -> np.ndarray:
     """(D, min(dim, D)) orthonormal directions of largest uncentred variance of the masked descriptors.
 
@@ -89,11 +105,11 @@ def principal_directions(descriptors: np.ndarray, masks: np.ndarray, dim: int, s
         picked = flat
     if len(picked) > BASIS_SAMPLE:
         picked = picked[np.random.default_rng(seed).choice(len(picked), BASIS_SAMPLE, replace=False)]
-    _, _, vt = np.linalg.svd(picked.astype(np.float32), full_matrices=False)
     k = min(dim, descriptors.shape[-1])
-    if len(vt) < k:  # fewer samples than dimensions: complete the basis
-        vt = np.linalg.qr(np.concatenate([vt.T, np.eye(vt.shape[1])], axis=1))[0].T
-    return np.ascontiguousarray(vt[:k].T, dtype=np.float32)
+    directions = top_directions(picked, k)
+    if directions.shape[1] < k:  # fewer samples than dimensions: complete the basis
+        directions = np.linalg.qr(np.concatenate([directions, np.eye(len(directions))], axis=1))[0][:, :k]
+    return np.ascontiguousarray(directions, dtype=np.float32)
 
 
 def pooled_template_vectors(descriptors: np.ndarray, masks: np.ndarray, cells: int,
@@ -258,6 +274,8 @@ class PreparedBank:
             ``codes · scale`` per row (int8: a quarter of the bytes the fine stage gathers, same ranking).
         coarse_basis: (G, r) the pooled vectors' first r principal directions across the templates.
         coarse: (N, r) float32, the pooled vectors projected on them.
+        coarse_chain: ``coarse_basis``ᵀ and ``coarse`` in 8 bits, the coarse stage's two products for
+            ``QuantisedGemv`` (quantised once here, not at every index rebuild).
     """
 
     masked: MaskedDescriptors
@@ -266,30 +284,15 @@ class PreparedBank:
     fine_scales: np.ndarray
     coarse_basis: np.ndarray
     coarse: np.ndarray
-
-
-def template_directions(vectors: np.ndarray, rank: int) -> np.ndarray:
-    """(G, min(rank, N, G)) orthonormal directions of largest uncentred variance of (N, G) ``vectors``.
-
-    Uncentred, because the coarse stage approximates dot products. Computed exactly (no sampling), from
-    the smaller of the two Gram matrices, so it is deterministic.
-    """
-    n, width = vectors.shape
-    k = min(rank, n, width)
-    vectors = vectors.astype(np.float32, copy=False)
-    if n < width:  # few templates: the right singular vectors directly
-        _, _, vt = np.linalg.svd(vectors, full_matrices=False)
-        return np.ascontiguousarray(vt[:k].T, dtype=np.float32)
-    _, eigenvectors = np.linalg.eigh(vectors.T @ vectors)  # ascending eigenvalues
-    return np.ascontiguousarray(eigenvectors[:, ::-1][:, :k], dtype=np.float32)
+    coarse_chain: list[QuantisedRows]
 
 
 def quantise_per_row(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N, G) float → (N, G) int8 codes and (N,) float32 scales with ``vectors ≈ codes · scales[:, None]``."""
-    scales = np.abs(vectors).max(axis=1) / 127.0
-    scales[scales == 0] = 1.0
-    codes = np.clip(np.round(vectors / scales[:, None]), -127, 127).astype(np.int8)
-    return codes, scales.astype(np.float32)
+    """(N, G) float → (N, G) int8 codes and (N,) float32 scales with ``vectors ≈ codes · scales[:, None]``:
+    ``quantise_rows`` with one block per row, its codes made signed for numpy."""
+    quantised = quantise_rows(vectors, block=vectors.shape[1])
+    codes = quantised.codes.reshape(len(vectors), -1).astype(np.int16) - ZERO_POINT
+    return codes.astype(np.int8), quantised.scales
 
 
 def prepare_bank(descriptors: np.ndarray, masks: np.ndarray) -> PreparedBank:
@@ -305,11 +308,12 @@ def prepare_bank(descriptors: np.ndarray, masks: np.ndarray) -> PreparedBank:
     flat = np.ascontiguousarray(descriptors.reshape(n, height * width, dim), dtype=np.float32)
     basis = principal_directions(flat, masks.reshape(n, -1), FINE_STAGE.dim)
     pooled = pooled_template_vectors(flat.reshape(n, height, width, dim), masks, FINE_STAGE.cells, basis)
-    coarse_basis = template_directions(pooled, COARSE_RANK)
+    coarse_basis = top_directions(pooled, COARSE_RANK)
+    coarse = np.ascontiguousarray(pooled @ coarse_basis, dtype=np.float32)
     fine_codes, fine_scales = quantise_per_row(pooled)
     return PreparedBank(masked=MaskedDescriptors.from_dense(flat, masks.reshape(n, height * width)), basis=basis,
-                        fine_codes=fine_codes, fine_scales=fine_scales, coarse_basis=coarse_basis,
-                        coarse=np.ascontiguousarray(pooled @ coarse_basis, dtype=np.float32))
+                        fine_codes=fine_codes, fine_scales=fine_scales, coarse_basis=coarse_basis, coarse=coarse,
+                        coarse_chain=[quantise_rows(coarse_basis.T), quantise_rows(coarse)])
 
 
 @dataclass
@@ -377,8 +381,7 @@ class BankIndex:
         gemv = None
         if int8_coarse:
             try:
-                gemv = QuantisedGemv([[quantise_rows(p.coarse_basis.T), quantise_rows(p.coarse)] for _, _, p in banks],
-                                     threads)
+                gemv = QuantisedGemv([p.coarse_chain for _, _, p in banks], threads)
             except Exception as exc:  # an ORT build without MatMulNBits: float32 ranks nearly the same
                 logger.warning("8-bit coarse stage unavailable (%s); using float32", exc)
         return cls(

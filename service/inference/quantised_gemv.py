@@ -82,12 +82,12 @@ class QuantisedGemv:
                                      f"matrix {step} gives {before.rows}")
             value = f"x{i}"
             for step, m in enumerate(chain):
-                codes, scales, out = f"codes{i}_{step}", f"scales{i}_{step}", f"h{i}_{step}"
+                codes, scales = f"codes{i}_{step}", f"scales{i}_{step}"
+                out = f"y{i}" if step == len(chain) - 1 else f"h{i}_{step}"
                 initialisers += [numpy_helper.from_array(m.codes, codes), numpy_helper.from_array(m.scales, scales)]
                 nodes.append(helper.make_node("MatMulNBits", [value, codes, scales], [out], domain="com.microsoft",
                                               K=m.cols, N=m.rows, bits=8, block_size=m.block, accuracy_level=4))
                 value = out
-            nodes.append(helper.make_node("Identity", [value], [f"y{i}"]))
             inputs.append(helper.make_tensor_value_info(f"x{i}", TensorProto.FLOAT, [1, chain[0].cols]))
             outputs.append(helper.make_tensor_value_info(f"y{i}", TensorProto.FLOAT, [1, chain[-1].rows]))
         graph = helper.make_graph(nodes, "quantised_gemv", inputs, outputs, initializer=initialisers)

@@ -22,7 +22,7 @@ from service.engine.matching import (
     quantise_per_row,
     score_reference,
     shortlist_rows,
-    template_directions,
+    top_directions,
 )
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
 
@@ -319,7 +319,7 @@ def test_shortlist_equals_the_stage_definitions_for_banks_of_any_size():
             # directions across its templates, then the pooled vectors as int8 codes times a scale per row
             pooled = pooled_template_vectors(desc, masks, FINE_STAGE.cells, index.bases[slot])
             vector = pooled_query_vector(query, FINE_STAGE.cells, index.bases[slot])
-            directions = template_directions(pooled, COARSE_RANK)
+            directions = top_directions(pooled, COARSE_RANK)
             coarse = (pooled @ directions) @ (vector @ directions)
             codes, scales = quantise_per_row(pooled)
             fine = (codes.astype(np.float32) * scales[:, None]) @ vector
@@ -381,6 +381,8 @@ def test_prepare_bank_shapes():
     # 7 templates cap the coarse rank at 7
     assert prepared.coarse_basis.shape == (pooled_width(), 7) and prepared.coarse_basis.dtype == np.float32
     assert prepared.coarse.shape == (7, 7) and prepared.coarse.dtype == np.float32
+    first, second = prepared.coarse_chain  # the coarse stage's two products, quantised: (r, G) then (N, r)
+    assert (first.rows, first.cols, second.rows, second.cols) == (7, pooled_width(), 7, 7)
     np.testing.assert_array_equal(masked.values, desc.astype(np.float32)[masks])
     # the int8 rows stand for the pooled vectors within half a step
     pooled = pooled_template_vectors(desc.astype(np.float32), masks, FINE_STAGE.cells, prepared.basis)
@@ -451,15 +453,15 @@ def test_both_stages_are_the_unthresholded_score_when_cells_equal_grid():
     np.testing.assert_allclose(fine, unthresholded, atol=0.01)
 
 
-def test_template_directions_are_orthonormal_ordered_and_deterministic():
+def test_top_directions_are_orthonormal_ordered_and_deterministic():
     rng = np.random.default_rng(24)
     for n, width, rank in ((200, 40, 16), (15, 40, 16), (10, 40, 64)):  # both Gram sides; rank capped by n
         vectors = (rng.normal(size=(n, width)) * np.linspace(3, 0.1, width)).astype(np.float32)
-        directions = template_directions(vectors, rank)
+        directions = top_directions(vectors, rank)
         k = min(rank, n, width)
         assert directions.shape == (width, k) and directions.dtype == np.float32
         np.testing.assert_allclose(directions.T @ directions, np.eye(k), atol=1e-4)
-        np.testing.assert_array_equal(directions, template_directions(vectors, rank))
+        np.testing.assert_array_equal(directions, top_directions(vectors, rank))
         energy = np.linalg.norm(vectors @ directions, axis=0)
         assert np.all(np.diff(energy) <= 1e-3)
         # no other k directions keep more energy: the best rank-k subspace is the top singular vectors
