@@ -8,7 +8,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     POSEBANK_DATA_DIR=/data \
-    POSEBANK_MODEL=/app/models/default
+    POSEBANK_MODEL=/app/models/default \
+    NUMBA_CACHE_DIR=/tmp/numba-cache
 
 # Headless GL for template rendering: EGL (Mesa, GPU-less) first, OSMesa as the fallback.
 # Versions come from the pinned Debian release of the base image; pinning each package would only

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.engine.checks import check_shape
+from service.engine.kernels import masked_cosine_scores, scaled_int8_dots
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
 from service.inference.quantised_gemv import ZERO_POINT, QuantisedGemv, QuantisedRows, quantise_rows
 
@@ -189,9 +190,6 @@ def score_reference(query: np.ndarray, descriptors: np.ndarray, masks: np.ndarra
     return scores
 
 
-EXACT_CHUNK = 32_768  # masked rows per pass when every template is scored exactly (bounds the query copy)
-
-
 @dataclass
 class MaskedDescriptors:
     """Templates' descriptors at their mask's locations only, template after template.
@@ -240,27 +238,16 @@ class MaskedDescriptors:
 
         Args:
             query: (P, D) float32 L2-normalised.
-            rows: score only these templates, in this order (None: all, reading the values in place).
+            rows: score only these templates, in this order (None: all).
 
         Returns:
             (N,) or (len(rows),) float32 scores (0 for a template with an empty mask).
         """
-        if rows is None:  # every row in order: no gather, the values are read where they are
-            cos = np.empty(len(self.values), np.float32)
-            for start in range(0, len(cos), EXACT_CHUNK):
-                stop = start + EXACT_CHUNK
-                np.einsum("kd,kd->k", self.values[start:stop], query[self.locations[start:stop]], out=cos[start:stop])
-            totals = np.concatenate([[0.0], np.cumsum(np.where(cos > threshold, cos, 0), dtype=np.float64)])
-            sizes = self.mask_sizes()
-            return ((totals[self.offsets[1:]] - totals[self.offsets[:-1]]) / np.maximum(sizes, 1)).astype(np.float32)
-        sizes = self.offsets[rows + 1] - self.offsets[rows]
-        # the rows' values, template after template: one arange shifted per template to its offset
-        segment_starts = np.cumsum(sizes) - sizes
-        picked = np.arange(int(sizes.sum())) + np.repeat(self.offsets[rows] - segment_starts, sizes)
-        cos = np.einsum("kd,kd->k", self.values[picked], query[self.locations[picked]])
-        kept = np.where(cos > threshold, cos, np.float32(0))
-        sums = np.bincount(np.repeat(np.arange(len(rows)), sizes), weights=kept, minlength=len(rows))
-        return (sums / np.maximum(sizes, 1)).astype(np.float32)
+        templates = np.arange(len(self)) if rows is None else np.ascontiguousarray(rows, dtype=np.int64)
+        out = np.empty(len(templates), np.float32)
+        masked_cosine_scores(self.values, self.locations, self.offsets, np.ascontiguousarray(query, np.float32),
+                             templates, np.float32(threshold), out)
+        return out
 
 
 @dataclass
@@ -445,30 +432,36 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
     """Rows worth scoring exactly, one array per slot, best fine score first: per object, ``shortlist`` by
     the coarse stage, then ``exact_per_object`` of those by the fine stage (see the module docstring).
     Objects with at most ``exact_per_object`` templates pass whole; objects with at most twice
-    ``shortlist`` get the fine score of every template (reading rows in order beats gathering them)."""
+    ``shortlist`` skip the coarse cut, which would discard too few to pay for itself: every template of
+    theirs gets the fine score."""
     # Every object's pooled query vector from one matmul against the stacked bases, not one per object;
     # ascontiguousarray: contiguous vectors for the BLAS and ORT calls.
     projected = cell_means(query, FINE_STAGE.cells).reshape(-1, query.shape[-1]) @ index.stacked_bases
     pooled = [np.ascontiguousarray(projected[:, start:stop]).ravel() for start, stop in index.basis_columns]
     coarse_by_slot = index.coarse_gemv(pooled) if index.coarse_gemv is not None else None  # one ORT call
-    picked = []
+    shortlisted = []
     for slot in slots:
         entry = index.objects[slot]
-        whole = slice(entry.start, entry.start + entry.count)
+        if entry.count <= 2 * shortlist:
+            shortlisted.append(np.arange(entry.start, entry.start + entry.count))
+            continue
         if coarse_by_slot is not None:
             coarse = coarse_by_slot[slot]
         else:
             coarse_basis = index.coarse_bases[slot]
-            coarse = index.coarse[whole, :coarse_basis.shape[1]] @ (pooled[slot] @ coarse_basis)
-        if entry.count > 2 * shortlist:
-            rows = entry.start + _best(coarse, shortlist)
-            codes = index.fine_codes[rows]
-        else:
-            rows = np.arange(entry.start, entry.start + entry.count)
-            codes = index.fine_codes[whole]
-        fine = (codes.astype(np.float32) @ pooled[slot]) * index.fine_scales[rows]
-        keep = _best(fine, min(exact_per_object, len(fine)))
-        picked.append(rows[keep[np.argsort(-fine[keep], kind="stable")]])
+            coarse = index.coarse[entry.start:entry.start + entry.count, :coarse_basis.shape[1]] @ (
+                pooled[slot] @ coarse_basis)
+        shortlisted.append(entry.start + _best(coarse, shortlist))
+    # the fine stage for every object in one compiled pass, each row against its own object's pooled query
+    sizes = [len(rows) for rows in shortlisted]
+    rows = np.concatenate(shortlisted)
+    fine = np.empty(len(rows), np.float32)
+    scaled_int8_dots(index.fine_codes, index.fine_scales, rows, np.repeat(np.arange(len(slots)), sizes),
+                     np.stack([pooled[slot] for slot in slots]), fine)
+    picked = []
+    for object_rows, object_fine in zip(shortlisted, np.split(fine, np.cumsum(sizes)[:-1])):
+        keep = _best(object_fine, min(exact_per_object, len(object_fine)))
+        picked.append(object_rows[keep[np.argsort(-object_fine[keep], kind="stable")]])
     return picked
 
 

@@ -145,15 +145,55 @@ def test_masked_locations_widen_past_int16_grids():
     assert large.locations[-1] == 39_999
 
 
-def test_scoring_every_masked_template_in_chunks_of_rows(monkeypatch):
-    import service.engine.matching as matching_module
-
-    monkeypatch.setattr(matching_module, "EXACT_CHUNK", 7)  # masked rows per pass: chunks end inside templates
+def test_masked_scores_with_int32_locations_equal_the_dense_definition():
+    """Grids past 32,767 locations store int32 locations: the second compiled kernel signature."""
     rng = np.random.default_rng(26)
-    desc, masks = random_descriptors(rng, 30).reshape(30, -1, D), random_masks(rng, 30).reshape(30, -1)
-    query = random_descriptors(rng, 1)[0].reshape(-1, D)
+    locations, dim = 40_000, 4
+    desc = l2_normalise(rng.normal(size=(3, locations, dim))).astype(np.float32)
+    masks = rng.random((3, locations)) > 0.5
+    query = l2_normalise(rng.normal(size=(locations, dim))).astype(np.float32)
     masked = MaskedDescriptors.from_dense(desc, masks)
-    np.testing.assert_allclose(masked.scores(query, 0.2), exact_scores(query, desc, masks, 0.2), atol=1e-6)
+    assert masked.locations.dtype == np.int32
+    np.testing.assert_allclose(masked.scores(query, 0.2), exact_scores(query, desc, masks, 0.2), atol=1e-5)
+    np.testing.assert_allclose(masked.scores(query, 0.2, np.array([2, 0])),
+                               exact_scores(query, desc, masks, 0.2)[[2, 0]], atol=1e-5)
+
+
+def test_scaled_int8_dots_equal_numpy():
+    from service.engine.kernels import scaled_int8_dots
+
+    rng = np.random.default_rng(27)
+    codes = rng.integers(-127, 128, size=(50, 37), dtype=np.int8)
+    scales = rng.random(50).astype(np.float32)
+    queries = rng.normal(size=(3, 37)).astype(np.float32)
+    rows = np.array([4, 4, 49, 0, 17, 3])
+    query_of_row = np.array([0, 2, 1, 1, 0, 2])
+    out = np.empty(len(rows), np.float32)
+    scaled_int8_dots(codes, scales, rows, query_of_row, queries, out)
+    expected = np.einsum("kg,kg->k", codes[rows].astype(np.float64), queries[query_of_row]) * scales[rows]
+    np.testing.assert_allclose(out, expected, rtol=1e-5)
+
+
+def test_kernels_compile_without_a_writable_cache(monkeypatch):
+    """numba refuses ``cache=True`` when it finds no writable cache folder (the image's read-only install);
+    the kernels are then compiled in memory instead of failing the import."""
+    import numba
+
+    from service.engine import kernels
+
+    real_njit = numba.njit
+
+    def njit_without_cache_folder(*args, cache=False, **kwargs):
+        if cache:
+            raise RuntimeError("cannot cache function: no locator available")
+        return real_njit(*args, **kwargs)
+
+    monkeypatch.setattr(kernels.numba, "njit", njit_without_cache_folder)
+
+    def twice(x):
+        return 2 * x
+
+    assert kernels._compiled("int64(int64)")(twice)(21) == 42
 
 
 def test_exact_score_semantics_by_hand():

@@ -1,0 +1,71 @@
+"""Compiled loops for the two matching stages that read scattered rows: the fine pooled score and the exact
+masked score (``matching.py`` holds what they compute and why).
+
+numpy has no segment-wise dot product, so in numpy these stages gather every row they read into a new array
+first (the exact stage also a copy of the query row each masked row meets), then multiply and reduce in
+further passes. Here each row is read once, where it lies, and reduced at once.
+
+The signatures are compiled when this module is first imported, so no query pays for compilation: about
+1 s the first time, then loaded from numba's cache (next to this file, else in ``NUMBA_CACHE_DIR`` or the
+user's cache folder). Where none of those is writable they are compiled at every start instead.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+# reassoc lets LLVM split each dot product over several SIMD accumulators; contract fuses multiply-adds.
+# The sums then differ from numpy's in the last bits only (tested against the numpy references).
+_FAST = {"reassoc", "contract"}
+
+
+def _compiled(signatures):
+    def compile_(func):
+        try:
+            return numba.njit(signatures, nogil=True, cache=True, fastmath=_FAST)(func)
+        except RuntimeError:  # numba found no writable cache folder (a read-only install without a home)
+            return numba.njit(signatures, nogil=True, fastmath=_FAST)(func)
+    return compile_
+
+
+@_compiled([
+    "void(float32[:, ::1], int16[::1], int64[::1], float32[:, ::1], int64[::1], float32, float32[::1])",
+    "void(float32[:, ::1], int32[::1], int64[::1], float32[:, ::1], int64[::1], float32, float32[::1])",
+])
+def masked_cosine_scores(values, locations, offsets, query, templates, threshold, out):
+    """out[i] = the mean over template ``templates[i]``'s masked rows of cos · 1[cos > threshold].
+
+    Args:
+        values: (K, D) masked descriptor rows, template n's in [offsets[n], offsets[n + 1]).
+        locations: (K,) each row's location on the flattened grid, a row of ``query``.
+        query: (P, D) L2-normalised query descriptors.
+        out: (len(templates),) written; 0 for a template with no masked row.
+    """
+    dim = values.shape[1]
+    for i in range(templates.shape[0]):
+        start = offsets[templates[i]]
+        stop = offsets[templates[i] + 1]
+        total = 0.0
+        for k in range(start, stop):
+            location = locations[k]
+            cos = np.float32(0.0)
+            for d in range(dim):
+                cos += values[k, d] * query[location, d]
+            if cos > threshold:
+                total += cos
+        out[i] = total / max(stop - start, 1)
+
+
+@_compiled("void(int8[:, ::1], float32[::1], int64[::1], int64[::1], float32[:, ::1], float32[::1])")
+def scaled_int8_dots(codes, scales, rows, query_of_row, queries, out):
+    """out[i] = scales[r] · (codes[r] · queries[query_of_row[i]]) with r = rows[i]: int8 rows with one scale
+    each, each against its own object's query vector, without gathering or widening the rows first."""
+    width = codes.shape[1]
+    for i in range(rows.shape[0]):
+        row = rows[i]
+        query = query_of_row[i]
+        total = np.float32(0.0)
+        for j in range(width):
+            total += np.float32(codes[row, j]) * queries[query, j]
+        out[i] = total * scales[row]
