@@ -29,29 +29,43 @@ def _compiled(signatures):
     return compile_
 
 
+# float16 bits shifted into float32 bits give the value times 2**-112 (the exponent biases differ by 112),
+# subnormals included; the query is scaled by 2**112 once instead. numba has no float16 type.
+_HALF_TO_SINGLE_SCALE = np.float32(2.0 ** 112)
+
+
 @_compiled([
-    "void(float32[:, ::1], int16[::1], int64[::1], float32[:, ::1], int64[::1], float32, float32[::1])",
-    "void(float32[:, ::1], int32[::1], int64[::1], float32[:, ::1], int64[::1], float32, float32[::1])",
+    "void(uint16[:, ::1], int16[::1], int64[::1], float32[:, ::1], int64[::1], float32, float32[::1])",
+    "void(uint16[:, ::1], int32[::1], int64[::1], float32[:, ::1], int64[::1], float32, float32[::1])",
 ])
-def masked_cosine_scores(values, locations, offsets, query, templates, threshold, out):
+def masked_cosine_scores(half_values, locations, offsets, query, templates, threshold, out):
     """out[i] = the mean over template ``templates[i]``'s masked rows of cos · 1[cos > threshold].
 
     Args:
-        values: (K, D) masked descriptor rows, template n's in [offsets[n], offsets[n + 1]).
+        half_values: (K, D) masked descriptor rows as float16 bits (``values.view(np.uint16)``), template
+            n's in [offsets[n], offsets[n + 1]). float16 halves the bytes a query reads; the banks are
+            float16 already, so the scores equal those of their float32 upcast.
         locations: (K,) each row's location on the flattened grid, a row of ``query``.
-        query: (P, D) L2-normalised query descriptors.
+        query: (P, D) L2-normalised query descriptors (|values| < 2**16: scaled by 2**112 inside).
         out: (len(templates),) written; 0 for a template with no masked row.
     """
-    dim = values.shape[1]
+    dim = half_values.shape[1]
+    scaled_query = query * _HALF_TO_SINGLE_SCALE
+    row_bits = np.empty(dim, np.uint32)  # one row widened at a time, in L1
+    row = row_bits.view(np.float32)
     for i in range(templates.shape[0]):
         start = offsets[templates[i]]
         stop = offsets[templates[i] + 1]
         total = 0.0
         for k in range(start, stop):
+            for d in range(dim):
+                half = np.uint32(half_values[k, d])
+                sign = (half & np.uint32(0x8000)) << np.uint32(16)
+                row_bits[d] = sign | ((half & np.uint32(0x7FFF)) << np.uint32(13))
             location = locations[k]
             cos = np.float32(0.0)
             for d in range(dim):
-                cos += values[k, d] * query[location, d]
+                cos += row[d] * scaled_query[location, d]
             if cos > threshold:
                 total += cos
         out[i] = total / max(stop - start, 1)

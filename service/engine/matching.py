@@ -198,7 +198,7 @@ class MaskedDescriptors:
     the grid — 42 % of it in the LM-O banks.
 
     Attributes:
-        values: (K, D) float32, template n's masked descriptors in rows [offsets[n], offsets[n + 1]), in
+        values: (K, D) float16 (the banks' own precision), template n's masked descriptors in rows [offsets[n], offsets[n + 1]), in
             grid order. locations: (K,) int16 (int32 above 32,767 locations), each row's location p on
             the flattened H·W grid.
         offsets: (N + 1,) int64. grid: (P, D), the dense shape of one template.
@@ -216,7 +216,7 @@ class MaskedDescriptors:
         masks = masks.astype(bool)
         offsets = np.concatenate([[0], np.cumsum(masks.sum(axis=1))]).astype(np.int64)
         location_type = np.int16 if locations <= np.iinfo(np.int16).max else np.int32
-        return cls(np.ascontiguousarray(descriptors[masks], dtype=np.float32),
+        return cls(np.ascontiguousarray(descriptors[masks], dtype=np.float16),
                    np.nonzero(masks)[1].astype(location_type), offsets, (locations, dim))
 
     @classmethod
@@ -245,7 +245,7 @@ class MaskedDescriptors:
         """
         templates = np.arange(len(self)) if rows is None else np.ascontiguousarray(rows, dtype=np.int64)
         out = np.empty(len(templates), np.float32)
-        masked_cosine_scores(self.values, self.locations, self.offsets, np.ascontiguousarray(query, np.float32),
+        masked_cosine_scores(self.values.view(np.uint16), self.locations, self.offsets, np.ascontiguousarray(query, np.float32),
                              templates, np.float32(threshold), out)
         return out
 
@@ -316,8 +316,7 @@ class BankIndex:
     """All served templates stacked, so the exact stage scores any mix of objects in one pass.
 
     Attributes:
-        masked: every template's masked descriptors (``MaskedDescriptors``), float32 L2-normalised
-            (float32 in memory: numpy's float16→float32 cast costs more than the scoring itself).
+        masked: every template's masked descriptors (``MaskedDescriptors``), float16 L2-normalised.
         fine_codes, fine_scales: (N, G) int8 and (N,) float32 pooled vectors (``PreparedBank``).
         coarse: (N, r_max) float32 coarse vectors, zero-padded past each object's own rank (what the float32
             fallback scores; 1 % of the index's bytes, kept so that the index does not depend on ORT);
@@ -352,7 +351,7 @@ class BankIndex:
         ``int8_coarse`` runs the coarse stage on 8-bit weights with ``threads`` ORT threads (float32 numpy
         if ONNX Runtime cannot)."""
         if not banks:
-            nothing = MaskedDescriptors(np.zeros((0, 0), np.float32), np.zeros(0, np.int16), np.zeros(1, np.int64),
+            nothing = MaskedDescriptors(np.zeros((0, 0), np.float16), np.zeros(0, np.int16), np.zeros(1, np.int64),
                                         (0, 0))
             return cls(nothing, np.zeros((0, 0), np.int8),
                        np.zeros(0, np.float32), np.zeros((0, 0), np.float32), [], [], np.zeros(0, np.int32), [])

@@ -39,13 +39,24 @@ def random_masks(rng, n, h=H, w=W, p=0.6) -> np.ndarray:
     return masks
 
 
+def half_precision(x: np.ndarray) -> np.ndarray:
+    """float32 values that float16 holds exactly: what a bank stores, so what the index scores."""
+    return x.astype(np.float16).astype(np.float32)
+
+
 def make_index(rng, sizes=(("a", 30), ("b", 20), ("c", 25)), d=D, int8_coarse=False):
     banks, raw = [], {}
     for object_id, n in sizes:
-        desc, masks = random_descriptors(rng, n, d=d), random_masks(rng, n)
+        desc, masks = half_precision(random_descriptors(rng, n, d=d)), random_masks(rng, n)
         raw[object_id] = (desc, masks)
         banks.append((object_id, object_id.upper(), prepare_bank(desc, masks)))
     return BankIndex.build(banks, int8_coarse=int8_coarse), raw
+
+
+def dense_scores(query, desc, masks, threshold=0.2) -> np.ndarray:
+    """``exact_scores`` on (H, W, D) / (N, H, W, D) / (N, H, W) arrays: the score of what the index stores."""
+    return exact_scores(query.reshape(-1, query.shape[-1]), desc.reshape(len(desc), -1, desc.shape[-1]),
+                        masks.reshape(len(masks), -1), threshold)
 
 
 def pooled_width() -> int:
@@ -117,7 +128,7 @@ def test_masked_descriptors_score_like_the_dense_definition():
     (in chunks), for empty masks (0) and after concatenation (offsets shifted)."""
     rng = np.random.default_rng(25)
     n = 40
-    desc, masks = random_descriptors(rng, n), random_masks(rng, n)
+    desc, masks = half_precision(random_descriptors(rng, n)), random_masks(rng, n)
     masks[5] = False  # an empty mask scores 0, like the dense definition
     masks[6] = True
     flat_desc, flat_masks = desc.reshape(n, -1, D), masks.reshape(n, -1)
@@ -214,7 +225,9 @@ def test_match_exhaustive_equals_reference_argmax_and_top_k_order():
     index, raw = make_index(rng)
     desc, masks = all_templates(raw)
     query = random_descriptors(rng, 1)[0]
-    reference = score_reference(query, desc, masks, 0.2)
+    reference = dense_scores(query, desc, masks)
+    # the literal cosine, within what float16 storage moves it (unit vectors rounded: |norm - 1| ≤ 2**-11)
+    np.testing.assert_allclose(reference, score_reference(query, desc, masks, 0.2), atol=1e-3)
     best = match(query, index, top_k=1, shortlist=0)
     assert len(best) == 1 and best[0].row == int(np.argmax(reference))
     np.testing.assert_allclose(best[0].score, reference.max(), atol=1e-5)
@@ -245,7 +258,7 @@ def test_match_object_ids_restriction():
     index, raw = make_index(rng)
     query = random_descriptors(rng, 1)[0]
     desc_c, masks_c = raw["c"]
-    reference_c = score_reference(query, desc_c, masks_c, 0.2)
+    reference_c = dense_scores(query, desc_c, masks_c)
     out = match(query, index, top_k=5, object_ids=["c"], shortlist=0)
     slot_c = [o.object_id for o in index.objects].index("c")
     assert all(m.object_slot == slot_c for m in out)
@@ -306,7 +319,8 @@ def test_query_equal_to_template_finds_it():
         out = match(desc_b[77], index, top_k=3, shortlist=shortlist, exact_per_object=4)
         assert index.objects[out[0].object_slot].object_id == "b"
         assert out[0].template_index == 77
-        np.testing.assert_allclose(out[0].score, 1.0, atol=1e-5)
+        # |v|² of a unit vector rounded to float16 (relative error ≤ 2**-11 per component)
+        np.testing.assert_allclose(out[0].score, 1.0, atol=1e-3)
         assert out[1].score < out[0].score
         restricted = match(desc_b[77], index, top_k=1, object_ids=["b"], shortlist=shortlist, exact_per_object=4)[0]
         assert (restricted.row, restricted.template_index) == (out[0].row, 77)
@@ -411,7 +425,7 @@ def test_prepare_bank_shapes():
     desc, masks = random_descriptors(rng, 7).astype(np.float16), random_masks(rng, 7)
     prepared = prepare_bank(desc, masks)
     masked = prepared.masked
-    assert masked.values.shape == (masks.sum(), D) and masked.values.dtype == np.float32
+    assert masked.values.shape == (masks.sum(), D) and masked.values.dtype == np.float16
     assert masked.values.flags["C_CONTIGUOUS"] and masked.grid == (H * W, D)
     np.testing.assert_array_equal(masked.mask_sizes(), masks.reshape(7, -1).sum(axis=1))
     # D = 8 caps the projections at 8; the 6x6 grid caps 7x7 cells at 6x6
@@ -423,7 +437,7 @@ def test_prepare_bank_shapes():
     assert prepared.coarse.shape == (7, 7) and prepared.coarse.dtype == np.float32
     first, second = prepared.coarse_chain  # the coarse stage's two products, quantised: (r, G) then (N, r)
     assert (first.rows, first.cols, second.rows, second.cols) == (7, pooled_width(), 7, 7)
-    np.testing.assert_array_equal(masked.values, desc.astype(np.float32)[masks])
+    np.testing.assert_array_equal(masked.values, desc[masks])
     # the int8 rows stand for the pooled vectors within half a step
     pooled = pooled_template_vectors(desc.astype(np.float32), masks, FINE_STAGE.cells, prepared.basis)
     restored = prepared.fine_codes.astype(np.float32) * prepared.fine_scales[:, None]
