@@ -64,11 +64,34 @@ class PoseEstimate:
         return self.candidates[0]
 
 
+@dataclass(frozen=True)
+class ServedTemplates:
+    """What the engine keeps of a served bank: each template's pose, view, in-plane angle and box, and the
+    render facts translation needs. Its descriptors live in the index once prepared; the dense float16 grid
+    they came from is 2.4 times the size of their masked rows there, and nothing reads it again.
+
+    Attributes: as ``TemplateBank``'s of the same names.
+    """
+
+    R_m2c: np.ndarray
+    view_index: np.ndarray
+    inplane_deg: np.ndarray
+    boxes: np.ndarray
+    meta: dict
+
+    @classmethod
+    def of(cls, bank: TemplateBank) -> "ServedTemplates":
+        return cls(bank.R_m2c, bank.view_index, bank.inplane_deg, bank.boxes, bank.meta)
+
+    def __len__(self) -> int:
+        return len(self.R_m2c)
+
+
 @dataclass
 class _Served:
     name: str
-    bank: TemplateBank
-    prepared: PreparedBank
+    templates: ServedTemplates
+    prepared: PreparedBank  # views into the current index's arrays once it is built (no second copy)
 
 
 class PoseEngine:
@@ -91,12 +114,12 @@ class PoseEngine:
     def object_ids(self) -> list[str]:
         return list(self._order)
 
-    def bank(self, object_id: str) -> TemplateBank:
-        """The served bank of ``object_id`` (read-only by convention); ObjectNotFound if it is not served."""
+    def templates(self, object_id: str) -> ServedTemplates:
+        """The served templates of ``object_id`` (read-only by convention); ObjectNotFound if not served."""
         served = self._served.get(object_id)
         if served is None:
             raise ObjectNotFound(f"object {object_id} is not served")
-        return served.bank
+        return served.templates
 
     @property
     def index(self) -> BankIndex:
@@ -108,14 +131,15 @@ class PoseEngine:
         return len(self._index)
 
     def add_bank(self, object_id: str, name: str, bank: TemplateBank) -> None:
-        """Serve ``bank`` from the next request on (replaces an object with the same id)."""
+        """Serve ``bank`` from the next request on (replaces an object with the same id). The engine keeps
+        its poses and its prepared descriptors, not ``bank`` itself: save it first if it must last."""
         if bank.model_hash != self.model.hash:
             raise InvalidInput(f"bank for {object_id} was built with another model ({bank.model_hash[:12]})")
         if bank.descriptors.shape[1:3] != self.model.grid:
             raise InvalidInput(f"bank grid {bank.descriptors.shape[1:3]} != model grid {self.model.grid}")
         prepared = prepare_bank(bank.descriptors, bank.masks)
         with self._lock:
-            self._served[object_id] = _Served(name, bank, prepared)
+            self._served[object_id] = _Served(name, ServedTemplates.of(bank), prepared)
             if object_id not in self._order:
                 self._order.append(object_id)
             self._rebuild_index()
@@ -132,6 +156,10 @@ class PoseEngine:
         entries = [(oid, self._served[oid].name, self._served[oid].prepared) for oid in self._order]
         self._index = BankIndex.build(entries, int8_coarse=self.settings.coarse_int8,
                                       threads=self.settings.ort_intra_threads)
+        # Each object's prepared arrays now point into the new index, so the stacked copy is the only one;
+        # the previous index lives on only while a query still reads it.
+        for slot, oid in enumerate(self._order):
+            self._served[oid].prepared = self._index.prepared(slot)
 
     # ---------------------------------------------------------------- registration
     def build_bank(self, mesh, spec: TemplateSpec, worker, progress: Progress | None = None,
@@ -230,14 +258,14 @@ class PoseEngine:
             served = self._served.get(entry.object_id)
             if served is None:  # removed between matching and here
                 continue
-            R_crop = self._refined_rotation(m, matches, served.bank)
+            R_crop = self._refined_rotation(m, matches, served.templates)
             candidates.append(self._candidate(entry.object_id, served, m.template_index, m.score, box, K, R_align,
                                               R_crop))
         timings.update(crop=(t1 - t0) * 1e3, features=(t2 - t1) * 1e3, match=(t3 - t2) * 1e3,
                        pose=(time.perf_counter() - t3) * 1e3)
         return PoseEstimate(candidates, {k: round(v, 3) for k, v in timings.items()})
 
-    def _refined_rotation(self, m, matches: list, bank: TemplateBank) -> np.ndarray:
+    def _refined_rotation(self, m, matches: list, bank: ServedTemplates) -> np.ndarray:
         """Crop-frame rotation of match ``m``: its template's pose moved towards the poses of the other
         matched templates of its object (``geometry.refine_rotation``; the template's own pose if off)."""
         if self.settings.refine_candidates <= 1:
@@ -250,7 +278,7 @@ class PoseEngine:
 
     def _candidate(self, object_id: str, served: _Served, template: int, score: float, box: np.ndarray,
                    K: np.ndarray | None, R_align: np.ndarray | None, R_crop: np.ndarray) -> Candidate:
-        bank = served.bank
+        bank = served.templates
         translation = None
         if K is None:
             R, frame = R_crop, "crop"

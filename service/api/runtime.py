@@ -273,8 +273,8 @@ class Runtime:
             raise ObjectNotReady(f"object {object_id} is {record.status}; templates exist once it is ready")
         if not 0 <= index < record.template_count:
             raise ObjectNotFound(f"object {object_id} has templates 0..{record.template_count - 1}, not {index}")
-        bank = self.engine.bank(object_id)
-        view, angle = int(bank.view_index[index]), float(bank.inplane_deg[index])
+        templates = self.engine.templates(object_id)
+        view, angle = int(templates.view_index[index]), float(templates.inplane_deg[index])
         path = self.layout.view_preview_png(object_id, view)
         if not path.is_file():
             raise ObjectNotFound(f"template image {index} of object {object_id} is not on disk")

@@ -340,6 +340,7 @@ class BankIndex:
     stacked_bases: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     basis_columns: list[tuple[int, int]] = field(default_factory=list)  # per slot, columns of stacked_bases
     coarse_gemv: object | None = None
+    coarse_chains: list[list[QuantisedRows]] = field(default_factory=list)  # per slot, for ``prepared``
 
     def __post_init__(self) -> None:
         if self.bases:
@@ -384,16 +385,33 @@ class BankIndex:
             owner,
             objects,
             coarse_gemv=gemv,
+            coarse_chains=[p.coarse_chain for _, _, p in banks],
         )
 
     def __len__(self) -> int:
         return len(self.template_object)
 
+    def prepared(self, slot: int) -> PreparedBank:
+        """Object ``slot``'s ``PreparedBank`` as views into this index's arrays (what ``build`` stacked from
+        it, without a second copy; only the offsets are copied, shifted to start at 0)."""
+        entry = self.objects[slot]
+        rows = slice(entry.start, entry.start + entry.count)
+        first, last = self.masked.offsets[entry.start], self.masked.offsets[entry.start + entry.count]
+        masked = MaskedDescriptors(self.masked.values[first:last], self.masked.locations[first:last],
+                                   self.masked.offsets[entry.start:entry.start + entry.count + 1] - first,
+                                   self.masked.grid)
+        coarse_basis = self.coarse_bases[slot]
+        return PreparedBank(masked=masked, basis=self.bases[slot], fine_codes=self.fine_codes[rows],
+                            fine_scales=self.fine_scales[rows], coarse_basis=coarse_basis,
+                            coarse=self.coarse[rows, :coarse_basis.shape[1]], coarse_chain=self.coarse_chains[slot])
+
     @property
     def nbytes(self) -> int:
-        """Bytes of the arrays the index holds in numpy (the 8-bit coarse weights live in its ORT session)."""
+        """Bytes of the arrays the index holds in numpy (its ORT session holds a copy of the 8-bit coarse weights;
+        the numpy one is kept to rebuild the index)."""
+        chains = [array for chain in self.coarse_chains for rows in chain for array in (rows.codes, rows.scales)]
         arrays = [self.masked.values, self.masked.locations, self.masked.offsets, self.fine_codes, self.fine_scales,
-                  self.coarse, self.template_object, self.stacked_bases, *self.coarse_bases, *self.bases]
+                  self.coarse, self.template_object, self.stacked_bases, *self.coarse_bases, *self.bases, *chains]
         return sum(a.nbytes for a in arrays)
 
     def slots_for(self, object_ids: list[str] | None) -> list[int]:

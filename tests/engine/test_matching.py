@@ -476,6 +476,35 @@ def test_bank_index_build_layout():
     assert index.slots_for(["c", "a", "c"]) == [2, 0]
 
 
+@pytest.mark.parametrize("int8_coarse", [False, True])
+def test_index_rebuilt_from_its_prepared_views_is_the_same(int8_coarse):
+    """``BankIndex.prepared`` gives each object's arrays as views into the index (no second copy), and an
+    index stacked from them, whole or with an object left out, matches like one stacked from fresh banks."""
+    rng = np.random.default_rng(30)
+    sizes = (("a", 300), ("b", 40), ("c", 280))
+    index, raw = make_index(rng, sizes=sizes, d=16, int8_coarse=int8_coarse)
+    views = [index.prepared(slot) for slot in range(3)]
+    b = views[1]
+    assert len(b.masked) == 40 and b.masked.offsets[0] == 0 and b.masked.grid == index.masked.grid
+    for view, stacked in [(b.masked.values, index.masked.values), (b.fine_codes, index.fine_codes),
+                          (b.coarse, index.coarse), (b.masked.locations, index.masked.locations)]:
+        assert np.shares_memory(view, stacked)
+    np.testing.assert_array_equal(b.masked.values, raw["b"][0][raw["b"][1]])
+    rebuilt = BankIndex.build([(o, o.upper(), v) for (o, _), v in zip(sizes, views)], int8_coarse=int8_coarse)
+    np.testing.assert_array_equal(rebuilt.masked.offsets, index.masked.offsets)
+    np.testing.assert_array_equal(rebuilt.masked.values, index.masked.values)
+    np.testing.assert_array_equal(rebuilt.coarse, index.coarse)
+    fresh = BankIndex.build([(o, o.upper(), prepare_bank(*raw[o])) for o in ("a", "c")], int8_coarse=int8_coarse)
+    without_b = BankIndex.build([("a", "A", views[0]), ("c", "C", views[2])], int8_coarse=int8_coarse)
+    for _ in range(5):
+        query = random_descriptors(rng, 1, d=16)[0]
+        for left, right in [(index, rebuilt), (fresh, without_b)]:
+            for shortlist in (0, 16):
+                got = [(m.row, m.score) for m in match(query, right, top_k=5, shortlist=shortlist, exact_per_object=4)]
+                assert got == [(m.row, m.score) for m in match(query, left, top_k=5, shortlist=shortlist,
+                                                                exact_per_object=4)]
+
+
 def test_pooled_score_is_unthresholded_score_when_cells_equal_grid():
     """With one location per cell the pooled vectors' dot product is exactly the score without threshold."""
     rng = np.random.default_rng(15)

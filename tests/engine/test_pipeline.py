@@ -44,6 +44,7 @@ def engine(worker, driller):
     bank, previews = eng.build_bank(driller, SPEC, worker, keep_previews=True)
     eng.add_bank("driller", "driller", bank)
     eng.previews = previews
+    eng.built_bank = bank  # the engine keeps only its poses and prepared descriptors
     return eng
 
 
@@ -63,7 +64,7 @@ def upper_view_rotation(rng, min_elevation_deg=15.0):
 
 
 def test_bank_shapes_and_progress(engine, driller, worker):
-    bank = engine._served["driller"].bank
+    bank = engine.built_bank
     assert len(bank) == 71 * 12
     assert bank.descriptors.shape[1:3] == engine.model.grid
     assert bank.masks.any(axis=(1, 2)).all(), "every template needs a non-empty matching mask"
@@ -108,7 +109,7 @@ def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine
         R = upper_view_rotation(rng)
         rgb, mask = render_query(worker, driller, R, np.array([0.0, 0.0, rng.uniform(700, 1000)]))
         queries.append((R, rgb, mask))
-    bank = engine._served["driller"].bank
+    bank = engine.built_bank
     default = engine.settings
     assert default.refine_candidates > 1
     errors = {}
@@ -139,7 +140,7 @@ def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine
 
 def test_off_axis_correction_and_translation(engine, worker, driller):
     """A query that shows exactly template n in its crop frame: the engine returns R_align^T R_n and t within 2%."""
-    bank = engine._served["driller"].bank
+    bank = engine.built_bank
     rng = np.random.default_rng(3)
     for template in rng.choice(len(bank), size=4, replace=False):
         t = np.array([rng.uniform(-200, 200), rng.uniform(-120, 120), rng.uniform(600, 1100)])
@@ -154,7 +155,7 @@ def test_off_axis_correction_and_translation(engine, worker, driller):
 
 
 def test_crop_without_K_is_in_crop_frame(engine, worker, driller):
-    R = engine._served["driller"].bank.R_m2c[100]
+    R = engine.built_bank.R_m2c[100]
     rgb, mask = render_query(worker, driller, R, np.array([0.0, 0.0, 800.0]))
     box = mask_bbox(mask).astype(int)
     crop = rgb[box[1] - 20 : box[1] + box[3] + 20, box[0] - 20 : box[0] + box[2] + 20]
@@ -184,12 +185,13 @@ def test_restriction_and_errors(engine):
 
 
 def test_bank_round_trip_serves_the_same_answer(engine, worker, driller, tmp_path):
-    bank = engine._served["driller"].bank
+    bank = engine.built_bank
     save_bank(tmp_path / "bank.npz", bank)
     reloaded = load_bank(tmp_path / "bank.npz", expected_model_hash=engine.model.hash)
     other = PoseEngine(engine.model, engine.settings)
     other.add_bank("driller", "driller", reloaded)
-    assert other.bank("driller") is reloaded
+    served = other.templates("driller")
+    assert len(served) == len(reloaded) and served.R_m2c is reloaded.R_m2c and served.boxes is reloaded.boxes
     rgb, mask = render_query(worker, driller, bank.R_m2c[42], np.array([30.0, -20.0, 900.0]))
     a = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM).best
     b = other.estimate(rgb, bbox=mask_bbox(mask), K=K_LM).best
@@ -197,7 +199,15 @@ def test_bank_round_trip_serves_the_same_answer(engine, worker, driller, tmp_pat
     assert abs(a.score - b.score) < 1e-3
     with pytest.raises(BankMismatch):
         load_bank(tmp_path / "bank.npz", expected_model_hash="0" * 64)
+    # Rebuilding the index (an object added, another removed) restacks the objects' prepared arrays, which
+    # point into the current index: one copy of the descriptors, and the same answers.
+    other.add_bank("copy", "copy", load_bank(tmp_path / "bank.npz"))
     other.remove("driller")
+    assert other.object_ids == ["copy"]
+    assert np.shares_memory(other._served["copy"].prepared.masked.values, other.index.masked.values)
+    c = other.estimate(rgb, bbox=mask_bbox(mask), K=K_LM).best
+    assert (c.object_id, c.template_index, c.score) == ("copy", b.template_index, b.score)
+    other.remove("copy")
     assert other.object_ids == []
     with pytest.raises(ObjectNotFound):
-        other.bank("driller")
+        other.templates("driller")
