@@ -11,8 +11,10 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
@@ -29,6 +31,24 @@ from service.inference.onnx_model import FeatureModel
 logger = logging.getLogger(__name__)
 
 Progress = Callable[[str, float], None]
+T = TypeVar("T")
+
+
+_EXHAUSTED = object()
+
+
+def prefetch_next(items: Iterator[T]) -> Iterator[T]:
+    """Yield ``items`` in order while the next one is computed in a background thread.
+
+    Bank building crops one view's in-plane copies (OpenCV) while ONNX Runtime embeds the previous view's;
+    both release the GIL, so the two overlap (28 s → 21–23 s of crop + embed for one LM-O object). An
+    exception raised computing an item is raised here, at that item.
+    """
+    with ThreadPoolExecutor(1, thread_name_prefix="posebank-prefetch") as pool:
+        pending = pool.submit(next, items, _EXHAUSTED)
+        while (item := pending.result()) is not _EXHAUSTED:
+            pending = pool.submit(next, items, _EXHAUSTED)
+            yield item
 
 
 @dataclass
@@ -184,7 +204,7 @@ class PoseEngine:
                                       setup.size, setup.size, progress=lambda f: report("rendering", f))
         rendered = time.perf_counter()
         descriptors, masks, views, angles, boxes, previews = [], [], [], [], [], []
-        for view, crops in iter_template_crops(renders, setup, spec):
+        for view, crops in prefetch_next(iter_template_crops(renders, setup, spec)):
             descriptors.append(self.model.embed(crops.crops, self.settings.embed_batch_size).astype(np.float16))
             masks.append(mask_to_grid(crops.masks, self.model.grid))
             views.append(np.full(len(crops.angles), view, np.int32))
