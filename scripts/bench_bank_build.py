@@ -1,5 +1,8 @@
 """Time to build one object's template bank with the default template set (render + crop + embed).
 
+Rendering and cropping run a chunk / a view ahead of the embedding, so the stage times overlap: the total
+is the wall time.
+
 Usage: python scripts/bench_bank_build.py [MESH ...] (default: the four LM-O meshes in ../shared)
 """
 
@@ -28,7 +31,7 @@ def main() -> None:
     worker = RenderWorker(backend=settings.render_backend)
     print(f"model {engine.model.name}, spec {settings.views} x {settings.inplane_step_deg:g} deg, "
           f"backend {settings.render_backend}")
-    print("| mesh | faces | templates | render s | crop + embed s | total s |")
+    print("| mesh | faces | templates | render s (overlapped) | embed s | total s |")
     print("|---|---|---|---|---|---|")
     for path in meshes:
         mesh = load_mesh(path)

@@ -131,13 +131,15 @@ def inplane_crops(rgb: np.ndarray, mask: np.ndarray, principal_point: np.ndarray
     return ViewCrops(np.stack(crops), np.stack(masks), np.asarray(angles_deg, np.float32), np.stack(boxes))
 
 
-def iter_template_crops(renders: list, setup: RenderSetup, spec: TemplateSpec) -> Iterator[tuple[int, ViewCrops]]:
-    """Yield (view index, its in-plane crops) for every render; a view with an empty silhouette fails loudly."""
+def iter_template_crops(renders: list, setup: RenderSetup, spec: TemplateSpec,
+                        first_view: int = 0) -> Iterator[tuple[int, ViewCrops]]:
+    """Yield (view index, its in-plane crops) for every render; a view with an empty silhouette fails loudly.
+    ``renders`` are views ``first_view``, ``first_view + 1``, … of the set (a chunk of it)."""
     angles = inplane_angles(spec.inplane_step_deg)
     fixed_side = None
     if spec.metric_crop_mm is not None:
         fixed_side = setup.focal_px * spec.metric_crop_mm / setup.distance_mm
-    for view, render in enumerate(renders):
+    for view, render in enumerate(renders, start=first_view):
         if not render.mask.any():
             raise InvalidInput(f"view {view} rendered an empty silhouette; is the mesh degenerate?")
         yield view, inplane_crops(render.rgb, render.mask, setup.principal_point, angles,

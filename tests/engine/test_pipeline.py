@@ -79,6 +79,27 @@ def test_bank_shapes_and_progress(engine, driller, worker):
     assert fractions == sorted(fractions)
 
 
+def test_bank_built_in_render_chunks_is_the_same(engine, driller, worker, monkeypatch):
+    """Views are rendered a chunk ahead of the embedding: chunk boundaries change nothing in the bank, and
+    progress reports rendering (views rendered) until the last chunk, then embedding, each non-decreasing."""
+    import service.pipeline as pipeline_module
+
+    small = TemplateSpec(views="upper-0", inplane_step_deg=120)
+    whole, _ = engine.build_bank(driller, small, worker)
+    assert len(whole.R_m2c) // 3 > 4, "needs more views than the chunks below"
+    monkeypatch.setattr(pipeline_module, "RENDER_CHUNK_VIEWS", 2)
+    stages = []
+    chunked, _ = engine.build_bank(driller, small, worker, progress=lambda stage, f: stages.append((stage, f)))
+    for name in ("descriptors", "masks", "R_m2c", "view_index", "inplane_deg", "boxes"):
+        np.testing.assert_array_equal(getattr(chunked, name), getattr(whole, name))
+    names = [s for s, _ in stages]
+    assert names[0] == "rendering" and stages[-1] == ("embedding", 1.0)
+    assert names == sorted(names, key=["rendering", "embedding"].index), "one stage at a time"
+    for stage in ("rendering", "embedding"):
+        fractions = [f for s, f in stages if s == stage]
+        assert fractions == sorted(fractions) and len(set(fractions)) > 1
+
+
 def test_held_out_poses_are_recovered(engine, worker, driller):
     """Renders at random poses that are not templates, off the optical axis, with K: rotation in the camera frame."""
     rng = np.random.default_rng(7)
