@@ -202,9 +202,9 @@ class MaskedDescriptors:
     the grid — 42 % of it in the LM-O banks.
 
     Attributes:
-        values: (K, D) float16 (the banks' own precision), template n's masked descriptors in rows [offsets[n], offsets[n + 1]), in
-            grid order. locations: (K,) int16 (int32 above 32,767 locations), each row's location p on
-            the flattened H·W grid.
+        values: (K, D) float16 (the banks' own precision), template n's masked descriptors in rows
+            [offsets[n], offsets[n + 1]), in grid order.
+        locations: (K,) int16 (int32 above 32,767 locations), each row's location p on the flattened H·W grid.
         offsets: (N + 1,) int64. grid: (P, D), the dense shape of one template.
     """
 
@@ -212,6 +212,10 @@ class MaskedDescriptors:
     locations: np.ndarray
     offsets: np.ndarray
     grid: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        # the exact kernel reads the values' float16 bits: any other dtype would be read as garbage
+        self.values = np.ascontiguousarray(self.values, dtype=np.float16)
 
     @classmethod
     def from_dense(cls, descriptors: np.ndarray, masks: np.ndarray) -> "MaskedDescriptors":
@@ -249,8 +253,8 @@ class MaskedDescriptors:
         """
         templates = np.arange(len(self)) if rows is None else np.ascontiguousarray(rows, dtype=np.int64)
         out = np.empty(len(templates), np.float32)
-        masked_cosine_scores(self.values.view(np.uint16), self.locations, self.offsets, np.ascontiguousarray(query, np.float32),
-                             templates, np.float32(threshold), out)
+        masked_cosine_scores(self.values.view(np.uint16), self.locations, self.offsets,
+                             np.ascontiguousarray(query, np.float32), templates, np.float32(threshold), out)
         return out
 
 

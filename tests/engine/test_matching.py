@@ -149,6 +149,14 @@ def test_masked_descriptors_score_like_the_dense_definition():
     np.testing.assert_allclose(both.scores(query, 0.2, np.array([n, 2 * n - 1, 3])), dense[[n - 1, 0, 3]], atol=1e-6)
 
 
+def test_masked_descriptors_store_float16_whatever_they_are_given():
+    """The exact kernel reads float16 bits, so float32 values are converted on construction, not misread."""
+    unit = np.full((2, 3), 1 / np.sqrt(3), np.float32)
+    masked = MaskedDescriptors(unit, np.array([0, 1], np.int16), np.array([0, 1, 2], np.int64), (2, 3))
+    assert masked.values.dtype == np.float16 and masked.values.flags["C_CONTIGUOUS"]
+    np.testing.assert_allclose(masked.scores(unit, 0.2), [1.0, 1.0], atol=1e-3)
+
+
 def test_masked_locations_widen_past_int16_grids():
     small = MaskedDescriptors.from_dense(np.ones((1, 4, 1), np.float32), np.ones((1, 4), bool))
     large = MaskedDescriptors.from_dense(np.ones((1, 40_000, 1), np.float32), np.ones((1, 40_000), bool))
