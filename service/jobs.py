@@ -22,8 +22,9 @@ from service.store.repository import Repository
 
 log = logging.getLogger(__name__)
 
-# Share of the progress bar per stage; embedding is the quicker half on CPU.
-_STAGE_SPAN = {"rendering": (0.0, 0.7), "embedding": (0.7, 0.98)}
+# Share of the progress bar per stage. PoseEngine.build_bank renders views a chunk ahead of the embedding,
+# so "rendering" lasts only until the first chunk is rendered, and the embedding sets the pace after that.
+_STAGE_SPAN = {"rendering": (0.0, 0.05), "embedding": (0.05, 0.98)}
 _PROGRESS_WRITE_EVERY = 0.02
 
 

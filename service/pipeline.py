@@ -195,8 +195,8 @@ class PoseEngine:
             mesh: a loaded ``service.engine.mesh.Mesh`` (mm, centred).
             spec: template set; its crop size is replaced by the model's input size.
             worker: the RenderWorker that owns the GL context.
-            progress: called in this thread with ("rendering", share of views rendered) until every view is
-                rendered (the first ones are embedded meanwhile), then ("embedding", share of views embedded).
+            progress: called in this thread with ("rendering", 0.0) at the start, then ("embedding", share of
+                views embedded) after each view: the embedding sets the pace, and the rendering runs ahead of it.
             keep_previews: also return the in-plane-0 crop of every view, (V, S, S, 3) uint8.
 
         Returns:
@@ -220,13 +220,12 @@ class PoseEngine:
 
         def view_crops():  # a view ahead of the embedding
             for first, renders in prefetch_next(rendered_chunks()):
-                for view, crops in iter_template_crops(renders, setup, spec, first_view=first):
-                    yield view, first + len(renders), crops
+                yield from iter_template_crops(renders, setup, spec, first_view=first)
 
         report("rendering", 0.0)
         descriptors, masks, views, angles, boxes, previews = [], [], [], [], [], []
         embed_seconds = 0.0
-        for view, rendered, crops in prefetch_next(view_crops()):
+        for view, crops in prefetch_next(view_crops()):
             embed_started = time.perf_counter()
             descriptors.append(self.model.embed(crops.crops, self.settings.embed_batch_size).astype(np.float16))
             embed_seconds += time.perf_counter() - embed_started
@@ -236,11 +235,7 @@ class PoseEngine:
             boxes.append(crops.boxes)
             if keep_previews:
                 previews.append(crops.crops[0])
-            # one stage at a time for the job's status: rendering until every view is rendered, then embedding
-            if rendered < view_count:
-                report("rendering", rendered / view_count)
-            else:
-                report("embedding", (view + 1) / view_count)
+            report("embedding", (view + 1) / view_count)
         R_m2c = template_rotations(setup.R_m2c, angles[0])
         bank = TemplateBank(
             descriptors=np.concatenate(descriptors),

@@ -81,7 +81,7 @@ def test_bank_shapes_and_progress(engine, driller, worker):
 
 def test_bank_built_in_render_chunks_is_the_same(engine, driller, worker, monkeypatch):
     """Views are rendered a chunk ahead of the embedding: chunk boundaries change nothing in the bank, and
-    progress reports rendering (views rendered) until the last chunk, then embedding, each non-decreasing."""
+    progress reports rendering once, then embedding after every view, rising to 1."""
     import service.pipeline as pipeline_module
 
     small = TemplateSpec(views="upper-0", inplane_step_deg=120)
@@ -92,12 +92,8 @@ def test_bank_built_in_render_chunks_is_the_same(engine, driller, worker, monkey
     chunked, _ = engine.build_bank(driller, small, worker, progress=lambda stage, f: stages.append((stage, f)))
     for name in ("descriptors", "masks", "R_m2c", "view_index", "inplane_deg", "boxes"):
         np.testing.assert_array_equal(getattr(chunked, name), getattr(whole, name))
-    names = [s for s, _ in stages]
-    assert names[0] == "rendering" and stages[-1] == ("embedding", 1.0)
-    assert names == sorted(names, key=["rendering", "embedding"].index), "one stage at a time"
-    for stage in ("rendering", "embedding"):
-        fractions = [f for s, f in stages if s == stage]
-        assert fractions == sorted(fractions) and len(set(fractions)) > 1
+    views = len(set(whole.view_index.tolist()))
+    assert stages == [("rendering", 0.0)] + [("embedding", (v + 1) / views) for v in range(views)]
 
 
 def test_held_out_poses_are_recovered(engine, worker, driller):
