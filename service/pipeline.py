@@ -42,8 +42,8 @@ def prefetch_next(items: Iterator[T]) -> Iterator[T]:
     """Yield ``items`` in order while the next one is computed in a background thread.
 
     Bank building crops one view's in-plane copies (OpenCV) while ONNX Runtime embeds the previous view's;
-    both release the GIL, so the two overlap (28 s → 21–23 s of crop + embed for one LM-O object). An
-    exception raised computing an item is raised here, at that item.
+    both release the GIL, so the two overlap. An exception raised computing an item is raised here, at that
+    item.
     """
     with ThreadPoolExecutor(1, thread_name_prefix="posebank-prefetch") as pool:
         pending = pool.submit(next, items, _EXHAUSTED)
@@ -188,8 +188,8 @@ class PoseEngine:
         """Render, crop and embed every template of ``mesh``.
 
         The three overlap: views are rendered ``RENDER_CHUNK_VIEWS`` at a time a chunk ahead, and each view's
-        in-plane crops are cut while the previous view is embedded (``prefetch_next``); a driller bank took
-        23.7–25.7 s instead of 26.3–29.6 s this way, with the same descriptors.
+        in-plane crops are cut while the previous view is embedded (``prefetch_next``). The descriptors are the
+        same as built one stage after the other (the README has the times).
 
         Args:
             mesh: a loaded ``service.engine.mesh.Mesh`` (mm, centred).

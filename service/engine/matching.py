@@ -224,8 +224,7 @@ class MaskedDescriptors:
         masks = masks.astype(bool)
         offsets = np.concatenate([[0], np.cumsum(masks.sum(axis=1))]).astype(np.int64)
         location_type = np.int16 if locations <= np.iinfo(np.int16).max else np.int32
-        return cls(np.ascontiguousarray(descriptors[masks], dtype=np.float16),
-                   np.nonzero(masks)[1].astype(location_type), offsets, (locations, dim))
+        return cls(descriptors[masks], np.nonzero(masks)[1].astype(location_type), offsets, (locations, dim))
 
     @classmethod
     def concatenate(cls, parts: list["MaskedDescriptors"]) -> "MaskedDescriptors":
@@ -306,7 +305,9 @@ def prepare_bank(descriptors: np.ndarray, masks: np.ndarray) -> PreparedBank:
     coarse_basis = top_directions(pooled, COARSE_RANK)
     coarse = np.ascontiguousarray(pooled @ coarse_basis, dtype=np.float32)
     fine_codes, fine_scales = quantise_per_row(pooled)
-    return PreparedBank(masked=MaskedDescriptors.from_dense(flat, masks.reshape(n, height * width)), basis=basis,
+    # the masked rows straight from the bank's float16 values, not converted back from the float32 ``flat``
+    masked = MaskedDescriptors.from_dense(descriptors.reshape(n, height * width, dim), masks.reshape(n, -1))
+    return PreparedBank(masked=masked, basis=basis,
                         fine_codes=fine_codes, fine_scales=fine_scales, coarse_basis=coarse_basis, coarse=coarse,
                         coarse_chain=[quantise_rows(coarse_basis.T), quantise_rows(coarse)])
 

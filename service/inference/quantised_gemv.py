@@ -6,10 +6,10 @@ float32. ``MatMulNBits`` with ``accuracy_level=4`` runs the products with int8 d
 products per object (query → the object's coarse directions → every template) are chained inside one ORT
 session, so a query costs one ``run`` for every object. Measured on this project's 2-core machine: 10
 objects × 5,418 templates × 96 coarse values (after a 1,568 → 96 projection) take 0.5 ms per query on 2
-threads when called alone, and 1.7 ms inside the matcher's query loop in a slow window, where the other
-stages have pushed its weights out of cache. The products are approximate (blockwise 8-bit weights, int8 inputs); the coarse stage only ranks
-candidates for the exact score, which is why that is acceptable (``scripts/bench_shortlist.py`` measures
-agreement with exhaustive scoring).
+threads when called alone, and about 1 ms inside ``match``, where the other stages have pushed its weights
+out of cache. The products are approximate (blockwise 8-bit weights, int8 inputs); the coarse stage only
+ranks candidates for the exact score, which is why that is acceptable (``scripts/bench_shortlist.py``
+measures agreement with exhaustive scoring).
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def quantise_rows(matrix: np.ndarray, block: int = BLOCK) -> QuantisedRows:
 
 
 def dequantise_rows(quantised: QuantisedRows) -> np.ndarray:
-    """The float32 (rows, cols) matrix the codes stand for (for tests and the numpy fallback)."""
+    """The float32 (rows, cols) matrix the codes stand for (for tests)."""
     values = (quantised.codes.astype(np.float32) - ZERO_POINT) * quantised.scales.reshape(
         quantised.rows, quantised.blocks, 1)
     return values.reshape(quantised.rows, -1)[:, : quantised.cols]
