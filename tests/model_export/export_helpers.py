@@ -45,11 +45,15 @@ def normalise(rgb: np.ndarray, normalization: dict) -> np.ndarray:
 class OrtChain:
     """Runs a model folder's graphs in order with ONNX Runtime only, feeding inputs by name (engine contract)."""
 
-    def __init__(self, model_dir: Path, threads: int = 2):
+    def __init__(self, model_dir: Path, threads: int = 2, optimise: bool = True):
+        """optimise=False keeps a QDQ graph unfused: ONNX Runtime then dequantises every quantised tensor and runs
+        float kernels, which computes the quantised model's exact arithmetic with no integer kernel involved."""
         self.manifest = json.loads((model_dir / "manifest.json").read_text())
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
+        if not optimise:
+            options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
         self.sessions = [ort.InferenceSession(str(model_dir / g), options, providers=["CPUExecutionProvider"])
                          for g in self.manifest["graphs"]]
 
