@@ -63,6 +63,11 @@ def square_box(box: np.ndarray, margin: float) -> CropBox:
 def square_crop(image: np.ndarray, box: np.ndarray, size: int, margin: float = 1.1) -> tuple[np.ndarray, CropBox]:
     """Square crop around ``box`` resized to ``size`` × ``size``; outside the image is zero.
 
+    Only the part of the square inside the image is resized, straight to where it lands in the output, and
+    the rest of the output stays zero, so the working memory is the image plus the crop whatever the box's
+    size or the image's shape. A square wholly inside the image gives exactly ``cv2.resize`` of that region;
+    where it overlaps an image edge, the inside part's output rectangle is rounded to whole output pixels.
+
     Args:
         image: (H, W, 3) uint8 RGB or (H, W) bool/uint8 mask.
         box: (4,) [x, y, w, h] in pixels.
@@ -77,14 +82,22 @@ def square_crop(image: np.ndarray, box: np.ndarray, size: int, margin: float = 1
     region = square_box(box, margin)
     height, width = image.shape[:2]
     is_bool = image.dtype == bool
-    src = image.view(np.uint8) * 255 if is_bool else image
-    padded = np.zeros((region.side, region.side) + src.shape[2:], dtype=src.dtype)
+    crop = np.zeros((size, size) + image.shape[2:], dtype=np.uint8 if is_bool else image.dtype)
     sx0, sy0 = max(region.x0, 0), max(region.y0, 0)
     sx1, sy1 = min(region.x0 + region.side, width), min(region.y0 + region.side, height)
-    if sx1 > sx0 and sy1 > sy0:
-        padded[sy0 - region.y0 : sy1 - region.y0, sx0 - region.x0 : sx1 - region.x0] = src[sy0:sy1, sx0:sx1]
-    interpolation = cv2.INTER_AREA if region.side > size else cv2.INTER_LINEAR
-    crop = cv2.resize(padded, (size, size), interpolation=interpolation)
+    scale = size / region.side
+
+    def out(coordinate: int, origin: int) -> int:  # source pixel edge → output pixel edge
+        return int(round((coordinate - origin) * scale))
+
+    ox0, oy0, ox1, oy1 = out(sx0, region.x0), out(sy0, region.y0), out(sx1, region.x0), out(sy1, region.y0)
+    if sx1 > sx0 and sy1 > sy0 and ox1 > ox0 and oy1 > oy0:
+        inside = image[sy0:sy1, sx0:sx1]
+        if is_bool:
+            inside = inside.view(np.uint8) * np.uint8(255)
+        interpolation = cv2.INTER_AREA if region.side > size else cv2.INTER_LINEAR
+        resized = cv2.resize(inside, (ox1 - ox0, oy1 - oy0), interpolation=interpolation)
+        crop[oy0:oy1, ox0:ox1] = resized.reshape(crop[oy0:oy1, ox0:ox1].shape)
     if is_bool:
         crop = crop >= 128
     return crop, CropBox(region.x0, region.y0, region.side, size)

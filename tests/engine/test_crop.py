@@ -296,3 +296,64 @@ def test_gt_pose_crop_bool_mask():
     crop = gt_pose_crop(mask, K, R, t, size=32)
     assert crop.dtype == bool and crop.shape == (32, 32)
     assert not crop[:15].any() and crop[17:].all()
+
+
+# ------------------------------------------------------------------- bounded memory, extreme shapes
+
+def _padded_reference(image: np.ndarray, box: np.ndarray, size: int, margin: float) -> np.ndarray:
+    """The crop by its definition: zero-pad the whole square at source resolution, then resize it."""
+    import cv2
+
+    region = square_box(box, margin)
+    padded = np.zeros((region.side, region.side) + image.shape[2:], image.dtype)
+    sx0, sy0 = max(region.x0, 0), max(region.y0, 0)
+    sx1 = min(region.x0 + region.side, image.shape[1])
+    sy1 = min(region.y0 + region.side, image.shape[0])
+    padded[sy0 - region.y0 : sy1 - region.y0, sx0 - region.x0 : sx1 - region.x0] = image[sy0:sy1, sx0:sx1]
+    interpolation = cv2.INTER_AREA if region.side > size else cv2.INTER_LINEAR
+    return cv2.resize(padded, (size, size), interpolation=interpolation)
+
+
+@pytest.mark.parametrize("box", [[-37.0, 15.0, 150.0, 90.0], [180.0, 150.0, 97.0, 131.0], [-300.0, -200.0, 700.0, 600.0],
+                                 [3.0, 4.0, 5.0, 7.0]])
+def test_square_crop_over_an_edge_matches_padding_first_within_a_pixel(box):
+    """Resizing only the inside part lands it within half an output pixel of where full padding puts it."""
+    image = gradient_image(200, 240)
+    crop, _ = square_crop(image, np.array(box), size=56, margin=1.1)
+    reference = _padded_reference(image, np.array(box), 56, 1.1)
+    difference = np.abs(crop.astype(np.int16) - reference.astype(np.int16))
+    inner = (slice(2, -2), slice(2, -2))  # away from the edges of the inside rectangle, where rounding moves a row
+    assert np.mean(difference) < 4.0
+    assert np.mean(crop[inner] == 0) == pytest.approx(np.mean(reference[inner] == 0), abs=0.06)
+
+
+@pytest.mark.parametrize("shape, box", [
+    ((1, 100_000, 3), None),  # 100000×1 image, whole image as the crop: a 110,000² square before
+    ((20_000, 2, 3), None),
+    ((1, 100_000, 3), [50_000.0, 0.0, 1.0, 1.0]),  # one pixel
+    ((300, 400, 3), [-1_500.0, -1_100.0, 1_600.0, 1_200.0]),  # 4× the image, mostly outside
+    ((300, 400), [10.0, 10.0, 0.5 * 400, 3.0]),
+])
+def test_square_crop_memory_does_not_grow_with_the_square(shape, box):
+    import tracemalloc
+
+    image = np.full(shape, 200, np.uint8)
+    height, width = shape[:2]
+    whole_image = box is None
+    box = np.array([0.0, 0.0, width, height]) if whole_image else np.array(box)
+    tracemalloc.start()
+    crop, region = square_crop(image, box, size=224, margin=1.1)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert crop.shape == (224, 224) + shape[2:] and crop.dtype == np.uint8
+    bound = image.nbytes + 4 * crop.nbytes + (1 << 20)  # the image's size and the crop's, never the square's
+    assert peak < bound, peak
+    if whole_image:  # padding first would have needed a side² square: 1.4 GB and 36 GB here
+        assert region.side ** 2 * crop.itemsize * (shape[2] if len(shape) == 3 else 1) > 100 * bound
+
+
+def test_square_crop_of_a_bool_mask_far_outside_is_empty_not_an_error():
+    mask = np.ones((50, 60), bool)
+    crop, _ = square_crop(mask, np.array([-500.0, -500.0, 451.0, 451.0]), size=32, margin=1.0)
+    assert crop.dtype == bool and crop.shape == (32, 32)
+    assert crop.sum() <= 1  # the overlap is one source pixel: less than an output pixel
