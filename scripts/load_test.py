@@ -8,6 +8,14 @@ registered, building the missing ones first (minutes, once; the data dir is reus
     .venv/bin/python scripts/load_test.py                      # start a server, build, measure
     .venv/bin/python scripts/load_test.py --url http://127.0.0.1:8000 --token T [--pid PID]
 
+Two other measurements on the same server (instead of the concurrency phases):
+
+    .venv/bin/python scripts/load_test.py --soak 10000      # RSS every 500 requests; growth after warm-up
+    .venv/bin/python scripts/load_test.py --during-build    # p50/p99 idle, then while a mesh is registered
+
+``--during-build`` registers the LM-O driller with the service's default template set (2,916 templates), sends
+requests at concurrency 1 until it is ready, and deletes it again.
+
 Every phase is bounded by a request count and a wall-clock limit.
 """
 
@@ -191,6 +199,79 @@ async def run_phase(url: str, concurrency: int, requests: int, time_limit_s: flo
     return result
 
 
+def percentiles(latencies: list[float]) -> dict:
+    if len(latencies) < 2:
+        return {"requests": len(latencies)}
+    cuts = statistics.quantiles(latencies, n=100, method="inclusive")
+    return {"requests": len(latencies), "p50_ms": round(cuts[49] * 1000, 1), "p99_ms": round(cuts[98] * 1000, 1)}
+
+
+def soak(client: httpx.Client, pid: int | None, requests: int, time_limit_s: float, concurrency: int = 2) -> dict:
+    """``requests`` /pose calls from ``concurrency`` threads; the server's RSS every 500. Growth is measured
+    from the sample after the first 10 % (warm-up: arenas, caches) to the last."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    files, data = query_request()
+    samples: list[tuple[int, float | None]] = [(0, rss_mb(pid))]
+    statuses: dict[int, int] = {}
+    deadline = time.monotonic() + time_limit_s
+    done = 0
+
+    def one(_: int) -> int:
+        return client.post("/pose", files=files, data=data).status_code
+
+    with ThreadPoolExecutor(concurrency) as pool:
+        while done < requests and time.monotonic() < deadline:
+            batch = min(500, requests - done)
+            for status in pool.map(one, range(batch)):
+                statuses[status] = statuses.get(status, 0) + 1
+            done += batch
+            samples.append((done, rss_mb(pid)))
+            print(f"  {done} requests: RSS {samples[-1][1]:.0f} MB", flush=True)
+    warm = next((mb for count, mb in samples if count >= requests // 10), samples[-1][1])
+    last = samples[-1][1]
+    return {"requests": done, "statuses": statuses, "rss_start_mb": samples[0][1], "rss_after_warmup_mb": warm,
+            "rss_end_mb": last, "growth_after_warmup_pct": round(100 * (last - warm) / warm, 2) if warm else None}
+
+
+def during_build(client: httpx.Client, headers: dict, requests: int, time_limit_s: float) -> dict:
+    """p50/p99 of /pose at concurrency 1 on an idle server, then while the driller is built (default set)."""
+    files, data = query_request()
+
+    def timed(count: int, until=lambda: False) -> list[float]:
+        latencies = []
+        deadline = time.monotonic() + time_limit_s
+        while len(latencies) < count and time.monotonic() < deadline and not until():
+            started = time.perf_counter()
+            response = client.post("/pose", files=files, data=data)
+            if response.status_code == 200:
+                latencies.append(time.perf_counter() - started)
+        return latencies
+
+    timed(5)  # warm-up
+    idle = timed(requests)
+    mesh = (LMO / "models" / "obj_000008.ply").read_bytes()
+    created = client.post("/objects", headers=headers, files={"mesh": ("driller.ply", mesh)},
+                          data={"name": "contention-driller"})
+    created.raise_for_status()
+    object_id, started = created.json()["id"], time.monotonic()
+    state = {"status": "queued", "checked": 0.0}
+
+    def built() -> bool:
+        if time.monotonic() - state["checked"] > 0.5:
+            state["status"] = client.get(f"/objects/{object_id}", headers=headers).json()["status"]
+            state["checked"] = time.monotonic()
+        return state["status"] in ("ready", "failed")
+
+    busy = timed(10 ** 6, until=built)
+    while not built():
+        time.sleep(0.5)
+    build_s = time.monotonic() - started
+    client.delete(f"/objects/{object_id}", headers=headers)
+    return {"idle": percentiles(idle), "while_building": percentiles(busy), "build_status": state["status"],
+            "build_s_with_requests": round(build_s, 1)}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--url", help="target a running server (loopback only) instead of starting one")
@@ -202,6 +283,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--overload-concurrency", type=int, default=96)
     parser.add_argument("--build-timeout-s", type=float, default=1800.0)
     parser.add_argument("--crop", action="store_true", help="post 224x224 crops instead of the full 640x480 image")
+    parser.add_argument("--soak", type=int, metavar="N", help="instead: N requests, the server's RSS every 500")
+    parser.add_argument("--during-build", action="store_true",
+                        help="instead: p50/p99 idle, then while a mesh with the default template set builds")
     args = parser.parse_args(argv)
     QUERY_MODE["mode"] = "crop" if args.crop else "full"
 
@@ -225,6 +309,14 @@ def main(argv: list[str] | None = None) -> int:
                             f"{sorted({o['inplane_step_deg'] for o in objects})}°)"
         print(settings_note, flush=True)
         print(f"host: {os.cpu_count()} CPUs, load average {os.getloadavg()} before measuring", flush=True)
+        if args.soak or args.during_build:
+            with httpx.Client(base_url=url, timeout=120) as client:
+                if args.soak:
+                    print("soak:", json.dumps(soak(client, pid, args.soak, 3600.0)), flush=True)
+                else:
+                    result = during_build(client, headers, args.requests, args.phase_time_s)
+                    print("during build:", json.dumps(result), flush=True)
+            return 0
         rss_before = rss_mb(pid)
         results = []
         for concurrency in (1, 4, 16):

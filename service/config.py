@@ -31,6 +31,10 @@ class Settings(BaseSettings):
     render_backend: Literal["egl", "osmesa"] = "egl"
     ort_intra_threads: int = Field(2, ge=1)
     ort_inter_threads: int = Field(1, ge=1)
+    # Niceness of the build worker's threads (Linux; its ONNX Runtime, render and crop threads inherit it), so
+    # a registration takes the CPU /pose leaves idle instead of sharing it evenly; 0 = same priority as /pose.
+    # scripts/load_test.py --during-build measures /pose latency while a build runs.
+    build_nice: int = Field(10, ge=0, le=19)
     embed_batch_size: int = Field(32, ge=1)
 
     # --- templates (defaults for registration; each request may override)

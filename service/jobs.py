@@ -8,6 +8,7 @@ registrations is refused (503 + Retry-After) instead of piling up unbounded work
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -39,6 +40,18 @@ class BuildJob:
     inplane_step_deg: float
 
 
+def lower_thread_priority(nice: int) -> None:
+    """Raise the calling thread's niceness by ``nice`` (Linux schedules threads one by one; threads it starts
+    later inherit the value). Elsewhere, or where refused, builds keep the normal priority."""
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return
+    try:
+        thread_id = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, thread_id, os.getpriority(os.PRIO_PROCESS, thread_id) + nice)
+    except OSError as exc:
+        log.warning("build worker keeps its priority: %s", exc)
+
+
 class JobCancelled(Exception):
     """Raised from the progress callback to abandon a build whose object was deleted."""
 
@@ -51,8 +64,9 @@ CommitFn = Callable[[BuildJob, Any], int]
 
 class JobRunner:
     def __init__(self, *, repository: Repository, layout: DataLayout, build: BuildFn, commit: CommitFn,
-                 queue_size: int, on_change: Callable[[], None] | None = None):
+                 queue_size: int, on_change: Callable[[], None] | None = None, nice: int = 0):
         self.repository = repository
+        self._nice = nice
         self.layout = layout
         self._build = build
         self._commit = commit
@@ -116,6 +130,7 @@ class JobRunner:
 
     # --- worker side
     def _run(self) -> None:
+        lower_thread_priority(self._nice)
         while True:
             job = self._queue.get()
             try:

@@ -184,7 +184,8 @@ class PoseEngine:
 
     # ---------------------------------------------------------------- registration
     def build_bank(self, mesh, spec: TemplateSpec, worker, progress: Progress | None = None,
-                   keep_previews: bool = False) -> tuple[TemplateBank, np.ndarray | None]:
+                   keep_previews: bool = False, model: FeatureModel | None = None,
+                   ) -> tuple[TemplateBank, np.ndarray | None]:
         """Render, crop and embed every template of ``mesh``.
 
         The three overlap: views are rendered ``RENDER_CHUNK_VIEWS`` at a time a chunk ahead, and each view's
@@ -198,11 +199,17 @@ class PoseEngine:
             progress: called in this thread with ("rendering", 0.0) at the start, then ("embedding", share of
                 views embedded) after each view: the embedding sets the pace, and the rendering runs ahead of it.
             keep_previews: also return the in-plane-0 crop of every view, (V, S, S, 3) uint8.
+            model: the session that embeds the templates: a second load of the engine's model (same hash),
+                so a build's ONNX Runtime threads can run at a lower priority than the queries'; None = the
+                engine's own.
 
         Returns:
             (bank, previews or None).
         """
         report = progress or (lambda stage, fraction: None)
+        model = model or self.model
+        if model.hash != self.model.hash:
+            raise ValueError(f"build model {model.hash[:12]} is not the engine's model {self.model.hash[:12]}")
         spec = TemplateSpec(**{**spec.to_dict(), "crop_size": self.model.input_size})
         setup = render_setup(spec, mesh.diameter_mm)
         started = time.perf_counter()
@@ -227,7 +234,7 @@ class PoseEngine:
         embed_seconds = 0.0
         for view, crops in prefetch_next(view_crops()):
             embed_started = time.perf_counter()
-            descriptors.append(self.model.embed(crops.crops, self.settings.embed_batch_size).astype(np.float16))
+            descriptors.append(model.embed(crops.crops, self.settings.embed_batch_size).astype(np.float16))
             embed_seconds += time.perf_counter() - embed_started
             masks.append(mask_to_grid(crops.masks, self.model.grid))
             views.append(np.full(len(crops.angles), view, np.int32))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import re
 import shutil
 import threading
 import time
@@ -23,11 +24,12 @@ from service.api import inputs
 from service.api.errors import ObjectNotReady, QueueFull
 from service.config import Settings
 from service.engine.mesh import load_mesh
-from service.engine.viewpoints import count_templates
+from service.engine.viewpoints import HEMISPHERES, MAX_LEVEL, count_templates
 from service.errors import (
     BankMismatch,
     EmptyMesh,
     InvalidInput,
+    ModelError,
     NoObjects,
     NotReady,
     ObjectNotFound,
@@ -46,6 +48,12 @@ from service.store.repository import ObjectRecord, Repository
 log = logging.getLogger(__name__)
 
 UNITS = ("mm", "cm", "m")
+# A request's viewpoint set, as openapi.yaml states it (parse_views, which also reads the settings, is laxer);
+# one digit, as MAX_LEVEL is 4.
+VIEWS_PATTERN = rf"^[ \t]*(?:{'|'.join(HEMISPHERES)})-0*[0-{MAX_LEVEL}][ \t]*$"
+_VIEWS = re.compile(VIEWS_PATTERN.removeprefix("^").removesuffix("$"))
+# A name keeps one character once stripped; stated for the ASCII white space JSON Schema engines agree on.
+NAME_PATTERN = r"[^ \t\n\r\f\v]"
 
 
 class PoseAdmission:
@@ -95,6 +103,7 @@ class Runtime:
         self.jobs: JobRunner | None = None
         self._render_worker = None
         self._render_worker_lock = threading.Lock()
+        self._builds_model = None  # made by the build thread on its first build
         self._loader: threading.Thread | None = None
         self._pose_limiter: anyio.CapacityLimiter | None = None  # made on the event loop, first /pose
 
@@ -118,7 +127,7 @@ class Runtime:
                  self.engine.model_info["hash"][:12], self.settings.model)
         self.jobs = JobRunner(repository=self.repository, layout=self.layout, build=self._build_bank,
                               commit=self._commit_bank, queue_size=self.settings.job_queue_size,
-                              on_change=self._refresh_gauges)
+                              on_change=self._refresh_gauges, nice=self.settings.build_nice)
         self.jobs.start()
         if preload_in_background:
             self._loader = threading.Thread(target=self._preload_banks, name="posebank-preload", daemon=True)
@@ -213,6 +222,8 @@ class Runtime:
             raise InvalidInput("name must be 1..200 characters")
         if units is not None and units not in UNITS:
             raise InvalidInput(f"units must be one of {UNITS}, got {units!r}")
+        if views is not None and views != "" and not _VIEWS.fullmatch(views):
+            raise InvalidInput(f"views must look like 'upper-2' or 'full-2' (levels 0..{MAX_LEVEL}), got {views!r}")
         views = views or self.settings.views
         step = float(self.settings.inplane_step_deg if inplane_step_deg is None else inplane_step_deg)
         templates = count_templates(views, step)
@@ -304,7 +315,21 @@ class Runtime:
                          units=job.units, max_faces=self.settings.max_faces, name=job.name)
         spec = TemplateSpec(views=job.views, inplane_step_deg=job.inplane_step_deg,
                             render_size=self.settings.render_size, crop_margin=self.settings.crop_margin)
-        return self.engine.build_bank(mesh, spec, self._worker(), progress=progress, keep_previews=True)
+        return self.engine.build_bank(mesh, spec, self._worker(), progress=progress, keep_previews=True,
+                                      model=self._build_model())
+
+    def _build_model(self):
+        """The build worker's own session of the served model, made in that thread so that ONNX Runtime's
+        threads inherit its lower priority (``Settings.build_nice``)."""
+        from service.inference.onnx_model import FeatureModel
+
+        if self._builds_model is None:
+            self._builds_model = FeatureModel.load(Path(self.settings.model),
+                                                   intra_threads=self.settings.ort_intra_threads,
+                                                   inter_threads=self.settings.ort_inter_threads)
+            if self._builds_model.hash != self.engine.model_info["hash"]:
+                raise ModelError("the model folder changed on disk since start-up; restart the service")
+        return self._builds_model
 
     def _commit_bank(self, job: BuildJob, built) -> int:
         """Write the view previews and the bank (atomically, last: its presence means complete), then
