@@ -37,6 +37,7 @@ import io
 import json
 import logging
 import math
+import os
 import shutil
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -58,7 +59,8 @@ log = logging.getLogger(__name__)
 DATA_VERSION = 1
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # The evaluation data (LM-O, T-LESS, demo queries) lives here; training must never read from it.
-SHARED_ROOT = (REPO_ROOT.parent / "shared").resolve()
+# POSEBANK_SHARED_DIR moves it (default: ``shared/`` beside the repository).
+SHARED_ROOT = Path(os.environ.get("POSEBANK_SHARED_DIR", REPO_ROOT.parent / "shared")).resolve()
 
 # pybullet_data meshes that are objects (not robots, planes or terrain), relative to pybullet_data.
 NAMED_MESHES = (

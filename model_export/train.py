@@ -253,7 +253,7 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
     returns the log dict.
 
     init: an aggregator checkpoint of the same kind and shape to start from (e.g. a PCA projection of the
-    backbone's stride-16 layer, ``scripts/pca_init.py``); then the initialisation itself (epoch 0) competes in
+    backbone's stride-16 layer, ``model_export/pca_init.py``); then the initialisation itself (epoch 0) competes in
     model selection, so training can only be kept when it lowers the synthetic validation loss.
     anchor_weight: weight of the distance to the initial aggregator's descriptors (``pair_loss``); 0 = none.
     soft_positives_deg: σ of the pose-soft training targets (``pose_soft_targets``); 0 = one-hot InfoNCE.

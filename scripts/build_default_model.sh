@@ -11,7 +11,7 @@ models=${1:-models}
 runs=runs/default-model
 py=.venv/bin/python
 data=$($py -c "from model_export.data import DataConfig, build_dataset; print(build_dataset(DataConfig(), 'cache', 'effnet-lite2'))")
-$py scripts/pca_init.py --data "$data" --dim 120 --layers 0,1,2 --out "$runs/pca120-l012.pt"
+$py -m model_export.pca_init --data "$data" --dim 120 --layers 0,1,2 --out "$runs/pca120-l012.pt"
 .venv/bin/posebank train --backbone effnet-lite2 --aggregator va --layers 0,1,2 --dim 120 \
     --init "$runs/pca120-l012.pt" --lr 1e-4 --epochs 6 --objects 64 --val-objects 4 --queries-per-object 40 \
     --anchor-weight 10 --objects-per-batch 1 --no-progress --out "$runs/train" --export "$models/effnet-lite2-va"

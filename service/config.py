@@ -33,7 +33,7 @@ class Settings(BaseSettings):
     ort_inter_threads: int = Field(1, ge=1)
     # Niceness of the build worker's threads (Linux; its ONNX Runtime, render and crop threads inherit it), so
     # a registration takes the CPU /pose leaves idle instead of sharing it evenly; 0 = same priority as /pose.
-    # scripts/load_test.py --during-build measures /pose latency while a build runs.
+    # benchmarks/load_test.py --during-build measures /pose latency while a build runs.
     build_nice: int = Field(10, ge=0, le=19)
     embed_batch_size: int = Field(32, ge=1)
 
@@ -48,7 +48,7 @@ class Settings(BaseSettings):
     # --- matching
     match_threshold: float = Field(0.2, ge=-1.0, lt=1.0)
     # Per object: templates kept by the coarse pre-stage (0 = score every template exactly) and
-    # templates of those scored exactly (service/engine/matching.py; measured in scripts/bench_shortlist.py).
+    # templates of those scored exactly (service/engine/matching.py; measured in benchmarks/bench_shortlist.py).
     shortlist: int = Field(128, ge=0)
     exact_per_object: int = Field(32, ge=1)
     exact_objects: int = Field(2, ge=1)
@@ -57,7 +57,7 @@ class Settings(BaseSettings):
     # Pose refinement between template poses (geometry.refine_rotation): the score-weighted mean of the best
     # ``refine_candidates`` exact-scored templates of the answer's object within ``refine_radius_deg`` of it
     # (0 = off, the best template's pose as is). Chosen on synthetic validation renders, not on LM-O
-    # (scripts/tune_refinement.py).
+    # (benchmarks/tune_refinement.py).
     refine_candidates: int = Field(10, ge=0, le=100)
     refine_temperature: float = Field(0.02, gt=0)
     refine_radius_deg: float = Field(50.0, gt=0, le=180)
@@ -77,7 +77,7 @@ class Settings(BaseSettings):
     pose_threads: int = Field(2, ge=1)
     # glibc malloc arenas (0 = leave glibc's default of 8 per core). Each request thread otherwise grows its
     # own arena and the RSS creeps up under repeated load: measured 940 -> 1,102 MB over three load-test
-    # runs with the default, 932 -> 975 -> 979 -> 980 MB with 2. See scripts/load_test.py.
+    # runs with the default, 932 -> 975 -> 979 -> 980 MB with 2. See benchmarks/load_test.py.
     malloc_arena_max: int = Field(2, ge=0)
 
     @field_validator("views")

@@ -6,7 +6,7 @@ The paper's score (method-spec §4) for query q and template n with grid mask M_
 Scoring every template exactly reads N·P·D floats per query (5 GB for 10 objects × 5,418 templates at
 120-d), so a cascade picks the few templates worth scoring, **per object** so that no object can crowd
 the others out of the shortlist (a single global shortlist cut class accuracy on real LM-O from 89 % to
-69 %: ``scripts/bench_shortlist.py``). Both pre-stages score the *pooled vector* of a template: its masked
+69 %: ``benchmarks/bench_shortlist.py``). Both pre-stages score the *pooled vector* of a template: its masked
 descriptors projected on the object's first 32 principal directions, summed over 7×7 cells and divided by
 |M_n| (7·7·32 = 1,568 values), against the query's cell means projected the same way.
 

@@ -8,7 +8,7 @@ session, so a query costs one ``run`` for every object. Measured on this project
 objects × 5,418 templates × 96 coarse values (after a 1,568 → 96 projection) take 0.5 ms per query on 2
 threads when called alone, and about 1 ms inside ``match``, where the other stages have pushed its weights
 out of cache. The products are approximate (blockwise 8-bit weights, int8 inputs); the coarse stage only
-ranks candidates for the exact score, which is why that is acceptable (``scripts/bench_shortlist.py``
+ranks candidates for the exact score, which is why that is acceptable (``benchmarks/bench_shortlist.py``
 measures agreement with exhaustive scoring).
 """
 

@@ -208,7 +208,7 @@ def test_bbox_protocol_small_real_evaluation_meets_the_measured_floor_and_reruns
                      "--inplane-step", "45", "--class-from", str(tmp_path / "short.json"),
                      "--out", str(tmp_path / "x.json")]) == 2
 
-    # scripts/compare_models.py finds this report again (same model hash, spec and selection) and tables it
+    # model_export/compare_models.py finds this report again (same model hash, spec and selection) and tables it
     capsys.readouterr()
     compare = _load_compare_models()
     table = tmp_path / "compare.md"
@@ -221,12 +221,9 @@ def test_bbox_protocol_small_real_evaluation_meets_the_measured_floor_and_reruns
 
 
 def _load_compare_models():
-    import importlib.util
+    from model_export import compare_models
 
-    spec = importlib.util.spec_from_file_location("compare_models", REPO_ROOT / "scripts" / "compare_models.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return compare_models
 
 
 @pytest.mark.slow

@@ -3,7 +3,7 @@
 Prints, for random rotations (uniform on SO(3)), the geodesic distance to the nearest template pose:
 the share within 10 and 15 degrees, the mean and the worst case. This is the ceiling template matching
 can reach with perfect features, and why the default template set is full-1 x 20 deg.
-Usage: python scripts/template_coverage.py [--samples 2000]
+Usage: python benchmarks/template_coverage.py [--samples 2000]
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Prints ms/query for 1, 10 and 100 objects with 301 templates, the default template set (views x in-plane
 copies) and 301 views x the default in-plane copies: the per-object cascade (service settings) and
 exhaustive exact scoring. Usage:
-    python scripts/bench_matching.py [--objects 1 10 100] [--repeats 30] [--masks blob|random]
+    python benchmarks/bench_matching.py [--objects 1 10 100] [--repeats 30] [--masks blob|random]
 """
 
 from __future__ import annotations

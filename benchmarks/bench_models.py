@@ -1,6 +1,6 @@
 """Per-image feature latency: ONNX Runtime (2 intra-op threads) vs torch eager (2 threads), batch 1 and 8.
 
-    .venv/bin/python scripts/bench_models.py [--pairs effnet-lite0:cwa,...] [--repeats 20] [--opt-level all]
+    .venv/bin/python benchmarks/bench_models.py [--pairs effnet-lite0:cwa,...] [--repeats 20] [--opt-level all]
 
 Each pair is exported to a temporary folder with the seeded initialisation (weights do not change the cost).
 ``--models models/default,models/effnet-lite0-none --pairs ''`` times existing model folders instead (an int8 one

@@ -3,7 +3,7 @@
 Two models evaluated on the same 643 LM-O queries are not independent samples: what tells them apart is
 the queries one gets right and the other wrong. This prints both Acc15s, those discordant counts, and the
 two-sided exact McNemar p-value (binomial test on the discordant pairs). Usage:
-    python scripts/paired_compare.py runs/A-bbox.json runs/B-bbox.json [--threshold 15]
+    python -m model_export.paired_compare runs/A-bbox.json runs/B-bbox.json [--threshold 15]
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ built once), warms it up, then for each case resets the server's peak-RSS counte
 Linux), sends the request and prints the peak RSS above the RSS before it (``VmHWM − VmRSS``): what that
 request needed on top of a served engine. Cases run one at a time, each several times (the largest is kept).
 
-    .venv/bin/python scripts/bench_request_memory.py [--repeats 3]
+    .venv/bin/python benchmarks/bench_request_memory.py [--repeats 3]
 """
 
 from __future__ import annotations

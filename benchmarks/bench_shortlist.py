@@ -5,7 +5,7 @@ scores all templates exactly once, then for each (shortlist, exact_per_object, e
 reports how often the cascade's best template equals the exhaustive best, its class accuracy and its time
 per query (``match`` alone, the features excluded). Accuracy in degrees is ``posebank eval``'s job; this isolates the
 shortlist. Banks come from (and go to) ``posebank eval``'s cache. Usage:
-    python scripts/bench_shortlist.py --dataset ../shared/data/lmo_bop --objects 1,5,6,8 \\
+    python benchmarks/bench_shortlist.py --dataset ../shared/data/lmo_bop --objects 1,5,6,8 \\
         --model models/default [--limit 300] [--settings 256:32 128:16 512:64]
 """
 

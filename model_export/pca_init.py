@@ -5,7 +5,7 @@ cache; never real or evaluation images). The directions are the eigenvectors of 
 moment of the per-location features (112-d for effnet-lite0), which best preserve the dot products (and so
 the cosines) that matching uses. The stride-16 layer's direct 3×3 conv (VA: its projection; NA/CWA: its shortcut) gets them
 as its centre tap; the other layers start at zero (``start_as_projection``). Usage:
-    python scripts/pca_init.py --data cache/data-XXXX --dim 32 --out runs/pca/pca32.pt [--export models/NAME]
+    python -m model_export.pca_init --data cache/data-XXXX --dim 32 --out runs/pca/pca32.pt [--export models/NAME]
         [--aggregator va|na|cwa] [--grid 14|28] [--layers 0,1,2]
 The backbone, and by default the grid, are the ones the cache was built with (its ``meta.json``).
 """

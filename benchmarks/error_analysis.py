@@ -4,7 +4,7 @@ For every query with the right class, bins the rotation error (< 15°, 15–30, 
 misses of at least 120°, the axis of the error rotation ``R_gt.T @ R_pred`` in the object's own frame, and
 how many of them turn about an object axis (within 25°; e.g. a 180° turn about z is a front/back flip of an
 object that is nearly mirror-symmetric about a plane containing z). Usage:
-    python scripts/error_analysis.py runs/report-bbox.json --dataset ../shared/data/lmo_bop
+    python benchmarks/error_analysis.py runs/report-bbox.json --dataset ../shared/data/lmo_bop
 """
 
 from __future__ import annotations

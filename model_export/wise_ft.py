@@ -14,9 +14,9 @@ fine-tuned model's stacked (twice the dimension; its cosine is the mean of the t
 Wortsman et al., ICML 2022: ``best.pt`` of both, α = 0.5), which evens out what one run to the next varies.
 
 Usage:
-    python scripts/wise_ft.py runs/NAME --soup runs/OTHER --export models/OUT
-    python scripts/wise_ft.py runs/NAME [--alpha 0.5] [--alphas 0 0.25 0.5 0.75 1] [--export models/OUT]
-    python scripts/wise_ft.py runs/NAME --concat --export models/OUT
+    python -m model_export.wise_ft runs/NAME --soup runs/OTHER --export models/OUT
+    python -m model_export.wise_ft runs/NAME [--alpha 0.5] [--alphas 0 0.25 0.5 0.75 1] [--export models/OUT]
+    python -m model_export.wise_ft runs/NAME --concat --export models/OUT
 
 ``runs/NAME`` is a ``posebank train --init ...`` run: ``epoch_000.pt`` (the initialisation) and ``best.pt``.
 """

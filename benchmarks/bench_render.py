@@ -1,9 +1,9 @@
 """Benchmark offscreen rendering: views/s per backend, size and mesh, and RSS over long runs.
 
 Usage:
-    python scripts/bench_render.py                      # both backends, 224 and 512 px, 300 views each
-    python scripts/bench_render.py --memory 10000       # 10,000 views through one RenderWorker per backend
-    python scripts/bench_render.py --backend osmesa     # one backend only
+    python benchmarks/bench_render.py                      # both backends, 224 and 512 px, 300 views each
+    python benchmarks/bench_render.py --memory 10000       # 10,000 views through one RenderWorker per backend
+    python benchmarks/bench_render.py --backend osmesa     # one backend only
 
 Each backend runs in its own child process because the GL backend is fixed per process.
 The dense mesh is the LM-O driller (``../shared/data/lmo_bop/models/obj_000008.ply`` from the repo root).

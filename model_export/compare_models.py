@@ -1,7 +1,7 @@
 """Compare feature models on LM-O with both evaluation protocols in one run; prints and writes a markdown table.
 
-    .venv/bin/python scripts/compare_models.py                       # every known model folder that exists
-    .venv/bin/python scripts/compare_models.py models/default models/effnet-lite0-cwa --limit 100
+    .venv/bin/python -m model_export.compare_models                       # every known model folder that exists
+    .venv/bin/python -m model_export.compare_models models/default models/effnet-lite2-va --limit 100
 
 Rows = model × protocol (``bbox``: our realistic protocol, 3-DoF error; ``paper``: the paper's GT-pose crop,
 viewpoint error). Each evaluation goes through ``model_export.evaluate.evaluate`` (the service engine, banks
@@ -13,14 +13,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
-
-from model_export.evaluate import (  # noqa: E402
+from model_export.data import SHARED_ROOT
+from model_export.evaluate import (
     DEFAULT_CACHE_DIR,
     PROTOCOLS,
     PUBLISHED_OLM_UNSEEN,
@@ -32,12 +28,13 @@ from model_export.evaluate import (  # noqa: E402
     write_outputs,
 )
 
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
 # (folder, label) in table order; the first is the baseline every other row is read against.
 KNOWN_MODELS = (
     ("models/effnet-lite0-none", "untrained single-layer baseline"),
     ("models/effnet-lite0-va", "VA (trained)"),
-    ("models/effnet-lite0-na", "NA (trained)"),
-    ("models/effnet-lite0-cwa", "CWA (trained)"),
+    ("models/effnet-lite2-va", "effnet-lite2 VA, float32"),
     ("models/default", "default"),
 )
 
@@ -101,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("models", nargs="*", type=Path,
                         help="model folders (default: " + ", ".join(m for m, _ in KNOWN_MODELS) + ", those that exist)")
-    parser.add_argument("--dataset", type=Path, default=REPO_ROOT / ".." / "shared" / "data" / "lmo_bop")
+    parser.add_argument("--dataset", type=Path, default=SHARED_ROOT / "data" / "lmo_bop")
     parser.add_argument("--objects", type=parse_objects, default=[1, 5, 6, 8])
     parser.add_argument("--min-visib", type=float, default=0.5)
     parser.add_argument("--protocols", default=",".join(PROTOCOLS), help="comma-separated (default bbox,paper)")

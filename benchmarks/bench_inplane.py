@@ -4,7 +4,7 @@ For each mesh and template set, builds the bank through the engine (timed), rend
 full-sphere rotations and off-axis positions in a 640x480 LM-like camera, estimates with K and reports
 class-free pose accuracy (geodesic error < 15 deg), median error, matching time, and how often the
 two-stage shortlist picks the same template as exhaustive scoring. Usage:
-    python scripts/bench_inplane.py --model models/default --queries 40 MESH [MESH ...]
+    python benchmarks/bench_inplane.py --model models/default --queries 40 MESH [MESH ...]
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Rendering and cropping run a chunk / a view ahead of the embedding, so the stage times overlap: the total
 is the wall time.
 
-Usage: python scripts/bench_bank_build.py [MESH ...] (default: the four LM-O meshes in ../shared)
+Usage: python benchmarks/bench_bank_build.py [MESH ...] (default: the four LM-O meshes in ../shared)
 """
 
 from __future__ import annotations

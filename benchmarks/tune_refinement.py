@@ -6,7 +6,7 @@ held-out objects, augmented queries with known crop-frame poses and every object
 Scores each query exhaustively against its own object's templates with the untrained features of one
 backbone layer (the default model's), then prints Acc15 and the median error of the refined pose for a
 grid of settings, best first. Usage:
-    python scripts/tune_refinement.py cache/data-bcfc56013d3ed6e0 [--layer 2]
+    python benchmarks/tune_refinement.py cache/data-bcfc56013d3ed6e0 [--layer 2]
 """
 
 from __future__ import annotations

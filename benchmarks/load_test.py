@@ -5,13 +5,13 @@ By default it starts ``posebank serve`` itself on 127.0.0.1 with a data dir unde
 10 objects × 301 templates (``upper-2`` views, no in-plane copies: ``inplane_step_deg=360``) are
 registered, building the missing ones first (minutes, once; the data dir is reused by later runs).
 
-    .venv/bin/python scripts/load_test.py                      # start a server, build, measure
-    .venv/bin/python scripts/load_test.py --url http://127.0.0.1:8000 --token T [--pid PID]
+    .venv/bin/python benchmarks/load_test.py                      # start a server, build, measure
+    .venv/bin/python benchmarks/load_test.py --url http://127.0.0.1:8000 --token T [--pid PID]
 
 Two other measurements on the same server (instead of the concurrency phases):
 
-    .venv/bin/python scripts/load_test.py --soak 10000      # RSS every 500 requests; growth after warm-up
-    .venv/bin/python scripts/load_test.py --during-build    # p50/p99 idle, then while a mesh is registered
+    .venv/bin/python benchmarks/load_test.py --soak 10000      # RSS every 500 requests; growth after warm-up
+    .venv/bin/python benchmarks/load_test.py --during-build    # p50/p99 idle, then while a mesh is registered
 
 ``--during-build`` registers the LM-O driller with the service's default template set (2,916 templates), sends
 requests at concurrency 1 until it is ready, and deletes it again.
