@@ -28,7 +28,7 @@ RUN pip install --no-cache-dir . \
     && mkdir -p /data \
     && chown posebank /data
 
-COPY models ./models
+COPY models/default ./models/default
 
 USER 10001
 VOLUME ["/data"]
