@@ -54,7 +54,13 @@ paths:
                   description: 'PNG or JPEG: the crop, or the full image together with bbox'
                 bbox:
                   type: string
-                  description: x,y,w,h in pixels of image (or a JSON list)
+                  maxLength: 65536
+                  pattern: ^(?:[ \t\r\n,]*[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?(?:[
+                    \t\r\n,]+[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?){3}[ \t\r\n,]*|[
+                    \t\r\n]*\[[-+0-9.eE,\[\] \t\r\n]*\][ \t\r\n]*)$
+                  description: x,y,w,h in pixels of image, separated by commas and/or spaces (or a JSON
+                    list); w and h at least 1, the box overlapping the image and at most 4× its size (else
+                    422 invalid_bbox)
                   example: 120,80,64,72
                 mask:
                   type: string
@@ -62,54 +68,92 @@ paths:
                   description: PNG of the image's size; >0 (or alpha) = object
                 K:
                   type: string
-                  description: 'camera intrinsics: 9 numbers row-major, comma list or JSON'
+                  maxLength: 65536
+                  pattern: ^(?:[ \t\r\n,]*[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?(?:[
+                    \t\r\n,]+[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?){8}[ \t\r\n,]*|[
+                    \t\r\n]*\[[-+0-9.eE,\[\] \t\r\n]*\][ \t\r\n]*)$
+                  description: 'camera intrinsics: 9 numbers row-major, separated by commas and/or spaces
+                    (or a JSON list); a pinhole matrix: fx, fy > 0, K[1][0] = 0, last row 0,0,1 (else
+                    422 invalid_intrinsics)'
                   example: 572.4,0,325.3,0,573.6,242.0,0,0,1
                 object_ids:
                   items:
                     type: string
+                    maxLength: 16384
                   type: array
+                  maxItems: 61
                   description: 'restrict to these objects; comma list or repeated field (empty: all objects)'
                 top_k:
                   type: integer
                   maximum: 100.0
                   minimum: 1.0
                   default: 1
+              additionalProperties: false
               type: object
               required:
               - image
+            encoding:
+              image:
+                contentType: image/png, image/jpeg
+              mask:
+                contentType: image/png
           application/json:
             schema:
               properties:
                 image_base64:
                   type: string
+                  pattern: ^(?:data:[^,]{0,94},)?(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=)?$
                   title: Image Base64
-                  description: PNG or JPEG bytes, base64
+                  description: 'PNG or JPEG bytes, base64 (standard alphabet, padded; a data: URL prefix
+                    is allowed)'
                 bbox:
                   anyOf:
-                  - items:
-                      type: number
+                  - prefixItems:
+                    - type: number
+                    - type: number
+                    - type: number
+                      minimum: 1.0
+                    - type: number
+                      minimum: 1.0
+                    items: false
                     type: array
+                    minItems: 4
                   - type: string
+                    pattern: ^(?:[ \t\r\n,]*[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?(?:[
+                      \t\r\n,]+[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?){3}[ \t\r\n,]*|[
+                      \t\r\n]*\[[-+0-9.eE,\[\] \t\r\n]*\][ \t\r\n]*)$
                   - type: 'null'
                   title: Bbox
-                  description: '[x, y, w, h] in pixels of the image'
+                  description: '[x, y, w, h] in pixels of the image (or the text form of the multipart
+                    field); the box must overlap the image and be at most 4× its size (else 422 invalid_bbox)'
                 K:
                   anyOf:
                   - items:
                       items:
                         type: number
                       type: array
+                      maxItems: 3
+                      minItems: 3
                     type: array
+                    maxItems: 3
+                    minItems: 3
                   - items:
                       type: number
                     type: array
+                    maxItems: 9
+                    minItems: 9
                   - type: string
+                    pattern: ^(?:[ \t\r\n,]*[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?(?:[
+                      \t\r\n,]+[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?){8}[ \t\r\n,]*|[
+                      \t\r\n]*\[[-+0-9.eE,\[\] \t\r\n]*\][ \t\r\n]*)$
                   - type: 'null'
                   title: K
-                  description: 3×3 intrinsics or 9 numbers row-major
+                  description: '3×3 intrinsics or 9 numbers row-major (or the text form of the multipart
+                    field); a pinhole matrix: fx, fy > 0, K[1][0] = 0, last row 0, 0, 1 (else 422 invalid_intrinsics)'
                 mask_base64:
                   anyOf:
                   - type: string
+                    pattern: ^(?:data:[^,]{0,94},)?(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=)?$
                   - type: 'null'
                   title: Mask Base64
                   description: PNG mask of the image's size, base64
@@ -143,13 +187,13 @@ paths:
               schema:
                 $ref: '#/components/schemas/PoseResponse'
         '401':
-          description: Unauthorized
+          description: an API key is configured and X-API-Key is missing
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
-          description: Forbidden
+          description: an API key is configured and X-API-Key is wrong
           content:
             application/json:
               schema:
@@ -179,7 +223,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '422':
-          description: Unprocessable Entity
+          description: 'invalid fields, or what the schema cannot say: an image that does not decode (or
+            a mask of another size), a box that misses the image or dwarfs it, K not a pinhole matrix'
           content:
             application/json:
               schema:
@@ -190,8 +235,16 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '400':
+          description: 'a body that cannot be parsed (bad_request): multipart without a boundary or with
+            broken framing, or over the form parser''s limits'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
       security:
       - ApiKey: []
+      - {}
   /objects:
     get:
       tags:
@@ -205,6 +258,23 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ObjectList'
+          links:
+            get_object:
+              operationId: get_object
+              parameters:
+                object_id: $response.body#/objects/0/id
+              description: its build status
+            delete_object:
+              operationId: delete_object
+              parameters:
+                object_id: $response.body#/objects/0/id
+              description: stop serving it and delete it
+            get_template_image:
+              operationId: get_template_image
+              parameters:
+                object_id: $response.body#/objects/0/id
+                index: 0
+              description: its first template image
         '401':
           description: Unauthorized
           content:
@@ -213,6 +283,12 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
           description: Forbidden
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '422':
+          description: invalid parameters (validation_error)
           content:
             application/json:
               schema:
@@ -229,6 +305,19 @@ paths:
           multipart/form-data:
             schema:
               $ref: '#/components/schemas/Body_register_object'
+            encoding:
+              mesh:
+                contentType: application/octet-stream
+                headers:
+                  Content-Disposition:
+                    description: the part's filename ends in the mesh format's extension (.ply, .obj,
+                      .stl, .glb, .gltf, any case), else 422 unsupported_mesh_format
+                    required: true
+                    schema:
+                      type: string
+                      pattern: (?:^|;)[ \t]*filename="[^"]*[^"/]\.(?:[pP][lL][yY]|[oO][bB][jJ]|[sS][tT][lL]|[gG][lL][bB]|[gG][lL][tT][fF])"[
+                        \t]*(?:;|$)
+                    example: form-data; name="mesh"; filename="mesh.ply"
         required: true
       responses:
         '202':
@@ -237,6 +326,23 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ObjectCreated'
+          links:
+            get_object:
+              operationId: get_object
+              parameters:
+                object_id: $response.body#/id
+              description: its build status
+            delete_object:
+              operationId: delete_object
+              parameters:
+                object_id: $response.body#/id
+              description: stop serving it and delete it
+            get_template_image:
+              operationId: get_template_image
+              parameters:
+                object_id: $response.body#/id
+                index: 0
+              description: its first template image
         '401':
           description: Unauthorized
           content:
@@ -245,6 +351,20 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
           description: Forbidden
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '422':
+          description: invalid fields, a file that is not a mesh of its extension's format (invalid_mesh
+            and its subcodes), or more templates than max_templates_per_object
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '400':
+          description: 'a body that cannot be parsed (bad_request): multipart without a boundary or with
+            broken framing, or over the form parser''s limits'
           content:
             application/json:
               schema:
@@ -261,14 +381,8 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
-        '422':
-          description: Unprocessable Entity
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorResponse'
         '503':
-          description: Service Unavailable
+          description: the build queue is full (job_queue_full)
           content:
             application/json:
               schema:
@@ -309,18 +423,18 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
           description: Forbidden
+        '422':
+          description: invalid parameters (validation_error)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '404':
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
           description: Not Found
-        '422':
-          description: Validation Error
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/HTTPValidationError'
     delete:
       tags:
       - objects
@@ -350,18 +464,18 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
           description: Forbidden
+        '422':
+          description: invalid parameters (validation_error)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '404':
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
           description: Not Found
-        '422':
-          description: Validation Error
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/HTTPValidationError'
   /objects/{object_id}/templates/{index}.png:
     get:
       tags:
@@ -400,6 +514,12 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
           description: Forbidden
+        '422':
+          description: invalid parameters (validation_error)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '404':
           content:
             application/json:
@@ -412,12 +532,6 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
           description: Conflict
-        '422':
-          description: Validation Error
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/HTTPValidationError'
   /metrics:
     get:
       tags:
@@ -445,7 +559,9 @@ components:
           type: string
           maxLength: 200
           minLength: 1
+          pattern: '[^ \t\n\r\f\v]'
           title: Name
+          description: not only white space
         units:
           anyOf:
           - type: string
@@ -459,10 +575,11 @@ components:
         views:
           anyOf:
           - type: string
+            pattern: ^[ \t]*(?:upper|full)-0*[0-4][ \t]*$
           - type: 'null'
           title: Views
           description: viewpoint set, e.g. upper-2 or full-2; views × in-plane copies may not exceed max_templates_per_object
-            (20,000 by default)
+            (20,000 by default; else 422)
         inplane_step_deg:
           anyOf:
           - type: number
@@ -498,15 +615,6 @@ components:
       required:
       - error
       title: ErrorResponse
-    HTTPValidationError:
-      properties:
-        detail:
-          items:
-            $ref: '#/components/schemas/ValidationError'
-          type: array
-          title: Detail
-      type: object
-      title: HTTPValidationError
     Health:
       properties:
         status:
@@ -770,32 +878,6 @@ components:
       - quaternion
       - frame
       title: Rotation
-    ValidationError:
-      properties:
-        loc:
-          items:
-            anyOf:
-            - type: string
-            - type: integer
-          type: array
-          title: Location
-        msg:
-          type: string
-          title: Message
-        type:
-          type: string
-          title: Error Type
-        input:
-          title: Input
-        ctx:
-          type: object
-          title: Context
-      type: object
-      required:
-      - loc
-      - msg
-      - type
-      title: ValidationError
   securitySchemes:
     ApiKey:
       type: apiKey

@@ -10,6 +10,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from service.api.errors import Unauthorized
 from service.api.limits import BODY_TOO_LARGE_SCOPE_KEY, BodySizeLimit
@@ -57,13 +58,32 @@ _HTTP_CODES = {400: "bad_request", 404: "not_found", 405: "method_not_allowed", 
                415: "unsupported_media_type"}
 
 
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS", "TRACE", "QUERY")
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route answers at this request's path. The router picks one route of the path for
+    a 405 and names only that route's methods, but GET /objects and POST /objects are two routes."""
+    allowed = []
+    for method in _METHODS:
+        probe = {**request.scope, "method": method}
+        if any(route.matches(probe)[0] == Match.FULL for route in request.app.router.routes):
+            allowed.append(method)
+    return allowed
+
+
 async def _http_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
     # FastAPI turns any failure while parsing a form body into a 400; one caused by our size limit is a 413.
     if request.scope.get(BODY_TOO_LARGE_SCOPE_KEY) or isinstance(error.__cause__, PayloadTooLarge):
         return error_response(PayloadTooLarge("request body is over the size limit"))
     code = _HTTP_CODES.get(error.status_code, f"http_{error.status_code}")
+    headers = dict(getattr(error, "headers", None) or {})
+    if error.status_code == 405:
+        methods = allowed_methods(request)
+        if methods:
+            headers["Allow"] = ", ".join(methods)
     return JSONResponse({"error": {"code": code, "message": str(error.detail)}}, status_code=error.status_code,
-                        headers=getattr(error, "headers", None))
+                        headers=headers or None)
 
 
 async def _unexpected_error(request: Request, error: Exception) -> JSONResponse:

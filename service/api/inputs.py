@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import re
 import warnings
 from collections.abc import Iterable
 
@@ -19,6 +20,35 @@ ACCEPTED_IMAGE_FORMATS = ("PNG", "JPEG")
 MAX_TOP_K = 100
 # A box may hang over the image border (the crop pads) but not be wildly bigger than the image.
 MAX_BBOX_SCALE = 4.0
+
+# The text forms of bbox and K, as regular expressions in the subset that Python's re and ECMA-262 (JSON
+# Schema) read alike. The parser refuses text that does not match, so the patterns in the OpenAPI document
+# (``number_text_pattern``) say what the server accepts; what they cannot say (w, h >= 1, a box near the
+# image, a pinhole K, how many numbers a JSON list holds) is checked after parsing (422).
+_NUMBER = r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
+_SEPARATOR = r"[ \t\r\n,]"  # commas and/or white space, in any mix
+# A JSON list, possibly nested (e.g. K as [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]): its characters only;
+# json.loads and the count of numbers decide the rest.
+_JSON_LIST = r"[ \t\r\n]*\[[-+0-9.eE,\[\] \t\r\n]*\][ \t\r\n]*"
+_NUMBERS_TEXT = re.compile(rf"{_SEPARATOR}*{_NUMBER}(?:{_SEPARATOR}+{_NUMBER})*{_SEPARATOR}*|{_JSON_LIST}")
+
+
+def number_text_pattern(count: int) -> str:
+    """The JSON Schema ``pattern`` of the text form of ``count`` numbers (bbox: 4, K: 9)."""
+    plain = rf"{_SEPARATOR}*{_NUMBER}(?:{_SEPARATOR}+{_NUMBER}){{{count - 1}}}{_SEPARATOR}*"
+    return rf"^(?:{plain}|{_JSON_LIST})$"
+
+
+# Base64 as /pose's JSON body takes it: the standard alphabet, padded to a multiple of 4, optionally behind a
+# data URL's "data:...," (its comma among the first 100 characters). b64decode(validate=True) alone would
+# also take "AAAA=" and "AAAA====".
+BASE64_PATTERN = r"^(?:data:[^,]{0,94},)?(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=)?$"
+_BASE64_TEXT = re.compile(r"[A-Za-z0-9+/]*={0,2}")
+
+
+def is_strict_base64(text: str) -> bool:
+    """``text`` (data URL prefix already removed) is base64 as ``BASE64_PATTERN`` says."""
+    return len(text) % 4 == 0 and _BASE64_TEXT.fullmatch(text) is not None
 
 # Our own pixel check runs first and is the one that matters; PIL's bomb check (2× its limit → error)
 # stays as a second line of defence for headers that lie.
@@ -79,14 +109,19 @@ def decode_mask(data: bytes, *, image_shape: tuple[int, int], max_pixels: int) -
     return mask
 
 
-def _numbers(value: object, what: str, error: type[InvalidInput]) -> list[float]:
-    """Accept a JSON list (possibly nested), a JSON string of one, or a comma/space separated string."""
+def _numbers(value: object, what: str, error: type[InvalidInput], rows: int | None = None) -> list[float]:
+    """Accept a JSON list, a JSON string of one, or a comma/space separated string. ``rows``: a nested list
+    must be that many rows of that many numbers (K: 3×3); without it, nesting is flattened."""
     if isinstance(value, str):
+        if not _NUMBERS_TEXT.fullmatch(value):
+            raise error(f"{what} must be numbers separated by commas or spaces, or a JSON list; "
+                        f"got {value[:80]!r}")
         text = value.strip()
         if text.startswith("["):
             try:
                 value = json.loads(text)
-            except json.JSONDecodeError:
+            # ValueError: JSONDecodeError, or an integer over Python's 4,300-digit limit; RecursionError: nesting
+            except (ValueError, RecursionError):
                 raise error(f"{what} is not valid JSON: {text[:80]!r}") from None
         else:
             parts = [p for p in text.replace(",", " ").split() if p]
@@ -94,18 +129,23 @@ def _numbers(value: object, what: str, error: type[InvalidInput]) -> list[float]
                 return [float(p) for p in parts]
             except ValueError:
                 raise error(f"{what} must be numbers, got {text[:80]!r}") from None
+    if rows is not None and isinstance(value, (list, tuple)) and any(isinstance(v, (list, tuple)) for v in value):
+        if len(value) != rows or not all(isinstance(row, (list, tuple)) and len(row) == rows and
+                                         not any(isinstance(v, (list, tuple)) for v in row) for row in value):
+            raise error(f"{what} as nested lists must be {rows} rows of {rows} numbers")
     flat: list[float] = []
-
-    def walk(item: object) -> None:
+    stack = [value]  # depth-first, in order, without recursion (the nesting depth is the client's)
+    while stack:
+        item = stack.pop()
         if isinstance(item, (list, tuple)):
-            for sub in item:
-                walk(sub)
+            stack.extend(reversed(item))
         elif isinstance(item, (int, float)) and not isinstance(item, bool):
-            flat.append(float(item))
+            try:
+                flat.append(float(item))
+            except OverflowError:  # an integer beyond float range: as infinite as it gets
+                flat.append(math.inf if item > 0 else -math.inf)
         else:
             raise error(f"{what} must contain only numbers, got {item!r}")
-
-    walk(value)
     return flat
 
 
@@ -129,7 +169,7 @@ def parse_bbox(value: object, *, image_size: tuple[int, int]) -> np.ndarray:
 
 def parse_intrinsics(value: object) -> np.ndarray:
     """9 numbers row-major (flat, nested 3×3, JSON or comma string) → (3, 3) float64 pinhole K."""
-    numbers = _numbers(value, "K", InvalidIntrinsics)
+    numbers = _numbers(value, "K", InvalidIntrinsics, rows=3)
     if len(numbers) != 9:
         raise InvalidIntrinsics(f"K must be 9 numbers (3×3 row-major); got {len(numbers)}")
     K = np.array(numbers, dtype=np.float64).reshape(3, 3)

@@ -47,10 +47,14 @@ async def _file_bytes(value: object, what: str, settings: Settings, error: type[
 
 
 def _b64(text: str, what: str, settings: Settings, error: type[InvalidInput]) -> bytes:
+    """Strict base64 (standard alphabet, padded), optionally behind a ``data:...,`` prefix: what
+    ``inputs.BASE64_PATTERN`` says."""
     if "," in text[:100] and text.startswith("data:"):  # tolerate data: URLs
         text = text.split(",", 1)[1]
     if len(text) > settings.max_upload_bytes * 4 // 3 + 4:
         raise PayloadTooLarge(f"{what} is over the {settings.max_upload_bytes}-byte limit")
+    if not inputs.is_strict_base64(text):
+        raise error(f"{what} is not valid base64")
     try:
         return _check_size(base64.b64decode(text, validate=True), what, settings)
     except binascii.Error:
@@ -70,9 +74,10 @@ async def read_pose_request(request: Request, settings: Settings) -> PoseRequest
     content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
     # A urlencoded form cannot carry the image, but parsing it gives the clearer "image must be a file" error.
     if content_type in ("multipart/form-data", "application/x-www-form-urlencoded"):
-        form = await request.form(max_files=2, max_fields=64, max_part_size=64 * 1024)
+        form = await request.form(max_files=FORM_MAX_FILES, max_fields=FORM_MAX_FIELDS,
+                                  max_part_size=FORM_MAX_PART_BYTES)
         try:
-            unknown = set(form.keys()) - {"image", "mask", "bbox", "K", "object_ids", "top_k"}
+            unknown = set(form.keys()) - set(FORM_FIELDS)
             if unknown:
                 raise InvalidInput(f"unknown form field(s): {', '.join(sorted(unknown))}")
             image = _single(form, "image")
@@ -89,9 +94,13 @@ async def read_pose_request(request: Request, settings: Settings) -> PoseRequest
     if content_type == "application/json" or content_type.endswith("+json"):
         raw = await request.body()
         try:
-            body = PoseJsonRequest.model_validate(json.loads(raw))
+            document = json.loads(raw)
         except json.JSONDecodeError as exc:
             raise InvalidInput(f"request body is not valid JSON: {exc.msg} at {exc.pos}") from None
+        except (ValueError, RecursionError) as exc:  # not UTF-8/16/32, an integer over 4,300 digits, deep nesting
+            raise InvalidInput(f"request body is not valid JSON: {str(exc)[:200]}") from None
+        try:
+            body = PoseJsonRequest.model_validate(document)
         except ValidationError as exc:
             raise InvalidInput(validation_message(exc.errors())) from None
         return PoseRequest(
@@ -115,27 +124,45 @@ def validation_message(errors: list[dict]) -> str:
     return "; ".join(parts) or "invalid request"
 
 
+# The form parser's limits (read_pose_request): 2 files, 64 other fields, 64 KiB a text field; a body over
+# them is malformed (400). The schema keeps inside them: one bbox, K and top_k leave 61 object_ids fields,
+# and 16,384 characters are at most 64 KiB in UTF-8.
+FORM_MAX_FILES, FORM_MAX_FIELDS, FORM_MAX_PART_BYTES = 2, 64, 64 * 1024
+FORM_FIELDS = ("image", "mask", "bbox", "K", "object_ids", "top_k")
+_TEXT_FIELD_MAX_CHARS = FORM_MAX_PART_BYTES // 4
+
 _MULTIPART_SCHEMA = {
     "type": "object",
     "required": ["image"],
     "properties": {
         "image": {"type": "string", "format": "binary",
                   "description": "PNG or JPEG: the crop, or the full image together with bbox"},
-        "bbox": {"type": "string", "description": "x,y,w,h in pixels of image (or a JSON list)",
+        "bbox": {"type": "string", "pattern": inputs.number_text_pattern(4), "maxLength": FORM_MAX_PART_BYTES,
+                 "description": "x,y,w,h in pixels of image, separated by commas and/or spaces (or a JSON list); "
+                                "w and h at least 1, the box overlapping the image and at most "
+                                f"{inputs.MAX_BBOX_SCALE:g}× its size (else 422 invalid_bbox)",
                  "example": "120,80,64,72"},
         "mask": {"type": "string", "format": "binary", "description": "PNG of the image's size; >0 (or alpha) = object"},
-        "K": {"type": "string", "description": "camera intrinsics: 9 numbers row-major, comma list or JSON",
+        "K": {"type": "string", "pattern": inputs.number_text_pattern(9), "maxLength": FORM_MAX_PART_BYTES,
+              "description": "camera intrinsics: 9 numbers row-major, separated by commas and/or spaces (or a JSON "
+                             "list); a pinhole matrix: fx, fy > 0, K[1][0] = 0, last row 0,0,1 (else 422 "
+                             "invalid_intrinsics)",
               "example": "572.4,0,325.3,0,573.6,242.0,0,0,1"},
-        "object_ids": {"type": "array", "items": {"type": "string"},
+        "object_ids": {"type": "array", "maxItems": FORM_MAX_FIELDS - 3,
+                       "items": {"type": "string", "maxLength": _TEXT_FIELD_MAX_CHARS},
                        "description": "restrict to these objects; comma list or repeated field (empty: all objects)"},
         "top_k": {"type": "integer", "minimum": 1, "maximum": inputs.MAX_TOP_K, "default": 1},
     },
+    # Any other field is refused (422 invalid_input).
+    "additionalProperties": False,
 }
 
 POSE_REQUEST_BODY = {
     "required": True,
     "content": {
-        "multipart/form-data": {"schema": _MULTIPART_SCHEMA},
+        "multipart/form-data": {"schema": _MULTIPART_SCHEMA,
+                                "encoding": {"image": {"contentType": "image/png, image/jpeg"},
+                                             "mask": {"contentType": "image/png"}}},
         "application/json": {"schema": PoseJsonRequest.model_json_schema()},
     },
 }

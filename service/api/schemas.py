@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
+
+from service.api import inputs
 
 
 class ErrorBody(BaseModel):
@@ -14,6 +16,13 @@ class ErrorBody(BaseModel):
 
 class ErrorResponse(BaseModel):
     error: ErrorBody
+
+
+# The 400 of the routes that take a form: FastAPI/Starlette refuse a body they cannot parse before any field
+# is read (``service.app`` maps it to the one error shape).
+MALFORMED_BODY = {"model": ErrorResponse,
+                  "description": "a body that cannot be parsed (bad_request): multipart without a boundary or with "
+                                 "broken framing, or over the form parser's limits"}
 
 
 class Rotation(BaseModel):
@@ -45,17 +54,54 @@ class PoseResponse(PoseCandidate):
     timing_ms: dict[str, float]
 
 
+def _documented(schema: dict):
+    """The field's OpenAPI schema, written out: what the /pose parser (service.api.inputs) accepts."""
+    return WithJsonSchema(schema)
+
+
+_NUMBERS = {"type": "array", "items": {"type": "number"}}
+_BBOX_SCHEMA = {
+    "anyOf": [
+        # [x, y, w, h]: w and h at least 1 pixel
+        {"type": "array", "prefixItems": [{"type": "number"}, {"type": "number"}, {"type": "number", "minimum": 1},
+                                          {"type": "number", "minimum": 1}], "items": False, "minItems": 4},
+        {"type": "string", "pattern": inputs.number_text_pattern(4)},
+        {"type": "null"},
+    ],
+    "default": None,
+    "description": "[x, y, w, h] in pixels of the image (or the text form of the multipart field); the box must "
+                   f"overlap the image and be at most {inputs.MAX_BBOX_SCALE:g}× its size (else 422 invalid_bbox)",
+}
+_K_SCHEMA = {
+    "anyOf": [
+        {"type": "array", "items": {**_NUMBERS, "minItems": 3, "maxItems": 3}, "minItems": 3, "maxItems": 3},
+        {**_NUMBERS, "minItems": 9, "maxItems": 9},
+        {"type": "string", "pattern": inputs.number_text_pattern(9)},
+        {"type": "null"},
+    ],
+    "default": None,
+    "description": "3×3 intrinsics or 9 numbers row-major (or the text form of the multipart field); a pinhole "
+                   "matrix: fx, fy > 0, K[1][0] = 0, last row 0, 0, 1 (else 422 invalid_intrinsics)",
+}
+
+
 class PoseJsonRequest(BaseModel):
     """The JSON alternative to the multipart form of POST /pose."""
 
-    model_config = ConfigDict(extra="forbid")
+    # strict: JSON types as documented (no "5" for 5, no true for 1); extra keys are refused.
+    model_config = ConfigDict(extra="forbid", strict=True)
 
-    image_base64: str = Field(description="PNG or JPEG bytes, base64")
-    bbox: list[float] | str | None = Field(None, description="[x, y, w, h] in pixels of the image")
-    K: list[list[float]] | list[float] | str | None = Field(None, description="3×3 intrinsics or 9 numbers row-major")
-    mask_base64: str | None = Field(None, description="PNG mask of the image's size, base64")
+    image_base64: Annotated[str, Field(description="PNG or JPEG bytes, base64 (standard alphabet, padded; a data: URL "
+                                                   "prefix is allowed)",
+                                       json_schema_extra={"pattern": inputs.BASE64_PATTERN})]
+    bbox: Annotated[list[float] | str | None, _documented(_BBOX_SCHEMA)] = None
+    K: Annotated[list[list[float]] | list[float] | str | None, _documented(_K_SCHEMA)] = None
+    mask_base64: Annotated[str | None, Field(description="PNG mask of the image's size, base64"),
+                           _documented({"anyOf": [{"type": "string", "pattern": inputs.BASE64_PATTERN},
+                                                  {"type": "null"}], "default": None,
+                                        "description": "PNG mask of the image's size, base64"})] = None
     object_ids: list[str] | str | None = Field(None, description="restrict to these objects (empty: all objects)")
-    top_k: int = Field(1, ge=1, le=100)
+    top_k: int = Field(1, ge=1, le=inputs.MAX_TOP_K)
 
 
 class ObjectCreated(BaseModel):

@@ -7,6 +7,7 @@ and 301 strictly above it, the paper's LM/O-LM test set.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -79,9 +80,14 @@ def inplane_angles(step_deg: float) -> np.ndarray:
 
 
 def count_templates(views: str, inplane_step_deg: float) -> int:
-    """Templates a viewpoint set and in-plane step make (views × in-plane copies), without rendering any."""
+    """Templates a viewpoint set and in-plane step make (views × in-plane copies), without rendering any
+    and without making the angles: a request's step of 1e-9° must be refused, not allocated."""
     hemisphere, level = parse_views(views)
-    return len(view_directions(level, hemisphere)) * len(inplane_angles(inplane_step_deg))
+    if not 0 < inplane_step_deg <= 360:
+        raise InvalidInput(f"in-plane step must be in (0, 360] degrees, got {inplane_step_deg}")
+    ratio = (360.0 - 1e-9) / inplane_step_deg  # inf for a subnormal step
+    inplane = math.ceil(ratio) if ratio < 2.0**62 else 2**62  # len(inplane_angles(step)), as np.arange counts
+    return len(view_directions(level, hemisphere)) * inplane
 
 
 def template_rotations(view_R_m2c: np.ndarray, angles_deg: np.ndarray) -> np.ndarray:

@@ -59,6 +59,8 @@ def test_truncated_png():
 @pytest.mark.parametrize("value, expected", [
     ("10,20,30,40", [10, 20, 30, 40]), ("10 20 30.5 40", [10, 20, 30.5, 40]),
     ("[10, 20, 30, 40]", [10, 20, 30, 40]), ([-5, -5, 20, 20], [-5, -5, 20, 20]),
+    (" 10, 20 ,30\t40\n", [10, 20, 30, 40]), ("10,,20,30,40,", [10, 20, 30, 40]), ("+1e1 .5 3. 4E0", [10, 0.5, 3, 4]),
+    ("[[10, 20], [30, 40]]", [10, 20, 30, 40]),
 ])
 def test_bbox_forms(value, expected):
     assert inputs.parse_bbox(value, image_size=(100, 80)).tolist() == expected
@@ -67,6 +69,10 @@ def test_bbox_forms(value, expected):
 @pytest.mark.parametrize("value", [
     "1,2,3", "a,b,c,d", "[1,2,3", [1, 2, "x", 4], "10,10,0,5", "10,10,-5,5", "nan,1,5,5", [1, 2, math.inf, 4],
     "100,10,5,5", "-50,10,20,20", "0,0,1000,10",
+    # outside the documented text grammar (inputs.number_text_pattern), though float() would take them
+    "1_0,10,5,5", "inf,1,5,5", "10;10;5;5", "10,10,5,5x", "\u00a010,10,5,5", "\u0661,10,5,5",
+    # JSON that json.loads refuses or that nests past Python's recursion limit: a 4xx, not a crash
+    "[" * 3000 + "]" * 3000, "[" + "1" * 5000 + ",1,5,5]", [10**400, 1, 5, 5],
 ])
 def test_bad_bbox(value):
     with pytest.raises(InvalidBBox):
@@ -80,7 +86,10 @@ def test_intrinsics_forms():
 
 
 @pytest.mark.parametrize("value", ["1,2,3", "-500,0,320,0,500,240,0,0,1", "500,0,320,0,500,240,0,1,1",
-                                   "500,0,320,0,nan,240,0,0,1", "x"])
+                                   "500,0,320,0,nan,240,0,0,1", "x",
+                                   # nested, K is 3 rows of 3 (openapi.yaml), not any nesting of 9 numbers
+                                   [[500, 0, 320, 0, 500, 240, 0, 0, 1]], "[[500, 0, 320], [0, 500, 240, 0, 0, 1]]",
+                                   [[500, 0, 320], [0, 500, 240], [0, 0, 1], []]])
 def test_bad_intrinsics(value):
     with pytest.raises(InvalidIntrinsics):
         inputs.parse_intrinsics(value)
@@ -108,3 +117,29 @@ def test_object_ids_and_top_k():
     for bad in ("0", "101", "2.5", "two", True):
         with pytest.raises(InvalidInput):
             inputs.parse_top_k(bad)
+
+
+def test_text_patterns_are_what_the_parser_accepts():
+    """The patterns openapi.yaml gives bbox and K agree with the parser on a spread of texts."""
+    import re
+
+    texts = ["1,2,3,4", " 1 2 3 4 ", "1,2,3", "1,2,3,4,5", "a,b,c,d", "1_0,2,3,4", "[1,2,3,4]", "[[1,2],[3,4]]",
+             "[1,2,3]", "1e3,2E-1,+3,-.4", "1.,2.,3.,4.", "1e,2,3,4", "--1,2,3,4", "1\t2\n3\r4", ",1,2,3,4,"]
+    pattern = re.compile(inputs.number_text_pattern(4))
+    for text in texts:
+        try:
+            inputs._numbers(text, "bbox", InvalidBBox)
+            numbers = len(inputs._numbers(text, "bbox", InvalidBBox))
+        except InvalidBBox:
+            numbers = None
+        # The pattern says 4 numbers for the plain form; the JSON form's count is checked after parsing.
+        if text.lstrip().startswith("["):
+            assert bool(pattern.search(text)) == (numbers is not None), text
+        else:
+            assert bool(pattern.search(text)) == (numbers == 4), text
+
+
+def test_strict_base64():
+    assert inputs.is_strict_base64("") and inputs.is_strict_base64("QUJD") and inputs.is_strict_base64("QUI=")
+    for text in ("QUI", "QUJD=", "QUJD====", "QU=I", "QUJD\n", "QU-_"):
+        assert not inputs.is_strict_base64(text), text

@@ -80,6 +80,11 @@ BAD_MESHES = {
     "bad inplane": ("m.ply", box_ply(), {"inplane_step_deg": "0"}, 422, "validation_error"),
     "too many templates": ("m.ply", box_ply(), {"views": "full-4", "inplane_step_deg": "1"}, 422, "invalid_input"),
     "empty name": ("m.ply", box_ply(), {"name": ""}, 422, "validation_error"),
+    "blank name": ("m.ply", box_ply(), {"name": " \t "}, 422, "invalid_input"),
+    "views outside the pattern": ("m.ply", box_ply(), {"views": "upper-+2"}, 422, "invalid_input"),
+    # counted, never allocated: np.arange(0, 360, 1e-9) alone would need 2.9 TB (and 5e-324 raised a 500)
+    "tiny inplane step": ("m.ply", box_ply(), {"inplane_step_deg": "1e-9"}, 422, "invalid_input"),
+    "subnormal inplane step": ("m.ply", box_ply(), {"inplane_step_deg": "5e-324"}, 422, "invalid_input"),
 }
 
 

@@ -155,6 +155,13 @@ BAD_JSON = {
                       "invalid_intrinsics"),
     "bbox text": ({"image_base64": base64.b64encode(GOOD).decode(), "bbox": "a,b"}, 422, "invalid_bbox"),
     "top_k huge": ({"image_base64": base64.b64encode(GOOD).decode(), "top_k": 10**6}, 422, "invalid_input"),
+    # JSON types as openapi.yaml states them: no coercion of "5", true or ["1", ...]
+    "top_k true": ({"image_base64": base64.b64encode(GOOD).decode(), "top_k": True}, 422, "invalid_input"),
+    "top_k text": ({"image_base64": base64.b64encode(GOOD).decode(), "top_k": "2"}, 422, "invalid_input"),
+    "bbox of texts": ({"image_base64": base64.b64encode(GOOD).decode(), "bbox": ["1", "2", "30", "30"]}, 422,
+                      "invalid_input"),
+    "over-padded base64": ({"image_base64": base64.b64encode(GOOD).decode() + "===="}, 422, "invalid_image"),
+    "K nested 1×9": ({"image_base64": base64.b64encode(GOOD).decode(), "K": [K_FLAT]}, 422, "invalid_intrinsics"),
 }
 
 
@@ -173,6 +180,34 @@ def test_malformed_json_and_wrong_content_type(served):
                  415, "unsupported_media_type")
     assert_error(client.post("/pose", content=json.dumps([1, 2]).encode(),
                              headers={"Content-Type": "application/json"}), 422, "invalid_input")
+
+
+@pytest.mark.parametrize("body", [
+    b'{"image_base64": "\xb2\xff"}',  # not UTF-8 (json.loads raised UnicodeDecodeError: a 500)
+    b"[" * 100_000 + b"]" * 100_000,  # nesting past the recursion limit
+    b'{"image_base64": "", "top_k": ' + b"1" * 5000 + b"}",  # an integer over Python's 4,300-digit limit
+])
+def test_json_body_that_cannot_be_read_is_422(served, body):
+    client, _ = served
+    response = client.post("/pose", content=body, headers={"Content-Type": "application/json"})
+    assert_error(response, 422, "invalid_input")
+
+
+def test_malformed_multipart_is_a_documented_400(served):
+    client, _ = served
+    for path, headers in (("/pose", {}), ("/objects", AUTH)):
+        response = client.post(path, content=b"--x\r\nnot a part", headers={**headers,
+                                                                          "Content-Type": "multipart/form-data"})
+        assert_error(response, 400, "bad_request")  # no boundary: openapi.yaml documents the 400
+
+
+def test_405_allow_lists_every_method_of_the_path(served):
+    client, info = served
+    for method, path, allow in (("OPTIONS", "/objects", "GET, POST"), ("PUT", f"/objects/{info['id']}", "GET, DELETE"),
+                                ("GET", "/pose", "POST"), ("POST", "/healthz", "GET")):
+        response = client.request(method, path, headers=AUTH)
+        assert_error(response, 405, "method_not_allowed")
+        assert response.headers["allow"] == allow, (method, path)
 
 
 def test_framework_errors_use_the_same_shape(served):

@@ -6,29 +6,80 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, File, Form, UploadFile, status
 from fastapi.responses import Response
+from pydantic import WithJsonSchema
 
 from service.api.deps import AdminDep, RuntimeDep
-from service.api.schemas import ErrorResponse, ObjectCreated, ObjectInfo, ObjectList
+from service.api.runtime import NAME_PATTERN, VIEWS_PATTERN
+from service.api.schemas import MALFORMED_BODY, ErrorResponse, ObjectCreated, ObjectInfo, ObjectList
 from service.config import Settings
+from service.store.files import MESH_EXTENSIONS
 
 VIEWS_DESCRIPTION = ("viewpoint set, e.g. upper-2 or full-2; views × in-plane copies may not exceed "
                      f"max_templates_per_object ({Settings.model_fields['max_templates_per_object'].default:,} "
-                     "by default)")
+                     "by default; else 422)")
+
+
+def _any_case(text: str) -> str:
+    return "".join(f"[{c.lower()}{c.upper()}]" if c.isalpha() else c for c in text)
+
+
+# The part's filename picks the parser by its extension, in any case (``Runtime.register_object``).
+_MESH_FILENAME_PATTERN = (r'(?:^|;)[ \t]*filename="[^"]*[^"/]\.(?:'
+                          + "|".join(_any_case(ext) for ext in MESH_EXTENSIONS) + r')"[ \t]*(?:;|$)')
+_MESH_PART_ENCODING = {
+    "contentType": "application/octet-stream",
+    "headers": {
+        "Content-Disposition": {
+            "description": "the part's filename ends in the mesh format's extension "
+                           f"({', '.join('.' + ext for ext in MESH_EXTENSIONS)}, any case), else 422 "
+                           "unsupported_mesh_format",
+            "required": True,
+            "schema": {"type": "string", "pattern": _MESH_FILENAME_PATTERN},
+            "example": 'form-data; name="mesh"; filename="mesh.ply"',
+        },
+    },
+}
+
+# The object a response names, for the stateful clients (and readers) of this document.
+_OBJECT_LINKS = {
+    "get_object": {"operationId": "get_object", "description": "its build status"},
+    "delete_object": {"operationId": "delete_object", "description": "stop serving it and delete it"},
+    "get_template_image": {"operationId": "get_template_image", "description": "its first template image",
+                           "parameters": {"index": 0}},
+}
+
+
+def _links(object_id: str) -> dict:
+    return {name: {**link, "parameters": {"object_id": object_id, **link.get("parameters", {})}}
+            for name, link in _OBJECT_LINKS.items()}
+
 
 router = APIRouter(prefix="/objects", tags=["objects"], dependencies=[AdminDep],
-                   responses={401: {"model": ErrorResponse}, 403: {"model": ErrorResponse}})
+                   responses={401: {"model": ErrorResponse}, 403: {"model": ErrorResponse},
+                              422: {"model": ErrorResponse, "description": "invalid parameters (validation_error)"}})
 
 
 @router.post("", status_code=status.HTTP_202_ACCEPTED, response_model=ObjectCreated,
              summary="Upload a mesh; its templates are rendered and embedded in the background",
-             responses={413: {"model": ErrorResponse}, 415: {"model": ErrorResponse},
-                        422: {"model": ErrorResponse}, 503: {"model": ErrorResponse}})
+             responses={202: {"links": _links("$response.body#/id")},
+                        400: MALFORMED_BODY, 413: {"model": ErrorResponse}, 415: {"model": ErrorResponse},
+                        422: {"model": ErrorResponse,
+                              "description": "invalid fields, a file that is not a mesh of its extension's format "
+                                             "(invalid_mesh and its subcodes), or more templates than "
+                                             "max_templates_per_object"},
+                        503: {"model": ErrorResponse, "description": "the build queue is full (job_queue_full)"}},
+             openapi_extra={"requestBody": {"content": {"multipart/form-data": {
+                 "encoding": {"mesh": _MESH_PART_ENCODING}}}}})
 def register_object(
     runtime: RuntimeDep,
     mesh: Annotated[UploadFile, File(description="PLY, OBJ, STL, GLB or GLTF; the extension picks the parser")],
-    name: Annotated[str, Form(min_length=1, max_length=200)],
+    # The runtime checks name and views (invalid_input) as the patterns say.
+    name: Annotated[str, Form(min_length=1, max_length=200, description="not only white space",
+                              json_schema_extra={"pattern": NAME_PATTERN})],
     units: Annotated[Literal["mm", "cm", "m"] | None, Form(description="file units; inferred if omitted")] = None,
-    views: Annotated[str | None, Form(description=VIEWS_DESCRIPTION)] = None,
+    views: Annotated[str | None, Form(description=VIEWS_DESCRIPTION),
+                     WithJsonSchema({"anyOf": [{"type": "string", "pattern": VIEWS_PATTERN}, {"type": "null"}],
+                                     "description": VIEWS_DESCRIPTION})] = None,
     inplane_step_deg: Annotated[float | None, Form(gt=0, le=360, description="360 = no in-plane copies")] = None,
 ) -> ObjectCreated:
     record = runtime.register_object(filename=mesh.filename, stream=mesh.file, name=name, units=units, views=views,
@@ -36,7 +87,8 @@ def register_object(
     return ObjectCreated(id=record.id, job=record.job_id, status=record.status)
 
 
-@router.get("", response_model=ObjectList, summary="All objects and their build status")
+@router.get("", response_model=ObjectList, summary="All objects and their build status",
+            responses={200: {"links": _links("$response.body#/objects/0/id")}})
 def list_objects(runtime: RuntimeDep) -> ObjectList:
     return ObjectList(objects=[ObjectInfo.from_record(r) for r in runtime.list_objects()])
 

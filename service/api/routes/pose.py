@@ -6,20 +6,29 @@ from fastapi import APIRouter, Request
 
 from service.api.deps import ApiKeyDep, RuntimeDep
 from service.api.pose_request import POSE_REQUEST_BODY, read_pose_request
-from service.api.schemas import ErrorResponse, PoseResponse
+from service.api.schemas import MALFORMED_BODY, ErrorResponse, PoseResponse
 
 router = APIRouter(tags=["pose"])
 
 _ERRORS = {code: {"model": ErrorResponse} for code in (401, 403, 404, 409, 413, 415, 422, 503)}
+_ERRORS[400] = MALFORMED_BODY
+_ERRORS[401] = {"model": ErrorResponse, "description": "an API key is configured and X-API-Key is missing"}
+_ERRORS[403] = {"model": ErrorResponse, "description": "an API key is configured and X-API-Key is wrong"}
+_ERRORS[422] = {"model": ErrorResponse,
+                "description": "invalid fields, or what the schema cannot say: an image that does not decode (or a "
+                               "mask of another size), a box that misses the image or dwarfs it, K not a pinhole "
+                               "matrix"}
 
 
+# X-API-Key is checked only when Settings.api_key is set; the empty requirement says that a request without
+# it is served otherwise.
 @router.post("/pose", response_model=PoseResponse, dependencies=[ApiKeyDep], responses=_ERRORS,
              summary="Orientation (and, with K and bbox, position) of the object in an image crop",
-             openapi_extra={"requestBody": POSE_REQUEST_BODY})
+             openapi_extra={"requestBody": POSE_REQUEST_BODY, "security": [{}]})
 async def estimate_pose(runtime: RuntimeDep, request: Request) -> PoseResponse:
     # Admission first: an overloaded server refuses without parsing or decoding anything. It still reads the
     # upload off the socket: closing a connection with unread bytes makes the kernel send a reset, which a
-    # client can see instead of the 503. (This did not remove the rare ReadError of scripts/load_test.py's
+    # client can see instead of the 503. (This did not remove the rare ReadError of benchmarks/load_test.py's
     # overload burst, whose cause is open: see the README.)
     async with runtime.admit_pose(before_refusal=lambda: _discard_body(request)):
         pose_request = await read_pose_request(request, runtime.settings)
