@@ -16,7 +16,7 @@ from service.api.errors import Unauthorized
 from service.api.limits import BODY_TOO_LARGE_SCOPE_KEY, BodySizeLimit
 from service.api.pose_request import validation_message
 from service.api.routes import health, metrics, objects, pose
-from service.api.runtime import Runtime
+from service.usecases.lifecycle import Runtime
 from service.config import Settings, get_settings
 from service.errors import PayloadTooLarge, PosebankError
 from service.metrics import MetricsMiddleware

@@ -38,8 +38,8 @@ class Settings(BaseSettings):
     embed_batch_size: int = Field(32, ge=1)
 
     # --- templates (defaults for registration; each request may override)
-    # full-1 (162 views) x 18 in-plane copies = 2916 templates covers every rotation within 13.6 deg
-    # (full-2 x 12 needs 7704 for 15.4 deg): see docs/templates.md.
+    # full-1 (162 views) x 18 in-plane copies = 2916 templates: every rotation lies within 13.6 deg of one
+    # (benchmarks/template_coverage.py measures the coverage of a set).
     views: str = "full-1"
     inplane_step_deg: float = Field(20.0, gt=0, le=360)
     render_size: int = Field(320, ge=32, le=2048)
@@ -52,7 +52,7 @@ class Settings(BaseSettings):
     shortlist: int = Field(128, ge=0)
     exact_per_object: int = Field(32, ge=1)
     exact_objects: int = Field(2, ge=1)
-    # Coarse stage on 8-bit weights through ONNX Runtime (service/inference/quantised_gemv.py); False = float32 numpy.
+    # Coarse stage on 8-bit weights through ONNX Runtime (service/engine/quantised_gemv.py); False = float32 numpy.
     coarse_int8: bool = True
     # Pose refinement between template poses (geometry.refine_rotation): the score-weighted mean of the best
     # ``refine_candidates`` exact-scored templates of the answer's object within ``refine_radius_deg`` of it
@@ -76,8 +76,8 @@ class Settings(BaseSettings):
     # ort_intra_threads cores, so more than a couple only adds contention.
     pose_threads: int = Field(2, ge=1)
     # glibc malloc arenas (0 = leave glibc's default of 8 per core). Each request thread otherwise grows its
-    # own arena and the RSS creeps up under repeated load: measured 940 -> 1,102 MB over three load-test
-    # runs with the default, 932 -> 975 -> 979 -> 980 MB with 2. See benchmarks/load_test.py.
+    # own arena and the RSS creeps up under repeated load (benchmarks/load_test.py --soak measures it;
+    # docs/experiments.md has the numbers that chose 2).
     malloc_arena_max: int = Field(2, ge=0)
 
     @field_validator("views")

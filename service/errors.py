@@ -24,6 +24,28 @@ class PayloadTooLarge(InvalidInput):
     http_status = 413
 
 
+class InvalidImage(InvalidInput):
+    code = "invalid_image"
+
+
+class ImageTooLarge(PayloadTooLarge):
+    """More pixels than ``Settings.max_image_pixels`` (found from the header, before decoding)."""
+
+    code = "image_too_large"
+
+
+class InvalidBBox(InvalidInput):
+    code = "invalid_bbox"
+
+
+class InvalidIntrinsics(InvalidInput):
+    code = "invalid_intrinsics"
+
+
+class InvalidMask(InvalidInput):
+    code = "invalid_mask"
+
+
 class MeshError(InvalidInput):
     code = "invalid_mesh"
 
@@ -62,6 +84,10 @@ class NoObjects(PosebankError):
     http_status = 409
 
 
+class ObjectNotReady(NoObjects):
+    code = "object_not_ready"
+
+
 class ModelError(PosebankError):
     """The feature model directory is missing, malformed or unusable."""
 
@@ -84,6 +110,10 @@ class NotReady(PosebankError):
 class Overloaded(PosebankError):
     code = "overloaded"
     http_status = 503
+
+
+class QueueFull(Overloaded):
+    code = "job_queue_full"
 
 
 class RenderError(PosebankError):

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from service.api.errors import QueueFull
+from service.errors import QueueFull
 from service.store import repository as repo_status
 from service.store.files import DataLayout
 from service.store.repository import Repository

@@ -21,7 +21,13 @@ import numpy as np
 from service.config import Settings
 from service.engine.bank import TemplateBank
 from service.engine.crop import mask_to_grid, square_crop, validate_box
-from service.engine.geometry import ray_alignment_rotation, refine_rotation, rotmat_to_quat, translation_from_boxes
+from service.engine.geometry import (
+    check_intrinsics,
+    ray_alignment_rotation,
+    refine_rotation,
+    rotmat_to_quat,
+    translation_from_boxes,
+)
 from service.engine.matching import BankIndex, PreparedBank, match, prepare_bank
 from service.engine.templates import TemplateSpec, iter_template_crops, render_setup
 from service.engine.viewpoints import template_rotations
@@ -292,7 +298,7 @@ class PoseEngine:
             if mask.shape != (height, width):
                 raise InvalidInput(f"mask shape {mask.shape} must equal the image's {(height, width)}")
             image = image * mask[..., None].astype(np.uint8)
-        K = None if K is None else _check_K(K)
+        K = None if K is None else check_intrinsics(K)
         crop, crop_box = square_crop(image, box, self.model.input_size, self.settings.crop_margin)
         t1 = time.perf_counter()
         query = self.model.embed(crop[None])[0]
@@ -343,11 +349,3 @@ class PoseEngine:
                          translation)
 
 
-def _check_K(K) -> np.ndarray:
-    K = np.asarray(K, dtype=np.float64)
-    if K.size != 9 or not np.all(np.isfinite(K)):
-        raise InvalidInput("K must be 9 finite numbers (3x3 row-major)")
-    K = K.reshape(3, 3)
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-6 or np.any(K[2, :2] != 0):
-        raise InvalidInput(f"K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0, got {K.tolist()}")
-    return K

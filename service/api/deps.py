@@ -9,7 +9,7 @@ from fastapi import Depends, Request
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 
 from service.api.errors import AdminDisabled, Forbidden, Unauthorized
-from service.api.runtime import Runtime
+from service.usecases.lifecycle import Runtime
 
 
 def get_runtime(request: Request) -> Runtime:

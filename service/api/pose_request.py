@@ -1,8 +1,8 @@
-"""Read a /pose request body — multipart form or JSON — into one ``PoseRequest``.
+"""Read a /pose request body — multipart form or JSON — into one ``PoseRequest`` (the use-case's input).
 
-Parsing is done here, not by FastAPI parameters, because one route accepts two content types; the
-OpenAPI description of both is ``POSE_REQUEST_BODY``. Only the shape is checked here (fields present,
-base64 valid, sizes); pixel-level validation happens in ``inputs`` inside the worker thread.
+Reading is done here, not by FastAPI parameters, because one route accepts two content types; the
+OpenAPI description of both is ``POSE_REQUEST_BODY``. Only the HTTP shape is checked here (fields present,
+base64 valid, sizes); the values are parsed once, by ``service.usecases.inputs``, in the pose use-case.
 """
 
 from __future__ import annotations
@@ -10,27 +10,18 @@ from __future__ import annotations
 import base64
 import binascii
 import json
-from dataclasses import dataclass
 
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 from starlette.requests import Request
 
-from service.api import inputs
-from service.api.errors import InvalidImage, InvalidMask, UnsupportedMediaType
-from service.api.schemas import PoseJsonRequest
+from service.api.errors import UnsupportedMediaType
 from service.config import Settings
-from service.errors import InvalidInput, PayloadTooLarge
-
-
-@dataclass(frozen=True)
-class PoseRequest:
-    image_bytes: bytes
-    bbox: object | None  # raw: "x,y,w,h" or list; parsed against the decoded image size later
-    K: object | None
-    mask_bytes: bytes | None
-    object_ids: list[str] | None
-    top_k: int
+from service.errors import InvalidImage, InvalidInput, InvalidMask, PayloadTooLarge
+from service.schemas import PoseJsonRequest
+from service.engine.crop import MAX_BBOX_SCALE
+from service.usecases import inputs
+from service.usecases.pose import PoseRequest
 
 
 def _check_size(data: bytes, what: str, settings: Settings) -> bytes:
@@ -140,7 +131,7 @@ _MULTIPART_SCHEMA = {
         "bbox": {"type": "string", "pattern": inputs.number_text_pattern(4), "maxLength": FORM_MAX_PART_BYTES,
                  "description": "x,y,w,h in pixels of image, separated by commas and/or spaces (or a JSON list); "
                                 "w and h at least 1, the box overlapping the image and at most "
-                                f"{inputs.MAX_BBOX_SCALE:g}× its size (else 422 invalid_bbox)",
+                                f"{MAX_BBOX_SCALE:g}× its size (else 422 invalid_bbox)",
                  "example": "120,80,64,72"},
         "mask": {"type": "string", "format": "binary", "description": "PNG of the image's size; >0 (or alpha) = object"},
         "K": {"type": "string", "pattern": inputs.number_text_pattern(9), "maxLength": FORM_MAX_PART_BYTES,

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from service.engine.checks import check_shape
-from service.errors import InvalidInput
+from service.errors import InvalidBBox, InvalidInput
 
 
 @dataclass(frozen=True)
@@ -36,19 +36,26 @@ class CropBox:
         return np.array([self.x0 + self.side / 2, self.y0 + self.side / 2])
 
 
+MAX_BBOX_SCALE = 4.0  # a box may hang over the image border (the crop pads) but not dwarf the image
+
+
 def validate_box(box: np.ndarray, image_shape: tuple[int, ...] | None = None) -> np.ndarray:
-    """Check a box [x, y, w, h]: finite, positive size, and overlapping the image when its shape is given."""
+    """The rules of a box [x, y, w, h]: 4 finite numbers, w and h >= 1 pixel, and, when the image's shape is
+    given, overlapping the image and at most ``MAX_BBOX_SCALE`` times its size. Returns (4,) float64; raises
+    InvalidBBox. Every box a request or a caller gives goes through here (the request parser and
+    ``PoseEngine.estimate`` call it)."""
     box = np.asarray(box, dtype=np.float64).reshape(-1)
     if box.shape != (4,) or not np.all(np.isfinite(box)):
-        raise InvalidInput(f"bbox must be 4 finite numbers [x, y, w, h], got {box.tolist()}")
+        raise InvalidBBox(f"bbox must be 4 finite numbers [x, y, w, h], got {box.tolist()}")
     if box[2] < 1 or box[3] < 1:
-        raise InvalidInput(f"bbox width and height must be >= 1 pixel, got w={box[2]:g}, h={box[3]:g}")
+        raise InvalidBBox(f"bbox width and height must be at least 1 pixel, got w={box[2]:g}, h={box[3]:g}")
     if image_shape is not None:
         height, width = image_shape[:2]
+        if box[2] > MAX_BBOX_SCALE * width or box[3] > MAX_BBOX_SCALE * height:
+            raise InvalidBBox(f"bbox {box[2]:g}×{box[3]:g} is far larger than the {width}×{height} image "
+                              f"(at most {MAX_BBOX_SCALE:g}× its width and height)")
         if box[0] >= width or box[1] >= height or box[0] + box[2] <= 0 or box[1] + box[3] <= 0:
-            raise InvalidInput(f"bbox {box.tolist()} does not overlap the {width}x{height} image")
-        if box[2] > 4 * width or box[3] > 4 * height:
-            raise InvalidInput(f"bbox {box.tolist()} is more than 4x the {width}x{height} image")
+            raise InvalidBBox(f"bbox {box.tolist()} lies entirely outside the {width}×{height} image")
     return box
 
 
@@ -70,7 +77,8 @@ def square_crop(image: np.ndarray, box: np.ndarray, size: int, margin: float = 1
 
     Args:
         image: (H, W, 3) uint8 RGB or (H, W) bool/uint8 mask.
-        box: (4,) [x, y, w, h] in pixels.
+        box: (4,) [x, y, w, h] in pixels (``validate_box`` checks it; its rules against the image are the
+            caller's, as a crop may pad any amount).
         size: output side in pixels.
         margin: square side as a multiple of max(w, h).
 
@@ -78,8 +86,7 @@ def square_crop(image: np.ndarray, box: np.ndarray, size: int, margin: float = 1
         The crop ((size, size, 3) uint8, or (size, size) of the input dtype for a mask; bool masks are
         resized by area and thresholded at 0.5) and the CropBox it came from.
     """
-    box = validate_box(box)
-    region = square_box(box, margin)
+    region = square_box(validate_box(box), margin)
     height, width = image.shape[:2]
     is_bool = image.dtype == bool
     crop = np.zeros((size, size) + image.shape[2:], dtype=np.uint8 if is_bool else image.dtype)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from service.engine.checks import check_shape
+from service.errors import InvalidIntrinsics
 
 
 def rot_z_deg(angle_deg: float | np.ndarray) -> np.ndarray:
@@ -208,3 +209,19 @@ def translation_from_boxes(
     centre = box_query[:2] + box_query[2:] / 2 - np.asarray(centre_offset_template_px) * scale
     ray = np.linalg.solve(K_query, np.array([centre[0], centre[1], 1.0]))
     return ray / ray[2] * depth
+
+
+def check_intrinsics(K: np.ndarray) -> np.ndarray:
+    """The rules of a pinhole K: 9 finite numbers as [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0.
+    Returns (3, 3) float64; raises InvalidIntrinsics. Every K a request or a caller gives goes through here."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.size != 9:
+        raise InvalidIntrinsics(f"K must be 9 numbers (3×3 row-major); got {K.size}")
+    K = K.reshape(3, 3)
+    if not np.isfinite(K).all():
+        raise InvalidIntrinsics("K must be finite")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InvalidIntrinsics(f"K focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 1e-9:
+        raise InvalidIntrinsics("K must be upper-triangular with last row [0, 0, 1]")
+    return K

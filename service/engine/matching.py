@@ -5,15 +5,16 @@ The paper's score (method-spec §4) for query q and template n with grid mask M_
 
 Scoring every template exactly reads N·P·D floats per query (5 GB for 10 objects × 5,418 templates at
 120-d), so a cascade picks the few templates worth scoring, **per object** so that no object can crowd
-the others out of the shortlist (a single global shortlist cut class accuracy on real LM-O from 89 % to
-69 %: ``benchmarks/bench_shortlist.py``). Both pre-stages score the *pooled vector* of a template: its masked
+the others out of the shortlist (a single global shortlist did, and cut class accuracy on real LM-O:
+``benchmarks/bench_shortlist.py`` measures how often the cascade finds the exhaustive best template and the
+right class; docs/experiments.md). Both pre-stages score the *pooled vector* of a template: its masked
 descriptors projected on the object's first 32 principal directions, summed over 7×7 cells and divided by
 |M_n| (7·7·32 = 1,568 values), against the query's cell means projected the same way.
 
 1. *coarse*: that score on the pooled vectors' first 96 principal directions *across the object's
    templates* — the query's pooled vector is projected on them, then one matrix–vector product scores every
    template, both on 8-bit weights through ONNX Runtime when the index is built with ``int8_coarse``
-   (``service/inference/quantised_gemv.py``; the stage is memory-bound, and a template costs 108 bytes
+   (``service/engine/quantised_gemv.py``; the stage is memory-bound, and a template costs 108 bytes
    there — 96 codes and 3 scales — against 6,272 for its float32 pooled vector). Keeps ``shortlist``
    templates per object;
 2. *fine*: the full pooled score for those, from pooled vectors stored as int8 with one scale per row;
@@ -40,7 +41,7 @@ import numpy as np
 from service.engine.checks import check_shape
 from service.engine.kernels import masked_cosine_scores, scaled_int8_dots
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
-from service.inference.quantised_gemv import ZERO_POINT, QuantisedGemv, QuantisedRows, quantise_rows
+from service.engine.quantised_gemv import ZERO_POINT, QuantisedGemv, QuantisedRows, quantise_rows
 
 logger = logging.getLogger(__name__)
 
@@ -199,7 +200,7 @@ class MaskedDescriptors:
     """Templates' descriptors at their mask's locations only, template after template.
 
     The exact score reads nothing else, so this layout holds (and reads per query) only the masked share of
-    the grid — 42 % of it in the LM-O banks.
+    the grid (``benchmarks/bench_shortlist.py`` prints the index's memory for the LM-O banks).
 
     Attributes:
         values: (K, D) float16 (the banks' own precision), template n's masked descriptors in rows
@@ -328,7 +329,8 @@ class BankIndex:
         masked: every template's masked descriptors (``MaskedDescriptors``), float16 L2-normalised.
         fine_codes, fine_scales: (N, G) int8 and (N,) float32 pooled vectors (``PreparedBank``).
         coarse: (N, r_max) float32 coarse vectors, zero-padded past each object's own rank (what the float32
-            fallback scores; 1 % of the index's bytes, kept so that the index does not depend on ORT);
+            fallback scores; ``r_max`` floats per template, small beside its masked rows, kept so that the
+            index does not depend on ORT);
         coarse_bases: one (G, r) per object; bases: one (D, d) per object.
         template_object: (N,) int row → object slot. objects: one entry per object, rows [start, start + count).
         coarse_gemv: the coarse stage on 8-bit weights for every object (``QuantisedGemv``), or None = float32.

@@ -93,7 +93,7 @@ class FeatureModel:
         options.inter_op_num_threads = inter_threads
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         # Spinning intra-op threads keep burning the cores after each run and starve the numpy matching
-        # that follows in the same request (measured: 2-4x slower /pose on 2 cores).
+        # that follows in the same request (benchmarks/load_test.py shows it in the /pose latency).
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         graph_count = len(manifest.get("graphs") or [manifest.get("onnx")])
         try:

@@ -173,7 +173,7 @@ def test_validate_box_rejects_bad_numbers(box):
 def test_validate_box_rejects_outside_or_absurd(box):
     with pytest.raises(InvalidInput) as info:
         validate_box(box, (80, 100, 3))
-    assert "100x80" in str(info.value)
+    assert "100×80" in str(info.value)
 
 
 # ----------------------------------------------------------------------------------- mask helpers

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.inference.quantised_gemv import BLOCK, QuantisedGemv, dequantise_rows, quantise_rows
+from service.engine.quantised_gemv import BLOCK, QuantisedGemv, dequantise_rows, quantise_rows
 
 
 def test_quantise_round_trip_error_is_at_most_half_a_step():

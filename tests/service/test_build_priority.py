@@ -42,5 +42,5 @@ def test_the_build_thread_runs_niced_with_its_own_session(app_factory):
     build_thread = next(t for t in threading.enumerate() if t.name == "posebank-build")
     main_nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
     assert os.getpriority(os.PRIO_PROCESS, build_thread.native_id) == min(main_nice + 5, 19)
-    assert runtime._builds_model is not None and runtime._builds_model is not runtime.engine.model
-    assert runtime._builds_model.hash == runtime.engine.model.hash
+    assert runtime.objects.builds_model is not None and runtime.objects.builds_model is not runtime.engine.model
+    assert runtime.objects.builds_model.hash == runtime.engine.model.hash

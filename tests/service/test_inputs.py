@@ -12,8 +12,8 @@ import pytest
 from PIL import Image
 
 from service_helpers import png_bytes, sample_image
-from service.api import inputs
-from service.api.errors import ImageTooLarge, InvalidBBox, InvalidImage, InvalidIntrinsics, InvalidMask
+from service.usecases import inputs
+from service.errors import ImageTooLarge, InvalidBBox, InvalidImage, InvalidIntrinsics, InvalidMask
 from service.errors import InvalidInput
 
 

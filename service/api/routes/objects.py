@@ -9,8 +9,8 @@ from fastapi.responses import Response
 from pydantic import WithJsonSchema
 
 from service.api.deps import AdminDep, RuntimeDep
-from service.api.runtime import NAME_PATTERN, VIEWS_PATTERN
-from service.api.schemas import MALFORMED_BODY, ErrorResponse, ObjectCreated, ObjectInfo, ObjectList
+from service.usecases.objects import NAME_PATTERN, VIEWS_PATTERN
+from service.schemas import MALFORMED_BODY, ErrorResponse, ObjectCreated, ObjectInfo, ObjectList
 from service.config import Settings
 from service.store.files import MESH_EXTENSIONS
 
@@ -23,7 +23,7 @@ def _any_case(text: str) -> str:
     return "".join(f"[{c.lower()}{c.upper()}]" if c.isalpha() else c for c in text)
 
 
-# The part's filename picks the parser by its extension, in any case (``Runtime.register_object``).
+# The part's filename picks the parser by its extension, in any case (``ObjectService.register``).
 _MESH_FILENAME_PATTERN = (r'(?:^|;)[ \t]*filename="[^"]*[^"/]\.(?:'
                           + "|".join(_any_case(ext) for ext in MESH_EXTENSIONS) + r')"[ \t]*(?:;|$)')
 _MESH_PART_ENCODING = {
@@ -82,7 +82,7 @@ def register_object(
                                      "description": VIEWS_DESCRIPTION})] = None,
     inplane_step_deg: Annotated[float | None, Form(gt=0, le=360, description="360 = no in-plane copies")] = None,
 ) -> ObjectCreated:
-    record = runtime.register_object(filename=mesh.filename, stream=mesh.file, name=name, units=units, views=views,
+    record = runtime.objects.register(filename=mesh.filename, stream=mesh.file, name=name, units=units, views=views,
                                      inplane_step_deg=inplane_step_deg)
     return ObjectCreated(id=record.id, job=record.job_id, status=record.status)
 
@@ -90,19 +90,19 @@ def register_object(
 @router.get("", response_model=ObjectList, summary="All objects and their build status",
             responses={200: {"links": _links("$response.body#/objects/0/id")}})
 def list_objects(runtime: RuntimeDep) -> ObjectList:
-    return ObjectList(objects=[ObjectInfo.from_record(r) for r in runtime.list_objects()])
+    return ObjectList(objects=[ObjectInfo.from_record(r) for r in runtime.objects.list()])
 
 
 @router.get("/{object_id}", response_model=ObjectInfo, summary="One object's build status",
             responses={404: {"model": ErrorResponse}})
 def get_object(runtime: RuntimeDep, object_id: str) -> ObjectInfo:
-    return ObjectInfo.from_record(runtime.get_object(object_id))
+    return ObjectInfo.from_record(runtime.objects.get(object_id))
 
 
 @router.delete("/{object_id}", status_code=status.HTTP_204_NO_CONTENT, summary="Stop serving and delete",
                responses={404: {"model": ErrorResponse}})
 def delete_object(runtime: RuntimeDep, object_id: str) -> None:
-    runtime.delete_object(object_id)
+    runtime.objects.delete(object_id)
 
 
 @router.get("/{object_id}/templates/{index}.png", response_class=Response,
@@ -110,4 +110,4 @@ def delete_object(runtime: RuntimeDep, object_id: str) -> None:
             responses={200: {"content": {"image/png": {}}}, 404: {"model": ErrorResponse},
                        409: {"model": ErrorResponse}})
 def get_template_image(runtime: RuntimeDep, object_id: str, index: int) -> Response:
-    return Response(runtime.template_png(object_id, index), media_type="image/png")
+    return Response(runtime.objects.template_png(object_id, index), media_type="image/png")

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Request
 
 from service.api.deps import ApiKeyDep, RuntimeDep
 from service.api.pose_request import POSE_REQUEST_BODY, read_pose_request
-from service.api.schemas import MALFORMED_BODY, ErrorResponse, PoseResponse
+from service.schemas import MALFORMED_BODY, ErrorResponse, PoseResponse
 
 router = APIRouter(tags=["pose"])
 
@@ -30,9 +30,9 @@ async def estimate_pose(runtime: RuntimeDep, request: Request) -> PoseResponse:
     # upload off the socket: closing a connection with unread bytes makes the kernel send a reset, which a
     # client can see instead of the 503. (This did not remove the rare ReadError of benchmarks/load_test.py's
     # overload burst, whose cause is open: see the README.)
-    async with runtime.admit_pose(before_refusal=lambda: _discard_body(request)):
+    async with runtime.poses.admit(before_refusal=lambda: _discard_body(request)):
         pose_request = await read_pose_request(request, runtime.settings)
-        return await runtime.estimate_pose_async(pose_request)
+        return await runtime.poses.estimate_async(pose_request)
 
 
 async def _discard_body(request: Request) -> None:

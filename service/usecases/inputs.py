@@ -13,13 +13,12 @@ from collections.abc import Iterable
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from service.api.errors import ImageTooLarge, InvalidBBox, InvalidImage, InvalidIntrinsics, InvalidMask
-from service.errors import InvalidInput
+from service.engine.crop import validate_box
+from service.engine.geometry import check_intrinsics
+from service.errors import ImageTooLarge, InvalidBBox, InvalidImage, InvalidInput, InvalidIntrinsics, InvalidMask
 
 ACCEPTED_IMAGE_FORMATS = ("PNG", "JPEG")
 MAX_TOP_K = 100
-# A box may hang over the image border (the crop pads) but not be wildly bigger than the image.
-MAX_BBOX_SCALE = 4.0
 
 # The text forms of bbox and K, as regular expressions in the subset that Python's re and ECMA-262 (JSON
 # Schema) read alike. The parser refuses text that does not match, so the patterns in the OpenAPI document
@@ -150,36 +149,22 @@ def _numbers(value: object, what: str, error: type[InvalidInput], rows: int | No
 
 
 def parse_bbox(value: object, *, image_size: tuple[int, int]) -> np.ndarray:
-    """``"x,y,w,h"`` or ``[x, y, w, h]`` → float64 (4,), checked against the (width, height) of the image."""
+    """``"x,y,w,h"`` or ``[x, y, w, h]`` → float64 (4,), held to ``validate_box``'s rules for the (width,
+    height) image."""
     numbers = _numbers(value, "bbox", InvalidBBox)
     if len(numbers) != 4:
         raise InvalidBBox(f"bbox must be 4 numbers x,y,w,h; got {len(numbers)}")
-    if not all(math.isfinite(v) for v in numbers):
-        raise InvalidBBox(f"bbox must be finite numbers, got {numbers}")
-    x, y, w, h = numbers
     width, height = image_size
-    if w < 1 or h < 1:
-        raise InvalidBBox(f"bbox width and height must be at least 1 pixel, got w={w}, h={h}")
-    if w > MAX_BBOX_SCALE * width or h > MAX_BBOX_SCALE * height:
-        raise InvalidBBox(f"bbox {w}×{h} is far larger than the {width}×{height} image")
-    if x >= width or y >= height or x + w <= 0 or y + h <= 0:
-        raise InvalidBBox(f"bbox {numbers} lies entirely outside the {width}×{height} image")
-    return np.array(numbers, dtype=np.float64)
+    return validate_box(np.array(numbers, dtype=np.float64), (height, width))
 
 
 def parse_intrinsics(value: object) -> np.ndarray:
-    """9 numbers row-major (flat, nested 3×3, JSON or comma string) → (3, 3) float64 pinhole K."""
+    """9 numbers row-major (flat, nested 3×3, JSON or comma string) → (3, 3) float64, held to
+    ``check_intrinsics``'s rules."""
     numbers = _numbers(value, "K", InvalidIntrinsics, rows=3)
     if len(numbers) != 9:
         raise InvalidIntrinsics(f"K must be 9 numbers (3×3 row-major); got {len(numbers)}")
-    K = np.array(numbers, dtype=np.float64).reshape(3, 3)
-    if not np.isfinite(K).all():
-        raise InvalidIntrinsics("K must be finite")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise InvalidIntrinsics(f"K focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
-    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 1e-9:
-        raise InvalidIntrinsics("K must be upper-triangular with last row [0, 0, 1]")
-    return K
+    return check_intrinsics(np.array(numbers, dtype=np.float64))
 
 
 def parse_object_ids(values: Iterable[object] | str | None) -> list[str] | None:

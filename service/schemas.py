@@ -6,7 +6,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
 
-from service.api import inputs
+from service.engine.crop import MAX_BBOX_SCALE
+from service.usecases import inputs
 
 
 class ErrorBody(BaseModel):
@@ -55,7 +56,7 @@ class PoseResponse(PoseCandidate):
 
 
 def _documented(schema: dict):
-    """The field's OpenAPI schema, written out: what the /pose parser (service.api.inputs) accepts."""
+    """The field's OpenAPI schema, written out: what the /pose parser (service.usecases.inputs) accepts."""
     return WithJsonSchema(schema)
 
 
@@ -70,7 +71,7 @@ _BBOX_SCHEMA = {
     ],
     "default": None,
     "description": "[x, y, w, h] in pixels of the image (or the text form of the multipart field); the box must "
-                   f"overlap the image and be at most {inputs.MAX_BBOX_SCALE:g}× its size (else 422 invalid_bbox)",
+                   f"overlap the image and be at most {MAX_BBOX_SCALE:g}× its size (else 422 invalid_bbox)",
 }
 _K_SCHEMA = {
     "anyOf": [

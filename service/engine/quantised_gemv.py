@@ -4,12 +4,10 @@ The matcher's coarse stage reads every template's coarse vector once per query, 
 not arithmetic: int8 rows cost a byte per value (plus one float32 scale per block of 32) against 4 for
 float32. ``MatMulNBits`` with ``accuracy_level=4`` runs the products with int8 dot products; the stage's two
 products per object (query → the object's coarse directions → every template) are chained inside one ORT
-session, so a query costs one ``run`` for every object. Measured on this project's 2-core machine: 10
-objects × 5,418 templates × 96 coarse values (after a 1,568 → 96 projection) take 0.5 ms per query on 2
-threads when called alone, and about 1 ms inside ``match``, where the other stages have pushed its weights
-out of cache. The products are approximate (blockwise 8-bit weights, int8 inputs); the coarse stage only
-ranks candidates for the exact score, which is why that is acceptable (``benchmarks/bench_shortlist.py``
-measures agreement with exhaustive scoring).
+session, so a query costs one ``run`` for every object. The products are approximate (blockwise 8-bit
+weights, int8 inputs); the coarse stage only ranks candidates for the exact score, which is why that is
+acceptable. ``benchmarks/bench_matching.py`` times the stages, ``benchmarks/bench_shortlist.py`` measures
+agreement with exhaustive scoring.
 """
 
 from __future__ import annotations

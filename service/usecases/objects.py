@@ -1,0 +1,213 @@
+"""Objects: register a mesh (checked, stored, queued), build its bank in the background, commit and serve it,
+list, inspect and delete, and serve its template images.
+
+The build side runs on ``JobRunner``'s one worker thread: ``build`` renders and embeds (``PoseEngine.build_bank``
+with the worker's own, lower-priority model session), ``commit`` writes the previews and the bank (the bank
+last: its presence means complete), serves it, then marks the object ready.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import threading
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import BinaryIO
+
+from service.atomic import atomic_write_bytes
+from service.config import Settings
+from service.engine.mesh import load_mesh
+from service.engine.viewpoints import HEMISPHERES, MAX_LEVEL, count_templates
+from service.errors import (
+    EmptyMesh,
+    InvalidInput,
+    ModelError,
+    ObjectNotFound,
+    ObjectNotReady,
+    PayloadTooLarge,
+    QueueFull,
+    UnsupportedMeshFormat,
+)
+from service.jobs import BuildJob, JobRunner
+from service.store import previews
+from service.store import repository as status
+from service.store.files import MESH_EXTENSIONS, DataLayout, is_object_id
+from service.store.repository import ObjectRecord, Repository
+
+log = logging.getLogger(__name__)
+
+UNITS = ("mm", "cm", "m")
+# A request's viewpoint set, as openapi.yaml states it (parse_views, which also reads the settings, is laxer);
+# one digit, as MAX_LEVEL is 4.
+VIEWS_PATTERN = rf"^[ \t]*(?:{'|'.join(HEMISPHERES)})-0*[0-{MAX_LEVEL}][ \t]*$"
+_VIEWS = re.compile(VIEWS_PATTERN.removeprefix("^").removesuffix("$"))
+# A name keeps one character once stripped; stated for the ASCII white space JSON Schema engines agree on.
+NAME_PATTERN = r"[^ \t\n\r\f\v]"
+
+
+class ObjectService:
+    """The object use-cases over one store, engine and build queue. ``on_change`` refreshes the metrics."""
+
+    def __init__(self, *, settings: Settings, layout: DataLayout, repository: Repository, engine,
+                 on_change: Callable[[], None]):
+        self.settings = settings
+        self.layout = layout
+        self.repository = repository
+        self.engine = engine
+        self._on_change = on_change
+        self._render_worker = None
+        self._render_worker_lock = threading.Lock()
+        self.builds_model = None  # the build thread's own model session, made on its first build
+        self.jobs = JobRunner(repository=repository, layout=layout, build=self.build, commit=self.commit,
+                              queue_size=settings.job_queue_size, on_change=on_change, nice=settings.build_nice)
+
+    def start(self) -> None:
+        self.jobs.start()
+
+    def close(self) -> None:
+        self.jobs.stop()
+        with self._render_worker_lock:
+            if self._render_worker is not None:
+                self._render_worker.close()
+                self._render_worker = None
+
+    # ------------------------------------------------------------------ API side
+    def register(self, *, filename: str | None, stream: BinaryIO, name: str, units: str | None,
+                 views: str | None, inplane_step_deg: float | None) -> ObjectRecord:
+        """Validate the upload (extension, size, a quick parse), store the mesh, queue its build.
+
+        The upload's filename is used for its extension only (checked against a whitelist)."""
+        ext = Path(filename or "").suffix.lower().lstrip(".")
+        if ext not in MESH_EXTENSIONS:
+            raise UnsupportedMeshFormat(
+                f"mesh file extension {('.' + ext) if ext else '(none)'!s} is not supported; use one of "
+                f"{', '.join('.' + e for e in MESH_EXTENSIONS)}")
+        data = stream.read(self.settings.max_mesh_bytes + 1)
+        if len(data) > self.settings.max_mesh_bytes:
+            raise PayloadTooLarge(f"mesh is {len(data)} bytes; the limit is {self.settings.max_mesh_bytes}")
+        if not data:
+            raise EmptyMesh("mesh file is empty")
+        name = (name or "").strip()
+        if not name or len(name) > 200:
+            raise InvalidInput("name must be 1..200 characters")
+        if units is not None and units not in UNITS:
+            raise InvalidInput(f"units must be one of {UNITS}, got {units!r}")
+        if views is not None and views != "" and not _VIEWS.fullmatch(views):
+            raise InvalidInput(f"views must look like 'upper-2' or 'full-2' (levels 0..{MAX_LEVEL}), got {views!r}")
+        views = views or self.settings.views
+        step = float(self.settings.inplane_step_deg if inplane_step_deg is None else inplane_step_deg)
+        templates = count_templates(views, step)
+        if templates > self.settings.max_templates_per_object:
+            raise InvalidInput(f"views {views} with an in-plane step of {step:g}° make {templates} templates; the "
+                               f"limit is {self.settings.max_templates_per_object} (POSEBANK_MAX_TEMPLATES_PER_OBJECT)"
+                               f": use fewer views or a larger step")
+        if self.jobs.depth >= self.settings.job_queue_size:  # refuse before doing any work
+            raise QueueFull(f"the build queue is full ({self.settings.job_queue_size} jobs); retry later")
+        # Parse now so a garbage file is a 422 in this response rather than a failed job later.
+        load_mesh(data, file_type=ext, units=units, max_faces=self.settings.max_faces, name=name)
+
+        object_id, job_id = uuid.uuid4().hex, uuid.uuid4().hex
+        atomic_write_bytes(self.layout.mesh_path(object_id, ext), data)
+        record = self.repository.create_object(object_id=object_id, job_id=job_id, name=name, mesh_ext=ext,
+                                               units=units, views=views, inplane_step_deg=step)
+        try:
+            self.jobs.submit(BuildJob(job_id=job_id, object_id=object_id, name=name, mesh_ext=ext, units=units,
+                                      views=views, inplane_step_deg=step))
+        except QueueFull:
+            self.repository.delete_object(object_id=object_id)
+            self.layout.remove_object(object_id)
+            raise
+        self._on_change()
+        return record
+
+    def get(self, object_id: str) -> ObjectRecord:
+        record = self.repository.get_object(object_id=object_id) if is_object_id(object_id) else None
+        if record is None:
+            raise ObjectNotFound(f"no object with id {object_id!r}")
+        return record
+
+    def list(self) -> list[ObjectRecord]:
+        return self.repository.list_objects()
+
+    def delete(self, object_id: str) -> None:
+        """Stop serving, cancel a queued/running build, drop the row and the files."""
+        record = self.get(object_id)
+        with self.jobs.commit_lock:
+            if record.status in status.IN_PROGRESS:
+                self.jobs.cancel(object_id)
+            if object_id in self.engine.object_ids:
+                self.engine.remove(object_id)
+            self.repository.delete_object(object_id=object_id)
+            self.layout.remove_object(object_id)
+        self._on_change()
+
+    def template_png(self, object_id: str, index: int) -> bytes:
+        """PNG of template ``index``: its view's preview crop (stored at build time), rotated by the
+        template's in-plane angle."""
+        record = self.get(object_id)
+        if record.status != status.READY or object_id not in self.engine.object_ids:
+            raise ObjectNotReady(f"object {object_id} is {record.status}; templates exist once it is ready")
+        if not 0 <= index < record.template_count:
+            raise ObjectNotFound(f"object {object_id} has templates 0..{record.template_count - 1}, not {index}")
+        templates = self.engine.templates(object_id)
+        image = previews.template_png(self.layout, object_id, int(templates.view_index[index]),
+                                      float(templates.inplane_deg[index]))
+        if image is None:
+            raise ObjectNotFound(f"template image {index} of object {object_id} is not on disk")
+        return image
+
+    # ------------------------------------------------------------------ build worker side
+    def _worker(self):
+        from service.engine.render import RenderWorker
+
+        with self._render_worker_lock:
+            if self._render_worker is None:
+                self._render_worker = RenderWorker(backend=self.settings.render_backend)
+            return self._render_worker
+
+    def _build_model(self):
+        """The build worker's own session of the served model, made in that thread so that ONNX Runtime's
+        threads inherit its lower priority (``Settings.build_nice``)."""
+        from service.inference.onnx_model import FeatureModel
+
+        if self.builds_model is None:
+            model = FeatureModel.load(Path(self.settings.model), intra_threads=self.settings.ort_intra_threads,
+                                      inter_threads=self.settings.ort_inter_threads)
+            if model.hash != self.engine.model_info["hash"]:
+                raise ModelError("the model folder changed on disk since start-up; restart the service")
+            self.builds_model = model
+        return self.builds_model
+
+    def build(self, job: BuildJob, progress):
+        """Render and embed ``job``'s templates: (bank, previews). Runs on the build thread."""
+        from service.engine.templates import TemplateSpec
+
+        mesh = load_mesh(self.layout.mesh_path(job.object_id, job.mesh_ext), file_type=job.mesh_ext,
+                         units=job.units, max_faces=self.settings.max_faces, name=job.name)
+        spec = TemplateSpec(views=job.views, inplane_step_deg=job.inplane_step_deg,
+                            render_size=self.settings.render_size, crop_margin=self.settings.crop_margin)
+        return self.engine.build_bank(mesh, spec, self._worker(), progress=progress, keep_previews=True,
+                                      model=self._build_model())
+
+    def commit(self, job: BuildJob, built) -> int:
+        """Write the view previews and the bank (atomically, last: its presence means complete), then serve
+        it, then mark it ready. Runs under jobs.commit_lock. Returns the template count."""
+        from service.engine.bank import save_bank
+
+        bank, view_previews = built
+        template_count = len(bank)
+        if view_previews is not None:
+            previews.write_view_previews(self.layout, job.object_id, view_previews)
+        save_bank(self.layout.bank_path(job.object_id), bank)
+        # Served before it is marked ready, so a client that sees "ready" can always /pose it; if marking
+        # fails the object is withdrawn again and the job is marked failed.
+        self.engine.add_bank(job.object_id, job.name, bank)
+        try:
+            self.repository.set_object_status(object_id=job.object_id, status=status.READY, progress=1.0,
+                                              template_count=template_count, model_hash=bank.model_hash)
+        except Exception:
+            self.engine.remove(job.object_id)
+            raise
+        return template_count

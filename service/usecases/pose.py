@@ -1,0 +1,153 @@
+"""The pose use-case: admit a request (bounded), check the object ids, parse every input once, estimate on
+the bounded pose thread pool, and answer with the response model.
+
+    image bytes + bbox/K/mask/object_ids/top_k  →  inputs.parse_*  →  PoseEngine.estimate  →  PoseResponse
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+import time
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+
+import anyio
+import anyio.to_thread
+import numpy as np
+
+from service.config import Settings
+from service.errors import NoObjects, NotReady, ObjectNotFound, ObjectNotReady, Overloaded
+from service.metrics import Metrics
+from service.schemas import ModelInfo, PoseCandidate, PoseResponse, Rotation
+from service.store.files import is_object_id
+from service.store.repository import Repository
+from service.usecases import inputs
+
+
+@dataclass(frozen=True)
+class PoseRequest:
+    """A /pose request as the HTTP layer read it: raw bytes and the fields as sent (parsed here, once)."""
+
+    image_bytes: bytes
+    bbox: object
+    K: object
+    mask_bytes: bytes | None
+    object_ids: list[str] | None
+    top_k: int
+
+
+class PoseAdmission:
+    """Counts /pose requests admitted and not yet answered; past the limit a request is refused at once
+    (503 + Retry-After) instead of waiting in an unbounded queue."""
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self._count = 0
+        self._lock = threading.Lock()
+
+    def try_enter(self) -> bool:
+        with self._lock:
+            if self._count >= self.limit:
+                return False
+            self._count += 1
+            return True
+
+    def leave(self) -> None:
+        with self._lock:
+            self._count -= 1
+
+    @property
+    def in_flight(self) -> int:
+        return self._count
+
+
+class PoseService:
+    """``is_ready`` answers (ready, reason) for the served banks; the engine is the running PoseEngine."""
+
+    def __init__(self, *, settings: Settings, engine, repository: Repository, metrics: Metrics, is_ready):
+        self.settings = settings
+        self.engine = engine
+        self.repository = repository
+        self.metrics = metrics
+        self.admission = PoseAdmission(settings.max_pending_pose)
+        self._is_ready = is_ready
+        self._limiter: anyio.CapacityLimiter | None = None  # made on the event loop, first request
+
+    @asynccontextmanager
+    async def admit(self, before_refusal=None):
+        """Bounded admission: the (limit+1)-th concurrent request gets 503 + Retry-After now.
+
+        ``before_refusal``: an async callable awaited before refusing (the route drains the upload with it)."""
+        if not self.admission.try_enter():
+            self.metrics.pose_shed.inc()
+            if before_refusal is not None:
+                await before_refusal()
+            raise Overloaded(f"{self.admission.limit} /pose requests are already in flight; retry shortly")
+        try:
+            yield
+        finally:
+            self.admission.leave()
+
+    async def estimate_async(self, request: PoseRequest) -> PoseResponse:
+        """Cheap id checks on the event loop, then decode + estimate on the bounded pose thread pool."""
+        self.check_object_ids(request.object_ids)
+        if self._limiter is None:
+            self._limiter = anyio.CapacityLimiter(self.settings.pose_threads)
+        return await anyio.to_thread.run_sync(functools.partial(self.estimate, request), limiter=self._limiter)
+
+    def check_object_ids(self, object_ids: list[str] | None) -> None:
+        """Before any decoding: 503 while loading, 409 when nothing is served, 404 unknown id, 409 known but
+        not ready."""
+        ready, reason = self._is_ready()
+        if not ready:
+            raise NotReady(reason or "not ready")
+        served = set(self.engine.object_ids)
+        if not served:
+            raise NoObjects("no object is registered and ready; POST /objects first")
+        for object_id in object_ids or ():
+            if object_id in served:
+                continue
+            record = self.repository.get_object(object_id=object_id) if is_object_id(object_id) else None
+            if record is None:
+                raise ObjectNotFound(f"no object with id {object_id!r}")
+            raise ObjectNotReady(f"object {object_id} is {record.status}, not ready")
+
+    def estimate(self, request: PoseRequest) -> PoseResponse:
+        """Decode and parse the inputs, estimate, answer. CPU-bound: called in a worker thread."""
+        timing: dict[str, float] = {}
+        t0 = time.perf_counter()
+        image = inputs.decode_image(request.image_bytes, max_pixels=self.settings.max_image_pixels)
+        height, width = image.shape[:2]
+        box = None if request.bbox is None else inputs.parse_bbox(request.bbox, image_size=(width, height))
+        K = None if request.K is None else inputs.parse_intrinsics(request.K)
+        mask = None
+        if request.mask_bytes is not None:
+            mask = inputs.decode_mask(request.mask_bytes, image_shape=(height, width),
+                                      max_pixels=self.settings.max_image_pixels)
+        timing["decode"] = round((time.perf_counter() - t0) * 1000, 3)
+        estimate = self.engine.estimate(image, bbox=box, K=K, mask=mask, object_ids=request.object_ids,
+                                        top_k=request.top_k)
+        timing.update({k: float(v) for k, v in estimate.timing_ms.items()})
+        timing["total"] = round((time.perf_counter() - t0) * 1000, 3)
+        for stage, ms in timing.items():
+            self.metrics.pose_stage.labels(stage=stage).observe(ms / 1000)
+        if not estimate.candidates:
+            raise NoObjects("no candidate matched")
+        candidates = [_candidate(c) for c in estimate.candidates]
+        return PoseResponse(**candidates[0].model_dump(), candidates=candidates,
+                            model=ModelInfo(**self.engine.model_info), timing_ms=timing)
+
+
+def _candidate(candidate) -> PoseCandidate:
+    R = np.asarray(candidate.R_m2c, dtype=np.float64)
+    translation = candidate.translation_mm
+    return PoseCandidate(
+        object_id=candidate.object_id,
+        object_name=candidate.object_name,
+        score=float(candidate.score),
+        rotation=Rotation(matrix=R.tolist(), quaternion=np.asarray(candidate.quaternion, float).tolist(),
+                          frame=candidate.frame),
+        translation_mm=None if translation is None else np.asarray(translation, float).tolist(),
+        template_index=int(candidate.template_index),
+    )
