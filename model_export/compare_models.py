@@ -23,8 +23,8 @@ from model_export.evaluate import (
     EvalConfig,
     evaluate,
     expected_identity,
-    report_identity,
     parse_objects,
+    report_identity,
     write_outputs,
 )
 

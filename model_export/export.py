@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from model_export.aggregators import AGGREGATORS, Aggregator, build_aggregator, default_layer_for_none
+from model_export.aggregators import AGGREGATORS, build_aggregator, default_layer_for_none
 from model_export.backbones import BACKBONES, Backbone, build_backbone
 from service.inference.onnx_model import describe_model_dir, hash_files
 
@@ -159,7 +159,7 @@ def export_model(backbone_name: str, aggregator_kind: str, out_dir: str | Path, 
     out_dir = Path(out_dir)
     training_info = None
     if weights is not None:
-        from model_export.checkpoint import read_checkpoint, load_checkpoint
+        from model_export.checkpoint import load_checkpoint, read_checkpoint
 
         aggregator, config = load_checkpoint(weights)
         training_info = read_checkpoint(weights).get("extra") or None

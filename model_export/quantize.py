@@ -1,10 +1,11 @@
 """An int8 copy of a feature model: the backbone graph statically quantised, the aggregator kept in float32.
 
 The backbone is most of a query's feature time, and ONNX Runtime's int8 convolutions run faster than float32
-ones on x86 (EfficientNet-Lite was designed for int8: ReLU6, no squeeze-excitation). The quantisation is
-static QDQ with per-channel int8 weights and uint8 activations; the activation ranges are calibrated on
-synthetic training renders (queries and their templates, the same recipe as ``posebank train``'s data, never
-evaluation images). The aggregator stays float32: its output is what the matcher compares.
+ones on x86 (EfficientNet-Lite was designed for int8: ReLU6, no squeeze-excitation; ``benchmarks/bench_models.py
+--models models/default,models/effnet-lite2-va --pairs ''`` times the int8 default against its float32 source).
+The quantisation is static QDQ with per-channel int8 weights and uint8 activations; the activation ranges
+are calibrated on synthetic training renders (queries and their templates, the same recipe as ``posebank
+train``'s data, never evaluation images). The aggregator stays float32: its output is what the matcher compares.
 
 The weights are quantised to 7 bits (``reduce_range``: every weight code in [-64, 64]). On x86 CPUs without
 VNNI, ONNX Runtime's u8s8 kernels multiply uint8 activations by int8 weights with ``vpmaddubsw``, which adds
@@ -12,8 +13,9 @@ two products into a saturating int16: with 8-bit weights 2 · 255 · 127 overflo
 depend on the instruction set. With 7-bit weights the largest pair, 2 · 255 · 64 = 32,640, fits, so AVX2,
 AVX-512 and VNNI kernels compute the same sums. ``int8_saturation_problems`` checks that property on a
 graph. 7-bit weights cost most in the first layers (the stem's 27 inputs per output, then a depthwise 3×3 at
-full resolution), so the graph's first ``FLOAT_LEADING_CONVS`` convolutions stay float32
-(``docs/results.md`` records the feature cosines that chose this). Usage:
+full resolution), so the graph's first ``FLOAT_LEADING_CONVS`` convolutions stay float32 (chosen on the
+per-location feature cosines against the float32 model; ``tests/model_export/test_int8_portability.py`` checks
+the features, ``docs/results.md`` has the LM-O accuracy). Usage:
 
     posebank quantize MODEL_DIR --out MODEL_DIR-int8 [--calibration-images 96]
 

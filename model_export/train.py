@@ -12,12 +12,17 @@ retrieval: ``acc15`` = fraction of validation queries whose best template over A
 templates, by the paper's thresholded score (0.2), is the right object within 15° (geodesic, in-plane
 included). ``acc15`` is what compares trained models with each other and with the baselines.
 
-Example::
+The shipped default is made by ``scripts/build_default_model.sh``: ``python -m model_export.pca_init`` for an
+identity start, then a VA on effnet-lite2's layers 0, 1, 2 with 120-d descriptors::
 
-    posebank train --backbone effnet-lite0 --aggregator cwa --out runs/v2-cwa --threads 1 --export models/default
+    posebank train --backbone effnet-lite2 --aggregator va --layers 0,1,2 --dim 120 \\
+        --init runs/default-model/pca120-l012.pt --lr 1e-4 --epochs 6 --objects 64 --val-objects 4 \\
+        --queries-per-object 40 --anchor-weight 10 --objects-per-batch 1 \\
+        --out runs/default-model/train --export models/effnet-lite2-va
 
-(the shipped ``models/default``: the defaults are the shipped recipe; ``--threads 1`` because the float
-reduction order, hence the last bits of the weights, depends on the thread count).
+and ``posebank quantize models/effnet-lite2-va --out models/default`` (the script is the recipe; the argument
+defaults here are not it). Training is seeded, but the float reduction order, hence the last bits of the
+weights, depends on the thread count: pass the same ``--threads`` to reproduce a model bit for bit.
 """
 
 from __future__ import annotations

@@ -16,10 +16,10 @@ from service.api.errors import Unauthorized
 from service.api.limits import BODY_TOO_LARGE_SCOPE_KEY, BodySizeLimit
 from service.api.pose_request import validation_message
 from service.api.routes import health, metrics, objects, pose
-from service.usecases.lifecycle import Runtime
 from service.config import Settings, get_settings
 from service.errors import PayloadTooLarge, PosebankError
 from service.metrics import MetricsMiddleware
+from service.usecases.lifecycle import Runtime
 
 log = logging.getLogger(__name__)
 
@@ -43,13 +43,15 @@ def error_response(error: PosebankError) -> JSONResponse:
                         headers=headers)
 
 
-async def _posebank_error(request: Request, error: PosebankError) -> JSONResponse:
+async def _posebank_error(request: Request, error: Exception) -> JSONResponse:
+    assert isinstance(error, PosebankError)  # registered for PosebankError; Starlette types handlers loosely
     if error.http_status >= 500 and error.http_status != 503:
         log.error("%s %s failed: %s", request.method, request.url.path, error.message)
     return error_response(error)
 
 
-async def _validation_error(request: Request, error: RequestValidationError) -> JSONResponse:
+async def _validation_error(request: Request, error: Exception) -> JSONResponse:
+    assert isinstance(error, RequestValidationError)
     return JSONResponse({"error": {"code": "validation_error", "message": validation_message(error.errors())}},
                         status_code=422)
 
@@ -72,7 +74,8 @@ def allowed_methods(request: Request) -> list[str]:
     return allowed
 
 
-async def _http_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
+async def _http_error(request: Request, error: Exception) -> JSONResponse:
+    assert isinstance(error, StarletteHTTPException)
     # FastAPI turns any failure while parsing a form body into a 400; one caused by our size limit is a 413.
     if request.scope.get(BODY_TOO_LARGE_SCOPE_KEY) or isinstance(error.__cause__, PayloadTooLarge):
         return error_response(PayloadTooLarge("request body is over the size limit"))

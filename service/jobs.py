@@ -154,7 +154,7 @@ class JobRunner:
             self._cancelled.discard(job.object_id)
             return
         started = time.monotonic()
-        last = {"stage": None, "progress": -1.0}
+        last: dict[str, Any] = {"stage": None, "progress": -1.0}
 
         def progress(stage: str, fraction: float) -> None:
             if self._is_cancelled(job.object_id):

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import TypeVar, cast
 
 import numpy as np
 
@@ -55,7 +55,7 @@ def prefetch_next(items: Iterator[T]) -> Iterator[T]:
         pending = pool.submit(next, items, _EXHAUSTED)
         while (item := pending.result()) is not _EXHAUSTED:
             pending = pool.submit(next, items, _EXHAUSTED)
-            yield item
+            yield cast(T, item)
 
 
 @dataclass
@@ -337,7 +337,7 @@ class PoseEngine:
                    K: np.ndarray | None, R_align: np.ndarray | None, R_crop: np.ndarray) -> Candidate:
         bank = served.templates
         translation = None
-        if K is None:
+        if K is None or R_align is None:
             R, frame = R_crop, "crop"
         else:
             R, frame = R_align.T @ R_crop, "camera"

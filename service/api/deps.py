@@ -1,4 +1,4 @@
-"""FastAPI dependencies: the app's Runtime and the two auth checks."""
+"""FastAPI dependencies: the app's Runtime, its two use-case services, and the two auth checks."""
 
 from __future__ import annotations
 
@@ -9,7 +9,10 @@ from fastapi import Depends, Request
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 
 from service.api.errors import AdminDisabled, Forbidden, Unauthorized
+from service.errors import NotReady
 from service.usecases.lifecycle import Runtime
+from service.usecases.objects import ObjectService
+from service.usecases.pose import PoseService
 
 
 def get_runtime(request: Request) -> Runtime:
@@ -17,6 +20,22 @@ def get_runtime(request: Request) -> Runtime:
 
 
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+
+
+def get_objects(runtime: RuntimeDep) -> ObjectService:
+    if runtime.objects is None:  # only before the lifespan has started the runtime
+        raise NotReady("the service is starting")
+    return runtime.objects
+
+
+def get_poses(runtime: RuntimeDep) -> PoseService:
+    if runtime.poses is None:
+        raise NotReady("the service is starting")
+    return runtime.poses
+
+
+ObjectsDep = Annotated[ObjectService, Depends(get_objects)]
+PosesDep = Annotated[PoseService, Depends(get_poses)]
 
 # auto_error=False: we raise our own typed errors (401 vs 403, one error shape); these objects only
 # read the headers and declare the security schemes in the OpenAPI document.

@@ -10,6 +10,8 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+from collections.abc import Sequence
+from typing import Any
 
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
@@ -17,9 +19,9 @@ from starlette.requests import Request
 
 from service.api.errors import UnsupportedMediaType
 from service.config import Settings
+from service.engine.crop import MAX_BBOX_SCALE
 from service.errors import InvalidImage, InvalidInput, InvalidMask, PayloadTooLarge
 from service.schemas import PoseJsonRequest
-from service.engine.crop import MAX_BBOX_SCALE
 from service.usecases import inputs
 from service.usecases.pose import PoseRequest
 
@@ -104,7 +106,7 @@ async def read_pose_request(request: Request, settings: Settings) -> PoseRequest
         f"Content-Type must be multipart/form-data or application/json, got {content_type or '(none)'!r}")
 
 
-def validation_message(errors: list[dict]) -> str:
+def validation_message(errors: Sequence[Any]) -> str:
     """pydantic/FastAPI error list → one readable line: ``body.top_k: Input should be ... ; ...``."""
     parts = []
     for error in errors[:5]:

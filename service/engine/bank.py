@@ -73,7 +73,7 @@ def save_bank(path: str | Path, bank: TemplateBank) -> None:
         "boxes": bank.boxes.astype(np.float32),
         "meta_json": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
     }
-    atomic_write(path, lambda handle: np.savez(handle, **arrays))
+    atomic_write(path, lambda handle: np.savez(handle, **arrays))  # type: ignore[arg-type]  # numpy's stub
 
 
 def load_bank(path: str | Path, expected_model_hash: str | None = None) -> TemplateBank:

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numpy.typing import ArrayLike
 
 from service.engine.checks import check_shape
 from service.errors import InvalidBBox, InvalidInput
@@ -39,7 +40,7 @@ class CropBox:
 MAX_BBOX_SCALE = 4.0  # a box may hang over the image border (the crop pads) but not dwarf the image
 
 
-def validate_box(box: np.ndarray, image_shape: tuple[int, ...] | None = None) -> np.ndarray:
+def validate_box(box: ArrayLike, image_shape: tuple[int, ...] | None = None) -> np.ndarray:
     """The rules of a box [x, y, w, h]: 4 finite numbers, w and h >= 1 pixel, and, when the image's shape is
     given, overlapping the image and at most ``MAX_BBOX_SCALE`` times its size. Returns (4,) float64; raises
     InvalidBBox. Every box a request or a caller gives goes through here (the request parser and

@@ -40,8 +40,8 @@ import numpy as np
 
 from service.engine.checks import check_shape
 from service.engine.kernels import masked_cosine_scores, scaled_int8_dots
-from service.errors import InvalidInput, NoObjects, ObjectNotFound
 from service.engine.quantised_gemv import ZERO_POINT, QuantisedGemv, QuantisedRows, quantise_rows
+from service.errors import InvalidInput, NoObjects, ObjectNotFound
 
 logger = logging.getLogger(__name__)
 
@@ -346,7 +346,7 @@ class BankIndex:
     objects: list[ObjectEntry] = field(default_factory=list)
     stacked_bases: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     basis_columns: list[tuple[int, int]] = field(default_factory=list)  # per slot, columns of stacked_bases
-    coarse_gemv: object | None = None
+    coarse_gemv: QuantisedGemv | None = None
     coarse_chains: list[list[QuantisedRows]] = field(default_factory=list)  # per slot, for ``prepared``
 
     def __post_init__(self) -> None:
@@ -532,7 +532,8 @@ def match(
     query = query.astype(np.float32, copy=False)
     slots = index.slots_for(object_ids)
     if shortlist == 0:
-        candidates = np.arange(len(index)) if object_ids is None else index.rows_for(object_ids)
+        rows = index.rows_for(object_ids)
+        candidates = np.arange(len(index)) if rows is None else rows
         scores = _exact(query, index, candidates, threshold)
     else:
         per_object = shortlist_rows(query, index, slots, shortlist, min(exact_per_object, shortlist))

@@ -169,7 +169,11 @@ def _to_single_trimesh(loaded: trimesh.parent.Geometry, fmt: str) -> trimesh.Tri
         meshes = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.Trimesh) and len(g.faces)]
         if not meshes:
             raise EmptyMesh(f"the {fmt} data holds geometry but no triangle faces (0 faces); a mesh needs >= 1")
-        return meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
+        if len(meshes) == 1:
+            return meshes[0]
+        merged = trimesh.util.concatenate(meshes)
+        assert isinstance(merged, trimesh.Trimesh)  # concatenating Trimeshes gives one
+        return merged
     if isinstance(loaded, trimesh.Trimesh):
         if len(loaded.faces) == 0:
             raise EmptyMesh(f"the {fmt} mesh has 0 faces ({len(loaded.vertices)} vertices); a mesh needs >= 1")
@@ -185,7 +189,7 @@ def _validate(mesh: trimesh.Trimesh, max_faces: int) -> None:
     finite = np.isfinite(mesh.vertices).all(axis=1)
     if not finite.all():
         raise NonFiniteVertices(
-            f"{int((~finite).sum())} of {len(finite)} vertices have NaN/inf coordinates; all must be finite"
+            f"{int((~finite).sum())} of {finite.size} vertices have NaN/inf coordinates; all must be finite"
         )
     if not (mesh.area_faces > 0).any():
         raise ZeroExtent(
@@ -223,7 +227,7 @@ def _ensure_visual(mesh: trimesh.Trimesh) -> None:
     if isinstance(visual, trimesh.visual.TextureVisuals) and not _has_texture_image(visual):
         mesh.visual = visual.to_color()
         visual = mesh.visual
-    if visual.kind is None:
+    if visual is None or visual.kind is None:
         mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(UNTEXTURED_GREY, (len(mesh.vertices), 1)))
 
 

@@ -179,7 +179,7 @@ def _render_without_multisampling(renderer_module) -> None:
     def single_sample(target, _samples, internal_format, width, height):
         original(target, 0, internal_format, width, height)
 
-    single_sample._posebank_single_sample = True
+    single_sample._posebank_single_sample = True  # type: ignore[attr-defined]  # a marker on our own function
     renderer_module.glRenderbufferStorageMultisample = single_sample
 
 
@@ -313,7 +313,7 @@ class Renderer:
             self._offscreen = pyrender.OffscreenRenderer(self.width, self.height)
         except Exception as exc:
             raise RenderError(f"could not create a {self.backend} GL context: {type(exc).__name__}: {exc}") from exc
-        self._offscreen._renderer._program_cache = _stable_program_cache()
+        self._offscreen._renderer._program_cache = _stable_program_cache()  # type: ignore[attr-defined]
         self._release_context()
 
     def _close_context(self) -> None:
@@ -419,7 +419,8 @@ def _to_pyrender_mesh(mesh: Mesh):
     holes into; opaque because alpha is meaningless for templates.
     """
     pyrender = _pyrender()
-    smooth = mesh.trimesh.visual.kind != "face"  # pyrender refuses face colours on smooth meshes
+    visual = mesh.trimesh.visual
+    smooth = visual is None or visual.kind != "face"  # pyrender refuses face colours on smooth meshes
     pr_mesh = pyrender.Mesh.from_trimesh(mesh.trimesh, smooth=smooth)
     for primitive in pr_mesh.primitives:
         primitive.material.alphaMode = "OPAQUE"

@@ -10,7 +10,6 @@ import re
 import shutil
 from pathlib import Path
 
-
 from service.engine.mesh import SUPPORTED_FORMATS
 
 MESH_EXTENSIONS: tuple[str, ...] = tuple(SUPPORTED_FORMATS)

@@ -42,6 +42,8 @@ def template_png(layout: DataLayout, object_id: str, view: int, inplane_deg: flo
     if inplane_deg == 0:
         return path.read_bytes()
     preview = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if preview is None:
+        raise RuntimeError(f"template preview {path} does not decode")
     rotated = rotate_about(preview, np.array(preview.shape[1::-1]) / 2.0, inplane_deg)
     ok, encoded = cv2.imencode(".png", rotated)
     if not ok:

@@ -70,7 +70,9 @@ class Repository:
                 "INSERT INTO jobs (id, object_id, status, progress, created_at) VALUES (?, ?, ?, 0, ?)",
                 (job_id, object_id, QUEUED, now),
             )
-        return self.get_object(object_id=object_id)
+        record = self.get_object(object_id=object_id)
+        assert record is not None  # just inserted, in the same connection
+        return record
 
     def get_object(self, *, object_id: str) -> ObjectRecord | None:
         rows = self.db.query(_OBJECT_SELECT + " WHERE o.id = ?", (object_id,))

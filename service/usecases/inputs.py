@@ -185,7 +185,7 @@ def parse_top_k(value: object) -> int:
     if value is None or value == "":
         return 1
     try:
-        if isinstance(value, bool):
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
             raise ValueError
         top_k = int(value) if not isinstance(value, float) or value.is_integer() else None
     except (TypeError, ValueError):

@@ -8,17 +8,22 @@ import logging
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from service.config import Settings
 from service.errors import BankMismatch
 from service.metrics import Metrics
-from service.schemas import ModelInfo, Readiness as ReadinessBody
+from service.schemas import ModelInfo
+from service.schemas import Readiness as ReadinessBody
 from service.store import repository as status
 from service.store.db import Database
 from service.store.files import DataLayout
 from service.store.repository import Repository
 from service.usecases.objects import ObjectService
 from service.usecases.pose import PoseService
+
+if TYPE_CHECKING:
+    from service.pipeline import PoseEngine
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +47,7 @@ class Runtime:
         self.readiness = Readiness()
         self.db: Database | None = None
         self.repository: Repository | None = None
-        self.engine = None  # service.pipeline.PoseEngine once start() ran
+        self.engine: PoseEngine | None = None  # once start() ran
         self.objects: ObjectService | None = None
         self.poses: PoseService | None = None
         self._loader: threading.Thread | None = None
@@ -67,9 +72,9 @@ class Runtime:
             log.warning("marked %d interrupted build(s) failed: %s", len(interrupted), ", ".join(interrupted))
         model = FeatureModel.load(Path(self.settings.model), intra_threads=self.settings.ort_intra_threads,
                                    inter_threads=self.settings.ort_inter_threads)
-        self.engine = PoseEngine(model, self.settings)
-        log.info("feature model %s (%s) loaded from %s", self.engine.model_info["name"],
-                 self.engine.model_info["hash"][:12], self.settings.model)
+        self.engine = engine = PoseEngine(model, self.settings)
+        log.info("feature model %s (%s) loaded from %s", engine.model_info["name"], engine.model_info["hash"][:12],
+                 self.settings.model)
         self.objects = ObjectService(settings=self.settings, layout=self.layout, repository=self.repository,
                                      engine=self.engine, on_change=self.refresh_gauges)
         self.poses = PoseService(settings=self.settings, engine=self.engine, repository=self.repository,
@@ -93,17 +98,19 @@ class Runtime:
     def _preload_banks(self) -> None:
         from service.engine.bank import load_bank
 
-        expected_hash = self.engine.model_info["hash"]
+        engine, repository = self.engine, self.repository
+        assert engine is not None and repository is not None, "start() opens the store and the engine first"
+        expected_hash = engine.model_info["hash"]
         loaded = failed = 0
         try:
             # Stale objects are retried too: the model they were built with may be back.
-            for record in self.repository.list_objects(status=status.READY) + \
-                    self.repository.list_objects(status=status.STALE):
+            for record in repository.list_objects(status=status.READY) + \
+                    repository.list_objects(status=status.STALE):
                 try:
                     bank = load_bank(self.layout.bank_path(record.id), expected_hash)
                 except BankMismatch as exc:
                     log.warning("object %s (%s) is stale: %s", record.id, record.name, exc.message)
-                    self.repository.set_object_status(
+                    repository.set_object_status(
                         object_id=record.id, status=status.STALE,
                         reason=f"template bank was built with another feature model; register the mesh "
                                f"again to rebuild it ({exc.message})")
@@ -111,13 +118,13 @@ class Runtime:
                     continue
                 except Exception as exc:  # missing or corrupt file: fail that object, never start-up
                     log.error("object %s (%s): cannot load its bank: %s", record.id, record.name, exc)
-                    self.repository.set_object_status(object_id=record.id, status=status.FAILED,
+                    repository.set_object_status(object_id=record.id, status=status.FAILED,
                                                       reason=f"template bank unreadable: {exc}")
                     failed += 1
                     continue
-                self.engine.add_bank(record.id, record.name, bank)
+                engine.add_bank(record.id, record.name, bank)
                 if record.status != status.READY:
-                    self.repository.set_object_status(object_id=record.id, status=status.READY,
+                    repository.set_object_status(object_id=record.id, status=status.READY,
                                                       progress=1.0, template_count=len(bank))
                 loaded += 1
             self.readiness.ready, self.readiness.reason = True, None

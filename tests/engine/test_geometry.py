@@ -8,16 +8,16 @@ import pytest
 
 from service.engine.checks import ShapeError
 from service.engine.geometry import (
-    refine_rotation,
-    weighted_rotation_mean,
     geodesic_deg,
     look_at_R_m2c,
     quat_to_rotmat,
     ray_alignment_rotation,
+    refine_rotation,
     rot_z_deg,
     rotation_between,
     rotmat_to_quat,
     translation_from_boxes,
+    weighted_rotation_mean,
 )
 
 

@@ -227,11 +227,13 @@ def test_not_an_onnx_graph(tmp_path, tiny_model_dir):
 
 
 def test_runtime_modules_do_not_import_torch():
+    """Every module of the service package, the app factory included, imports without torch or model_export."""
     code = (
         "import importlib, pkgutil, sys\n"
-        "import service.inference.onnx_model, service.pipeline, service.engine\n"
-        "for m in pkgutil.iter_modules(service.engine.__path__):\n"
-        "    importlib.import_module('service.engine.' + m.name)\n"
+        "import service, service.app\n"
+        "service.app.create_app\n"
+        "for m in pkgutil.walk_packages(service.__path__, 'service.'):\n"
+        "    importlib.import_module(m.name)\n"
         "bad = sorted(k for k in sys.modules if k == 'torch' or k.startswith('torch.') or k == 'model_export'"
         " or k.startswith('model_export.'))\n"
         "assert not bad, bad\n"

@@ -127,7 +127,7 @@ def test_template_rotations_view_major_order():
 
 def test_template_rotations_match_cv2_rotated_projection():
     """Projecting with the template pose = rotating the view's projection by cv2.getRotationMatrix2D(+a)."""
-    K = np.array([[300.0, 0, 64.0], [0, 300.0, 64.0], [0, 0, 1]])
+    K = np.array([[300.0, 0, 64.0], [0, 300.0, 64.0], [0, 0, 1]])  # f = 300 px, principal point (64, 64)
     t = np.array([0, 0, 400.0])
     points = np.array([[30.0, 0, 0], [0, 30.0, 0], [0, 0, 30.0], [10.0, -20.0, 15.0]])
     view_R = view_rotations(view_directions(1, "upper")[[3, 17]])
@@ -135,8 +135,8 @@ def test_template_rotations_match_cv2_rotated_projection():
     R = template_rotations(view_R, angles)
 
     def project(Rm):
-        cam = points @ Rm.T + t
-        return cam[:, :2] / cam[:, 2:] * 300.0 + 64.0
+        pixels = (points @ Rm.T + t) @ K.T
+        return pixels[:, :2] / pixels[:, 2:]
 
     for v in range(len(view_R)):
         uv = project(view_R[v])

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import pytest
-
-from export_helpers import REPO_ROOT, DEMO_IMAGES, OrtChain, assert_close, normalise, real_crops  # noqa: F401
+from export_helpers import DEMO_IMAGES, REPO_ROOT, OrtChain, assert_close, normalise, real_crops  # noqa: F401
 
 _BACKBONES: dict[str, object] = {}
 

@@ -187,6 +187,7 @@ def test_params_cli(capsys):
 
 def test_tail_aggregator_starts_as_the_backbones_own_layer_and_trains(get_backbone, tmp_path):
     from export_helpers import OrtChain, assert_close
+
     from model_export.checkpoint import checkpoint_config, load_checkpoint, save_checkpoint
     from model_export.export import export_model
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from export_helpers import DEMO_IMAGES, assert_close, normalise, real_crops
-from model_export.backbones import (StableDiffusionBackbone, build_backbone, sd15_unet_config, sd15_vae_config)
+
+from model_export.backbones import StableDiffusionBackbone, build_backbone, sd15_unet_config, sd15_vae_config
 
 
 def _map_shapes(backbone, batch=2):
@@ -76,8 +76,8 @@ def test_effnet_pretrained_classifier_is_sensible_on_real_images():
     net = EfficientNet.from_name("efficientnet-lite0", image_size=224)
     net.load_state_dict(torch.load(_lite0_weights(), map_location="cpu", weights_only=True))
     net.eval()
-    from PIL import Image
     import numpy as np
+    from PIL import Image
 
     images = np.stack([np.asarray(Image.open(p).convert("RGB").resize((224, 224), Image.BILINEAR))
                        for p in DEMO_IMAGES])

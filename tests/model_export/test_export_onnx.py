@@ -9,8 +9,8 @@ import numpy as np
 import onnx
 import pytest
 import torch
-
 from export_helpers import REPO_ROOT, OrtChain, assert_close, normalise, real_crops
+
 from model_export.aggregators import build_aggregator
 from model_export.checkpoint import (
     checkpoint_config,

@@ -21,9 +21,9 @@ import textwrap
 import numpy as np
 import onnx
 import pytest
+from export_helpers import REPO_ROOT, OrtChain, normalise, real_crops
 from onnx import TensorProto, helper, numpy_helper
 
-from export_helpers import REPO_ROOT, OrtChain, normalise, real_crops
 from model_export.quantize import WEIGHT_CODE_LIMIT, int8_saturation_problems
 from service.engine.matching import l2_normalise
 

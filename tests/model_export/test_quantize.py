@@ -9,8 +9,8 @@ import shutil
 import numpy as np
 import onnx
 import pytest
-
 from export_helpers import REPO_ROOT, real_crops
+
 from model_export.data import calibration_crops
 from model_export.quantize import add_arguments, main, quantize_model
 from service.errors import ModelError

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
+from service_helpers import box_ply, make_settings, register, wait_status
 
 from service.app import create_app
-from service_helpers import box_ply, make_settings, register, wait_status
 
 
 @pytest.fixture

@@ -6,9 +6,9 @@ import os
 import threading
 
 import pytest
+from service_helpers import box_ply, register, wait_status
 
 from service.jobs import lower_thread_priority
-from service_helpers import box_ply, register, wait_status
 
 
 @pytest.mark.skipif(not hasattr(os, "setpriority"), reason="thread priorities are set on Linux only")

@@ -9,7 +9,6 @@ import time
 import httpx
 import numpy as np
 import pytest
-
 from service_helpers import AUTH, LMO_DIR
 from test_server_process import CAN, DRILLER, VIEWS, _free_port, _pose, _start, _stop
 

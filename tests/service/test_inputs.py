@@ -10,11 +10,10 @@ import zlib
 import numpy as np
 import pytest
 from PIL import Image
-
 from service_helpers import png_bytes, sample_image
+
+from service.errors import ImageTooLarge, InvalidBBox, InvalidImage, InvalidInput, InvalidIntrinsics, InvalidMask
 from service.usecases import inputs
-from service.errors import ImageTooLarge, InvalidBBox, InvalidImage, InvalidIntrinsics, InvalidMask
-from service.errors import InvalidInput
 
 
 def _chunk(kind: bytes, payload: bytes) -> bytes:

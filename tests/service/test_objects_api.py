@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
+import io
 import threading
 
 import numpy as np
 import pytest
 from PIL import Image
-import io
-
 from service_helpers import AUTH, SMALL_VIEWS, box_ply, cylinder_ply, png_bytes, register, sample_image, wait_status
 from test_pose_api import assert_error
 

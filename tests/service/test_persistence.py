@@ -6,12 +6,12 @@ import json
 import sqlite3
 
 import numpy as np
+from service_helpers import AUTH, box_ply, cylinder_ply, png_bytes, register, sample_image, wait_status
+from test_pose_api import assert_error
 
 from service.engine.bank import load_bank, save_bank
 from service.store.db import SCHEMA_VERSION, Database
 from service.store.repository import INTERRUPTED_REASON, Repository
-from service_helpers import AUTH, box_ply, cylinder_ply, png_bytes, register, sample_image, wait_status
-from test_pose_api import assert_error
 
 QUERY = {"image": ("c.png", png_bytes(sample_image()))}
 

@@ -9,7 +9,6 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
-
 from service_helpers import AUTH, png_bytes, sample_image
 from test_inputs import png_header_only
 

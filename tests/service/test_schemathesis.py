@@ -18,10 +18,10 @@ import schemathesis
 from schemathesis.engine import Status, StopReason, events, from_schema
 from schemathesis.engine.statistic import Statistic
 from schemathesis.python import asgi as schemathesis_asgi
+from service_helpers import ADMIN_TOKEN, box_ply, cylinder_ply, make_settings, register, wait_status
 
 from service.app import create_app
 from service.config import REPO_ROOT
-from service_helpers import ADMIN_TOKEN, box_ply, cylinder_ply, make_settings, register, wait_status
 
 SEED = 20261217
 MAX_EXAMPLES = 180  # per operation and phase; about 2,400 cases in all with 4.32.5

@@ -14,9 +14,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from service_helpers import ADMIN_TOKEN, AUTH, LMO_DIR
 
 from service.config import REPO_ROOT
-from service_helpers import ADMIN_TOKEN, AUTH, LMO_DIR
 
 pytestmark = pytest.mark.slow
 

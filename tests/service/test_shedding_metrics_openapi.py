@@ -8,9 +8,10 @@ import sys
 import threading
 from pathlib import Path
 
-from service.config import REPO_ROOT
 from service_helpers import box_ply, png_bytes, register, sample_image, wait_status
 from test_pose_api import assert_error
+
+from service.config import REPO_ROOT
 
 QUERY = {"image": ("c.png", png_bytes(sample_image()))}
 

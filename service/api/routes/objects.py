@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, File, Form, UploadFile, status
 from fastapi.responses import Response
 from pydantic import WithJsonSchema
 
-from service.api.deps import AdminDep, RuntimeDep
-from service.usecases.objects import NAME_PATTERN, VIEWS_PATTERN
-from service.schemas import MALFORMED_BODY, ErrorResponse, ObjectCreated, ObjectInfo, ObjectList
+from service.api.deps import AdminDep, ObjectsDep
 from service.config import Settings
+from service.schemas import MALFORMED_BODY, ErrorResponse, ObjectCreated, ObjectInfo, ObjectList
 from service.store.files import MESH_EXTENSIONS
+from service.usecases.objects import NAME_PATTERN, VIEWS_PATTERN
 
 VIEWS_DESCRIPTION = ("viewpoint set, e.g. upper-2 or full-2; views × in-plane copies may not exceed "
                      f"max_templates_per_object ({Settings.model_fields['max_templates_per_object'].default:,} "
@@ -41,7 +41,7 @@ _MESH_PART_ENCODING = {
 }
 
 # The object a response names, for the stateful clients (and readers) of this document.
-_OBJECT_LINKS = {
+_OBJECT_LINKS: dict[str, dict[str, Any]] = {
     "get_object": {"operationId": "get_object", "description": "its build status"},
     "delete_object": {"operationId": "delete_object", "description": "stop serving it and delete it"},
     "get_template_image": {"operationId": "get_template_image", "description": "its first template image",
@@ -71,9 +71,9 @@ router = APIRouter(prefix="/objects", tags=["objects"], dependencies=[AdminDep],
              openapi_extra={"requestBody": {"content": {"multipart/form-data": {
                  "encoding": {"mesh": _MESH_PART_ENCODING}}}}})
 def register_object(
-    runtime: RuntimeDep,
+    objects: ObjectsDep,
     mesh: Annotated[UploadFile, File(description="PLY, OBJ, STL, GLB or GLTF; the extension picks the parser")],
-    # The runtime checks name and views (invalid_input) as the patterns say.
+    # ObjectService.register checks name and views (invalid_input) as the patterns say.
     name: Annotated[str, Form(min_length=1, max_length=200, description="not only white space",
                               json_schema_extra={"pattern": NAME_PATTERN})],
     units: Annotated[Literal["mm", "cm", "m"] | None, Form(description="file units; inferred if omitted")] = None,
@@ -82,32 +82,32 @@ def register_object(
                                      "description": VIEWS_DESCRIPTION})] = None,
     inplane_step_deg: Annotated[float | None, Form(gt=0, le=360, description="360 = no in-plane copies")] = None,
 ) -> ObjectCreated:
-    record = runtime.objects.register(filename=mesh.filename, stream=mesh.file, name=name, units=units, views=views,
+    record = objects.register(filename=mesh.filename, stream=mesh.file, name=name, units=units, views=views,
                                      inplane_step_deg=inplane_step_deg)
     return ObjectCreated(id=record.id, job=record.job_id, status=record.status)
 
 
 @router.get("", response_model=ObjectList, summary="All objects and their build status",
             responses={200: {"links": _links("$response.body#/objects/0/id")}})
-def list_objects(runtime: RuntimeDep) -> ObjectList:
-    return ObjectList(objects=[ObjectInfo.from_record(r) for r in runtime.objects.list()])
+def list_objects(objects: ObjectsDep) -> ObjectList:
+    return ObjectList(objects=[ObjectInfo.from_record(r) for r in objects.list()])
 
 
 @router.get("/{object_id}", response_model=ObjectInfo, summary="One object's build status",
             responses={404: {"model": ErrorResponse}})
-def get_object(runtime: RuntimeDep, object_id: str) -> ObjectInfo:
-    return ObjectInfo.from_record(runtime.objects.get(object_id))
+def get_object(objects: ObjectsDep, object_id: str) -> ObjectInfo:
+    return ObjectInfo.from_record(objects.get(object_id))
 
 
 @router.delete("/{object_id}", status_code=status.HTTP_204_NO_CONTENT, summary="Stop serving and delete",
                responses={404: {"model": ErrorResponse}})
-def delete_object(runtime: RuntimeDep, object_id: str) -> None:
-    runtime.objects.delete(object_id)
+def delete_object(objects: ObjectsDep, object_id: str) -> None:
+    objects.delete(object_id)
 
 
 @router.get("/{object_id}/templates/{index}.png", response_class=Response,
             summary="A rendered template image (the crop the bank embedded)",
             responses={200: {"content": {"image/png": {}}}, 404: {"model": ErrorResponse},
                        409: {"model": ErrorResponse}})
-def get_template_image(runtime: RuntimeDep, object_id: str, index: int) -> Response:
-    return Response(runtime.objects.template_png(object_id, index), media_type="image/png")
+def get_template_image(objects: ObjectsDep, object_id: str, index: int) -> Response:
+    return Response(objects.template_png(object_id, index), media_type="image/png")

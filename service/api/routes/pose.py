@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Request
 
-from service.api.deps import ApiKeyDep, RuntimeDep
+from service.api.deps import ApiKeyDep, PosesDep
 from service.api.pose_request import POSE_REQUEST_BODY, read_pose_request
 from service.schemas import MALFORMED_BODY, ErrorResponse, PoseResponse
 
 router = APIRouter(tags=["pose"])
 
-_ERRORS = {code: {"model": ErrorResponse} for code in (401, 403, 404, 409, 413, 415, 422, 503)}
+_ERRORS: dict[int | str, dict[str, Any]] = {code: {"model": ErrorResponse}
+                                           for code in (401, 403, 404, 409, 413, 415, 422, 503)}
 _ERRORS[400] = MALFORMED_BODY
 _ERRORS[401] = {"model": ErrorResponse, "description": "an API key is configured and X-API-Key is missing"}
 _ERRORS[403] = {"model": ErrorResponse, "description": "an API key is configured and X-API-Key is wrong"}
@@ -25,14 +28,14 @@ _ERRORS[422] = {"model": ErrorResponse,
 @router.post("/pose", response_model=PoseResponse, dependencies=[ApiKeyDep], responses=_ERRORS,
              summary="Orientation (and, with K and bbox, position) of the object in an image crop",
              openapi_extra={"requestBody": POSE_REQUEST_BODY, "security": [{}]})
-async def estimate_pose(runtime: RuntimeDep, request: Request) -> PoseResponse:
+async def estimate_pose(poses: PosesDep, request: Request) -> PoseResponse:
     # Admission first: an overloaded server refuses without parsing or decoding anything. It still reads the
     # upload off the socket: closing a connection with unread bytes makes the kernel send a reset, which a
     # client can see instead of the 503. (This did not remove the rare ReadError of benchmarks/load_test.py's
     # overload burst, whose cause is open: see the README.)
-    async with runtime.poses.admit(before_refusal=lambda: _discard_body(request)):
-        pose_request = await read_pose_request(request, runtime.settings)
-        return await runtime.poses.estimate_async(pose_request)
+    async with poses.admit(before_refusal=lambda: _discard_body(request)):
+        pose_request = await read_pose_request(request, poses.settings)
+        return await poses.estimate_async(pose_request)
 
 
 async def _discard_body(request: Request) -> None:
