@@ -6,8 +6,7 @@ import json
 import sqlite3
 
 import numpy as np
-from service_helpers import AUTH, box_ply, cylinder_ply, png_bytes, register, sample_image, wait_status
-from test_pose_api import assert_error
+from service_helpers import AUTH, assert_error, box_ply, cylinder_ply, png_bytes, register, sample_image, wait_status
 
 from service.engine.bank import load_bank, save_bank
 from service.store.db import SCHEMA_VERSION, Database

@@ -9,8 +9,7 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
-from service_helpers import AUTH, png_bytes, sample_image
-from test_inputs import png_header_only
+from service_helpers import AUTH, assert_error, png_bytes, png_header_only, sample_image
 
 K_FLAT = [500.0, 0.0, 64.0, 0.0, 500.0, 48.0, 0.0, 0.0, 1.0]
 
@@ -21,16 +20,6 @@ def assert_rotation(rotation: dict) -> None:
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-5) and np.isclose(np.linalg.det(R), 1.0, atol=1e-5)
     q = np.array(rotation["quaternion"])
     assert q.shape == (4,) and np.isclose(np.linalg.norm(q), 1.0, atol=1e-5) and q[0] >= 0
-
-
-def assert_error(response, status: int, code: str | None = None) -> dict:
-    assert response.status_code == status, response.text
-    body = response.json()
-    assert set(body) == {"error"} and set(body["error"]) == {"code", "message"}, body
-    assert body["error"]["message"]
-    if code is not None:
-        assert body["error"]["code"] == code, body
-    return body["error"]
 
 
 def test_multipart_crop(served):

@@ -19,7 +19,7 @@ from service.engine.mesh import load_mesh
 from service.engine.render import DEFAULT_RIG, LightRig, Renderer, RenderWorker, active_backend, clip_planes
 from service.errors import RenderError
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+REPO_ROOT = Path(__file__).resolve().parents[3]
 F = 500.0
 WIDTH, HEIGHT = 320, 240  # not square, so a transposed image would show
 K = np.array([[F, 0.0, 160.0], [0.0, F, 120.0], [0.0, 0.0, 1.0]])

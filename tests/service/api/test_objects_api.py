@@ -8,8 +8,17 @@ import threading
 import numpy as np
 import pytest
 from PIL import Image
-from service_helpers import AUTH, SMALL_VIEWS, box_ply, cylinder_ply, png_bytes, register, sample_image, wait_status
-from test_pose_api import assert_error
+from service_helpers import (
+    AUTH,
+    SMALL_VIEWS,
+    assert_error,
+    box_ply,
+    cylinder_ply,
+    png_bytes,
+    register,
+    sample_image,
+    wait_status,
+)
 
 
 def test_admin_auth(app_factory):

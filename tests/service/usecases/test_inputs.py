@@ -4,26 +4,14 @@ from __future__ import annotations
 
 import io
 import math
-import struct
-import zlib
 
 import numpy as np
 import pytest
 from PIL import Image
-from service_helpers import png_bytes, sample_image
+from service_helpers import png_bytes, png_header_only, sample_image
 
 from service.errors import ImageTooLarge, InvalidBBox, InvalidImage, InvalidInput, InvalidIntrinsics, InvalidMask
 from service.usecases import inputs
-
-
-def _chunk(kind: bytes, payload: bytes) -> bytes:
-    return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
-
-
-def png_header_only(width: int, height: int) -> bytes:
-    """A PNG claiming width×height with only a few bytes of pixel data: header readable, undecodable."""
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", zlib.compress(b"\0" * 16))
 
 
 def test_decode_png_and_jpeg_to_rgb_uint8():

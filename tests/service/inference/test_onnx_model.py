@@ -16,7 +16,7 @@ from service.engine.checks import ShapeError
 from service.errors import ModelError
 from service.inference.onnx_model import FeatureModel, hash_files
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+REPO_ROOT = Path(__file__).resolve().parents[3]
 
 
 def images(n: int, size: int = 32, seed: int = 0) -> np.ndarray:

@@ -8,8 +8,7 @@ import sys
 import threading
 from pathlib import Path
 
-from service_helpers import box_ply, png_bytes, register, sample_image, wait_status
-from test_pose_api import assert_error
+from service_helpers import assert_error, box_ply, png_bytes, register, sample_image, wait_status
 
 from service.config import REPO_ROOT
 
