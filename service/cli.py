@@ -13,6 +13,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("service.commands.render", "render templates of a mesh to PNGs + templates.json"),
     "register": ("service.commands.register", "register a mesh with a running service"),
     "pose": ("service.commands.pose", "ask a running service for the pose in an image"),
+    "openapi": ("service.commands.openapi", "write openapi.yaml from the app (--check: fail if it drifted)"),
     "export": ("model_export.export", "export a backbone + aggregator to ONNX (needs the export extra)"),
     "params": ("model_export.params", "print aggregator parameter counts (needs the export extra)"),
     "train": ("model_export.train", "train an aggregator on synthetic renders (needs the train extra)"),

@@ -98,9 +98,9 @@ def test_readyz_is_503_until_banks_are_loaded(app_factory, tmp_path, monkeypatch
 
 
 def test_openapi_yaml_is_up_to_date():
-    result = subprocess.run([sys.executable, str(REPO_ROOT / "scripts" / "gen_openapi.py"), "--check"],
+    result = subprocess.run([sys.executable, "-m", "service.cli", "openapi", "--check"], cwd=REPO_ROOT,
                             capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr + "\n(regenerate: python scripts/gen_openapi.py)"
+    assert result.returncode == 0, result.stderr + "\n(regenerate: posebank openapi)"
 
 
 def test_operation_ids_are_stable():
