@@ -173,6 +173,7 @@ def expected_identity(config: EvalConfig) -> dict:
         "min_visib": config.min_visib,
         "limit": config.limit,
         "jitter": config.jitter if config.protocol == "bbox" else None,
+        "box": config.box if config.protocol == "bbox" else None,
         "class_from": str(config.class_from) if config.class_from else None,
         "seed": config.seed,
         "engine_settings": engine_settings_record(settings),
@@ -190,6 +191,7 @@ def report_identity(report: dict) -> dict:
         "min_visib": report.get("min_visib"),
         "limit": report.get("limit"),
         "jitter": report.get("jitter"),
+        "box": report.get("box", "obj" if report.get("protocol") == "bbox" else None),
         "class_from": report.get("class_from"),
         "seed": report.get("seed"),
         "engine_settings": report.get("engine_settings"),
@@ -231,6 +233,7 @@ class EvalConfig:
     min_visib: float = 0.5
     limit: int | None = None
     jitter: float = 0.0
+    box: str = "obj"
     views: str | None = None
     inplane_step_deg: float | None = None
     seed: int = 0
@@ -276,6 +279,8 @@ def evaluate(config: EvalConfig, worker=None) -> dict:
 
     if config.protocol not in PROTOCOLS:
         raise InvalidInput(f"protocol must be one of {PROTOCOLS}, got {config.protocol!r}")
+    if config.box not in BOX_KINDS:
+        raise InvalidInput(f"box must be one of {BOX_KINDS}, got {config.box!r}")
     started = time.perf_counter()
     dataset = Path(config.dataset)
     models_info = bop.load_models_info(dataset)
@@ -308,6 +313,7 @@ def evaluate(config: EvalConfig, worker=None) -> dict:
     if not instances:
         raise InvalidInput(f"no GT instance of objects {objects} with visib_fract >= {config.min_visib} in {dataset}")
     symmetries = {o: symmetry_rotations(models_info[o]) for o in objects}
+    shapes = {o: ObjectShape.from_bop(dataset, o, models_info[o]) for o in objects} if config.protocol == "bbox" else {}
     template_R = {o: engine_bank_rotations[str(o)] for o in objects}
     given_class = classes_from_report(config.class_from, instances, config.protocol) if config.class_from else {}
     rng = np.random.default_rng(config.seed)
@@ -320,11 +326,13 @@ def evaluate(config: EvalConfig, worker=None) -> dict:
             image_cache[inst.rgb_path] = bop.read_rgb(inst.rgb_path)
         image = image_cache[inst.rgb_path]
         records.append(_score_query(engine, inst, image, config, symmetries, rng, template_R[inst.obj_id],
-                                    given_class.get(inst.key)))
+                                    given_class.get(inst.key), shapes.get(inst.obj_id)))
         if (number + 1) % 100 == 0:
             logger.info("%s/%s: %d/%d queries", model.name, config.protocol, number + 1, len(instances))
     query_s = time.perf_counter() - query_started
     report = _report(config, model, spec, settings, objects, banks, records, banks_s, query_s)
+    if shapes:
+        report["translation"] = _clean(translation_summary(records, objects, shapes))
     report["total_s"] = round(time.perf_counter() - started, 2)
     return report
 
@@ -342,7 +350,8 @@ def classes_from_report(path: Path, instances: list, protocol: str) -> dict[str,
 
 
 def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalConfig, symmetries: dict,
-                 rng: np.random.Generator, gt_object_R: np.ndarray, given_class: int | None = None) -> dict:
+                 rng: np.random.Generator, gt_object_R: np.ndarray, given_class: int | None = None,
+                 shape: ObjectShape | None = None) -> dict:
     """One GT instance → the engine's top-1 answer and its error (degrees) under the protocol.
 
     ``given_class``: search only this object's templates (the class another model predicted).
@@ -355,7 +364,7 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
     record = {"key": inst.key, "obj_id": inst.obj_id, "visib_fract": round(inst.visib_fract, 4)}
     restrict = None if given_class is None else [str(given_class)]
     if config.protocol == "bbox":
-        box = jitter_box(inst.bbox_obj, config.jitter, rng)
+        box = jitter_box(inst.bbox_obj if config.box == "obj" else inst.bbox_visib, config.jitter, rng)
         t1 = time.perf_counter()
         estimate = engine.estimate(image, bbox=box, K=inst.K, object_ids=restrict)
         t2 = time.perf_counter()
@@ -370,6 +379,11 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
         if int(best.object_id) == inst.obj_id:  # the answer's template pose before refinement
             record["template_error_deg"] = rotation_error_deg(R_align.T @ gt_object_R[best.template_index],
                                                               inst.R_m2c, sym)
+        if best.translation_mm is not None and shape is not None:
+            t_est = np.asarray(best.translation_mm, dtype=np.float64)
+            record["translation_error_mm"] = round(float(np.linalg.norm(t_est - inst.t_m2c_mm)), 2)
+            if int(best.object_id) == inst.obj_id:
+                record["add_mm"] = round(shape.add(best.R_m2c, t_est, inst.R_m2c, inst.t_m2c_mm), 2)
     else:
         crop = gt_pose_crop(image, inst.K, inst.R_m2c, inst.t_m2c_mm, engine.model.input_size, PAPER_BOX_MM)
         t1 = time.perf_counter()
@@ -390,6 +404,59 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
         if key in record:
             record[key] = round(float(record[key]), 4)
     return record
+
+
+BOX_KINDS = ("obj", "visib")  # BOP bbox_obj (the amodal silhouette box) or bbox_visib (what a detector aims at)
+ADD_RECALL_FRACTION = 0.1  # ADD(-S) below this fraction of the diameter counts as correct (BOP's ADD-0.1d)
+ADD_POINTS = 1000  # model points sampled for ADD(-S)
+
+
+@dataclass(frozen=True)
+class ObjectShape:
+    """What the translation metrics need of an object: sampled model points (mm), diameter, symmetry."""
+
+    points_mm: np.ndarray
+    diameter_mm: float
+    symmetric: bool
+
+    @classmethod
+    def from_bop(cls, dataset: Path, obj_id: int, info: dict, count: int = ADD_POINTS) -> "ObjectShape":
+        import trimesh
+
+        vertices = np.asarray(trimesh.load(bop.mesh_path(dataset, obj_id), process=False).vertices, np.float64)
+        chosen = np.random.default_rng(obj_id).choice(len(vertices), min(count, len(vertices)), replace=False)
+        symmetric = bool(info.get("symmetries_discrete") or info.get("symmetries_continuous"))
+        return cls(vertices[np.sort(chosen)], float(info["diameter"]), symmetric)
+
+    def add(self, R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> float:
+        """ADD (mean distance of corresponding model points) or, for a symmetric object, ADD-S (mean distance
+        to the closest GT-posed point), in mm."""
+        est = self.points_mm @ np.asarray(R_est, np.float64).T + np.asarray(t_est, np.float64).reshape(3)
+        gt = self.points_mm @ np.asarray(R_gt, np.float64).T + np.asarray(t_gt, np.float64).reshape(3)
+        if not self.symmetric:
+            return float(np.linalg.norm(est - gt, axis=1).mean())
+        squared = (est ** 2).sum(1)[:, None] + (gt ** 2).sum(1)[None, :] - 2 * est @ gt.T
+        return float(np.sqrt(np.maximum(squared.min(axis=1), 0.0)).mean())
+
+
+def translation_summary(records: list[dict], objects: list[int], shapes: dict[int, ObjectShape]) -> dict:
+    """Median translation error (mm and % of the diameter, right-class answers) and ADD(-S) recall at 0.1 d
+    (class-and-pose: a wrong class counts as a miss), overall and per object."""
+
+    def summary(rows: list[dict]) -> dict:
+        right = [r for r in rows if r["pred_obj"] == r["obj_id"] and "translation_error_mm" in r]
+        if not rows or not right:
+            return {"n": len(rows), "median_mm": None, "median_pct_diameter": None, "add_recall_01d": None}
+        pct = [100 * r["translation_error_mm"] / shapes[r["obj_id"]].diameter_mm for r in right]
+        hits = [r for r in right if r.get("add_mm", np.inf) < ADD_RECALL_FRACTION * shapes[r["obj_id"]].diameter_mm]
+        return {"n": len(rows), "median_mm": float(np.median([r["translation_error_mm"] for r in right])),
+                "median_pct_diameter": float(np.median(pct)), "add_recall_01d": 100.0 * len(hits) / len(rows)}
+
+    out = summary(records)
+    out["per_object"] = {str(o): summary([r for r in records if r["obj_id"] == o]) for o in objects}
+    out["note"] = ("translation of the box-based estimate (template distance scaled by the box, off-axis "
+                   "corrected with K); median over right-class answers; ADD-S for objects with symmetries")
+    return out
 
 
 def _nan_to_none(value):
@@ -467,6 +534,7 @@ def _report(config: EvalConfig, model, spec: TemplateSpec, settings: Settings, o
         "min_visib": config.min_visib,
         "limit": config.limit,
         "jitter": config.jitter if config.protocol == "bbox" else None,
+        "box": config.box if config.protocol == "bbox" else None,
         "class_from": str(config.class_from) if config.class_from else None,
         "seed": config.seed,
         "spec": spec.to_dict(),
@@ -507,6 +575,8 @@ def _fmt(value, digits: int = 1) -> str:
 def markdown_table(report: dict) -> str:
     """Per-object and overall results of one report as a markdown table."""
     error_name = "3-DoF error" if report["protocol"] == "bbox" else "viewpoint error"
+    if report["protocol"] == "bbox":
+        error_name += f", box `{report.get('box') or 'obj'}`, jitter {report.get('jitter') or 0:g}"
     lines = [
         f"**{report['model']['name']}**, protocol `{report['protocol']}` ({error_name}), "
         f"{report['n_queries']} queries, templates {report['spec']['views']} × in-plane step "
@@ -521,6 +591,11 @@ def markdown_table(report: dict) -> str:
                      f"{_fmt(s['pose_acc_given_class'])} | {_fmt(s['median_error_deg'])}° |")
     lines.append(f"| **all** | {report['n_queries']} | {_fmt(report['class_accuracy'])} | **{_fmt(report['acc15'])}** | "
                  f"{_fmt(report['pose_acc15_given_class'])} | {_fmt(report['median_error_deg'])}° |")
+    translation = report.get("translation")
+    if translation and translation.get("median_mm") is not None:
+        lines += ["", f"translation (right class): median {translation['median_mm']:.1f} mm "
+                      f"({translation['median_pct_diameter']:.1f} % of the diameter); ADD(-S) < 0.1 d: "
+                      f"{translation['add_recall_01d']:.1f} % of all queries"]
     timing = report["timing"]
     lines += ["", f"per query {timing['per_query_ms_mean']:.1f} ms (mean), banks {timing['banks_s']:.1f} s, "
                   f"queries {timing['queries_s']:.1f} s"]
@@ -577,6 +652,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jitter", type=float, default=0.0,
                         help="bbox protocol: detector-like box noise, centre shift and size change up to this "
                              "fraction of the box (seeded)")
+    parser.add_argument("--box", choices=BOX_KINDS, default="obj",
+                        help="bbox protocol: the GT box the crop starts from, BOP bbox_obj (the whole silhouette, "
+                             "default) or bbox_visib (its visible part, what a detector reports); the detector "
+                             "protocol is --box visib --jitter 0.1")
     parser.add_argument("--views", default=None, help="template views, upper-L | full-L (default: the protocol's)")
     parser.add_argument("--inplane-step", type=float, default=None,
                         help="in-plane copies every this many degrees (default: the protocol's; 360 = none)")
@@ -596,7 +675,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
     return EvalConfig(dataset=args.dataset, model_dir=args.model, protocol=args.protocol, objects=args.objects,
-                      min_visib=args.min_visib, limit=args.limit, jitter=args.jitter, views=args.views,
+                      min_visib=args.min_visib, limit=args.limit, jitter=args.jitter, box=args.box, views=args.views,
                       inplane_step_deg=args.inplane_step, seed=args.seed,
                       cache_dir=None if args.no_cache else args.cache_dir, rebuild_banks=args.rebuild_banks,
                       shortlist=args.shortlist, keep_queries=not args.no_queries, class_from=args.class_from)

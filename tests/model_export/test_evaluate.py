@@ -3,6 +3,7 @@ end to end through the service engine with a small template set, the bank cache,
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -15,6 +16,7 @@ from model_export import bop
 from model_export.evaluate import (
     bank_cache_path,
     engine_settings,
+    expected_identity,
     jitter_box,
     markdown_table,
     select_evenly,
@@ -189,6 +191,19 @@ def test_bbox_protocol_small_real_evaluation_meets_the_measured_floor_and_reruns
     assert [q["error_deg"] for q in rerun["queries"]] == [q["error_deg"] for q in report["queries"]]
     assert rerun["acc15"] == report["acc15"]
 
+    # translation from the box-based estimate (K is given), and the detector protocol: the visible box with
+    # seeded 10 % jitter, on the same cached banks and queries
+    assert report["box"] == "obj" and report["translation"]["median_mm"] > 0
+    assert 0 <= report["translation"]["add_recall_01d"] <= 100
+    assert all("translation_error_mm" in q for q in report["queries"])
+    detector = _run_eval(tmp_path, "detector", "--protocol", "bbox", "--views", "full-0", "--inplane-step", "45",
+                         "--box", "visib", "--jitter", "0.1")
+    assert all(b["cached"] for b in detector["banks"].values())
+    assert detector["box"] == "visib" and detector["jitter"] == 0.1
+    assert [q["key"] for q in detector["queries"]] == [q["key"] for q in report["queries"]]
+    assert [q["error_deg"] for q in detector["queries"]] != [q["error_deg"] for q in report["queries"]]
+    assert "box `visib`, jitter 0.1" in capsys.readouterr().out
+
     # --class-from: each query's class comes from another report, and only that object's templates are searched.
     # Relabel every query as object 8: every answer must then be object 8, and queries of 8 that were already
     # classified 8 keep their best template (the cascade ranks each object's templates on their own; the
@@ -235,3 +250,37 @@ def test_paper_protocol_small_real_evaluation_meets_the_measured_floor(tmp_path)
     assert report["engine_settings"]["crop_margin"] == 1.0
     assert report["class_accuracy"] >= PAPER_FLOOR["class_accuracy"], report["class_accuracy"]
     assert report["acc15"] >= PAPER_FLOOR["acc15"], report["acc15"]
+
+
+def test_add_and_add_s_of_a_pose_error():
+    from model_export.evaluate import ObjectShape, translation_summary
+
+    points = np.array([[50.0, 0, 0], [-50.0, 0, 0], [0, 20.0, 0], [0, -20.0, 0], [0, 0, 10.0], [0, 0, -10.0]])
+    R = np.eye(3)
+    t = np.array([0.0, 0.0, 500.0])
+    flip = np.diag([-1.0, -1.0, 1.0])  # 180° about z maps this point set onto itself
+    plain, symmetric = ObjectShape(points, 100.0, False), ObjectShape(points, 100.0, True)
+    assert plain.add(R, t, R, t) == 0.0
+    assert plain.add(R, t + [3.0, 4.0, 0.0], R, t) == pytest.approx(5.0)
+    assert plain.add(flip, t, R, t) > 30  # ADD counts the flip as an error ...
+    assert symmetric.add(flip, t, R, t) == pytest.approx(0.0, abs=1e-6)  # ... ADD-S does not
+    records = [{"obj_id": 1, "pred_obj": 1, "translation_error_mm": 5.0, "add_mm": 5.0},
+               {"obj_id": 1, "pred_obj": 1, "translation_error_mm": 30.0, "add_mm": 30.0},
+               {"obj_id": 1, "pred_obj": 2, "translation_error_mm": 1.0}]  # wrong class: a miss, not in the median
+    summary = translation_summary(records, [1], {1: plain})
+    assert summary["median_mm"] == pytest.approx(17.5) and summary["median_pct_diameter"] == pytest.approx(17.5)
+    assert summary["add_recall_01d"] == pytest.approx(100 / 3)  # 5 mm < 0.1 · 100 mm; 30 mm is not
+
+
+def test_box_option_reaches_the_config_and_the_identity():
+    from model_export.evaluate import add_arguments, config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--dataset", str(LMO), "--model", str(BASELINE_MODEL), "--out", "x.json",
+                              "--box", "visib", "--jitter", "0.1"])
+    config = config_from_args(args)
+    assert (config.box, config.jitter) == ("visib", 0.1)
+    assert expected_identity(config)["box"] == "visib"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--dataset", "d", "--model", "m", "--out", "x", "--box", "amodal"])
