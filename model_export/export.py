@@ -102,7 +102,7 @@ def _prune_backbone(path: Path, keep: list[str]) -> None:
     """Drop the backbone outputs the aggregator never reads, and every node only they needed.
 
     The 'none' aggregator reads one stride-16 map; without this the stride-32 stages would still run on
-    every image (measured on effnet-lite0: see the README's model table)."""
+    every image (measured on effnet-lite0: docs/results.md)."""
     import onnx
     from onnx.utils import Extractor
 

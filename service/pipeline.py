@@ -94,8 +94,8 @@ class PoseEstimate:
 @dataclass(frozen=True)
 class ServedTemplates:
     """What the engine keeps of a served bank: each template's pose, view, in-plane angle and box, and the
-    render facts translation needs. Its descriptors live in the index once prepared; the dense float16 grid
-    they came from is 2.4 times the size of their masked rows there, and nothing reads it again.
+    render facts translation needs. Its descriptors live in the index once prepared (only the masked rows); the
+    dense float16 grid they came from is larger, and nothing reads it again, so it is not kept.
 
     Attributes: as ``TemplateBank``'s of the same names.
     """
@@ -196,7 +196,7 @@ class PoseEngine:
 
         The three overlap: views are rendered ``RENDER_CHUNK_VIEWS`` at a time a chunk ahead, and each view's
         in-plane crops are cut while the previous view is embedded (``prefetch_next``). The descriptors are the
-        same as built one stage after the other (the README has the times).
+        same as built one stage after the other (benchmarks/bench_bank_build.py times it).
 
         Args:
             mesh: a loaded ``service.engine.mesh.Mesh`` (mm, centred).
