@@ -21,7 +21,7 @@ import numpy as np
 from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from load_test import LMO, REPO_ROOT, TOKEN, free_port, query_request, start_server  # noqa: E402
+from load_test import LMO, REPO_ROOT, TOKEN, free_port, proc_status_kb, query_request, start_server  # noqa: E402
 
 
 def png(array: np.ndarray) -> bytes:
@@ -32,13 +32,6 @@ def png(array: np.ndarray) -> bytes:
 
 def noise(height: int, width: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 256, (height, width, 3), dtype=np.uint8)
-
-
-def proc_kb(pid: int, key: str) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith(key + ":"):
-            return int(line.split()[1])
-    raise KeyError(key)
 
 
 def cases() -> list[tuple[str, dict, dict]]:
@@ -83,15 +76,15 @@ def main(argv: list[str] | None = None) -> int:
             for _, files, data in measured[:2]:  # warm-up: arenas, ORT buffers, numba
                 for _ in range(3):
                     client.post("/pose", files=files, data=data).raise_for_status()
-            print(f"server RSS after warm-up: {proc_kb(server.pid, 'VmRSS') / 1024:.0f} MB")
+            print(f"server RSS after warm-up: {proc_status_kb(server.pid, 'VmRSS') / 1024:.0f} MB")
             print(f"{'request':48s} {'status':>6s} {'peak above RSS before (MB)':>27s}")
             for name, files, data in measured:
                 peaks, status = [], None
                 for _ in range(args.repeats):
                     Path(f"/proc/{server.pid}/clear_refs").write_text("5")  # VmHWM := VmRSS
-                    before = proc_kb(server.pid, "VmRSS")
+                    before = proc_status_kb(server.pid, "VmRSS")
                     status = client.post("/pose", files=files, data=data).status_code
-                    peaks.append(proc_kb(server.pid, "VmHWM") - before)
+                    peaks.append(proc_status_kb(server.pid, "VmHWM") - before)
                 print(f"{name:48s} {status:>6d} {max(peaks) / 1024:>27.1f}", flush=True)
     finally:
         server.terminate()

@@ -63,13 +63,17 @@ def objects_to_register() -> dict[str, tuple[str, bytes]]:
     return meshes
 
 
-def rss_mb(pid: int | None) -> float | None:
-    if pid is None:
-        return None
+def proc_status_kb(pid: int, key: str) -> int | None:
+    """A kB field of /proc/PID/status (VmRSS: resident now, VmHWM: peak resident), None if absent."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
+        if line.startswith(key + ":"):
+            return int(line.split()[1])
     return None
+
+
+def rss_mb(pid: int | None) -> float | None:
+    kb = None if pid is None else proc_status_kb(pid, "VmRSS")
+    return None if kb is None else kb / 1024
 
 
 def free_port() -> int:

@@ -72,22 +72,31 @@ def view_rotations(view_dirs: np.ndarray) -> np.ndarray:
     return look_at_R_m2c(view_dirs)
 
 
-def inplane_angles(step_deg: float) -> np.ndarray:
-    """In-plane image rotations 0, step, 2·step, … < 360 (degrees); a step of 360 means none."""
+_INPLANE_STOP_DEG = 360.0 - 1e-9  # angles stop short of 360, which is 0 again
+
+
+def _checked_step(step_deg: float) -> float:
     if not 0 < step_deg <= 360:
         raise InvalidInput(f"in-plane step must be in (0, 360] degrees, got {step_deg}")
-    return np.arange(0.0, 360.0 - 1e-9, step_deg)
+    return float(step_deg)
+
+
+def inplane_count(step_deg: float) -> int:
+    """len(inplane_angles(step_deg)), computed without making the angles: a request's step of 1e-9° must be
+    refused by the template limit, not allocated (capped at 2⁶², past any limit)."""
+    ratio = _INPLANE_STOP_DEG / _checked_step(step_deg)  # inf for a subnormal step
+    return math.ceil(ratio) if ratio < 2.0**62 else 2**62  # as np.arange counts
+
+
+def inplane_angles(step_deg: float) -> np.ndarray:
+    """In-plane image rotations 0, step, 2·step, … < 360 (degrees); a step of 360 means none."""
+    return np.arange(0.0, _INPLANE_STOP_DEG, _checked_step(step_deg))
 
 
 def count_templates(views: str, inplane_step_deg: float) -> int:
-    """Templates a viewpoint set and in-plane step make (views × in-plane copies), without rendering any
-    and without making the angles: a request's step of 1e-9° must be refused, not allocated."""
+    """Templates a viewpoint set and in-plane step make (views × in-plane copies), without rendering any."""
     hemisphere, level = parse_views(views)
-    if not 0 < inplane_step_deg <= 360:
-        raise InvalidInput(f"in-plane step must be in (0, 360] degrees, got {inplane_step_deg}")
-    ratio = (360.0 - 1e-9) / inplane_step_deg  # inf for a subnormal step
-    inplane = math.ceil(ratio) if ratio < 2.0**62 else 2**62  # len(inplane_angles(step)), as np.arange counts
-    return len(view_directions(level, hemisphere)) * inplane
+    return len(view_directions(level, hemisphere)) * inplane_count(inplane_step_deg)
 
 
 def template_rotations(view_R_m2c: np.ndarray, angles_deg: np.ndarray) -> np.ndarray:

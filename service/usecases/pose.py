@@ -135,7 +135,7 @@ class PoseService:
         if not estimate.candidates:
             raise NoObjects("no candidate matched")
         candidates = [_candidate(c) for c in estimate.candidates]
-        return PoseResponse(**candidates[0].model_dump(), candidates=candidates,
+        return PoseResponse(**dict(candidates[0]), candidates=candidates,
                             model=ModelInfo(**self.engine.model_info), timing_ms=timing)
 
 
