@@ -19,6 +19,7 @@ from typing import TypeVar, cast
 import numpy as np
 
 from service.config import Settings
+from service.engine.alignment import aligned_square, best_warp, warp_grid
 from service.engine.bank import TemplateBank
 from service.engine.crop import mask_to_grid, square_crop, validate_box
 from service.engine.geometry import (
@@ -131,6 +132,8 @@ class PoseEngine:
         self._served: dict[str, _Served] = {}
         self._order: list[str] = []
         self._index = BankIndex.build([])
+        s = self.settings
+        self._warps = warp_grid(s.align_max_shift_cells, s.align_shift_steps, s.align_max_scale, s.align_scale_steps)
 
     # ---------------------------------------------------------------- registry
     @property
@@ -304,9 +307,29 @@ class PoseEngine:
         query = self.model.embed(crop[None])[0]
         t2 = time.perf_counter()
         index = self._index
-        matches = match(query, index, max(top_k, self.settings.refine_candidates), object_ids,
-                        self.settings.match_threshold, self.settings.shortlist, self.settings.exact_per_object,
-                        self.settings.exact_objects)
+        matches = self._match(query, index, top_k, object_ids)
+        t3 = time.perf_counter()
+        features_s, match_s, align_s = t2 - t1, t3 - t2, 0.0
+        for _ in range(self.settings.align_passes):
+            # Re-crop where the best template says the object is, then embed and match that crop afresh.
+            align_started = time.perf_counter()
+            best = matches[0]
+            first, last = index.masked.offsets[best.row], index.masked.offsets[best.row + 1]
+            warp = best_warp(query, index.masked.values[first:last], index.masked.locations[first:last],
+                             *self._warps, self.settings.match_threshold)
+            if warp.scale == 1.0 and not warp.shift.any():
+                break
+            square = aligned_square(crop_box.x0, crop_box.y0, crop_box.side, self.model.grid, warp)
+            crop, crop_box = square_crop(image, square, self.model.input_size, 1.0)
+            box = np.array([*(crop_box.centre - crop_box.side / self.settings.crop_margin / 2),
+                            crop_box.side / self.settings.crop_margin, crop_box.side / self.settings.crop_margin])
+            embed_started = time.perf_counter()
+            query = self.model.embed(crop[None])[0]
+            match_started = time.perf_counter()
+            matches = self._match(query, index, top_k, object_ids)
+            align_s += embed_started - align_started
+            features_s += match_started - embed_started
+            match_s += time.perf_counter() - match_started
         t3 = time.perf_counter()
         R_align = ray_alignment_rotation(K, crop_box.centre) if K is not None else None
         candidates = []
@@ -318,9 +341,14 @@ class PoseEngine:
             R_crop = self._refined_rotation(m, matches, served.templates)
             candidates.append(self._candidate(entry.object_id, served, m.template_index, m.score, box, K, R_align,
                                               R_crop))
-        timings.update(crop=(t1 - t0) * 1e3, features=(t2 - t1) * 1e3, match=(t3 - t2) * 1e3,
+        timings.update(crop=(t1 - t0) * 1e3, features=features_s * 1e3, match=match_s * 1e3, align=align_s * 1e3,
                        pose=(time.perf_counter() - t3) * 1e3)
         return PoseEstimate(candidates, {k: round(v, 3) for k, v in timings.items()})
+
+    def _match(self, query: np.ndarray, index: BankIndex, top_k: int, object_ids: list[str] | None) -> list:
+        s = self.settings
+        return match(query, index, max(top_k, s.refine_candidates), object_ids, s.match_threshold, s.shortlist,
+                     s.exact_per_object, s.exact_objects)
 
     def _refined_rotation(self, m, matches: list, bank: ServedTemplates) -> np.ndarray:
         """Crop-frame rotation of match ``m``: its template's pose moved towards the poses of the other

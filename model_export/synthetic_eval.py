@@ -1,0 +1,199 @@
+"""Engine-level validation on synthetic renders of held-out training objects (never LM-O).
+
+``posebank eval`` measures on real LM-O images; settings must not be chosen there. This module gives the
+same protocols on images nobody evaluates on: the validation objects of ``model_export.data``'s split (never
+trained on), each registered through ``PoseEngine.build_bank`` like a user's mesh, and full query images
+rendered at a random pose, distance and position under a random light rig with perturbed colours, composited
+on a random background, partly covered by random occluders and jittered photometrically (the training
+augmentations of ``model_export.data``). Each query then goes through ``PoseEngine.estimate`` with K and a
+box: the amodal silhouette box (``obj``) or the visible one (``visib``, the silhouette minus occluders),
+optionally jittered like a detector (``evaluate.jitter_box``, seeded). The error is the geodesic angle of
+the full camera-frame rotation (no symmetry handling: the same for every variant compared).
+
+Banks and queries are cached under ``cache/synthetic`` so that variants of the engine's settings are compared
+on identical inputs. Usage (prints one table row per protocol)::
+
+    python -m model_export.synthetic_eval --queries 60 [--set align_passes=0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from model_export.data import (
+    BackgroundSource,
+    DataConfig,
+    add_occluders,
+    load_training_mesh,
+    perturbed_appearance,
+    photometric_jitter,
+    random_light_rig,
+    relight,
+    sample_query_cameras,
+    split_objects,
+    training_object_sources,
+)
+from model_export.evaluate import jitter_box
+from service.config import Settings
+from service.engine.bank import load_bank, save_bank
+from service.engine.crop import mask_bbox
+from service.engine.geometry import geodesic_deg
+from service.engine.templates import TemplateSpec
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_CACHE = Path("cache/synthetic")
+IMAGE_SIZE = 480
+PROTOCOLS = {"bbox": ("obj", 0.0), "visib": ("visib", 0.0), "detector": ("visib", 0.1)}
+
+
+@dataclass
+class SyntheticQueries:
+    """One object's rendered queries: images (N, S, S, 3) uint8, K (3, 3), GT R (N, 3, 3) and t (N, 3) mm,
+    amodal and visible silhouette boxes (N, 4)."""
+
+    images: np.ndarray
+    K: np.ndarray
+    R_m2c: np.ndarray
+    t_m2c_mm: np.ndarray
+    boxes_obj: np.ndarray
+    boxes_visib: np.ndarray
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, **self.__dict__)
+
+    @classmethod
+    def load(cls, path: Path) -> "SyntheticQueries":
+        with np.load(path) as data:
+            return cls(**{key: data[key] for key in data.files})
+
+
+def render_queries(mesh, count: int, seed: int, worker, backgrounds: BackgroundSource,
+                   size: int = IMAGE_SIZE) -> SyntheticQueries:
+    """``count`` full query images of ``mesh`` (see the module docstring); deterministic for a seed."""
+    rng = np.random.default_rng(seed)
+    cameras = sample_query_cameras(count, mesh.diameter_mm, size, rng)
+    query_mesh = perturbed_appearance(mesh, rng)
+    lights = [random_light_rig(rng) for _ in range(count)]
+    renders = worker.render_views(query_mesh, cameras.R_m2c, cameras.t_m2c_mm, cameras.K, size, size, lights=lights)
+    images, boxes_obj, boxes_visib = [], [], []
+    for render in renders:
+        mask = render.mask
+        lit = relight(render.rgb, mask, rng)
+        background = backgrounds.sample(size, rng).astype(np.float32)
+        image = np.where(mask[..., None], lit, background).astype(np.uint8)
+        before = image.copy()
+        if rng.random() < 0.6:
+            add_occluders(image, mask, rng, backgrounds)
+        visible = mask & np.all(image == before, axis=-1)
+        images.append(photometric_jitter(image, rng))
+        boxes_obj.append(mask_bbox(mask))
+        boxes_visib.append(mask_bbox(visible if visible.any() else mask))
+    return SyntheticQueries(np.stack(images), cameras.K, cameras.R_m2c, cameras.t_m2c_mm,
+                            np.array(boxes_obj, np.float64), np.array(boxes_visib, np.float64))
+
+
+def _key(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects: int = 4,
+            backend: str = "egl") -> dict[str, SyntheticQueries]:
+    """Register the validation objects' banks in ``engine`` and return their queries (both cached)."""
+    config = DataConfig()
+    _, val = split_objects(training_object_sources(config.objects, config.seed), val_objects, config.seed)
+    worker = None
+    backgrounds = BackgroundSource()
+    queries = {}
+    try:
+        for source in val:
+            mesh = load_training_mesh(source)
+            bank_path = cache_dir / f"bank-{_key(source.name, engine.model.hash, spec.to_dict())}.npz"
+            query_path = cache_dir / f"queries-{_key(source.name, count, source.seed, IMAGE_SIZE, 1)}.npz"
+            if bank_path.is_file():
+                bank = load_bank(bank_path, engine.model.hash)
+            else:
+                if worker is None:
+                    from service.engine.render import RenderWorker
+
+                    worker = RenderWorker(backend)
+                bank, _ = engine.build_bank(mesh, spec, worker)
+                save_bank(bank_path, bank)
+            engine.add_bank(source.name, source.name, bank)
+            if query_path.is_file():
+                queries[source.name] = SyntheticQueries.load(query_path)
+                continue
+            if worker is None:
+                from service.engine.render import RenderWorker
+
+                worker = RenderWorker(backend)
+            queries[source.name] = render_queries(mesh, count, source.seed + 1, worker, backgrounds)
+            queries[source.name].save(query_path)
+    finally:
+        if worker is not None:
+            worker.close()
+    return queries
+
+
+def run_protocol(engine, queries: dict[str, SyntheticQueries], box_kind: str, jitter: float,
+                 seed: int = 0) -> dict:
+    """Class-and-pose Acc15, class accuracy, median error and engine time of one protocol."""
+    rng = np.random.default_rng(seed)
+    errors, right_class, times = [], [], []
+    for name, q in queries.items():
+        boxes = q.boxes_obj if box_kind == "obj" else q.boxes_visib
+        for i in range(len(q.images)):
+            box = jitter_box(boxes[i], jitter, rng)
+            started = time.perf_counter()
+            best = engine.estimate(q.images[i], bbox=box, K=q.K).best
+            times.append(time.perf_counter() - started)
+            right_class.append(best.object_id == name)
+            errors.append(float(geodesic_deg(best.R_m2c, q.R_m2c[i])))
+    errors_arr, right = np.array(errors), np.array(right_class)
+    return {"queries": len(errors), "acc15": round(100 * float(np.mean(right & (errors_arr < 15))), 1),
+            "class": round(100 * float(right.mean()), 1),
+            "median_deg": round(float(np.median(errors_arr[right])) if right.any() else float("nan"), 1),
+            "engine_ms_p50": round(1e3 * float(np.median(times)), 1)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, default=Settings().model)
+    parser.add_argument("--queries", type=int, default=60, help="queries per validation object")
+    parser.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE)
+    parser.add_argument("--protocols", default="bbox,visib,detector")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="engine setting override (repeatable), e.g. align_passes=0")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    from service.inference.onnx_model import FeatureModel
+    from service.pipeline import PoseEngine
+
+    overrides = dict(item.split("=", 1) for item in args.set)
+    settings = Settings(**overrides)
+    model = FeatureModel.load(args.model, intra_threads=settings.ort_intra_threads,
+                              inter_threads=settings.ort_inter_threads)
+    engine = PoseEngine(model, settings)
+    spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
+                        render_size=settings.render_size, crop_margin=settings.crop_margin)
+    queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend)
+    print(f"| protocol | queries | Acc15 % | class % | median deg | engine p50 ms |  ({overrides or 'defaults'})")
+    for name in args.protocols.split(","):
+        box_kind, jitter = PROTOCOLS[name]
+        r = run_protocol(engine, queries, box_kind, jitter)
+        print(f"| {name} | {r['queries']} | {r['acc15']} | {r['class']} | {r['median_deg']} | {r['engine_ms_p50']} |",
+              flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
