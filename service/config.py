@@ -62,13 +62,12 @@ class Settings(BaseSettings):
     refine_temperature: float = Field(0.02, gt=0)
     refine_radius_deg: float = Field(50.0, gt=0, le=180)
     # Alignment (service/engine/alignment.py): passes that re-crop the query where the best template puts the
-    # object and match again (0 = off); the warps searched: shifts within ±max_shift_cells grid cells on a
-    # shift_steps² grid, scales from 1/max_scale to max_scale in scale_steps.
+    # object and match again (0 = off); the warps searched reach ±align_max_shift_cells grid cells and scales
+    # from 1/align_max_scale to align_max_scale.
     align_passes: int = Field(0, ge=0, le=3)
     align_max_shift_cells: float = Field(2.0, ge=0, le=7)
-    align_shift_steps: int = Field(9, ge=1, le=41)
     align_max_scale: float = Field(1.25, ge=1.0, le=2.0)
-    align_scale_steps: int = Field(7, ge=1, le=21)
+    align_templates: int = Field(1, ge=1, le=10)  # the best matches aligned; the best-aligned one decides
 
     # --- limits
     max_faces: int = Field(1_000_000, ge=1)

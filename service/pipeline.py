@@ -133,7 +133,7 @@ class PoseEngine:
         self._order: list[str] = []
         self._index = BankIndex.build([])
         s = self.settings
-        self._warps = warp_grid(s.align_max_shift_cells, s.align_shift_steps, s.align_max_scale, s.align_scale_steps)
+        self._warps = warp_grid(s.align_max_shift_cells, s.align_max_scale)
 
     # ---------------------------------------------------------------- registry
     @property
@@ -313,10 +313,10 @@ class PoseEngine:
         for _ in range(self.settings.align_passes):
             # Re-crop where the best template says the object is, then embed and match that crop afresh.
             align_started = time.perf_counter()
-            best = matches[0]
-            first, last = index.masked.offsets[best.row], index.masked.offsets[best.row + 1]
-            warp = best_warp(query, index.masked.values[first:last], index.masked.locations[first:last],
-                             *self._warps, self.settings.match_threshold)
+            rows = [m.row for m in matches[:self.settings.align_templates]]
+            spans = [(index.masked.offsets[r], index.masked.offsets[r + 1]) for r in rows]
+            _, warp = best_warp(query, [(index.masked.values[a:b], index.masked.locations[a:b]) for a, b in spans],
+                                self._warps, self.settings.match_threshold)
             if warp.scale == 1.0 and not warp.shift.any():
                 break
             square = aligned_square(crop_box.x0, crop_box.y0, crop_box.side, self.model.grid, warp)

@@ -35,71 +35,171 @@ class Warp:
     identity_score: float
 
 
-def warp_grid(max_shift_cells: float, shift_steps: int, max_scale: float, scale_steps: int
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """The warps searched: (S,) scales spaced evenly in log from 1/max_scale to max_scale (1 included for an
-    odd count) and (T, 2) shifts on a square grid of ``shift_steps`` per axis within ±``max_shift_cells``."""
-    if max_scale < 1 or scale_steps < 1 or shift_steps < 1 or max_shift_cells < 0:
-        raise ValueError("need max_scale >= 1, max_shift_cells >= 0 and at least one step of each")
+@dataclass(frozen=True)
+class WarpGrid:
+    """The coarse warps searched: ``scales`` (S,) and every whole-cell shift within ±``reach`` cells."""
+
+    scales: np.ndarray
+    reach: int
+
+    @property
+    def shifts(self) -> np.ndarray:
+        """(T, 2) (rows, cols), T = (2·reach + 1)², rows major."""
+        axis = np.arange(-self.reach, self.reach + 1, dtype=np.float64)
+        return np.stack(np.meshgrid(axis, axis, indexing="ij"), axis=-1).reshape(-1, 2)
+
+
+def warp_grid(max_shift_cells: float, max_scale: float, scale_steps: int = 5) -> WarpGrid:
+    """Scales spaced evenly in log from 1/max_scale to max_scale (1 included for an odd count), and whole-cell
+    shifts within ±``max_shift_cells``."""
+    if max_scale < 1 or scale_steps < 1 or max_shift_cells < 0:
+        raise ValueError("need max_scale >= 1, max_shift_cells >= 0 and at least one scale step")
     scales = np.exp(np.linspace(-np.log(max_scale), np.log(max_scale), scale_steps))
-    axis = np.linspace(-max_shift_cells, max_shift_cells, shift_steps)
-    shifts = np.stack(np.meshgrid(axis, axis, indexing="ij"), axis=-1).reshape(-1, 2)
-    return scales, shifts
+    return WarpGrid(scales, int(np.floor(max_shift_cells)))
 
 
-def warped_scores(cosine: np.ndarray, cells: np.ndarray, scales: np.ndarray, shifts: np.ndarray,
-                  threshold: float) -> np.ndarray:
-    """The thresholded masked score of one template under every warp.
+def _segment_means(value: np.ndarray, starts: np.ndarray | None, m: int) -> np.ndarray:
+    """Thresholded values (..., M) → their mean per template (K, ...) (or (...) for ``starts`` None)."""
+    if starts is None:
+        return value.mean(axis=-1, dtype=np.float64)
+    counts = np.diff(np.append(starts, m))
+    sums = np.add.reduceat(value, starts, axis=-1, dtype=np.float64)
+    return np.moveaxis(sums / counts, -1, 0)
 
-    Args:
-        cosine: (M, H, W) cosine of each of the template's M masked descriptors with every query location.
-        cells: (M, 2) int (row, col) of each masked descriptor on the template grid.
-        scales: (S,). shifts: (T, 2) (rows, cols) in cells.
-        threshold: τ of the score; cosines at or below it count 0, as do locations warped off the grid (so a
-            warp cannot gain by pushing the poorly matching part of the template outside).
+
+def coarse_scores(cosine: np.ndarray, cells: np.ndarray, grid: WarpGrid, threshold: float,
+                  starts: np.ndarray | None = None) -> np.ndarray:
+    """``warped_scores`` over every warp of ``grid``, computed the fast way whole-cell shifts allow.
+
+    A whole-cell shift leaves each location's bilinear weights as the scale alone sets them, so every shift of
+    one scale reads the same four weights from a window of the cosine map: one gather of (2·reach + 2)²
+    values per location and scale instead of four per warp.
 
     Returns:
-        (S, T) scores, the mean over the M locations.
+        (S, T) for one template (``starts`` None), else (K, S, T); T ordered as ``grid.shifts``.
     """
     check_shape(cosine, ("M", "H", "W"), "cosine")
     check_shape(cells, (cosine.shape[0], 2), "cells")
     m, height, width = cosine.shape
-    centre = np.array([height / 2, width / 2])
-    offsets = cells + 0.5 - centre                                                    # (M, 2)
-    mapped = scales[:, None, None, None] * offsets + centre + shifts[None, :, None, :]  # (S, T, M, 2)
-    rows, cols = mapped[..., 0] - 0.5, mapped[..., 1] - 0.5  # continuous index of the cell centres
-    row0, col0 = np.floor(rows).astype(np.int64), np.floor(cols).astype(np.int64)
-    row_w, col_w = rows - row0, cols - col0
-    flat = cosine.reshape(m, -1)
-    template = np.arange(m)
-    value = np.zeros(rows.shape, np.float64)
-    for d_row, w_row in ((0, 1 - row_w), (1, row_w)):
-        for d_col, w_col in ((0, 1 - col_w), (1, col_w)):
-            r, c = row0 + d_row, col0 + d_col
-            inside = (r >= 0) & (r < height) & (c >= 0) & (c < width)
-            picked = flat[template, np.where(inside, r * width + c, 0)]  # broadcast over (S, T, M)
-            value += np.where(inside, w_row * w_col * picked, 0.0)
-    value = np.where(value > threshold, value, 0.0)
-    return value.mean(axis=-1) if m else np.zeros(rows.shape[:2])
+    side = 2 * grid.reach + 1
+    if m == 0:
+        shape = (len(grid.scales), side * side)
+        return np.zeros(shape if starts is None else (len(starts), *shape))
+    padded = np.zeros((m, height + 2, width + 2), np.float32)  # off-grid reads land on the zero border
+    padded[:, 1:-1, 1:-1] = cosine
+    window = np.arange(-grid.reach, grid.reach + 2)[None, :, None]
+    bases, weights = [], []
+    # (S, window, M) with the locations innermost: numpy loops fast over a long last axis, slowly over short ones
+    for axis, size in ((0, height), (1, width)):
+        index = grid.scales[:, None] * (cells[None, :, axis] + 0.5 - size / 2) + size / 2 - 0.5  # (S, M)
+        base = np.floor(index)
+        weights.append((index - base).astype(np.float32)[:, None, None, :])
+        bases.append(np.clip(base.astype(np.int64)[:, None, :] + window, -1, size) + 1)
+    plane = np.arange(m, dtype=np.int64) * ((height + 2) * (width + 2))
+    read = padded.reshape(-1).take(plane + bases[0][:, :, None, :] * (width + 2) + bases[1][:, None, :, :])
+    w_row, w_col = weights                                                 # read: (S, side + 1, side + 1, M)
+    top = read[:, :-1, :-1] + w_col * (read[:, :-1, 1:] - read[:, :-1, :-1])
+    bottom = read[:, 1:, :-1] + w_col * (read[:, 1:, 1:] - read[:, 1:, :-1])
+    value = top + w_row * (bottom - top)                                   # (S, side, side, M)
+    value = np.where(value > threshold, value, np.float32(0)).reshape(len(grid.scales), side * side, m)
+    return _segment_means(value, starts, m)
 
 
-def best_warp(query: np.ndarray, template_values: np.ndarray, template_locations: np.ndarray,
-              scales: np.ndarray, shifts: np.ndarray, threshold: float) -> Warp:
-    """The warp of ``warp_grid`` under which one template scores best on ``query``.
+def warped_scores(cosine: np.ndarray, cells: np.ndarray, scales: np.ndarray, shifts: np.ndarray,
+                  threshold: float, starts: np.ndarray | None = None) -> np.ndarray:
+    """The thresholded masked score of templates under every warp.
+
+    Args:
+        cosine: (M, H, W) cosine of each masked template descriptor with every query location; the templates'
+            descriptors one after the other, template k's from row ``starts[k]`` on.
+        cells: (M, 2) int (row, col) of each masked descriptor on its template's grid.
+        scales: (S,). shifts: (T, 2) (rows, cols) in cells.
+        threshold: τ of the score; cosines at or below it count 0, as do locations warped off the grid (so a
+            warp cannot gain by pushing the poorly matching part of the template outside).
+
+        starts: (K,) first row of each template (None: one template, rows 0..M).
+
+    Returns:
+        (S, T) scores for one template (``starts`` None), else (K, S, T): each the mean over its locations.
+    """
+    check_shape(cosine, ("M", "H", "W"), "cosine")
+    check_shape(cells, (cosine.shape[0], 2), "cells")
+    m, height, width = cosine.shape
+    if m == 0:
+        return np.zeros((len(scales), len(shifts)) if starts is None else (len(starts), len(scales), len(shifts)))
+    # A border of zero cells around each map: a corner off the grid is clipped into the border and reads 0,
+    # so the gathers need no test of their own (one flat ``take`` per bilinear corner).
+    padded = np.zeros((m, height + 2, width + 2), np.float32)
+    padded[:, 1:-1, 1:-1] = cosine
+    plane = np.arange(m, dtype=np.int32) * np.int32((height + 2) * (width + 2))
+    flat = padded.reshape(-1)
+    scales32 = scales.astype(np.float32)[:, None, None]
+    corners = []
+    # rows and columns apart, each (S, T, M) with M innermost: numpy loops fast over a long last axis
+    for axis, size in ((0, height), (1, width)):
+        offsets = (cells[:, axis] + 0.5 - size / 2).astype(np.float32)
+        index = scales32 * offsets + np.float32(size / 2 - 0.5) + shifts[:, axis].astype(np.float32)[None, :, None]
+        base = np.floor(index)
+        weight = index - base
+        base = base.astype(np.int32)
+        corners.append([(np.clip(base + d, -1, size) + 1, weight if d else 1 - weight) for d in (0, 1)])
+    value = np.zeros((len(scales), len(shifts), m), np.float32)
+    for row, w_row in corners[0]:
+        for col, w_col in corners[1]:
+            value += w_row * w_col * flat.take(plane + row * np.int32(width + 2) + col)
+    value = np.where(value > threshold, value, np.float32(0))
+    return _segment_means(value, starts, m)
+
+
+REFINE_ROUNDS = 2  # halvings of the shift step (1 → 0.5 → 0.25 cell) and of the scale step around the best
+
+
+def best_warp(query: np.ndarray, templates: list[tuple[np.ndarray, np.ndarray]], grid: WarpGrid,
+              threshold: float) -> tuple[int, Warp]:
+    """The template and warp that score best on ``query``: every template under every warp of the coarse grid
+    (``warp_grid``) in one pass, then ``REFINE_ROUNDS`` local searches of the 3 × 3 × 3 warps around the best
+    one's, at half the step each.
 
     Args:
         query: (H, W, D) L2-normalised query descriptors.
-        template_values: (M, D) the template's masked descriptors (L2-normalised, any float dtype).
-        template_locations: (M,) their flat locations on the H·W grid.
+        templates: one (values, locations) per template: (M, D) masked descriptors (L2-normalised, any float
+            dtype) and (M,) their flat locations on the H·W grid.
+        grid: the coarse warps (``warp_grid``).
+
+    Returns:
+        (index of the best template in ``templates``, its warp).
     """
+    if not templates:
+        raise ValueError("no template to align")
     height, width, dim = query.shape
-    cosine = (template_values.astype(np.float32) @ query.reshape(-1, dim).T).reshape(-1, height, width)
-    locations = np.asarray(template_locations, np.int64)
+    flat_query = query.reshape(-1, dim)
+    values = np.concatenate([np.asarray(v, np.float32) for v, _ in templates])
+    locations = np.concatenate([np.asarray(loc, np.int64) for _, loc in templates])
+    sizes = np.array([len(loc) for _, loc in templates])
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    cosine = (values @ flat_query.T).reshape(-1, height, width)
     cells = np.stack([locations // width, locations % width], axis=1)
-    scores = warped_scores(cosine, cells, scales, shifts, threshold)
+    nonempty = sizes > 0
+    scales, shifts = grid.scales, grid.shifts
+    scores = np.full((len(templates), len(scales), len(shifts)), -np.inf)
+    scores[nonempty] = coarse_scores(cosine, cells, grid, threshold, starts[nonempty])
+    k, s, t = np.unravel_index(int(np.argmax(scores)), scores.shape)
+    rows = slice(starts[k], starts[k] + sizes[k])
+    cosine, cells = cosine[rows], cells[rows]
     identity = warped_scores(cosine, cells, np.ones(1), np.zeros((1, 2)), threshold)[0, 0]
-    s, t = np.unravel_index(int(np.argmax(scores)), scores.shape)
-    return Warp(float(scales[s]), shifts[t].astype(np.float64), float(scores[s, t]), float(identity))
+    scale, shift, score = float(scales[s]), shifts[t].astype(np.float64), float(scores[k, s, t])
+    shift_step = 1.0
+    scale_step = float(np.log(scales[1] / scales[0])) if len(scales) > 1 else 0.0
+    steps = np.array([-1.0, 0.0, 1.0])
+    for _ in range(REFINE_ROUNDS):
+        shift_step, scale_step = shift_step / 2, scale_step / 2
+        local_scales = scale * np.exp(steps * scale_step)
+        local_shifts = shift + np.stack(np.meshgrid(steps, steps, indexing="ij"), axis=-1).reshape(-1, 2) * shift_step
+        local = warped_scores(cosine, cells, local_scales, local_shifts, threshold)
+        s, t = np.unravel_index(int(np.argmax(local)), local.shape)
+        if local[s, t] > score:
+            scale, shift, score = float(local_scales[s]), local_shifts[t], float(local[s, t])
+    return int(k), Warp(scale, shift, score, float(identity))
 
 
 def aligned_square(crop_x0: float, crop_y0: float, crop_side: float, grid: tuple[int, int], warp: Warp

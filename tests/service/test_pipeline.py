@@ -228,3 +228,38 @@ def test_bank_round_trip_serves_the_same_answer(engine, worker, driller, tmp_pat
     assert other.object_ids == []
     with pytest.raises(ObjectNotFound):
         other.templates("driller")
+
+
+def ray_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    cosine = a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
+    return float(np.rad2deg(np.arccos(np.clip(cosine, -1.0, 1.0))))
+
+
+def test_alignment_recovers_the_pose_from_a_shifted_box(engine, worker, driller):
+    """A detector-like box (shifted by 10 % of its size, 15 % too large): with the alignment pass the rotation
+    and the direction of the translation come out as from the exact box; without it, the translation follows
+    the box off the object. (The depth still reads the box's size: the warp's scale is not pinned down well
+    enough at this grid to correct it.)"""
+    bank = engine.built_bank
+    default = engine.settings
+    rng = np.random.default_rng(5)
+    errors: dict[int, list] = {0: [], 1: []}
+    try:
+        for template in rng.choice(len(bank), size=6, replace=False):
+            t = np.array([rng.uniform(-150, 150), rng.uniform(-100, 100), rng.uniform(700, 1000)])
+            uv = (K_LM @ t)[:2] / t[2]
+            R_true = ray_alignment_rotation(K_LM, uv).T @ bank.R_m2c[template]
+            rgb, mask = render_query(worker, driller, R_true, t)
+            x, y, w, h = mask_bbox(mask)
+            box = np.array([x + 0.1 * w - 0.075 * w, y - 0.1 * h - 0.075 * h, 1.15 * w, 1.15 * h])
+            for passes in (0, 1):
+                engine.settings = default.model_copy(update={"align_passes": passes, "align_templates": 3})
+                best = engine.estimate(rgb, bbox=box, K=K_LM).best
+                errors[passes].append((float(geodesic_deg(best.R_m2c, R_true)), ray_angle_deg(best.translation_mm, t)))
+    finally:
+        engine.settings = default
+    aligned, plain = np.array(errors[1]), np.array(errors[0])
+    print(aligned.round(2), plain.round(2))
+    assert np.mean(aligned[:, 0] < 15) >= 5 / 6, aligned
+    assert np.median(aligned[:, 1]) < 0.5 * np.median(plain[:, 1]), (aligned, plain)
+    assert np.median(aligned[:, 0]) < np.median(plain[:, 0]), (aligned, plain)
