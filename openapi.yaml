@@ -311,11 +311,11 @@ paths:
                 headers:
                   Content-Disposition:
                     description: the part's filename ends in the mesh format's extension (.ply, .obj,
-                      .stl, .glb, .gltf, any case), else 422 unsupported_mesh_format
+                      .stl, .glb, .gltf, .zip, any case), else 422 unsupported_mesh_format
                     required: true
                     schema:
                       type: string
-                      pattern: (?:^|;)[ \t]*filename="[^"]*[^"/]\.(?:[pP][lL][yY]|[oO][bB][jJ]|[sS][tT][lL]|[gG][lL][bB]|[gG][lL][tT][fF])"[
+                      pattern: (?:^|;)[ \t]*filename="[^"]*[^"/]\.(?:[pP][lL][yY]|[oO][bB][jJ]|[sS][tT][lL]|[gG][lL][bB]|[gG][lL][tT][fF]|[zZ][iI][pP])"[
                         \t]*(?:;|$)
                     example: form-data; name="mesh"; filename="mesh.ply"
         required: true
@@ -554,7 +554,8 @@ components:
           format: binary
           contentMediaType: application/octet-stream
           title: Mesh
-          description: PLY, OBJ, STL, GLB or GLTF; the extension picks the parser
+          description: PLY, OBJ, STL, GLB or GLTF, or a ZIP of one of them with the files it references
+            (MTL, textures, .bin); the extension picks the parser
         name:
           type: string
           maxLength: 200
@@ -625,6 +626,56 @@ components:
       required:
       - status
       title: Health
+    MeshInfo:
+      properties:
+        units:
+          type: string
+          enum:
+          - mm
+          - cm
+          - m
+          title: Units
+          description: the file's units, given or inferred
+        units_inferred:
+          type: boolean
+          title: Units Inferred
+          description: true when units were not given and were inferred from the size
+        extent_mm:
+          items:
+            type: number
+          type: array
+          title: Extent Mm
+          description: axis-aligned size (x, y, z) in millimetres
+        diameter_mm:
+          type: number
+          title: Diameter Mm
+          description: largest distance between two vertices, millimetres
+        faces:
+          type: integer
+          title: Faces
+        vertices:
+          type: integer
+          title: Vertices
+        appearance:
+          type: string
+          enum:
+          - texture
+          - vertex_colors
+          - uniform
+          title: Appearance
+          description: what the templates are coloured by; uniform = one colour (grey when the mesh brought
+            none)
+      type: object
+      required:
+      - units
+      - units_inferred
+      - extent_mm
+      - diameter_mm
+      - faces
+      - vertices
+      - appearance
+      title: MeshInfo
+      description: What the service understood of the uploaded mesh.
     ModelInfo:
       properties:
         name:
@@ -649,6 +700,16 @@ components:
         status:
           type: string
           title: Status
+        mesh:
+          anyOf:
+          - $ref: '#/components/schemas/MeshInfo'
+          - type: 'null'
+        warnings:
+          items:
+            type: string
+          type: array
+          title: Warnings
+          description: what to know before relying on the templates
       type: object
       required:
       - id
@@ -698,6 +759,19 @@ components:
           - type: string
           - type: 'null'
           title: Units
+          description: the mesh file's units, given or inferred (mesh.units_inferred says which); null
+            only for objects registered before this was recorded
+        mesh:
+          anyOf:
+          - $ref: '#/components/schemas/MeshInfo'
+          - type: 'null'
+          description: what the service understood of the mesh
+        warnings:
+          items:
+            type: string
+          type: array
+          title: Warnings
+          description: what to know before relying on the templates
         job:
           anyOf:
           - type: string

@@ -74,6 +74,7 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(40_000_000, ge=1)
     max_upload_bytes: int = Field(20 * 1024 * 1024, ge=1)
     max_mesh_bytes: int = Field(200 * 1024 * 1024, ge=1)
+    max_mesh_archive_bytes: int = Field(400 * 1024 * 1024, ge=1)  # a .zip mesh's files, decompressed
     # Templates per registered object (views × in-plane copies). The bank holds H·W·D float16 per template
     # (47 KB at 14×14×120, the default model), so the limit is ~0.9 GB; the default set full-1 × 20° is 2,916.
     max_templates_per_object: int = Field(20_000, ge=1)

@@ -74,6 +74,13 @@ class TooManyFaces(MeshError):
     code = "too_many_faces"
 
 
+class InvalidArchive(MeshError):
+    """A ``.zip`` mesh upload that is unreadable, unsafe (paths leaving it, links), too large, or holds no
+    mesh or several."""
+
+    code = "invalid_archive"
+
+
 class ObjectNotFound(PosebankError):
     code = "object_not_found"
     http_status = 404

@@ -321,8 +321,10 @@ class PoseEngine:
                 break
             square = aligned_square(crop_box.x0, crop_box.y0, crop_box.side, self.model.grid, warp)
             crop, crop_box = square_crop(image, square, self.model.input_size, 1.0)
-            box = np.array([*(crop_box.centre - crop_box.side / self.settings.crop_margin / 2),
-                            crop_box.side / self.settings.crop_margin, crop_box.side / self.settings.crop_margin])
+            # The translation reads the box: its centre moves with the object, but its size stays the given
+            # box's, which measures the object's scale better than the warp's scale does (measured in
+            # docs/results.md): the warp's scale serves the re-crop only.
+            box = np.array([*(crop_box.centre - box[2:] / 2), *box[2:]])
             embed_started = time.perf_counter()
             query = self.model.embed(crop[None])[0]
             match_started = time.perf_counter()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
@@ -105,10 +106,25 @@ class PoseJsonRequest(BaseModel):
     top_k: int = Field(1, ge=1, le=inputs.MAX_TOP_K)
 
 
+class MeshInfo(BaseModel):
+    """What the service understood of the uploaded mesh."""
+
+    units: Literal["mm", "cm", "m"] = Field(description="the file's units, given or inferred")
+    units_inferred: bool = Field(description="true when units were not given and were inferred from the size")
+    extent_mm: list[float] = Field(description="axis-aligned size (x, y, z) in millimetres")
+    diameter_mm: float = Field(description="largest distance between two vertices, millimetres")
+    faces: int
+    vertices: int
+    appearance: Literal["texture", "vertex_colors", "uniform"] = Field(
+        description="what the templates are coloured by; uniform = one colour (grey when the mesh brought none)")
+
+
 class ObjectCreated(BaseModel):
     id: str
     job: str
     status: str
+    mesh: MeshInfo | None = None
+    warnings: list[str] = Field(default_factory=list, description="what to know before relying on the templates")
 
 
 class ObjectInfo(BaseModel):
@@ -120,7 +136,10 @@ class ObjectInfo(BaseModel):
     template_count: int
     views: str
     inplane_step_deg: float
-    units: str | None
+    units: str | None = Field(description="the mesh file's units, given or inferred (mesh.units_inferred says "
+                                           "which); null only for objects registered before this was recorded")
+    mesh: MeshInfo | None = Field(None, description="what the service understood of the mesh")
+    warnings: list[str] = Field(default_factory=list, description="what to know before relying on the templates")
     job: str | None
     created_at: float
     updated_at: float
@@ -131,7 +150,16 @@ class ObjectInfo(BaseModel):
         return cls(id=record.id, name=record.name, status=record.status, reason=record.reason,
                    progress=max(0.0, min(1.0, record.progress)), template_count=record.template_count,
                    views=record.views, inplane_step_deg=record.inplane_step_deg, units=record.units,
+                   mesh=record_mesh_info(record), warnings=record_warnings(record),
                    job=record.job_id, created_at=record.created_at, updated_at=record.updated_at)
+
+
+def record_mesh_info(record) -> MeshInfo | None:
+    return None if not getattr(record, "mesh_info", None) else MeshInfo(**json.loads(record.mesh_info))
+
+
+def record_warnings(record) -> list[str]:
+    return json.loads(record.warnings) if getattr(record, "warnings", None) else []
 
 
 class ObjectList(BaseModel):

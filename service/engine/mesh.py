@@ -1,8 +1,10 @@
 """Load a CAD mesh into the engine's frame: millimetres, centred at the bounding-box centre (BOP).
 
 Formats: PLY, OBJ (+MTL and textures), STL, GLB/GLTF. A GLB/GLTF file is a scene: its geometry is
-concatenated with the scene-graph transforms applied, visuals kept. When an OBJ or GLTF arrives as
-bytes, files it references (MTL, textures, buffers) cannot be resolved; it loads without them.
+concatenated with the scene-graph transforms applied, visuals kept. Bytes are parsed with an
+``ArchiveResolver`` (``service/engine/mesh_archive.py``): the files an OBJ or glTF references (MTL,
+textures, buffers) come from the archive it was uploaded in (``load_mesh_upload`` with a ``.zip``), never
+from the disk, and those that did not come are listed in ``Mesh.missing_files``.
 
 Units rule (``Mesh.source_units``):
     * ``units`` given ("mm", "cm" or "m"): trusted as is.
@@ -11,19 +13,23 @@ Units rule (``Mesh.source_units``):
       a 3 cm object in metres would be 0.03 (metres) and a 3 m object in mm would be 3000 (mm), so
       the rule only misreads objects under 3 mm or over 3 m, neither of which the engine targets.
 
-Meshes without colours or texture get a uniform grey (``UNTEXTURED_GREY``) so the renderer's shading
-shows their shape.
+Appearance (``Mesh.appearance``): ``texture`` (an image mapped by UVs), ``vertex_colors`` (several vertex or
+face colours) or ``uniform`` (one colour, or none). Every mesh that brings no colour at all — an STL, a PLY
+without colours, an OBJ whose MTL did not come with it (trimesh then gives a 2×2 grey placeholder) — gets the
+same light grey (``UNTEXTURED_GREY``), so its templates still show the renderer's shading whatever the format.
 """
 
 from __future__ import annotations
 
 import io
+import posixpath
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from service.engine.mesh_archive import ArchiveResolver, read_mesh_archive
 from service.errors import (
     EmptyMesh,
     NonFiniteVertices,
@@ -58,6 +64,33 @@ class Mesh:
     diameter_mm: float
     source_units: str
     name: str
+    units_inferred: bool = False
+    appearance: str = "uniform"  # "texture" | "vertex_colors" | "uniform"
+    coloured: bool = True  # False: the file brought no colour, the templates are UNTEXTURED_GREY
+    missing_files: tuple[str, ...] = ()  # files the mesh references that did not come with it
+
+    def info(self) -> dict:
+        """What the service understood of the mesh, as the object's record reports it."""
+        return {"units": self.source_units, "units_inferred": self.units_inferred,
+                "extent_mm": [round(float(e), 3) for e in self.trimesh.extents],
+                "diameter_mm": round(float(self.diameter_mm), 3), "faces": int(len(self.trimesh.faces)),
+                "vertices": int(len(self.trimesh.vertices)), "appearance": self.appearance}
+
+    def warnings(self) -> list[str]:
+        """What a user should know before relying on this mesh's templates."""
+        out = []
+        if self.missing_files:
+            out.append(f"the mesh references {', '.join(repr(f) for f in self.missing_files)}, which did not come "
+                       f"with it, and was loaded without: upload a .zip holding the mesh and every file it references")
+        if not self.coloured:
+            out.append("the mesh has no texture or colours, so its templates are uniform grey (shape and shading "
+                       "only) and will not match the object's colours in photographs; to supply them upload a PLY "
+                       "with vertex colours, a GLB with its textures, or a .zip with the OBJ or glTF and its "
+                       "MTL, .bin and texture files")
+        if self.units_inferred:
+            out.append(f"units were not given and were inferred as {self.source_units!r} (diameter "
+                       f"{self.diameter_mm:.1f} mm); translations are only right if that is so: pass units if not")
+        return out
 
 
 def load_mesh(
@@ -66,6 +99,7 @@ def load_mesh(
     units: str | None = None,
     max_faces: int = 1_000_000,
     name: str | None = None,
+    resolver: ArchiveResolver | None = None,
 ) -> Mesh:
     """Load, validate, convert to millimetres and centre a mesh.
 
@@ -77,6 +111,7 @@ def load_mesh(
         units: "mm" | "cm" | "m" for the file's coordinates; None infers them (module docstring).
         max_faces: more faces than this raises TooManyFaces.
         name: defaults to the path's stem, or "mesh" for bytes.
+        resolver: where the files an OBJ/glTF references come from; None = beside a path, nowhere for bytes.
 
     Returns:
         The Mesh, in millimetres, centred at its bounding-box centre.
@@ -88,7 +123,8 @@ def load_mesh(
     if units is not None and units not in MM_PER_UNIT:
         raise ValueError(f"units must be one of {sorted(MM_PER_UNIT)}, got {units!r}")
     fmt = _resolve_format(source, file_type)
-    loaded = _parse(source, fmt)
+    resolver = resolver if resolver is not None else (ArchiveResolver() if isinstance(source, bytes) else None)
+    loaded = _parse(source, fmt, resolver)
     mesh = _to_single_trimesh(loaded, fmt)
     _validate(mesh, max_faces)
 
@@ -99,13 +135,30 @@ def load_mesh(
     if scale != 1.0:
         mesh.apply_scale(scale)
     mesh.apply_translation(-mesh.bounds.mean(axis=0))
-    _ensure_visual(mesh)
+    appearance, coloured = _ensure_visual(mesh)
     return Mesh(
         trimesh=mesh,
         diameter_mm=float(diameter_file_units * scale),
         source_units=chosen_units,
         name=name or (Path(source).stem if not isinstance(source, bytes) else "mesh"),
+        units_inferred=units is None,
+        appearance=appearance,
+        coloured=coloured,
+        missing_files=tuple(getattr(resolver, "missing", ())),
     )
+
+
+def load_mesh_upload(data: bytes, file_type: str, units: str | None = None, max_faces: int = 1_000_000,
+                     name: str | None = None, max_archive_bytes: int = 200 * 1024 * 1024) -> Mesh:
+    """``load_mesh`` for an upload: one mesh file's bytes, or a ``.zip`` (``file_type`` "zip") of one mesh and
+    the files it references, up to ``max_archive_bytes`` decompressed (``read_mesh_archive``). Nothing is read
+    from the disk either way."""
+    if file_type.lower().lstrip(".") != "zip":
+        return load_mesh(data, file_type=file_type, units=units, max_faces=max_faces, name=name)
+    archive = read_mesh_archive(data, max_archive_bytes)
+    resolver = ArchiveResolver(archive.files, posixpath.dirname(archive.main))
+    return load_mesh(archive.files[archive.main], file_type=archive.main_format, units=units, max_faces=max_faces,
+                     name=name, resolver=resolver)
 
 
 def _infer_units(diameter_file_units: float) -> str:
@@ -142,7 +195,7 @@ def _sniff_format(data: bytes) -> str | None:
     return None
 
 
-def _parse(source: str | Path | bytes, fmt: str) -> trimesh.parent.Geometry:
+def _parse(source: str | Path | bytes, fmt: str, resolver: ArchiveResolver | None) -> trimesh.parent.Geometry:
     """Parse with trimesh; any failure inside trimesh means the content is not a mesh of that format."""
     if isinstance(source, bytes):
         if not source.strip():
@@ -157,6 +210,8 @@ def _parse(source: str | Path | bytes, fmt: str) -> trimesh.parent.Geometry:
         # A path (not an open file) lets trimesh resolve MTL files and textures next to it.
         file_obj = str(path)
     try:
+        if resolver is not None:
+            return trimesh.load(file_obj, file_type=fmt, process=False, resolver=resolver)
         return trimesh.load(file_obj, file_type=fmt, process=False)
     except Exception as exc:  # trimesh raises anything from ValueError to struct.error on bad input
         raise NotAMesh(f"could not parse the data as a {fmt} mesh: {type(exc).__name__}: {exc}") from exc
@@ -221,14 +276,58 @@ def _hull_points(points: np.ndarray) -> np.ndarray:
         return points[ConvexHull(points, qhull_options="QJ").vertices]
 
 
-def _ensure_visual(mesh: trimesh.Trimesh) -> None:
-    """Give untextured meshes a uniform grey; textures without an image become their material colour."""
+_TRIMESH_PLACEHOLDER_GREYS = (100, 102)  # the colours trimesh gives an OBJ whose material it could not find
+
+
+def _is_placeholder(colour: np.ndarray) -> bool:
+    rgb = np.asarray(colour, dtype=np.int64).reshape(-1)[:3]
+    return bool(np.all(rgb == rgb[0]) and rgb[0] in _TRIMESH_PLACEHOLDER_GREYS)
+
+
+def _ensure_visual(mesh: trimesh.Trimesh) -> tuple[str, bool]:
+    """Classify the mesh's colours and give it ``UNTEXTURED_GREY`` where the file brought none.
+
+    Returns (appearance, coloured): see the module docstring; ``coloured`` False when the grey was applied.
+    """
     visual = mesh.visual
-    if isinstance(visual, trimesh.visual.TextureVisuals) and not _has_texture_image(visual):
-        mesh.visual = visual.to_color()
-        visual = mesh.visual
-    if visual is None or visual.kind is None:
-        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(UNTEXTURED_GREY, (len(mesh.vertices), 1)))
+    if isinstance(visual, trimesh.visual.TextureVisuals):
+        if _has_texture_image(visual):
+            image = np.asarray(_texture_image(visual).convert("RGB"))
+            if image.size and np.ptp(image.reshape(-1, 3), axis=0).max() > 0:
+                # One material model whatever the format (an OBJ's Phong-like one or a glTF's PBR one), so the
+                # same texture renders the same templates: the image alone, on a plain diffuse surface.
+                mesh.visual = trimesh.visual.TextureVisuals(uv=visual.uv,
+                                                            material=trimesh.visual.material.SimpleMaterial(
+                                                                image=_texture_image(visual)))
+                return "texture", True
+            colour = image.reshape(-1, 3)[0] if image.size else np.zeros(3)
+        else:
+            material = visual.material
+            colour = np.asarray(getattr(material, "main_color", None)
+                                if material is not None and getattr(material, "main_color", None) is not None
+                                else (102, 102, 102))
+        if _is_placeholder(colour):
+            _paint_grey(mesh)
+            return "uniform", False
+        if not _has_texture_image(visual):  # the material's own colour, as vertex colours the renderer shows
+            mesh.visual = visual.to_color()
+        return "uniform", True
+    if isinstance(visual, trimesh.visual.ColorVisuals) and visual.defined:
+        colours = visual.vertex_colors if visual.kind == "vertex" else visual.face_colors
+        distinct = len(np.unique(np.asarray(colours)[:, :3], axis=0))
+        return ("vertex_colors" if distinct > 1 else "uniform"), True
+    _paint_grey(mesh)
+    return "uniform", False
+
+
+def _paint_grey(mesh: trimesh.Trimesh) -> None:
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(UNTEXTURED_GREY, (len(mesh.vertices), 1)))
+
+
+def _texture_image(visual: trimesh.visual.TextureVisuals):
+    material = visual.material
+    image = getattr(material, "image", None)
+    return image if image is not None else getattr(material, "baseColorTexture", None)
 
 
 def _has_texture_image(visual: trimesh.visual.TextureVisuals) -> bool:

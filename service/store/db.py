@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 _SCHEMA_V1 = """
 CREATE TABLE objects (
@@ -23,7 +23,7 @@ CREATE TABLE objects (
     reason           TEXT,                   -- why failed / stale
     progress         REAL NOT NULL DEFAULT 0,
     mesh_ext         TEXT NOT NULL,
-    units            TEXT,                   -- mm | cm | m | NULL (inferred)
+    units            TEXT,                   -- mm | cm | m (given or inferred; NULL in rows before v2)
     views            TEXT NOT NULL,
     inplane_step_deg REAL NOT NULL,
     template_count   INTEGER NOT NULL DEFAULT 0,
@@ -42,6 +42,11 @@ CREATE TABLE jobs (
     finished_at REAL
 );
 CREATE INDEX jobs_object ON jobs(object_id);
+"""
+# v2: what the service understood of the mesh (JSON: units, size, counts, appearance) and warnings (JSON list)
+_MIGRATE_V2 = """
+ALTER TABLE objects ADD COLUMN mesh_info TEXT;
+ALTER TABLE objects ADD COLUMN warnings TEXT;
 """
 
 
@@ -71,9 +76,12 @@ class Database:
             raise SchemaTooNew(
                 f"{self.path} has schema version {version}; this posebank knows up to {SCHEMA_VERSION}"
             )
+        # One script per step, so the tables and the version land together (executescript commits first).
         if version == 0:
-            # One script so the tables and the version land together (executescript commits first).
-            self._conn.executescript(f"BEGIN;{_SCHEMA_V1}PRAGMA user_version = {SCHEMA_VERSION};COMMIT;")
+            self._conn.executescript(f"BEGIN;{_SCHEMA_V1}PRAGMA user_version = 1;COMMIT;")
+            version = 1
+        if version == 1:
+            self._conn.executescript(f"BEGIN;{_MIGRATE_V2}PRAGMA user_version = 2;COMMIT;")
 
     @property
     def user_version(self) -> int:

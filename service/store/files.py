@@ -12,7 +12,7 @@ from pathlib import Path
 
 from service.engine.mesh import SUPPORTED_FORMATS
 
-MESH_EXTENSIONS: tuple[str, ...] = tuple(SUPPORTED_FORMATS)
+MESH_EXTENSIONS: tuple[str, ...] = (*SUPPORTED_FORMATS, "zip")  # a zip: one mesh and the files it references
 _OBJECT_ID = re.compile(r"^[0-9a-f]{32}$")
 
 

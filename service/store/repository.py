@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 
@@ -31,6 +32,8 @@ class ObjectRecord:
     created_at: float
     updated_at: float
     job_id: str | None  # the object's latest job
+    mesh_info: str | None = None  # JSON: what the service understood of the mesh (``Mesh.info``)
+    warnings: str | None = None  # JSON list of strings (``Mesh.warnings``)
 
 
 @dataclass(frozen=True)
@@ -57,14 +60,16 @@ class Repository:
 
     # --- objects
     def create_object(self, *, object_id: str, job_id: str, name: str, mesh_ext: str, units: str | None,
-                      views: str, inplane_step_deg: float) -> ObjectRecord:
+                      views: str, inplane_step_deg: float, mesh_info: dict | None = None,
+                      warnings: list[str] | None = None) -> ObjectRecord:
         """Insert an object and its queued build job in one transaction."""
         now = time.time()
         with self.db.transaction() as conn:
             conn.execute(
                 "INSERT INTO objects (id, name, status, progress, mesh_ext, units, views, inplane_step_deg,"
-                " created_at, updated_at) VALUES (?, ?, ?, 0, ?, ?, ?, ?, ?, ?)",
-                (object_id, name, QUEUED, mesh_ext, units, views, inplane_step_deg, now, now),
+                " created_at, updated_at, mesh_info, warnings) VALUES (?, ?, ?, 0, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (object_id, name, QUEUED, mesh_ext, units, views, inplane_step_deg, now, now,
+                 None if mesh_info is None else json.dumps(mesh_info), json.dumps(warnings or [])),
             )
             conn.execute(
                 "INSERT INTO jobs (id, object_id, status, progress, created_at) VALUES (?, ?, ?, 0, ?)",

@@ -18,7 +18,7 @@ from typing import BinaryIO
 
 from service.atomic import atomic_write_bytes
 from service.config import Settings
-from service.engine.mesh import load_mesh
+from service.engine.mesh import load_mesh_upload
 from service.engine.viewpoints import HEMISPHERES, MAX_LEVEL, count_templates
 from service.errors import (
     EmptyMesh,
@@ -105,13 +105,15 @@ class ObjectService:
                                f": use fewer views or a larger step")
         if self.jobs.depth >= self.settings.job_queue_size:  # refuse before doing any work
             raise QueueFull(f"the build queue is full ({self.settings.job_queue_size} jobs); retry later")
-        # Parse now so a garbage file is a 422 in this response rather than a failed job later.
-        load_mesh(data, file_type=ext, units=units, max_faces=self.settings.max_faces, name=name)
+        # Parse now so a garbage file is a 422 in this response rather than a failed job later, and the record
+        # says at once what was understood (units, size, appearance) and what the user should know.
+        mesh = self._load(data, ext, units, name)
 
         object_id, job_id = uuid.uuid4().hex, uuid.uuid4().hex
         atomic_write_bytes(self.layout.mesh_path(object_id, ext), data)
         record = self.repository.create_object(object_id=object_id, job_id=job_id, name=name, mesh_ext=ext,
-                                               units=units, views=views, inplane_step_deg=step)
+                                               units=mesh.source_units, views=views, inplane_step_deg=step,
+                                               mesh_info=mesh.info(), warnings=mesh.warnings())
         try:
             self.jobs.submit(BuildJob(job_id=job_id, object_id=object_id, name=name, mesh_ext=ext, units=units,
                                       views=views, inplane_step_deg=step))
@@ -158,6 +160,11 @@ class ObjectService:
             raise ObjectNotFound(f"template image {index} of object {object_id} is not on disk")
         return image
 
+    def _load(self, data: bytes, ext: str, units: str | None, name: str):
+        """The upload as a Mesh; its references come from its own archive only, never from the disk."""
+        return load_mesh_upload(data, ext, units=units, max_faces=self.settings.max_faces, name=name,
+                                max_archive_bytes=self.settings.max_mesh_archive_bytes)
+
     # ------------------------------------------------------------------ build worker side
     def _worker(self):
         from service.engine.render import RenderWorker
@@ -184,8 +191,8 @@ class ObjectService:
         """Render and embed ``job``'s templates: (bank, previews). Runs on the build thread."""
         from service.engine.templates import TemplateSpec
 
-        mesh = load_mesh(self.layout.mesh_path(job.object_id, job.mesh_ext), file_type=job.mesh_ext,
-                         units=job.units, max_faces=self.settings.max_faces, name=job.name)
+        mesh = self._load(self.layout.mesh_path(job.object_id, job.mesh_ext).read_bytes(), job.mesh_ext, job.units,
+                          job.name)
         spec = TemplateSpec(views=job.views, inplane_step_deg=job.inplane_step_deg,
                             render_size=self.settings.render_size, crop_margin=self.settings.crop_margin)
         return self.engine.build_bank(mesh, spec, self._worker(), progress=progress, keep_previews=True,

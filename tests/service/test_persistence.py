@@ -109,4 +109,24 @@ def test_schema_version_recorded(tmp_path):
     raw = sqlite3.connect(tmp_path / "x.sqlite3")
     assert {r[0] for r in raw.execute("SELECT name FROM sqlite_master WHERE type='table'")} >= {"objects", "jobs"}
     raw.close()
-    assert json.dumps(SCHEMA_VERSION) == "1"
+    assert json.dumps(SCHEMA_VERSION) == "2"
+
+
+def test_a_version_1_database_is_migrated_and_keeps_its_rows(tmp_path):
+    """A store written before mesh_info/warnings existed opens, gains the columns, and its objects read back
+    with no mesh facts rather than failing."""
+    from service.store.db import _SCHEMA_V1
+    from service.store.repository import Repository
+
+    path = tmp_path / "old.sqlite3"
+    raw = sqlite3.connect(path)
+    raw.executescript(f"BEGIN;{_SCHEMA_V1}PRAGMA user_version = 1;COMMIT;")
+    raw.execute("INSERT INTO objects (id, name, status, progress, mesh_ext, units, views, inplane_step_deg,"
+                " created_at, updated_at) VALUES ('a' , 'old', 'ready', 1, 'ply', NULL, 'upper-0', 90, 0, 0)")
+    raw.commit()
+    raw.close()
+    db = Database(path)
+    assert db.user_version == SCHEMA_VERSION
+    record = Repository(db).get_object(object_id="a")
+    assert record is not None and record.name == "old" and record.mesh_info is None and record.warnings is None
+    db.close()

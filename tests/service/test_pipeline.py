@@ -259,7 +259,6 @@ def test_alignment_recovers_the_pose_from_a_shifted_box(engine, worker, driller)
     finally:
         engine.settings = default
     aligned, plain = np.array(errors[1]), np.array(errors[0])
-    print(aligned.round(2), plain.round(2))
-    assert np.mean(aligned[:, 0] < 15) >= 5 / 6, aligned
-    assert np.median(aligned[:, 1]) < 0.5 * np.median(plain[:, 1]), (aligned, plain)
-    assert np.median(aligned[:, 0]) < np.median(plain[:, 0]), (aligned, plain)
+    assert np.sum(aligned[:, 0] < 15) >= 5, aligned
+    assert np.median(aligned[:, 0]) < 0.5 * np.median(plain[:, 0]), (aligned, plain)
+    assert np.median(aligned[:, 1]) < 0.7 * np.median(plain[:, 1]), (aligned, plain)

@@ -10,7 +10,15 @@ from pydantic import WithJsonSchema
 
 from service.api.deps import AdminDep, ObjectsDep
 from service.config import Settings
-from service.schemas import MALFORMED_BODY, ErrorResponse, ObjectCreated, ObjectInfo, ObjectList
+from service.schemas import (
+    MALFORMED_BODY,
+    ErrorResponse,
+    ObjectCreated,
+    ObjectInfo,
+    ObjectList,
+    record_mesh_info,
+    record_warnings,
+)
 from service.store.files import MESH_EXTENSIONS
 from service.usecases.objects import NAME_PATTERN, VIEWS_PATTERN
 
@@ -72,7 +80,9 @@ router = APIRouter(prefix="/objects", tags=["objects"], dependencies=[AdminDep],
                  "encoding": {"mesh": _MESH_PART_ENCODING}}}}})
 def register_object(
     objects: ObjectsDep,
-    mesh: Annotated[UploadFile, File(description="PLY, OBJ, STL, GLB or GLTF; the extension picks the parser")],
+    mesh: Annotated[UploadFile, File(description="PLY, OBJ, STL, GLB or GLTF, or a ZIP of one of them with the "
+                                                 "files it references (MTL, textures, .bin); the extension picks "
+                                                 "the parser")],
     # ObjectService.register checks name and views (invalid_input) as the patterns say.
     name: Annotated[str, Form(min_length=1, max_length=200, description="not only white space",
                               json_schema_extra={"pattern": NAME_PATTERN})],
@@ -84,7 +94,8 @@ def register_object(
 ) -> ObjectCreated:
     record = objects.register(filename=mesh.filename, stream=mesh.file, name=name, units=units, views=views,
                                      inplane_step_deg=inplane_step_deg)
-    return ObjectCreated(id=record.id, job=record.job_id, status=record.status)
+    return ObjectCreated(id=record.id, job=record.job_id, status=record.status, mesh=record_mesh_info(record),
+                         warnings=record_warnings(record))
 
 
 @router.get("", response_model=ObjectList, summary="All objects and their build status",

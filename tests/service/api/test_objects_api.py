@@ -43,7 +43,7 @@ def test_register_serve_list_template_delete(app_factory):
     client = app_factory()
     runtime = client.app.state.runtime
     created = register(client, box_ply(), "box")
-    assert set(created) == {"id", "job", "status"} and created["status"] == "queued"
+    assert set(created) == {"id", "job", "status", "mesh", "warnings"} and created["status"] == "queued"
     assert len(created["id"]) == 32 and int(created["id"], 16) >= 0
     info = wait_status(client, created["id"])
     assert info["status"] == "ready" and info["progress"] == 1.0 and info["reason"] is None

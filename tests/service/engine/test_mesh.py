@@ -117,11 +117,17 @@ def test_textured_obj_from_path_resolves_mtl_and_texture(tmp_path):
     assert mesh.diameter_mm == pytest.approx(100 * np.sqrt(2))
 
 
-def test_textured_obj_from_bytes_loads_without_its_texture(tmp_path):
+def test_textured_obj_from_bytes_loads_without_its_texture_and_says_so(tmp_path):
+    """Bytes never reach the disk for their references: the MTL beside the file is not read, the mesh gets the
+    neutral grey, and the missing file and the missing colours are both reported."""
     mesh = load_mesh(write_textured_quad_obj(tmp_path).read_bytes(), file_type="obj")
     assert len(mesh.trimesh.faces) == 2
-    colours = mesh.trimesh.visual.to_color().vertex_colors[:, :3].astype(int)
-    assert (colours == colours[0]).all() and len(set(colours[0])) == 1, "unresolved texture must come out grey"
+    colours = mesh.trimesh.visual.vertex_colors
+    assert (colours == UNTEXTURED_GREY).all(), "an unresolved texture must come out the neutral grey"
+    assert mesh.appearance == "uniform" and not mesh.coloured
+    assert mesh.missing_files == ("quad.mtl",)
+    warnings = mesh.warnings()
+    assert any("quad.mtl" in w and ".zip" in w for w in warnings) and any("uniform grey" in w for w in warnings)
 
 
 @pytest.mark.parametrize(("units", "scale"), [("mm", 1.0), ("cm", 10.0), ("m", 1000.0)])
