@@ -96,7 +96,8 @@ def engine_settings_record(settings: Settings) -> dict:
     """The engine settings that change answers, as a report records them."""
     return {key: getattr(settings, key) for key in (
         "crop_margin", "match_threshold", "shortlist", "exact_per_object", "exact_objects", "coarse_int8",
-        "refine_candidates", "refine_temperature", "refine_radius_deg")}
+        "refine_candidates", "refine_temperature", "refine_radius_deg", "align_passes", "align_max_shift_cells",
+        "align_max_scale", "align_templates")}
 
 
 def file_sha256(path: Path) -> str:

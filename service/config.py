@@ -63,11 +63,12 @@ class Settings(BaseSettings):
     refine_radius_deg: float = Field(50.0, gt=0, le=180)
     # Alignment (service/engine/alignment.py): passes that re-crop the query where the best template puts the
     # object and match again (0 = off); the warps searched reach ±align_max_shift_cells grid cells and scales
-    # from 1/align_max_scale to align_max_scale.
-    align_passes: int = Field(0, ge=0, le=3)
+    # from 1/align_max_scale to align_max_scale. Chosen on synthetic validation renders
+    # (model_export/synthetic_eval.py), not on LM-O; one pass costs a second embedding per query.
+    align_passes: int = Field(1, ge=0, le=3)
     align_max_shift_cells: float = Field(2.0, ge=0, le=7)
     align_max_scale: float = Field(1.25, ge=1.0, le=2.0)
-    align_templates: int = Field(1, ge=1, le=10)  # the best matches aligned; the best-aligned one decides
+    align_templates: int = Field(5, ge=1, le=10)  # the best matches aligned; the best-aligned one decides
 
     # --- limits
     max_faces: int = Field(1_000_000, ge=1)
