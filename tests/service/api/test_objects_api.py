@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -212,3 +213,39 @@ def test_failure_to_mark_ready_withdraws_the_served_bank(app_factory):
     assert info["status"] == "failed" and "disk full" in info["reason"]
     assert runtime.engine.object_ids == []
     assert_error(client.post("/pose", files={"image": ("c.png", png_bytes(sample_image()))}), 409, "no_objects")
+
+
+def test_a_zipped_textured_obj_registers_and_reports_what_was_understood(app_factory):
+    """The duck as its author ships it (OBJ + MTL + PNG, zipped): textured, units as given, its size in mm; the
+    OBJ alone: the same geometry, grey, with the warnings in the 202 and in the record; a zip that climbs out
+    of itself: a 422 with its code."""
+    import zipfile
+
+    import pybullet_data
+
+    duck = Path(pybullet_data.getDataPath())
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
+        for name in ("duck.obj", "duck.mtl", "duckCM.png"):
+            archive.write(duck / name, f"duck/{name}")
+    client = app_factory()
+    created = register(client, buffer.getvalue(), "duck", filename="duck.zip", units="cm")
+    assert created["warnings"] == []
+    assert created["mesh"]["appearance"] == "texture" and created["mesh"]["units"] == "cm"
+    assert created["mesh"]["units_inferred"] is False and 15 < created["mesh"]["diameter_mm"] < 25  # 1.93 cm
+    info = wait_status(client, created["id"])
+    assert info["status"] == "ready", info
+    assert info["units"] == "cm" and info["mesh"] == created["mesh"] and info["warnings"] == []
+
+    alone = register(client, (duck / "duck.obj").read_bytes(), "grey duck", filename="duck.obj")
+    assert alone["mesh"]["appearance"] == "uniform" and alone["mesh"]["units_inferred"] is True
+    assert len(alone["warnings"]) == 3 and "duck.mtl" in alone["warnings"][0]
+    record = client.get(f"/objects/{alone['id']}", headers=AUTH).json()
+    assert record["units"] == "m" and record["warnings"] == alone["warnings"]
+
+    evil = io.BytesIO()
+    with zipfile.ZipFile(evil, "w") as archive:
+        archive.writestr("../duck.obj", (duck / "duck.obj").read_bytes())
+    response = client.post("/objects", headers=AUTH, data={"name": "evil", **SMALL_VIEWS},
+                           files={"mesh": ("evil.zip", evil.getvalue())})
+    assert "'..'" in assert_error(response, 422, "invalid_archive")["message"]
