@@ -317,7 +317,8 @@ class PoseEngine:
             spans = [(index.masked.offsets[r], index.masked.offsets[r + 1]) for r in rows]
             _, warp = best_warp(query, [(index.masked.values[a:b], index.masked.locations[a:b]) for a, b in spans],
                                 self._warps, self.settings.match_threshold)
-            if warp.scale == 1.0 and not warp.shift.any():
+            if warp.scale == 1.0 and not warp.shift.any():  # already aligned: nothing to re-crop
+                align_s += time.perf_counter() - align_started
                 break
             square = aligned_square(crop_box.x0, crop_box.y0, crop_box.side, self.model.grid, warp)
             crop, crop_box = square_crop(image, square, self.model.input_size, 1.0)
