@@ -172,7 +172,8 @@ def _check_schema(report: dict, protocol: str) -> None:
 
 
 @pytest.mark.slow
-def test_bbox_protocol_small_real_evaluation_meets_the_measured_floor_and_reruns_from_cache(tmp_path, capsys):
+def test_bbox_protocol_small_real_evaluation_meets_the_measured_floor_and_reruns_from_cache(tmp_path, capsys,
+                                                                                           monkeypatch):
     report = _run_eval(tmp_path, "bbox", "--protocol", "bbox", "--views", "full-0", "--inplane-step", "45")
     _check_schema(report, "bbox")
     assert report["templates_per_object"] == {"5": 42 * 8, "8": 42 * 8}
@@ -208,6 +209,11 @@ def test_bbox_protocol_small_real_evaluation_meets_the_measured_floor_and_reruns
     # Relabel every query as object 8: every answer must then be object 8, and queries of 8 that were already
     # classified 8 keep their best template (the cascade ranks each object's templates on their own; the
     # refined pose may move a little, as its pool no longer holds other objects' candidates).
+    # Without the alignment pass: it re-crops around the best templates of whichever objects are searched, so
+    # a restricted search may crop (and answer) differently, which is not what this checks.
+    monkeypatch.setenv("POSEBANK_ALIGN_PASSES", "0")
+    report = _run_eval(tmp_path, "bbox-unaligned", "--protocol", "bbox", "--views", "full-0", "--inplane-step", "45")
+    assert report["engine_settings"]["align_passes"] == 0
     relabelled = {**report, "queries": [{**q, "pred_obj": 8} for q in report["queries"]]}
     (tmp_path / "all-8.json").write_text(json.dumps(relabelled))
     given = _run_eval(tmp_path, "given", "--protocol", "bbox", "--views", "full-0", "--inplane-step", "45",
