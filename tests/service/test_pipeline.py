@@ -132,7 +132,8 @@ def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine
     errors = {}
     try:
         for refine in (0, default.refine_candidates):
-            engine.settings = default.model_copy(update={"refine_candidates": refine})
+            # alignment off: the template pose is checked in the crop frame of the given box
+            engine.settings = default.model_copy(update={"refine_candidates": refine, "align_passes": 0})
             errors[refine] = []
             for R, rgb, mask in queries:
                 box = mask_bbox(mask)
