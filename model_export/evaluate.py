@@ -51,7 +51,7 @@ from model_export.metrics import (
 )
 from service.config import Settings
 from service.engine.bank import BANK_FORMAT_VERSION, TemplateBank, load_bank, save_bank
-from service.engine.crop import gt_pose_crop, square_box
+from service.engine.crop import gt_pose_crop
 from service.engine.geometry import ray_alignment_rotation
 from service.engine.templates import TemplateSpec
 from service.errors import BankMismatch, InvalidInput, PosebankError
@@ -374,8 +374,7 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
         # Secondary: viewpoint only (in-plane ignored), both poses seen along the GT line of sight.
         record["viewpoint_error_deg"] = viewpoint_error_deg(pose_view_direction(best.R_m2c, inst.t_m2c_mm),
                                                             pose_view_direction(inst.R_m2c, inst.t_m2c_mm), sym)
-        centre = square_box(box, engine.settings.crop_margin)
-        R_align = ray_alignment_rotation(inst.K, centre.centre)
+        R_align = ray_alignment_rotation(inst.K, estimate.crop_centre)  # the crop the engine answered from
         record["oracle_error_deg"] = oracle_rotation_error_deg(R_align.T @ gt_object_R, inst.R_m2c, sym)
         if int(best.object_id) == inst.obj_id:  # the answer's template pose before refinement
             record["template_error_deg"] = rotation_error_deg(R_align.T @ gt_object_R[best.template_index],

@@ -41,7 +41,7 @@ from model_export.data import (
     split_objects,
     training_object_sources,
 )
-from model_export.evaluate import jitter_box
+from model_export.evaluate import LazyRenderWorker, jitter_box
 from service.config import Settings
 from service.engine.bank import load_bank, save_bank
 from service.engine.crop import mask_bbox
@@ -111,7 +111,7 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
     """Register the validation objects' banks in ``engine`` and return their queries (both cached)."""
     config = DataConfig()
     _, val = split_objects(training_object_sources(config.objects, config.seed), val_objects, config.seed)
-    worker = None
+    workers = LazyRenderWorker(backend)  # no GL context when everything is cached
     backgrounds = BackgroundSource()
     queries = {}
     try:
@@ -122,25 +122,16 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
             if bank_path.is_file():
                 bank = load_bank(bank_path, engine.model.hash)
             else:
-                if worker is None:
-                    from service.engine.render import RenderWorker
-
-                    worker = RenderWorker(backend)
-                bank, _ = engine.build_bank(mesh, spec, worker)
+                bank, _ = engine.build_bank(mesh, spec, workers())
                 save_bank(bank_path, bank)
             engine.add_bank(source.name, source.name, bank)
             if query_path.is_file():
                 queries[source.name] = SyntheticQueries.load(query_path)
-                continue
-            if worker is None:
-                from service.engine.render import RenderWorker
-
-                worker = RenderWorker(backend)
-            queries[source.name] = render_queries(mesh, count, source.seed + 1, worker, backgrounds)
-            queries[source.name].save(query_path)
+            else:
+                queries[source.name] = render_queries(mesh, count, source.seed + 1, workers(), backgrounds)
+                queries[source.name].save(query_path)
     finally:
-        if worker is not None:
-            worker.close()
+        workers.close()
     return queries
 
 

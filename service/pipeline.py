@@ -13,13 +13,14 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TypeVar, cast
 
 import numpy as np
 
 from service.config import Settings
-from service.engine.alignment import aligned_square, best_warp, warp_grid
+from service.engine.alignment import Warp, aligned_square, best_warp, warp_grid
 from service.engine.bank import TemplateBank
 from service.engine.crop import mask_to_grid, square_crop, validate_box
 from service.engine.geometry import (
@@ -82,10 +83,32 @@ class Candidate:
     translation_mm: np.ndarray | None
 
 
+class StageTimer:
+    """Milliseconds per named stage, summed over every time a stage runs (``with timer("features"): ...``)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - started
+
+    def rounded(self) -> dict[str, float]:
+        return {stage: round(seconds * 1e3, 3) for stage, seconds in self.seconds.items()}
+
+
 @dataclass
 class PoseEstimate:
+    """The candidates, best first; the time of each stage; and the centre (u, v) of the crop the answer was
+    read from (the given box's square, or the alignment's re-crop), in the image's pixels."""
+
     candidates: list[Candidate]
     timing_ms: dict[str, float]
+    crop_centre: np.ndarray
 
     @property
     def best(self) -> Candidate:
@@ -132,8 +155,6 @@ class PoseEngine:
         self._served: dict[str, _Served] = {}
         self._order: list[str] = []
         self._index = BankIndex.build([])
-        s = self.settings
-        self._warps = warp_grid(s.align_max_shift_cells, s.align_max_scale)
 
     # ---------------------------------------------------------------- registry
     @property
@@ -291,62 +312,59 @@ class PoseEngine:
             object_ids: restrict the search to these objects.
             top_k: number of candidates returned.
         """
-        timings: dict[str, float] = {}
-        t0 = time.perf_counter()
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise InvalidInput(f"image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
-        height, width = image.shape[:2]
-        box = validate_box([0, 0, width, height] if bbox is None else bbox, image.shape)
-        if mask is not None:
-            if mask.shape != (height, width):
-                raise InvalidInput(f"mask shape {mask.shape} must equal the image's {(height, width)}")
-            image = image * mask[..., None].astype(np.uint8)
-        K = None if K is None else check_intrinsics(K)
-        crop, crop_box = square_crop(image, box, self.model.input_size, self.settings.crop_margin)
-        t1 = time.perf_counter()
-        query = self.model.embed(crop[None])[0]
-        t2 = time.perf_counter()
+        timer = StageTimer()
+        with timer("crop"):
+            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+                raise InvalidInput(f"image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
+            height, width = image.shape[:2]
+            box = validate_box([0, 0, width, height] if bbox is None else bbox, image.shape)
+            if mask is not None:
+                if mask.shape != (height, width):
+                    raise InvalidInput(f"mask shape {mask.shape} must equal the image's {(height, width)}")
+                image = image * mask[..., None].astype(np.uint8)
+            K = None if K is None else check_intrinsics(K)
+            crop, crop_box = square_crop(image, box, self.model.input_size, self.settings.crop_margin)
         index = self._index
-        matches = self._match(query, index, top_k, object_ids)
-        t3 = time.perf_counter()
-        features_s, match_s, align_s = t2 - t1, t3 - t2, 0.0
-        for _ in range(self.settings.align_passes):
-            # Re-crop where the best template says the object is, then embed and match that crop afresh.
-            align_started = time.perf_counter()
-            rows = [m.row for m in matches[:self.settings.align_templates]]
-            spans = [(index.masked.offsets[r], index.masked.offsets[r + 1]) for r in rows]
-            _, warp = best_warp(query, [(index.masked.values[a:b], index.masked.locations[a:b]) for a, b in spans],
-                                self._warps, self.settings.match_threshold)
-            if warp.scale == 1.0 and not warp.shift.any():  # already aligned: nothing to re-crop
-                align_s += time.perf_counter() - align_started
-                break
-            square = aligned_square(crop_box.x0, crop_box.y0, crop_box.side, self.model.grid, warp)
-            crop, crop_box = square_crop(image, square, self.model.input_size, 1.0)
-            # The translation reads the box: its centre moves with the object, but its size stays the given
-            # box's, which measures the object's scale better than the warp's scale does (measured in
-            # docs/results.md): the warp's scale serves the re-crop only.
-            box = np.array([*(crop_box.centre - box[2:] / 2), *box[2:]])
-            embed_started = time.perf_counter()
+        with timer("features"):
             query = self.model.embed(crop[None])[0]
-            match_started = time.perf_counter()
+        with timer("match"):
             matches = self._match(query, index, top_k, object_ids)
-            align_s += embed_started - align_started
-            features_s += match_started - embed_started
-            match_s += time.perf_counter() - match_started
-        t3 = time.perf_counter()
-        R_align = ray_alignment_rotation(K, crop_box.centre) if K is not None else None
-        candidates = []
-        for m in matches[:top_k]:
-            entry = index.objects[m.object_slot]
-            served = self._served.get(entry.object_id)
-            if served is None:  # removed between matching and here
-                continue
-            R_crop = self._refined_rotation(m, matches, served.templates)
-            candidates.append(self._candidate(entry.object_id, served, m.template_index, m.score, box, K, R_align,
-                                              R_crop))
-        timings.update(crop=(t1 - t0) * 1e3, features=features_s * 1e3, match=match_s * 1e3, align=align_s * 1e3,
-                       pose=(time.perf_counter() - t3) * 1e3)
-        return PoseEstimate(candidates, {k: round(v, 3) for k, v in timings.items()})
+        for _ in range(self.settings.align_passes):
+            # Re-crop where the best templates say the object is, then embed and match that crop afresh.
+            with timer("align"):
+                warp = self._best_warp(query, index, matches)
+                if warp.scale == 1.0 and not warp.shift.any():  # already aligned: nothing to re-crop
+                    break
+                square = aligned_square(crop_box.x0, crop_box.y0, crop_box.side, self.model.grid, warp)
+                crop, crop_box = square_crop(image, square, self.model.input_size, 1.0)
+                # The translation reads the box: its centre moves with the object, its size stays the given
+                # box's, which measures the object's scale better than the warp's does (docs/results.md).
+                box = np.array([*(crop_box.centre - box[2:] / 2), *box[2:]])
+            with timer("features"):
+                query = self.model.embed(crop[None])[0]
+            with timer("match"):
+                matches = self._match(query, index, top_k, object_ids)
+        with timer("pose"):
+            R_align = ray_alignment_rotation(K, crop_box.centre) if K is not None else None
+            candidates = []
+            for m in matches[:top_k]:
+                entry = index.objects[m.object_slot]
+                served = self._served.get(entry.object_id)
+                if served is None:  # removed between matching and here
+                    continue
+                R_crop = self._refined_rotation(m, matches, served.templates)
+                candidates.append(self._candidate(entry.object_id, served, m.template_index, m.score, box, K,
+                                                  R_align, R_crop))
+        return PoseEstimate(candidates, timer.rounded(), crop_box.centre)
+
+    def _best_warp(self, query: np.ndarray, index: BankIndex, matches: list) -> Warp:
+        """The warp that best aligns the best ``align_templates`` matches' masked descriptors with ``query``."""
+        templates = []
+        for m in matches[:self.settings.align_templates]:
+            first, last = index.masked.offsets[m.row], index.masked.offsets[m.row + 1]
+            templates.append((index.masked.values[first:last], index.masked.locations[first:last]))
+        grid = warp_grid(self.settings.align_max_shift_cells, self.settings.align_max_scale)
+        return best_warp(query, templates, grid, self.settings.match_threshold)[1]
 
     def _match(self, query: np.ndarray, index: BankIndex, top_k: int, object_ids: list[str] | None) -> list:
         s = self.settings

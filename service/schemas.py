@@ -155,11 +155,12 @@ class ObjectInfo(BaseModel):
 
 
 def record_mesh_info(record) -> MeshInfo | None:
-    return None if not getattr(record, "mesh_info", None) else MeshInfo(**json.loads(record.mesh_info))
+    """The record's stored mesh facts (None for objects registered before they were recorded)."""
+    return MeshInfo(**json.loads(record.mesh_info)) if record.mesh_info else None
 
 
 def record_warnings(record) -> list[str]:
-    return json.loads(record.warnings) if getattr(record, "warnings", None) else []
+    return json.loads(record.warnings) if record.warnings else []
 
 
 class ObjectList(BaseModel):

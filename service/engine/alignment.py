@@ -16,6 +16,7 @@ template's descriptors on the same query features: only the geometry varies.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,25 +38,26 @@ class Warp:
 
 @dataclass(frozen=True)
 class WarpGrid:
-    """The coarse warps searched: ``scales`` (S,) and every whole-cell shift within ±``reach`` cells."""
+    """The coarse warps searched: ``scales`` (S,) and every whole-cell shift within ±``reach`` cells,
+    ``shifts`` (T, 2) (rows, cols), T = (2·reach + 1)², rows major. Read-only arrays (grids are shared)."""
 
     scales: np.ndarray
     reach: int
-
-    @property
-    def shifts(self) -> np.ndarray:
-        """(T, 2) (rows, cols), T = (2·reach + 1)², rows major."""
-        axis = np.arange(-self.reach, self.reach + 1, dtype=np.float64)
-        return np.stack(np.meshgrid(axis, axis, indexing="ij"), axis=-1).reshape(-1, 2)
+    shifts: np.ndarray
 
 
+@functools.lru_cache(maxsize=16)
 def warp_grid(max_shift_cells: float, max_scale: float, scale_steps: int = 5) -> WarpGrid:
     """Scales spaced evenly in log from 1/max_scale to max_scale (1 included for an odd count), and whole-cell
-    shifts within ±``max_shift_cells``."""
+    shifts within ±``max_shift_cells``. Cached: the engine asks for its settings' grid at every query."""
     if max_scale < 1 or scale_steps < 1 or max_shift_cells < 0:
         raise ValueError("need max_scale >= 1, max_shift_cells >= 0 and at least one scale step")
     scales = np.exp(np.linspace(-np.log(max_scale), np.log(max_scale), scale_steps))
-    return WarpGrid(scales, int(np.floor(max_shift_cells)))
+    reach = int(np.floor(max_shift_cells))
+    axis = np.arange(-reach, reach + 1, dtype=np.float64)
+    shifts = np.stack(np.meshgrid(axis, axis, indexing="ij"), axis=-1).reshape(-1, 2)
+    scales.flags.writeable = shifts.flags.writeable = False
+    return WarpGrid(scales, reach, shifts)
 
 
 def _segment_means(value: np.ndarray, starts: np.ndarray | None, m: int) -> np.ndarray:

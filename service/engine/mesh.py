@@ -291,26 +291,25 @@ def _ensure_visual(mesh: trimesh.Trimesh) -> tuple[str, bool]:
     """
     visual = mesh.visual
     if isinstance(visual, trimesh.visual.TextureVisuals):
-        if _has_texture_image(visual):
-            image = np.asarray(_texture_image(visual).convert("RGB"))
-            if image.size and np.ptp(image.reshape(-1, 3), axis=0).max() > 0:
+        image = _texture_image(visual)
+        if image is None:  # a material without an image: its own colour (MTL Kd, glTF base colour)
+            material = visual.material
+            main = getattr(material, "main_color", None) if material is not None else None
+            colour = np.asarray((102, 102, 102, 255) if main is None else main, dtype=np.uint8)
+            mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(
+                np.append(colour[:3], 255).astype(np.uint8), (len(mesh.vertices), 1)))
+        else:
+            pixels = np.asarray(image.convert("RGB")).reshape(-1, 3)
+            if len(pixels) and np.ptp(pixels, axis=0).max() > 0:
                 # One material model whatever the format (an OBJ's Phong-like one or a glTF's PBR one), so the
                 # same texture renders the same templates: the image alone, on a plain diffuse surface.
-                mesh.visual = trimesh.visual.TextureVisuals(uv=visual.uv,
-                                                            material=trimesh.visual.material.SimpleMaterial(
-                                                                image=_texture_image(visual)))
+                mesh.visual = trimesh.visual.TextureVisuals(
+                    uv=visual.uv, material=trimesh.visual.material.SimpleMaterial(image=image))
                 return "texture", True
-            colour = image.reshape(-1, 3)[0] if image.size else np.zeros(3)
-        else:
-            material = visual.material
-            colour = np.asarray(getattr(material, "main_color", None)
-                                if material is not None and getattr(material, "main_color", None) is not None
-                                else (102, 102, 102))
+            colour = pixels[0] if len(pixels) else np.zeros(3, np.uint8)
         if _is_placeholder(colour):
             _paint_grey(mesh)
             return "uniform", False
-        if not _has_texture_image(visual):  # the material's own colour, as vertex colours the renderer shows
-            mesh.visual = visual.to_color()
         return "uniform", True
     if isinstance(visual, trimesh.visual.ColorVisuals) and visual.defined:
         colours = visual.vertex_colors if visual.kind == "vertex" else visual.face_colors
@@ -325,16 +324,9 @@ def _paint_grey(mesh: trimesh.Trimesh) -> None:
 
 
 def _texture_image(visual: trimesh.visual.TextureVisuals):
-    material = visual.material
-    image = getattr(material, "image", None)
-    return image if image is not None else getattr(material, "baseColorTexture", None)
-
-
-def _has_texture_image(visual: trimesh.visual.TextureVisuals) -> bool:
+    """The PIL image a texture visual maps by its UVs, or None (no UVs, no material, or no image)."""
     material = visual.material
     if material is None or visual.uv is None:
-        return False
+        return None
     image = getattr(material, "image", None)
-    if image is None:
-        image = getattr(material, "baseColorTexture", None)
-    return image is not None
+    return image if image is not None else getattr(material, "baseColorTexture", None)

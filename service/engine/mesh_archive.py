@@ -4,8 +4,8 @@
 Nothing is written to disk and no reference can leave the archive: member names that are absolute, climb
 out with ``..``, are symlinks or are encrypted are refused outright, and a reference is looked up among the
 members only, relative to the mesh's folder inside the archive. The archive is bounded before anything is
-decompressed (member count, total declared size), and each member is read in bounded chunks, so a member
-that inflates past what it declares (a zip bomb) is refused after at most its declared size.
+decompressed (member count, total declared size); ``zipfile`` never returns more than a member declares and
+refuses one whose data does not match it (CRC), so a lying header cannot inflate past that bound.
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ import io
 import posixpath
 import stat
 import zipfile
-from dataclasses import dataclass, field
+import zlib
+from dataclasses import dataclass
 
 from trimesh.resolvers import Resolver
 
@@ -22,7 +23,6 @@ from service.errors import InvalidArchive
 
 MESH_MEMBER_FORMATS = ("obj", "gltf", "glb", "ply", "stl")
 MAX_MEMBERS = 256
-_CHUNK = 1 << 20
 
 
 @dataclass
@@ -43,7 +43,7 @@ def _member_name(info: zipfile.ZipInfo) -> str:
     if raw.startswith("/") or (len(raw) > 1 and raw[1] == ":"):
         raise InvalidArchive(f"archive member {info.filename!r} has an absolute path; only relative paths are allowed")
     name = posixpath.normpath(raw)
-    if name == ".." or name.startswith("../") or "/../" in f"/{raw}/":
+    if name == ".." or name.startswith("../"):
         raise InvalidArchive(f"archive member {info.filename!r} climbs out of the archive with '..'")
     if stat.S_ISLNK(info.external_attr >> 16):
         raise InvalidArchive(f"archive member {info.filename!r} is a symbolic link; links are not allowed")
@@ -92,22 +92,13 @@ def read_mesh_archive(data: bytes, max_total_bytes: int, max_members: int = MAX_
 
 
 def _read_bounded(archive: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
-    """A member's bytes, refusing one that inflates past its declared size (the header lies)."""
-    chunks, total = [], 0
+    """A member's bytes: at most its declared size (``zipfile`` stops there), InvalidArchive if unreadable."""
     try:
-        with archive.open(info) as member:
-            while chunk := member.read(min(_CHUNK, info.file_size + 1 - total) or 1):
-                total += len(chunk)
-                if total > info.file_size:
-                    raise InvalidArchive(f"archive member {info.filename!r} inflates past its declared "
-                                         f"{info.file_size} bytes")
-                chunks.append(chunk)
-    except (zipfile.BadZipFile, NotImplementedError, RuntimeError, EOFError, OSError) as exc:
+        return archive.read(info)
+    except (zipfile.BadZipFile, NotImplementedError, RuntimeError, EOFError, OSError, zlib.error) as exc:
         raise InvalidArchive(f"archive member {info.filename!r} cannot be read: {exc}") from exc
-    return b"".join(chunks)
 
 
-@dataclass
 class ArchiveResolver(Resolver):
     """trimesh's view of the files that came with a mesh: members of an archive, or none for a single file.
 
@@ -115,10 +106,6 @@ class ArchiveResolver(Resolver):
     else the one member with the same file name; a name that is in neither raises KeyError (trimesh then loads
     without it) and is remembered in ``missing``. Nothing outside ``files`` is ever read.
     """
-
-    files: dict[str, bytes] = field(default_factory=dict)
-    folder: str = ""
-    missing: list[str] = field(default_factory=list)
 
     def __init__(self, files: dict[str, bytes] | None = None, folder: str = "", missing: list[str] | None = None):
         self.files = files or {}

@@ -9,7 +9,7 @@ import pytest
 
 from service.config import Settings
 from service.engine.bank import load_bank, save_bank
-from service.engine.crop import mask_bbox, square_box
+from service.engine.crop import mask_bbox
 from service.engine.geometry import geodesic_deg, look_at_R_m2c, quat_to_rotmat, ray_alignment_rotation, rot_z_deg
 from service.engine.mesh import load_mesh
 from service.engine.render import RenderWorker
@@ -132,14 +132,12 @@ def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine
     errors = {}
     try:
         for refine in (0, default.refine_candidates):
-            # alignment off: the template pose is checked in the crop frame of the given box
-            engine.settings = default.model_copy(update={"refine_candidates": refine, "align_passes": 0})
+            engine.settings = default.model_copy(update={"refine_candidates": refine})
             errors[refine] = []
             for R, rgb, mask in queries:
-                box = mask_bbox(mask)
-                best = engine.estimate(rgb, bbox=box, K=K_LM).best
-                crop = square_box(box, default.crop_margin)
-                R_align = ray_alignment_rotation(K_LM, crop.centre)
+                estimate = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM)
+                best = estimate.best
+                R_align = ray_alignment_rotation(K_LM, estimate.crop_centre)  # the crop it answered from
                 R_template = R_align.T @ bank.R_m2c[best.template_index]
                 off_grid = float(geodesic_deg(best.R_m2c, R_template))
                 assert (off_grid < 1e-3) if refine == 0 else (off_grid < default.refine_radius_deg), (refine, off_grid)

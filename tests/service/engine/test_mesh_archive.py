@@ -89,7 +89,7 @@ def test_every_format_without_colours_gets_the_same_material():
     assert all(c == UNTEXTURED_GREY.tolist() for c in colours.values()), colours
 
 
-def test_zipped_obj_and_glb_templates_agree(worker_or_skip):
+def test_zipped_obj_and_glb_templates_agree(worker):
     """The same textured duck as a zipped OBJ+MTL+PNG and as a GLB renders the same templates, up to rendering
     noise; the grey OBJ alone does not."""
     from service.engine.templates import TemplateSpec, iter_template_crops, render_setup
@@ -101,7 +101,7 @@ def test_zipped_obj_and_glb_templates_agree(worker_or_skip):
     setup = render_setup(spec, zipped.diameter_mm)
 
     def crops(mesh):
-        renders = worker_or_skip.render_views(mesh, setup.R_m2c, np.array([0.0, 0.0, setup.distance_mm]), setup.K,
+        renders = worker.render_views(mesh, setup.R_m2c, np.array([0.0, 0.0, setup.distance_mm]), setup.K,
                                               setup.size, setup.size)
         return np.concatenate([c.crops for _, c in iter_template_crops(renders, setup, spec)]).astype(np.float32)
 
@@ -111,7 +111,7 @@ def test_zipped_obj_and_glb_templates_agree(worker_or_skip):
 
 
 @pytest.fixture(scope="module")
-def worker_or_skip():
+def worker():
     from service.engine.render import RenderWorker
 
     worker = RenderWorker(backend="egl")
@@ -185,3 +185,4 @@ def test_references_outside_the_archive_are_not_read(tmp_path):
                             units="m")
     assert mesh.missing_files == (str(tmp_path / "secret.png"),)
     assert mesh.appearance == "uniform" and mesh.coloured  # the MTL's own colour (Kd), without the texture
+    assert (mesh.trimesh.visual.vertex_colors[:, :3] == 163).all()  # Kd 0.64, what the templates show
