@@ -39,10 +39,15 @@ from model_export import bop
 from model_export.metrics import (
     DEFAULT_THRESHOLD_DEG,
     accuracy_curve,
+    auroc,
     confusion_matrix,
+    expected_calibration_error,
+    kept_at_threshold,
     oracle_rotation_error_deg,
     oracle_viewpoint_error_deg,
     pose_view_direction,
+    reliability_bins,
+    risk_coverage,
     rotation_error_deg,
     summarise,
     symmetry_rotations,
@@ -97,7 +102,7 @@ def engine_settings_record(settings: Settings) -> dict:
     return {key: getattr(settings, key) for key in (
         "crop_margin", "match_threshold", "shortlist", "exact_per_object", "exact_objects", "coarse_int8",
         "refine_candidates", "refine_temperature", "refine_radius_deg", "align_passes", "align_max_shift_cells",
-        "align_max_scale", "align_templates")}
+        "align_max_scale", "align_templates", "min_confidence")}
 
 
 def file_sha256(path: Path) -> str:
@@ -222,6 +227,22 @@ def jitter_box(box: np.ndarray, jitter: float, rng: np.random.Generator) -> np.n
     return np.array([cx - w_new / 2, cy - h_new / 2, w_new, h_new])
 
 
+def background_box(image_size: tuple[int, int], occupied: np.ndarray, size: tuple[float, float],
+                   rng: np.random.Generator, tries: int = 50) -> np.ndarray | None:
+    """A [x, y, w, h] box of ``size`` (w, h) inside an image of ``image_size`` (width, height) that overlaps
+    none of the ``occupied`` (K, 4) boxes; None when ``tries`` random placements all overlap one."""
+    width, height = image_size
+    w, h = min(size[0], width), min(size[1], height)
+    occupied = np.asarray(occupied, np.float64).reshape(-1, 4)
+    for _ in range(tries):
+        x, y = rng.uniform(0, width - w), rng.uniform(0, height - h)
+        apart = ((x + w <= occupied[:, 0]) | (occupied[:, 0] + occupied[:, 2] <= x)
+                 | (y + h <= occupied[:, 1]) | (occupied[:, 1] + occupied[:, 3] <= y))
+        if apart.all():
+            return np.array([x, y, w, h])
+    return None
+
+
 # ------------------------------------------------------------------------------------------ evaluation
 @dataclass
 class EvalConfig:
@@ -244,6 +265,7 @@ class EvalConfig:
     threshold_deg: float = DEFAULT_THRESHOLD_DEG
     keep_queries: bool = True
     class_from: Path | None = None
+    background_per_frame: int = 1
     extra: dict = field(default_factory=dict)
 
 
@@ -331,11 +353,74 @@ def evaluate(config: EvalConfig, worker=None) -> dict:
         if (number + 1) % 100 == 0:
             logger.info("%s/%s: %d/%d queries", model.name, config.protocol, number + 1, len(instances))
     query_s = time.perf_counter() - query_started
+    background = (background_answers(engine, dataset, instances, config.background_per_frame, rng)
+                  if config.protocol == "bbox" and config.background_per_frame > 0 else [])
     report = _report(config, model, spec, settings, objects, banks, records, banks_s, query_s)
+    report["confidence"] = _clean(confidence_summary(records, background, settings.min_confidence))
     if shapes:
         report["translation"] = _clean(translation_summary(records, objects, shapes))
     report["total_s"] = round(time.perf_counter() - started, 2)
     return report
+
+
+def background_answers(engine, dataset: Path, instances: list, per_frame: int,
+                       rng: np.random.Generator) -> list[dict]:
+    """The engine's answers to ``per_frame`` boxes per query frame that overlap no annotated object (of any
+    object, registered or not), each the size of one of the frame's query boxes: what a detector's false
+    positive would get. Records the confidence and score of each answer."""
+    annotated: dict[tuple[int, int], list[np.ndarray]] = {}
+    for inst in bop.load_instances(dataset, None, 0.0):
+        annotated.setdefault((inst.scene_id, inst.frame_id), []).append(inst.bbox_obj)
+    frames: dict[tuple[int, int], list] = {}
+    for inst in instances:
+        frames.setdefault((inst.scene_id, inst.frame_id), []).append(inst)
+    out = []
+    for key, frame_instances in frames.items():
+        image = bop.read_rgb(frame_instances[0].rgb_path)
+        height, width = image.shape[:2]
+        for _ in range(per_frame):
+            like = frame_instances[int(rng.integers(len(frame_instances)))]
+            box = background_box((width, height), np.array(annotated[key]), tuple(like.bbox_obj[2:]), rng)
+            if box is None:
+                continue
+            best = engine.estimate(image, bbox=box, K=like.K).best
+            out.append({"frame": list(key), "box": np.round(box, 1).tolist(), "pred_obj": int(best.object_id),
+                        "score": round(best.score, 5),
+                        "confidence": None if best.confidence is None else round(best.confidence, 4)})
+    return out
+
+
+RISK_COVERAGE_POINTS = 50  # points of the risk–coverage curve a report keeps
+
+
+def confidence_summary(records: list[dict], background: list[dict], threshold: float) -> dict:
+    """How well the answers' confidence separates right from wrong (AUROC; the raw score's too, for
+    comparison), its calibration (ECE, reliability bins), what the threshold keeps, the risk–coverage curve, and
+    how many background boxes it accepts. Empty when the model has no calibration."""
+    if not records or records[0].get("confidence") is None:
+        return {"available": False}
+    confidence = np.array([r["confidence"] for r in records], np.float64)
+    right = np.array([r["pred_obj"] == r["obj_id"] and r["error_deg"] < DEFAULT_THRESHOLD_DEG for r in records])
+    coverage, kept_accuracy = risk_coverage(confidence, right)
+    points = np.unique(np.linspace(0, len(coverage) - 1, RISK_COVERAGE_POINTS).round().astype(int))
+    out = {
+        "available": True,
+        "right_rule": f"right object and error < {DEFAULT_THRESHOLD_DEG:g} deg (the report's own error)",
+        "auroc": round(auroc(confidence, right), 3),
+        "auroc_of_score": round(auroc(np.array([r["score"] for r in records]), right), 3),
+        "ece": round(expected_calibration_error(confidence, right), 3),
+        "mean_confidence": round(float(confidence.mean()), 3),
+        "right_share": round(float(right.mean()), 3),
+        "at_threshold": kept_at_threshold(confidence, right, threshold),
+        "reliability": reliability_bins(confidence, right),
+        "risk_coverage": {"coverage": np.round(coverage[points], 4).tolist(),
+                          "kept_accuracy": np.round(kept_accuracy[points], 4).tolist()},
+    }
+    if background:
+        accepted = np.array([b["confidence"] >= threshold for b in background])
+        out["background"] = {"boxes": len(background), "accepted_pct": round(100 * float(accepted.mean()), 1),
+                             "threshold": threshold, "answers": background}
+    return out
 
 
 def classes_from_report(path: Path, instances: list, protocol: str) -> dict[str, int]:
@@ -397,6 +482,8 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
             record["template_error_deg"] = viewpoint_error_deg(template_view_direction(gt_object_R[best.template_index]),
                                                                view_gt, sym)
     record.update(pred_obj=int(best.object_id), score=round(best.score, 5), template=best.template_index,
+                  confidence=None if best.confidence is None else round(best.confidence, 4),
+                  evidence=np.round(best.evidence, 5).tolist(),
                   R_m2c=np.round(best.R_m2c, 4).ravel().tolist(),  # the report keeps 4 decimals
                   prep_ms=round((t1 - t0) * 1e3, 3), engine_ms=round((t2 - t1) * 1e3, 3),
                   engine_timing_ms=estimate.timing_ms)
@@ -596,10 +683,66 @@ def markdown_table(report: dict) -> str:
         lines += ["", f"translation (right class): median {translation['median_mm']:.1f} mm "
                       f"({translation['median_pct_diameter']:.1f} % of the diameter); ADD(-S) < 0.1 d: "
                       f"{translation['add_recall_01d']:.1f} % of all queries"]
+    confidence = report.get("confidence") or {}
+    if confidence.get("available"):
+        kept = confidence["at_threshold"]
+        lines += ["", f"confidence: AUROC {confidence['auroc']:.3f} (raw score {confidence['auroc_of_score']:.3f}), "
+                      f"ECE {confidence['ece']:.3f}; at min_confidence {kept['threshold']:g}: keeps "
+                      f"{_fmt(kept['coverage'])} % of the queries, {_fmt(kept['kept_accuracy'])} % of them right"
+                  + (f"; accepts {confidence['background']['accepted_pct']:.1f} % of "
+                     f"{confidence['background']['boxes']} background boxes" if "background" in confidence else "")]
     timing = report["timing"]
     lines += ["", f"per query {timing['per_query_ms_mean']:.1f} ms (mean), banks {timing['banks_s']:.1f} s, "
                   f"queries {timing['queries_s']:.1f} s"]
     return "\n".join(lines)
+
+
+def write_confidence_plot(report: dict, path: Path) -> bool:
+    """Reliability diagram and risk–coverage curve of the report's confidence to a PNG; False when there is
+    no confidence or no matplotlib."""
+    confidence = report.get("confidence") or {}
+    if not confidence.get("available"):
+        return False
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
+    bins = [b for b in confidence["reliability"] if b["count"]]
+    left.plot([0, 1], [0, 1], color="grey", linestyle=":", linewidth=1)
+    left.bar([(b["low"] + b["high"]) / 2 for b in bins], [b["accuracy"] for b in bins], width=0.09,
+             color="tab:blue", alpha=0.7, label="observed rate per bin")
+    left.plot([b["mean_confidence"] for b in bins], [b["accuracy"] for b in bins], "o-", color="black",
+              label="(mean confidence, rate)")
+    left.set_xlabel("confidence")
+    left.set_ylabel("share right")
+    left.set_xlim(0, 1)
+    left.set_ylim(0, 1)
+    left.set_title(f"reliability (ECE {confidence['ece']:.3f})")
+    left.legend(loc="upper left", fontsize=8)
+    curve = confidence["risk_coverage"]
+    right.plot(curve["coverage"], curve["kept_accuracy"], color="black")
+    kept = confidence["at_threshold"]
+    if kept["coverage"] is not None and kept["kept_accuracy"] is not None:
+        right.plot([kept["coverage"] / 100], [kept["kept_accuracy"] / 100], "o", color="tab:red",
+                   label=f"min_confidence {kept['threshold']:g}")
+        right.legend(loc="lower left", fontsize=8)
+    right.set_xlabel("share of queries kept (most confident first)")
+    right.set_ylabel("share of kept answers right")
+    right.set_xlim(0, 1)
+    right.set_ylim(0, 1)
+    right.set_title(f"risk-coverage (AUROC {confidence['auroc']:.3f})")
+    for ax in (left, right):
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{report['model']['name']} / {report['protocol']} ({report['n_queries']} queries)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return True
 
 
 def write_plot(report: dict, path: Path) -> bool:
@@ -670,6 +813,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--class-from", type=Path, default=None, metavar="REPORT",
                         help="take each query's class from this earlier report (another model's predictions, same "
                              "protocol and queries) and estimate only the pose among that object's templates")
+    parser.add_argument("--background-per-frame", type=int, default=1,
+                        help="bbox protocol: boxes per query frame that overlap no object, to measure how often "
+                             "the confidence threshold accepts one (0 = none)")
     parser.add_argument("--out", type=Path, required=True, help="report.json path")
 
 
@@ -678,7 +824,8 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
                       min_visib=args.min_visib, limit=args.limit, jitter=args.jitter, box=args.box, views=args.views,
                       inplane_step_deg=args.inplane_step, seed=args.seed,
                       cache_dir=None if args.no_cache else args.cache_dir, rebuild_banks=args.rebuild_banks,
-                      shortlist=args.shortlist, keep_queries=not args.no_queries, class_from=args.class_from)
+                      shortlist=args.shortlist, keep_queries=not args.no_queries, class_from=args.class_from,
+                      background_per_frame=args.background_per_frame)
 
 
 def write_outputs(report: dict, out: Path, plot: Path | None = None) -> Path | None:
@@ -686,6 +833,7 @@ def write_outputs(report: dict, out: Path, plot: Path | None = None) -> Path | N
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1))
     plot_path = plot or out.with_suffix(".png")
+    write_confidence_plot(report, plot_path.with_name(plot_path.stem + "-confidence.png"))
     return plot_path if write_plot(report, plot_path) else None
 
 

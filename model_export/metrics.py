@@ -167,3 +167,60 @@ def confusion_matrix(pred_obj: np.ndarray, gt_obj: np.ndarray, labels: list[int]
     for p, g in zip(pred_obj, gt_obj):
         out[position[int(g)], position[int(p)]] += 1
     return out
+
+
+# ---------------------------------------------------------------- confidence (calibration) metrics
+def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve of ``scores`` for boolean ``labels`` (ties count half); NaN without both
+    classes."""
+    scores, labels = np.asarray(scores, np.float64), np.asarray(labels, bool)
+    positives, negatives = int(labels.sum()), int((~labels).sum())
+    if positives == 0 or negatives == 0:
+        return float("nan")
+    order = np.argsort(scores, kind="stable")
+    ranks = np.empty(len(scores))
+    sorted_scores = scores[order]
+    # average ranks over ties (1-based)
+    _, first, counts = np.unique(sorted_scores, return_index=True, return_counts=True)
+    mean_rank = first + (counts + 1) / 2.0
+    ranks[order] = np.repeat(mean_rank, counts)
+    return float((ranks[labels].sum() - positives * (positives + 1) / 2.0) / (positives * negatives))
+
+
+def reliability_bins(probabilities: np.ndarray, labels: np.ndarray, bins: int = 10) -> list[dict]:
+    """Equal-width bins of predicted probability: each bin's count, mean prediction and observed rate."""
+    probabilities, labels = np.asarray(probabilities, np.float64), np.asarray(labels, bool)
+    which = np.clip((probabilities * bins).astype(int), 0, bins - 1)
+    out = []
+    for b in range(bins):
+        inside = which == b
+        count = int(inside.sum())
+        out.append({"low": b / bins, "high": (b + 1) / bins, "count": count,
+                    "mean_confidence": float(probabilities[inside].mean()) if count else None,
+                    "accuracy": float(labels[inside].mean()) if count else None})
+    return out
+
+
+def expected_calibration_error(probabilities: np.ndarray, labels: np.ndarray, bins: int = 10) -> float:
+    """ECE: the count-weighted mean |observed rate − mean prediction| over equal-width bins (0-1)."""
+    total = len(np.asarray(labels))
+    if total == 0:
+        return float("nan")
+    return float(sum(b["count"] / total * abs(b["accuracy"] - b["mean_confidence"])
+                     for b in reliability_bins(probabilities, labels, bins) if b["count"]))
+
+
+def risk_coverage(probabilities: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keeping the answers most confident first: (coverage, accuracy of the kept) after each answer kept."""
+    probabilities, labels = np.asarray(probabilities, np.float64), np.asarray(labels, bool)
+    order = np.argsort(-probabilities, kind="stable")
+    kept = np.arange(1, len(order) + 1)
+    return kept / max(len(order), 1), np.cumsum(labels[order]) / kept
+
+
+def kept_at_threshold(probabilities: np.ndarray, labels: np.ndarray, threshold: float) -> dict:
+    """Coverage and accuracy of the answers with probability >= ``threshold`` (percentages 0-100)."""
+    probabilities, labels = np.asarray(probabilities, np.float64), np.asarray(labels, bool)
+    kept = probabilities >= threshold
+    return {"threshold": threshold, "coverage": round(100 * float(kept.mean()), 1) if len(kept) else None,
+            "kept_accuracy": round(100 * float(labels[kept].mean()), 1) if kept.any() else None}

@@ -106,16 +106,23 @@ def _key(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects: int = 4,
-            backend: str = "egl") -> dict[str, SyntheticQueries]:
-    """Register the validation objects' banks in ``engine`` and return their queries (both cached)."""
+def split_sources(val_objects: int = 4) -> tuple[list, list]:
+    """(train, val) object sources of ``model_export.data``'s default split."""
     config = DataConfig()
-    _, val = split_objects(training_object_sources(config.objects, config.seed), val_objects, config.seed)
+    return split_objects(training_object_sources(config.objects, config.seed), val_objects, config.seed)
+
+
+def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects: int = 4,
+            backend: str = "egl", sources: list | None = None) -> dict[str, SyntheticQueries]:
+    """Register the objects' banks in ``engine`` and return their queries (both cached); the objects are
+    ``sources`` (``model_export.data.ObjectSource``), by default the split's validation objects."""
+    if sources is None:
+        sources = split_sources(val_objects)[1]
     workers = LazyRenderWorker(backend)  # no GL context when everything is cached
     backgrounds = BackgroundSource()
     queries = {}
     try:
-        for source in val:
+        for source in sources:
             mesh = load_training_mesh(source)
             bank_path = cache_dir / f"bank-{_key(source.name, engine.model.hash, spec.to_dict())}.npz"
             query_path = cache_dir / f"queries-{_key(source.name, count, source.seed, IMAGE_SIZE, 1)}.npz"

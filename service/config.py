@@ -69,6 +69,11 @@ class Settings(BaseSettings):
     align_max_shift_cells: float = Field(2.0, ge=0, le=7)
     align_max_scale: float = Field(1.25, ge=1.0, le=2.0)
     align_templates: int = Field(5, ge=1, le=10)  # the best matches aligned; the best-aligned one decides
+    # Confidence (service/engine/confidence.py): /pose answers "no match" (null answer fields) when the best
+    # candidate's calibrated confidence is below this; a request's min_confidence overrides it. Only models whose
+    # manifest carries a calibration reject; 0 = always answer. Chosen on synthetic validation renders
+    # (model_export/calibrate.py), not on LM-O.
+    min_confidence: float = Field(0.5, ge=0, le=1)
 
     # --- limits
     max_faces: int = Field(1_000_000, ge=1)

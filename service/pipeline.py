@@ -22,6 +22,7 @@ import numpy as np
 from service.config import Settings
 from service.engine.alignment import Warp, aligned_square, best_warp, warp_grid
 from service.engine.bank import TemplateBank
+from service.engine.confidence import Calibrator, match_evidence
 from service.engine.crop import mask_to_grid, square_crop, validate_box
 from service.engine.geometry import (
     check_intrinsics,
@@ -30,7 +31,15 @@ from service.engine.geometry import (
     rotmat_to_quat,
     translation_from_boxes,
 )
-from service.engine.matching import BankIndex, PreparedBank, match, prepare_bank
+from service.engine.matching import (
+    BankIndex,
+    Match,
+    PreparedBank,
+    ScoredTemplates,
+    prepare_bank,
+    score_templates,
+    top_matches,
+)
 from service.engine.templates import TemplateSpec, iter_template_crops, render_setup
 from service.engine.viewpoints import template_rotations
 from service.errors import InvalidInput, ObjectNotFound
@@ -71,6 +80,9 @@ class Candidate:
             (``geometry.refine_rotation``), or that pose as is with ``refine_candidates`` 0.
         quaternion: (4,) (w, x, y, z) of R_m2c.
         translation_mm: (3,) t_m2c in mm in the full camera frame, only when K was given.
+        evidence: (len(confidence.EVIDENCE),) what the engine knew of this match (``match_evidence``).
+        confidence: calibrated P(right object and rotation error < 15°); None when the model has no
+            calibration.
     """
 
     object_id: str
@@ -81,6 +93,8 @@ class Candidate:
     quaternion: np.ndarray
     frame: str
     translation_mm: np.ndarray | None
+    evidence: np.ndarray
+    confidence: float | None
 
 
 class StageTimer:
@@ -155,6 +169,7 @@ class PoseEngine:
         self._served: dict[str, _Served] = {}
         self._order: list[str] = []
         self._index = BankIndex.build([])
+        self.calibrator = Calibrator.from_manifest(model.manifest.get("confidence"))
 
     # ---------------------------------------------------------------- registry
     @property
@@ -328,7 +343,8 @@ class PoseEngine:
         with timer("features"):
             query = self.model.embed(crop[None])[0]
         with timer("match"):
-            matches = self._match(query, index, top_k, object_ids)
+            scored, matches = self._match(query, index, top_k, object_ids)
+        shift_cells, scale = 0.0, 1.0
         for _ in range(self.settings.align_passes):
             # Re-crop where the best templates say the object is, then embed and match that crop afresh.
             with timer("align"):
@@ -336,6 +352,7 @@ class PoseEngine:
                 if warp.scale == 1.0 and not warp.shift.any():  # already aligned: nothing to re-crop
                     break
                 square = aligned_square(crop_box.x0, crop_box.y0, crop_box.side, self.model.grid, warp)
+                shift_cells, scale = float(np.hypot(*warp.shift)), float(warp.scale)
                 crop, crop_box = square_crop(image, square, self.model.input_size, 1.0)
                 # The translation reads the box: its centre moves with the object, its size stays the given
                 # box's, which measures the object's scale better than the warp's does (docs/results.md).
@@ -343,10 +360,10 @@ class PoseEngine:
             with timer("features"):
                 query = self.model.embed(crop[None])[0]
             with timer("match"):
-                matches = self._match(query, index, top_k, object_ids)
+                scored, matches = self._match(query, index, top_k, object_ids)
         with timer("pose"):
             R_align = ray_alignment_rotation(K, crop_box.centre) if K is not None else None
-            candidates = []
+            candidates, rows = [], []
             for m in matches[:top_k]:
                 entry = index.objects[m.object_slot]
                 served = self._served.get(entry.object_id)
@@ -355,7 +372,34 @@ class PoseEngine:
                 R_crop = self._refined_rotation(m, matches, served.templates)
                 candidates.append(self._candidate(entry.object_id, served, m.template_index, m.score, box, K,
                                                   R_align, R_crop))
+                rows.append(m.row)
+        with timer("confidence"):
+            self._add_confidence(candidates, rows, scored, index, shift_cells, scale)
         return PoseEstimate(candidates, timer.rounded(), crop_box.centre)
+
+    def _add_confidence(self, candidates: list[Candidate], rows: list[int], scored: ScoredTemplates,
+                        index: BankIndex, shift_cells: float, scale: float) -> None:
+        """Fill each candidate's evidence (from every exact-scored template) and calibrated confidence;
+        ``rows`` are the candidates' index rows."""
+        if not candidates:
+            return
+        objects = index.template_object[scored.rows]
+        rotations = np.empty((len(scored.rows), 3, 3))
+        coverage = index.masked.mask_sizes()[scored.rows] / index.masked.grid[0]
+        for slot in np.unique(objects):
+            entry = index.objects[slot]
+            served = self._served.get(entry.object_id)
+            if served is None:  # removed since the match: its rows vote with no rotation
+                rotations[objects == slot] = np.nan
+                continue
+            rotations[objects == slot] = served.templates.R_m2c[scored.rows[objects == slot] - entry.start]
+        position_of = {int(row): position for position, row in enumerate(scored.rows)}
+        for candidate, row in zip(candidates, rows):
+            position = position_of[row]
+            candidate.evidence = match_evidence(position, scored.scores, objects, rotations, coverage, shift_cells,
+                                                scale)
+            if self.calibrator is not None:
+                candidate.confidence = float(self.calibrator.probability(candidate.evidence))
 
     def _best_warp(self, query: np.ndarray, index: BankIndex, matches: list) -> Warp:
         """The warp that best aligns the best ``align_templates`` matches' masked descriptors with ``query``."""
@@ -366,10 +410,12 @@ class PoseEngine:
         grid = warp_grid(self.settings.align_max_shift_cells, self.settings.align_max_scale)
         return best_warp(query, templates, grid, self.settings.match_threshold)[1]
 
-    def _match(self, query: np.ndarray, index: BankIndex, top_k: int, object_ids: list[str] | None) -> list:
+    def _match(self, query: np.ndarray, index: BankIndex, top_k: int, object_ids: list[str] | None,
+               ) -> tuple[ScoredTemplates, list[Match]]:
         s = self.settings
-        return match(query, index, max(top_k, s.refine_candidates), object_ids, s.match_threshold, s.shortlist,
-                     s.exact_per_object, s.exact_objects)
+        scored = score_templates(query, index, object_ids, s.match_threshold, s.shortlist, s.exact_per_object,
+                                 s.exact_objects)
+        return scored, top_matches(index, scored, max(top_k, s.refine_candidates))
 
     def _refined_rotation(self, m, matches: list, bank: ServedTemplates) -> np.ndarray:
         """Crop-frame rotation of match ``m``: its template's pose moved towards the poses of the other
@@ -395,6 +441,6 @@ class PoseEngine:
             translation = translation_from_boxes(K, box, template_box, bank.meta["focal_px"],
                                                  bank.meta["distance_mm"], offset)
         return Candidate(object_id, served.name, int(template), float(score), R, rotmat_to_quat(R), frame,
-                         translation)
+                         translation, np.zeros(0), None)
 
 

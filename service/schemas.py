@@ -34,15 +34,21 @@ class Rotation(BaseModel):
         description="'camera' when K was given (corrected for the off-axis crop), else 'crop'")
 
 
+_CONFIDENCE_DESCRIPTION = ("calibrated probability (0-1) that the object is right and the rotation within 15°, "
+                           "fitted with the model on synthetic renders; null when the model has no calibration")
+_TEMPLATE_DESCRIPTION = ("the best-matching template; the rotation is its pose refined towards its best-scoring "
+                         "neighbours (setting refine_candidates; 0 returns the template's pose as is)")
+
+
 class PoseCandidate(BaseModel):
     object_id: str
     object_name: str
-    score: float
+    score: float = Field(description="the paper's masked patch score of the template (its scale differs by object "
+                                     "and model; confidence is comparable)")
+    confidence: float | None = Field(description=_CONFIDENCE_DESCRIPTION)
     rotation: Rotation
     translation_mm: list[float] | None = Field(description="object origin in camera coordinates; needs K and bbox")
-    template_index: int = Field(
-        description="the best-matching template; the rotation is its pose refined towards its best-scoring "
-                    "neighbours (setting refine_candidates; 0 returns the template's pose as is)")
+    template_index: int = Field(description=_TEMPLATE_DESCRIPTION)
 
 
 class ModelInfo(BaseModel):
@@ -50,8 +56,25 @@ class ModelInfo(BaseModel):
     hash: str
 
 
-class PoseResponse(PoseCandidate):
-    candidates: list[PoseCandidate] = Field(description="top-k, best first; candidates[0] is the answer")
+_NO_MATCH = "; null when no candidate reached min_confidence (no match)"
+
+
+class PoseResponse(BaseModel):
+    """The answer is candidates[0] when its confidence reaches min_confidence; otherwise every answer field
+    is null (an explicit "none of my objects") and the candidates are still listed."""
+
+    object_id: str | None = Field(description="the answer's object" + _NO_MATCH)
+    object_name: str | None = Field(description="its name" + _NO_MATCH)
+    score: float | None = Field(description="the answer's template score" + _NO_MATCH)
+    confidence: float | None = Field(description=_CONFIDENCE_DESCRIPTION + _NO_MATCH)
+    rotation: Rotation | None = Field(description="the answer's rotation" + _NO_MATCH)
+    translation_mm: list[float] | None = Field(description="object origin in camera coordinates; needs K and bbox"
+                                               + _NO_MATCH)
+    template_index: int | None = Field(description=_TEMPLATE_DESCRIPTION + _NO_MATCH)
+    min_confidence: float = Field(description="the threshold applied: the request's, else the server's default "
+                                              "(0 when the model has no calibration)")
+    candidates: list[PoseCandidate] = Field(description="top-k, best score first; candidates[0] is the answer "
+                                                        "unless it is below min_confidence")
     model: ModelInfo
     timing_ms: dict[str, float]
 
@@ -104,6 +127,7 @@ class PoseJsonRequest(BaseModel):
                                         "description": "PNG mask of the image's size, base64"})] = None
     object_ids: list[str] | str | None = Field(None, description="restrict to these objects (empty: all objects)")
     top_k: int = Field(1, ge=1, le=inputs.MAX_TOP_K)
+    min_confidence: float | None = Field(None, ge=0, le=1, description=inputs.MIN_CONFIDENCE_DESCRIPTION)
 
 
 class MeshInfo(BaseModel):

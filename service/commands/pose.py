@@ -19,6 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mask", type=Path, help="PNG mask of IMAGE's size")
     parser.add_argument("--object-ids", help="comma list of object ids to consider")
     parser.add_argument("--top-k", type=int, default=1)
+    parser.add_argument("--min-confidence", help="0-1; below it the answer is null (default: the server's)")
     parser.add_argument("--api-key", default=os.environ.get("POSEBANK_API_KEY"),
                         help="X-API-Key (default: POSEBANK_API_KEY)")
     add_url_argument(parser)
@@ -30,7 +31,7 @@ def main(args: argparse.Namespace) -> int:
             print(f"no such file: {path}", file=sys.stderr)
             return 2
     fields = {"top_k": str(args.top_k)}
-    for key in ("bbox", "K", "object_ids"):
+    for key in ("bbox", "K", "object_ids", "min_confidence"):
         if getattr(args, key) is not None:
             fields[key] = getattr(args, key)
     files = {"image": (args.image.name, args.image.read_bytes())}

@@ -497,32 +497,28 @@ def _exact(query: np.ndarray, index: BankIndex, rows: np.ndarray, threshold: flo
     return index.masked.scores(query.reshape(-1, query.shape[-1]), threshold, rows)
 
 
-def match(
+@dataclass(frozen=True)
+class ScoredTemplates:
+    """Every template the cascade scored exactly for one query: index rows and their paper scores. The
+    best few are the matches; the rest are the evidence the confidence reads (the best other object, the
+    best template of another pose)."""
+
+    rows: np.ndarray  # (M,) int rows of the BankIndex
+    scores: np.ndarray  # (M,) float32
+
+
+def score_templates(
     query: np.ndarray,
     index: BankIndex,
-    top_k: int = 1,
     object_ids: list[str] | None = None,
     threshold: float = DEFAULT_THRESHOLD,
     shortlist: int = 128,
     exact_per_object: int = 32,
     exact_objects: int = 2,
-) -> list[Match]:
-    """Best ``top_k`` templates for one query, best first.
-
-    Args:
-        query: (H, W, D) float32 L2-normalised query descriptors.
-        index: the stacked banks.
-        object_ids: restrict the search to these objects (None: all).
-        shortlist: templates per object kept by the coarse stage; 0 scores every template exactly.
-        exact_per_object: templates per object kept by the fine stage and scored exactly.
-        exact_objects: with more objects than this, only the ``exact_objects`` whose best ``PROBE`` fine
-            candidates score highest exactly get all their candidates scored, so the exact stage's cost
-            stops growing with the number of objects.
-    """
+) -> ScoredTemplates:
+    """The templates worth scoring for one query, scored exactly (arguments as ``match``'s)."""
     if len(index) == 0:
         raise NoObjects("no object is registered and ready; register one with POST /objects")
-    if top_k < 1:
-        raise InvalidInput(f"top_k must be >= 1, got {top_k}")
     if shortlist < 0 or exact_per_object < 1 or exact_objects < 1:
         raise InvalidInput(f"shortlist must be >= 0, exact_per_object and exact_objects >= 1, got "
                            f"{shortlist}, {exact_per_object}, {exact_objects}")
@@ -550,12 +546,47 @@ def match(
             rest = np.concatenate([per_object[i][PROBE:] for i in chosen])  # the probed rows are scored already
             candidates = np.concatenate([probe_flat[probed], rest])
             scores = np.concatenate([probe[probed], _exact(query, index, rest, threshold) if len(rest) else probe[:0]])
-    k = min(top_k, len(candidates))
-    best = _best(scores, k)
-    best = best[np.argsort(-scores[best], kind="stable")]
+    return ScoredTemplates(np.asarray(candidates), np.asarray(scores, np.float32))
+
+
+def top_matches(index: BankIndex, scored: ScoredTemplates, top_k: int) -> list[Match]:
+    """The ``top_k`` best of ``scored``, best first."""
+    if top_k < 1:
+        raise InvalidInput(f"top_k must be >= 1, got {top_k}")
+    k = min(top_k, len(scored.rows))
+    best = _best(scored.scores, k)
+    best = best[np.argsort(-scored.scores[best], kind="stable")]
     out = []
     for b in best:
-        row = int(candidates[b])
+        row = int(scored.rows[b])
         slot = int(index.template_object[row])
-        out.append(Match(row, slot, row - index.objects[slot].start, float(scores[b])))
+        out.append(Match(row, slot, row - index.objects[slot].start, float(scored.scores[b])))
     return out
+
+
+def match(
+    query: np.ndarray,
+    index: BankIndex,
+    top_k: int = 1,
+    object_ids: list[str] | None = None,
+    threshold: float = DEFAULT_THRESHOLD,
+    shortlist: int = 128,
+    exact_per_object: int = 32,
+    exact_objects: int = 2,
+) -> list[Match]:
+    """Best ``top_k`` templates for one query, best first.
+
+    Args:
+        query: (H, W, D) float32 L2-normalised query descriptors.
+        index: the stacked banks.
+        object_ids: restrict the search to these objects (None: all).
+        shortlist: templates per object kept by the coarse stage; 0 scores every template exactly.
+        exact_per_object: templates per object kept by the fine stage and scored exactly.
+        exact_objects: with more objects than this, only the ``exact_objects`` whose best ``PROBE`` fine
+            candidates score highest exactly get all their candidates scored, so the exact stage's cost
+            stops growing with the number of objects.
+    """
+    if top_k < 1:
+        raise InvalidInput(f"top_k must be >= 1, got {top_k}")
+    scored = score_templates(query, index, object_ids, threshold, shortlist, exact_per_object, exact_objects)
+    return top_matches(index, scored, top_k)

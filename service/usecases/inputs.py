@@ -193,3 +193,24 @@ def parse_top_k(value: object) -> int:
     if top_k is None or not 1 <= top_k <= MAX_TOP_K:
         raise InvalidInput(f"top_k must be an integer in 1..{MAX_TOP_K}, got {value!r}")
     return top_k
+
+
+MIN_CONFIDENCE_DESCRIPTION = ("answer only when the best candidate's confidence reaches this (0-1); below it the "
+                              "answer fields are null and the candidates are still listed. Default: the server's "
+                              "min_confidence setting. A model without a confidence calibration refuses a value "
+                              "above 0 (422 invalid_input)")
+
+
+def parse_min_confidence(value: object) -> float | None:
+    """The form's text (or JSON's number) as a probability in [0, 1]; None when absent."""
+    if value is None or value == "":
+        return None
+    try:
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+            raise ValueError
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not 0.0 <= number <= 1.0:  # NaN fails too
+        raise InvalidInput(f"min_confidence must be a number in 0..1, got {value!r}")
+    return number

@@ -17,7 +17,7 @@ import anyio.to_thread
 import numpy as np
 
 from service.config import Settings
-from service.errors import NoObjects, NotReady, ObjectNotFound, ObjectNotReady, Overloaded
+from service.errors import InvalidInput, NoObjects, NotReady, ObjectNotFound, ObjectNotReady, Overloaded
 from service.metrics import Metrics
 from service.schemas import ModelInfo, PoseCandidate, PoseResponse, Rotation
 from service.store.files import is_object_id
@@ -35,6 +35,7 @@ class PoseRequest:
     mask_bytes: bytes | None
     object_ids: list[str] | None
     top_k: int
+    min_confidence: float | None = None  # None: the server's setting
 
 
 class PoseAdmission:
@@ -113,8 +114,19 @@ class PoseService:
                 raise ObjectNotFound(f"no object with id {object_id!r}")
             raise ObjectNotReady(f"object {object_id} is {record.status}, not ready")
 
+    def min_confidence(self, requested: float | None) -> float:
+        """The threshold to apply: the request's, else the setting; 0 for a model without a calibration (where
+        a request asking for more is refused: the answer could not honour it)."""
+        if self.engine.calibrator is None:
+            if requested:
+                raise InvalidInput(f"min_confidence {requested:g} needs a model with a confidence calibration; "
+                                   f"{self.engine.model_info['name']} has none")
+            return 0.0
+        return self.settings.min_confidence if requested is None else requested
+
     def estimate(self, request: PoseRequest) -> PoseResponse:
         """Decode and parse the inputs, estimate, answer. CPU-bound: called in a worker thread."""
+        threshold = self.min_confidence(request.min_confidence)
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
         image = inputs.decode_image(request.image_bytes, max_pixels=self.settings.max_image_pixels)
@@ -135,7 +147,10 @@ class PoseService:
         if not estimate.candidates:
             raise NoObjects("no candidate matched")
         candidates = [_candidate(c) for c in estimate.candidates]
-        return PoseResponse(**dict(candidates[0]), candidates=candidates,
+        best = candidates[0]
+        accepted = threshold <= 0 or (best.confidence is not None and best.confidence >= threshold)
+        answer = dict(best) if accepted else dict.fromkeys(PoseCandidate.model_fields)
+        return PoseResponse(**answer, min_confidence=threshold, candidates=candidates,
                             model=ModelInfo(**self.engine.model_info), timing_ms=timing)
 
 
@@ -146,6 +161,7 @@ def _candidate(candidate) -> PoseCandidate:
         object_id=candidate.object_id,
         object_name=candidate.object_name,
         score=float(candidate.score),
+        confidence=None if candidate.confidence is None else round(float(candidate.confidence), 4),
         rotation=Rotation(matrix=R.tolist(), quaternion=np.asarray(candidate.quaternion, float).tolist(),
                           frame=candidate.frame),
         translation_mm=None if translation is None else np.asarray(translation, float).tolist(),

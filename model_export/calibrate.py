@@ -1,0 +1,215 @@
+"""Fit the confidence calibration of a model on synthetic renders and store it in the model's manifest.
+
+The engine gives every answer an evidence vector (``service.engine.confidence.EVIDENCE``); this module
+learns P(right object and rotation error < 15°) from it with a logistic model, on the synthetic
+validation harness of ``model_export.synthetic_eval`` (held-out objects of the training split, never LM-O):
+
+- answers to the rendered queries under the ``bbox`` and ``detector`` protocols (the engine's defaults);
+- answers to *background* boxes cut from the same images where they overlap no object (never right).
+
+It reports leave-one-object-out AUROC, expected calibration error and the coverage / accuracy kept at a few
+thresholds, then (with ``--write``) fits on everything and writes the ``confidence`` block of
+``manifest.json``. The graph hash does not cover the manifest's other keys, so banks stay valid. Usage::
+
+    python -m model_export.calibrate --model models/default [--queries 100] [--write]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from model_export.evaluate import background_box, jitter_box
+from model_export.metrics import auroc, expected_calibration_error, kept_at_threshold
+from model_export.synthetic_eval import DEFAULT_CACHE, PROTOCOLS, SyntheticQueries, prepare, split_sources
+from service.config import Settings
+from service.engine.confidence import EVIDENCE, Calibrator
+from service.engine.geometry import geodesic_deg
+from service.engine.templates import TemplateSpec
+
+logger = logging.getLogger(__name__)
+
+CALIBRATION_PROTOCOLS = ("bbox", "detector")
+DEFAULT_FEATURES = EVIDENCE
+RIGHT_DEG = 15.0
+L2 = 1e-2  # ridge on the standardised weights: keeps the fit stable where two kinds of evidence move together
+GROUP_SIZE = 4  # objects registered together, as many as the LM-O dev set
+# Training objects whose look repeats under rotation: without symmetry annotations their right answers would
+# be counted wrong, and the calibration would learn that a confident symmetric match is a wrong one.
+SYMMETRIC_TRAINING_OBJECTS = {"soccerball", "cone", "torus_textured", "jenga", "domino", "tray_textured", "table"}
+
+
+@dataclass
+class Samples:
+    """Evidence (N, len(EVIDENCE)), whether each answer was right (N,), the object its query showed
+    (N,; the background's image object too) and its kind (protocol name or "background")."""
+
+    evidence: np.ndarray
+    right: np.ndarray
+    group: np.ndarray
+    kind: np.ndarray
+
+    def subset(self, keep: np.ndarray) -> "Samples":
+        return Samples(self.evidence[keep], self.right[keep], self.group[keep], self.kind[keep])
+
+
+def collect(engine, queries: dict[str, SyntheticQueries], protocols=CALIBRATION_PROTOCOLS,
+            background_per_image: float = 0.5, seed: int = 0) -> Samples:
+    """Every query's top answer under each protocol, plus background boxes on a share of the images."""
+    rng = np.random.default_rng(seed)
+    evidence, right, group, kind = [], [], [], []
+    for protocol in protocols:
+        box_kind, jitter = PROTOCOLS[protocol]
+        for name, q in queries.items():
+            boxes = q.boxes_obj if box_kind == "obj" else q.boxes_visib
+            for i in range(len(q.images)):
+                best = engine.estimate(q.images[i], bbox=jitter_box(boxes[i], jitter, rng), K=q.K).best
+                evidence.append(best.evidence)
+                right.append(best.object_id == name and float(geodesic_deg(best.R_m2c, q.R_m2c[i])) < RIGHT_DEG)
+                group.append(name)
+                kind.append(protocol)
+    for name, q in queries.items():
+        height, width = q.images.shape[1:3]
+        for i in range(len(q.images)):
+            if rng.random() >= background_per_image:
+                continue
+            box = background_box((width, height), q.boxes_obj[i], tuple(q.boxes_obj[i][2:]), rng)
+            if box is None:
+                continue
+            best = engine.estimate(q.images[i], bbox=box, K=q.K).best
+            evidence.append(best.evidence)
+            right.append(False)
+            group.append(name)
+            kind.append("background")
+    return Samples(np.array(evidence), np.array(right), np.array(group), np.array(kind))
+
+
+def object_groups(training_groups: int, seed: int = 0) -> list[list]:
+    """The validation objects, then ``training_groups`` groups of ``GROUP_SIZE`` training-split objects
+    (drawn at random, no symmetric ones): each group is registered on its own, like one deployment."""
+    train, val = split_sources(GROUP_SIZE)
+    pool = [s for s in train if s.name not in SYMMETRIC_TRAINING_OBJECTS]
+    picks = np.random.default_rng(seed).choice(len(pool), training_groups * GROUP_SIZE, replace=False)
+    return [val] + [[pool[i] for i in picks[g * GROUP_SIZE:(g + 1) * GROUP_SIZE]] for g in range(training_groups)]
+
+
+def concatenate(parts: list[Samples]) -> Samples:
+    return Samples(*(np.concatenate([getattr(p, name) for p in parts]) for name in ("evidence", "right", "group",
+                                                                                      "kind")))
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = L2, iterations: int = 50) -> tuple[np.ndarray, float]:
+    """Ridge-penalised logistic regression by Newton's method: (weights, bias) for standardised ``x``."""
+    n, d = x.shape
+    design = np.hstack([x, np.ones((n, 1))])
+    theta = np.zeros(d + 1)
+    penalty = np.diag([l2 * n] * d + [0.0])  # the bias is not penalised
+    for _ in range(iterations):
+        p = 1.0 / (1.0 + np.exp(-(design @ theta)))
+        gradient = design.T @ (p - y) + penalty @ theta
+        hessian = (design * (p * (1 - p))[:, None]).T @ design + penalty + 1e-9 * np.eye(d + 1)
+        step = np.linalg.solve(hessian, gradient)
+        theta -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return theta[:d], float(theta[d])
+
+
+def fit_calibrator(samples: Samples, features: tuple[str, ...] = DEFAULT_FEATURES, l2: float = L2) -> Calibrator:
+    columns = [EVIDENCE.index(f) for f in features]
+    x = samples.evidence[:, columns]
+    mean, scale = x.mean(axis=0), x.std(axis=0)
+    scale = np.where(scale > 1e-9, scale, 1.0)
+    weights, bias = fit_logistic((x - mean) / scale, samples.right.astype(np.float64), l2)
+    return Calibrator(tuple(features), mean, scale, weights, bias)
+
+
+def held_out_probabilities(samples: Samples, features: tuple[str, ...] = DEFAULT_FEATURES) -> np.ndarray:
+    """Each sample's probability from a calibrator fitted without its object (leave-one-object-out)."""
+    out = np.empty(len(samples.right))
+    for name in np.unique(samples.group):
+        held = samples.group == name
+        out[held] = fit_calibrator(samples.subset(~held), features).probability(samples.evidence[held])
+    return out
+
+
+def summary(probabilities: np.ndarray, samples: Samples, thresholds=(0.5, 0.7, 0.8)) -> dict:
+    """AUROC, ECE and kept coverage/accuracy per protocol; background acceptance per threshold."""
+    out: dict = {}
+    for kind in CALIBRATION_PROTOCOLS:
+        inside = samples.kind == kind
+        if not inside.any():
+            continue
+        p, y = probabilities[inside], samples.right[inside]
+        out[kind] = {"answers": int(inside.sum()), "acc15": round(100 * float(y.mean()), 1),
+                     "auroc": round(auroc(p, y), 3), "ece": round(expected_calibration_error(p, y), 3),
+                     "auroc_score": round(auroc(samples.evidence[inside, 0], y), 3),
+                     "kept": [kept_at_threshold(p, y, t) for t in thresholds]}
+    background = samples.kind == "background"
+    if background.any():
+        out["background"] = {"boxes": int(background.sum()),
+                             "accepted_pct": {str(t): round(100 * float((probabilities[background] >= t).mean()), 1)
+                                              for t in thresholds}}
+    return out
+
+
+def write_manifest_block(model_dir: Path, calibrator: Calibrator, provenance: dict) -> None:
+    """Store the calibration in ``model_dir/manifest.json`` (the graphs and their hash are untouched)."""
+    path = model_dir / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["confidence"] = {**calibrator.to_manifest(), "fitted_on": provenance}
+    path.write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, default=Settings().model)
+    parser.add_argument("--queries", type=int, default=100, help="queries per validation object")
+    parser.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE)
+    parser.add_argument("--training-groups", type=int, default=2,
+                        help=f"groups of {GROUP_SIZE} training-split objects added to the validation objects")
+    parser.add_argument("--features", default=",".join(DEFAULT_FEATURES))
+    parser.add_argument("--write", action="store_true", help="fit on every sample and write the manifest block")
+    parser.add_argument("--samples-out", type=Path, default=None, help="save the collected samples (.npz)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    from service.inference.onnx_model import FeatureModel
+    from service.pipeline import PoseEngine
+
+    settings = Settings()
+    model = FeatureModel.load(args.model, intra_threads=settings.ort_intra_threads,
+                              inter_threads=settings.ort_inter_threads)
+    spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
+                        render_size=settings.render_size, crop_margin=settings.crop_margin)
+    groups = object_groups(args.training_groups)
+    parts = []
+    for group in groups:
+        engine = PoseEngine(model, settings)
+        queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend,
+                          sources=group)
+        parts.append(collect(engine, queries))
+    samples = concatenate(parts)
+    if args.samples_out:
+        np.savez(args.samples_out, **samples.__dict__)
+    features = tuple(args.features.split(","))
+    held_out = held_out_probabilities(samples, features)
+    print(json.dumps({"leave_one_object_out": summary(held_out, samples)}, indent=1))
+    if args.write:
+        calibrator = fit_calibrator(samples, features)
+        print(json.dumps({"in_sample": summary(calibrator.probability(samples.evidence), samples)}, indent=1))
+        write_manifest_block(args.model, calibrator, {
+            "data": "model_export.synthetic_eval renders of the split's validation objects and of groups of "
+                    f"training objects, protocols {', '.join(CALIBRATION_PROTOCOLS)} and background boxes",
+            "queries_per_object": args.queries, "objects": [[s.name for s in group] for group in groups],
+            "samples": len(samples.right)})
+        print(f"wrote the confidence block of {args.model / 'manifest.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,85 @@
+"""Calibration metrics (AUROC, ECE, risk–coverage) and the logistic fit behind the confidence."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from model_export.calibrate import Samples, fit_calibrator, fit_logistic, held_out_probabilities
+from model_export.evaluate import background_box
+from model_export.metrics import (
+    auroc,
+    expected_calibration_error,
+    kept_at_threshold,
+    reliability_bins,
+    risk_coverage,
+)
+from service.engine.confidence import EVIDENCE
+
+
+def test_auroc_is_the_share_of_right_wrong_pairs_ranked_right_with_ties_half():
+    rng = np.random.default_rng(0)
+    scores = rng.integers(0, 5, 40).astype(float)  # many ties
+    labels = rng.random(40) < 0.4
+    pairs = [(1.0 if a > b else 0.5 if a == b else 0.0)
+             for a, b in itertools.product(scores[labels], scores[~labels])]
+    assert auroc(scores, labels) == pytest.approx(np.mean(pairs))
+    assert auroc(np.arange(4.0), np.array([0, 0, 1, 1], bool)) == 1.0
+    assert np.isnan(auroc(np.arange(3.0), np.ones(3, bool)))
+
+
+def test_ece_is_zero_when_each_bin_matches_its_rate_and_measures_the_gap_otherwise():
+    probabilities = np.array([0.25] * 4 + [0.75] * 4)
+    labels = np.array([1, 0, 0, 0, 1, 1, 1, 0], bool)
+    assert expected_calibration_error(probabilities, labels) == pytest.approx(0.0)
+    assert expected_calibration_error(np.full(4, 0.9), np.array([1, 1, 0, 0], bool)) == pytest.approx(0.4)
+    bins = reliability_bins(probabilities, labels, bins=4)
+    assert [b["count"] for b in bins] == [0, 4, 0, 4] and bins[1]["accuracy"] == 0.25
+
+
+def test_risk_coverage_keeps_the_most_confident_first():
+    coverage, accuracy = risk_coverage(np.array([0.9, 0.1, 0.8, 0.2]), np.array([1, 0, 0, 1], bool))
+    assert coverage.tolist() == [0.25, 0.5, 0.75, 1.0]
+    assert accuracy.tolist() == pytest.approx([1.0, 0.5, 2 / 3, 0.5])
+    kept = kept_at_threshold(np.array([0.9, 0.1, 0.8, 0.2]), np.array([1, 0, 0, 1], bool), 0.5)
+    assert kept == {"threshold": 0.5, "coverage": 50.0, "kept_accuracy": 50.0}
+
+
+def test_logistic_fit_recovers_the_generating_model():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(20_000, 2))
+    true_w, true_b = np.array([1.5, -0.7]), 0.3
+    y = rng.random(len(x)) < 1 / (1 + np.exp(-(x @ true_w + true_b)))
+    w, b = fit_logistic(x, y.astype(float), l2=0.0)
+    assert w == pytest.approx(true_w, abs=0.08) and b == pytest.approx(true_b, abs=0.06)
+
+
+def synthetic_samples(rng, objects=4, per_object=300) -> Samples:
+    """Evidence whose pose gap decides rightness through a known logistic law."""
+    evidence = rng.normal(0.3, 0.1, size=(objects * per_object, len(EVIDENCE)))
+    gap = evidence[:, EVIDENCE.index("pose_gap")]
+    right = rng.random(len(gap)) < 1 / (1 + np.exp(-(gap - 0.3) * 30))
+    group = np.repeat([f"o{i}" for i in range(objects)], per_object)
+    return Samples(evidence, right, group, np.full(len(gap), "bbox"))
+
+
+def test_a_fitted_calibrator_is_calibrated_and_ranks_on_held_out_objects():
+    samples = synthetic_samples(np.random.default_rng(2))
+    held_out = held_out_probabilities(samples, ("score", "pose_gap"))
+    assert auroc(held_out, samples.right) > 0.85
+    assert expected_calibration_error(held_out, samples.right) < 0.05
+    calibrator = fit_calibrator(samples, ("score", "pose_gap"))
+    assert abs(calibrator.weights[1]) > 5 * abs(calibrator.weights[0])  # the evidence that matters weighs
+
+
+def test_background_box_overlaps_no_object_and_gives_up_when_none_fits():
+    rng = np.random.default_rng(3)
+    occupied = np.array([[100, 100, 200, 150], [0, 0, 50, 50]], float)
+    for _ in range(50):
+        x, y, w, h = background_box((640, 480), occupied, (80, 60), rng)
+        assert 0 <= x and x + w <= 640 and 0 <= y and y + h <= 480 and (w, h) == (80, 60)
+        for ox, oy, ow, oh in occupied:
+            assert x + w <= ox or ox + ow <= x or y + h <= oy or oy + oh <= y
+    assert background_box((100, 100), np.array([[0, 0, 100, 100]], float), (10, 10), rng) is None
