@@ -81,13 +81,21 @@ paths:
                     type: string
                     maxLength: 16384
                   type: array
-                  maxItems: 61
+                  maxItems: 60
                   description: 'restrict to these objects; comma list or repeated field (empty: all objects)'
                 top_k:
                   type: integer
                   maximum: 100.0
                   minimum: 1.0
                   default: 1
+                min_confidence:
+                  type: number
+                  maximum: 1.0
+                  minimum: 0.0
+                  description: 'answer only when the best candidate''s confidence reaches this (0-1);
+                    below it the answer fields are null and the candidates are still listed. Default:
+                    the server''s min_confidence setting. A model without a confidence calibration refuses
+                    a value above 0 (422 invalid_input)'
               additionalProperties: false
               type: object
               required:
@@ -172,6 +180,17 @@ paths:
                   minimum: 1.0
                   title: Top K
                   default: 1
+                min_confidence:
+                  anyOf:
+                  - type: number
+                    maximum: 1.0
+                    minimum: 0.0
+                  - type: 'null'
+                  title: Min Confidence
+                  description: 'answer only when the best candidate''s confidence reaches this (0-1);
+                    below it the answer fields are null and the candidates are still listed. Default:
+                    the server''s min_confidence setting. A model without a confidence calibration refuses
+                    a value above 0 (422 invalid_input)'
               additionalProperties: false
               type: object
               required:
@@ -820,6 +839,15 @@ components:
         score:
           type: number
           title: Score
+          description: the paper's masked patch score of the template (its scale differs by object and
+            model; confidence is comparable)
+        confidence:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Confidence
+          description: calibrated probability (0-1) that the object is right and the rotation within 15°,
+            fitted with the model on synthetic renders; null when the model has no calibration
         rotation:
           $ref: '#/components/schemas/Rotation'
         translation_mm:
@@ -840,6 +868,7 @@ components:
       - object_id
       - object_name
       - score
+      - confidence
       - rotation
       - translation_mm
       - template_index
@@ -847,16 +876,37 @@ components:
     PoseResponse:
       properties:
         object_id:
-          type: string
+          anyOf:
+          - type: string
+          - type: 'null'
           title: Object Id
+          description: the answer's object; null when no candidate reached min_confidence (no match)
         object_name:
-          type: string
+          anyOf:
+          - type: string
+          - type: 'null'
           title: Object Name
+          description: its name; null when no candidate reached min_confidence (no match)
         score:
-          type: number
+          anyOf:
+          - type: number
+          - type: 'null'
           title: Score
+          description: the answer's template score; null when no candidate reached min_confidence (no
+            match)
+        confidence:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Confidence
+          description: calibrated probability (0-1) that the object is right and the rotation within 15°,
+            fitted with the model on synthetic renders; null when the model has no calibration; null when
+            no candidate reached min_confidence (no match)
         rotation:
-          $ref: '#/components/schemas/Rotation'
+          anyOf:
+          - $ref: '#/components/schemas/Rotation'
+          - type: 'null'
+          description: the answer's rotation; null when no candidate reached min_confidence (no match)
         translation_mm:
           anyOf:
           - items:
@@ -864,18 +914,27 @@ components:
             type: array
           - type: 'null'
           title: Translation Mm
-          description: object origin in camera coordinates; needs K and bbox
+          description: object origin in camera coordinates; needs K and bbox; null when no candidate reached
+            min_confidence (no match)
         template_index:
-          type: integer
+          anyOf:
+          - type: integer
+          - type: 'null'
           title: Template Index
           description: the best-matching template; the rotation is its pose refined towards its best-scoring
-            neighbours (setting refine_candidates; 0 returns the template's pose as is)
+            neighbours (setting refine_candidates; 0 returns the template's pose as is); null when no
+            candidate reached min_confidence (no match)
+        min_confidence:
+          type: number
+          title: Min Confidence
+          description: 'the threshold applied: the request''s, else the server''s default (0 when the
+            model has no calibration)'
         candidates:
           items:
             $ref: '#/components/schemas/PoseCandidate'
           type: array
           title: Candidates
-          description: top-k, best first; candidates[0] is the answer
+          description: top-k, best score first; candidates[0] is the answer unless it is below min_confidence
         model:
           $ref: '#/components/schemas/ModelInfo'
         timing_ms:
@@ -888,13 +947,19 @@ components:
       - object_id
       - object_name
       - score
+      - confidence
       - rotation
       - translation_mm
       - template_index
+      - min_confidence
       - candidates
       - model
       - timing_ms
       title: PoseResponse
+      description: 'The answer is candidates[0] when its confidence reaches min_confidence; otherwise
+        every answer field
+
+        is null (an explicit "none of my objects") and the candidates are still listed.'
     Readiness:
       properties:
         ready:

@@ -176,6 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--features", default=",".join(DEFAULT_FEATURES))
     parser.add_argument("--write", action="store_true", help="fit on every sample and write the manifest block")
     parser.add_argument("--samples-out", type=Path, default=None, help="save the collected samples (.npz)")
+    parser.add_argument("--samples-in", type=Path, default=None,
+                        help="fit on samples saved by --samples-out instead of collecting them again")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from service.inference.onnx_model import FeatureModel
@@ -187,13 +189,20 @@ def main(argv: list[str] | None = None) -> int:
     spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
                         render_size=settings.render_size, crop_margin=settings.crop_margin)
     groups = object_groups(args.training_groups)
-    parts = []
-    for group in groups:
-        engine = PoseEngine(model, settings)
-        queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend,
-                          sources=group)
-        parts.append(collect(engine, queries))
-    samples = concatenate(parts)
+    if args.samples_in:
+        with np.load(args.samples_in) as saved:
+            samples = Samples(*(saved[name] for name in ("evidence", "right", "group", "kind")))
+        if samples.evidence.shape[1] != len(EVIDENCE):
+            parser.error(f"{args.samples_in} holds {samples.evidence.shape[1]} kinds of evidence, the engine "
+                         f"reads {len(EVIDENCE)}: collect them again")
+    else:
+        parts = []
+        for group in groups:
+            engine = PoseEngine(model, settings)
+            queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend,
+                              sources=group)
+            parts.append(collect(engine, queries))
+        samples = concatenate(parts)
     if args.samples_out:
         np.savez(args.samples_out, **samples.__dict__)
     features = tuple(args.features.split(","))

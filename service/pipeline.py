@@ -344,7 +344,7 @@ class PoseEngine:
             query = self.model.embed(crop[None])[0]
         with timer("match"):
             scored, matches = self._match(query, index, top_k, object_ids)
-        shift_cells, scale = 0.0, 1.0
+        shift_cells, scale, first_best = 0.0, 1.0, matches[0].score if matches else 0.0
         for _ in range(self.settings.align_passes):
             # Re-crop where the best templates say the object is, then embed and match that crop afresh.
             with timer("align"):
@@ -374,18 +374,20 @@ class PoseEngine:
                                                   R_align, R_crop))
                 rows.append(m.row)
         with timer("confidence"):
-            self._add_confidence(candidates, rows, scored, index, shift_cells, scale)
+            align_gain = (matches[0].score - first_best) if matches else 0.0
+            self._add_confidence(candidates, rows, scored, index, shift_cells, scale, align_gain)
         return PoseEstimate(candidates, timer.rounded(), crop_box.centre)
 
     def _add_confidence(self, candidates: list[Candidate], rows: list[int], scored: ScoredTemplates,
-                        index: BankIndex, shift_cells: float, scale: float) -> None:
+                        index: BankIndex, shift_cells: float, scale: float, align_gain: float) -> None:
         """Fill each candidate's evidence (from every exact-scored template) and calibrated confidence;
         ``rows`` are the candidates' index rows."""
         if not candidates:
             return
         objects = index.template_object[scored.rows]
         rotations = np.empty((len(scored.rows), 3, 3))
-        coverage = index.masked.mask_sizes()[scored.rows] / index.masked.grid[0]
+        offsets = index.masked.offsets
+        coverage = (offsets[scored.rows + 1] - offsets[scored.rows]) / index.masked.grid[0]  # mask share of the grid
         for slot in np.unique(objects):
             entry = index.objects[slot]
             served = self._served.get(entry.object_id)
@@ -393,11 +395,10 @@ class PoseEngine:
                 rotations[objects == slot] = np.nan
                 continue
             rotations[objects == slot] = served.templates.R_m2c[scored.rows[objects == slot] - entry.start]
-        position_of = {int(row): position for position, row in enumerate(scored.rows)}
         for candidate, row in zip(candidates, rows):
-            position = position_of[row]
+            position = int(np.flatnonzero(scored.rows == row)[0])
             candidate.evidence = match_evidence(position, scored.scores, objects, rotations, coverage, shift_cells,
-                                                scale)
+                                                scale, align_gain)
             if self.calibrator is not None:
                 candidate.confidence = float(self.calibrator.probability(candidate.evidence))
 

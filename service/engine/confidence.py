@@ -14,16 +14,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.engine.geometry import geodesic_deg
-
-EVIDENCE = ("score", "object_gap", "pose_gap", "agreement", "coverage", "shift_cells", "log_scale")
+EVIDENCE = ("score", "object_gap", "pose_gap", "agreement", "coverage", "shift_cells", "log_scale", "median_gap",
+            "align_gain", "log_object_gap", "log_pose_gap")
+GAP_FLOOR = 1e-3  # the log gaps read a gap below this (a tie, or a worse candidate) as this
 OTHER_POSE_DEG = 30.0  # a template this far from the candidate's pose is "another pose"
 AGREE_DEG = 20.0  # the good templates within this angle of the candidate's pose agree with it
 AGREE_POOL = 10  # how many of the object's best templates vote on agreement
 
 
 def match_evidence(candidate: int, scores: np.ndarray, objects: np.ndarray, rotations: np.ndarray,
-                   coverage: np.ndarray, shift_cells: float = 0.0, scale: float = 1.0) -> np.ndarray:
+                   coverage: np.ndarray, shift_cells: float = 0.0, scale: float = 1.0,
+                   align_gain: float = 0.0) -> np.ndarray:
     """The evidence vector (``EVIDENCE`` order) for scored template ``candidate``.
 
     Args:
@@ -33,19 +34,33 @@ def match_evidence(candidate: int, scores: np.ndarray, objects: np.ndarray, rota
         rotations: (M, 3, 3) each template's crop-frame rotation.
         coverage: (M,) share of the grid each template's mask covers.
         shift_cells, scale: the alignment warp applied before these scores (0 and 1 without one).
+        align_gain: how much the alignment raised the best score (0 without a re-crop).
+
+    ``median_gap`` is the candidate's lead over the median template of its object the cascade scored: the
+    object's own score level for this query, which differs from object to object. The log gaps let a
+    linear model weigh the first hundredths of a lead more than the next.
     """
     score = float(scores[candidate])
     same = objects == objects[candidate]
     others = scores[~same]
     object_gap = score - (float(others.max()) if len(others) else 0.0)
-    angles = geodesic_deg(rotations[same], rotations[candidate][None])
+    # cos of the angle between the candidate's pose and each same-object template's: (trace(R_a R_bᵀ) − 1) / 2
+    cosines = ((rotations[same] * rotations[candidate]).sum(axis=(1, 2)) - 1.0) / 2.0
     same_scores = scores[same]
-    other_pose = same_scores[angles > OTHER_POSE_DEG]
+    other_pose = same_scores[cosines < _COS_OTHER_POSE]
     pose_gap = score - (float(other_pose.max()) if len(other_pose) else 0.0)
-    pool = np.argsort(-same_scores, kind="stable")[:AGREE_POOL]
-    agreement = float(np.mean(angles[pool] <= AGREE_DEG))
+    order = np.argsort(-same_scores, kind="stable")
+    pool = order[:AGREE_POOL]
+    agreement = float(np.count_nonzero(cosines[pool] >= _COS_AGREE)) / len(pool)
+    middle = same_scores[order[[(len(order) - 1) // 2, len(order) // 2]]]
+    median_gap = score - float(middle.mean())
     return np.array([score, object_gap, pose_gap, agreement, float(coverage[candidate]), float(shift_cells),
-                     abs(float(np.log(scale)))], np.float64)
+                     abs(float(np.log(scale))), median_gap, float(align_gain), np.log(max(object_gap, GAP_FLOOR)),
+                     np.log(max(pose_gap, GAP_FLOOR))], np.float64)
+
+
+_COS_OTHER_POSE = float(np.cos(np.deg2rad(OTHER_POSE_DEG)))
+_COS_AGREE = float(np.cos(np.deg2rad(AGREE_DEG)))
 
 
 @dataclass(frozen=True)

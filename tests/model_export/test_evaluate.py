@@ -15,6 +15,7 @@ import pytest
 from model_export import bop
 from model_export.evaluate import (
     bank_cache_path,
+    confidence_summary,
     engine_settings,
     expected_identity,
     jitter_box,
@@ -290,3 +291,34 @@ def test_box_option_reaches_the_config_and_the_identity():
     assert expected_identity(config)["box"] == "visib"
     with pytest.raises(SystemExit):
         parser.parse_args(["--dataset", "d", "--model", "m", "--out", "x", "--box", "amodal"])
+
+
+def test_confidence_summary_measures_ranking_calibration_threshold_and_background():
+    records = [{"pred_obj": 1, "obj_id": 1, "error_deg": 5.0, "score": 0.6, "confidence": 0.9},
+               {"pred_obj": 1, "obj_id": 1, "error_deg": 40.0, "score": 0.7, "confidence": 0.2},
+               {"pred_obj": 5, "obj_id": 1, "error_deg": 3.0, "score": 0.5, "confidence": 0.3},
+               {"pred_obj": 1, "obj_id": 1, "error_deg": 14.9, "score": 0.4, "confidence": 0.8}]
+    background = [{"confidence": 0.1}, {"confidence": 0.6}, {"confidence": 0.2}, {"confidence": 0.05}]
+    summary = confidence_summary(records, background, threshold=0.5)
+    assert summary["available"] and summary["right_share"] == 0.5
+    assert summary["auroc"] == 1.0 and summary["auroc_of_score"] == 0.25  # the raw score ranks them badly
+    assert summary["at_threshold"] == {"threshold": 0.5, "coverage": 50.0, "kept_accuracy": 100.0}
+    assert summary["background"]["accepted_pct"] == 25.0 and summary["background"]["boxes"] == 4
+    assert summary["risk_coverage"]["coverage"][-1] == 1.0
+    assert confidence_summary([{**r, "confidence": None} for r in records], [], 0.5) == {"available": False}
+
+
+def test_a_calibrated_model_reports_confidence_background_boxes_and_its_pictures(tmp_path):
+    out = tmp_path / "calibrated.json"
+    argv = ["eval", "--dataset", str(LMO), "--objects", SMALL_OBJECTS, "--model", str(REPO_ROOT / "models" / "default"),
+            "--limit", "12", "--cache-dir", str(tmp_path / "banks"), "--views", "full-0", "--inplane-step", "90",
+            "--background-per-frame", "1", "--out", str(out)]
+    assert cli_main(argv) == 0
+    report = json.loads(out.read_text())
+    confidence = report["confidence"]
+    assert confidence["available"] and 0 <= confidence["auroc"] <= 1 and 0 <= confidence["ece"] <= 1
+    assert all(0 <= q["confidence"] <= 1 for q in report["queries"])
+    background = confidence["background"]
+    assert background["boxes"] >= 1 and 0 <= background["accepted_pct"] <= 100
+    assert report["engine_settings"]["min_confidence"] == confidence["at_threshold"]["threshold"]
+    assert (tmp_path / "calibrated-confidence.png").stat().st_size > 1000

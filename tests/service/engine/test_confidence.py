@@ -25,13 +25,16 @@ def test_gaps_read_the_best_other_object_and_the_best_other_pose():
     objects = np.array([0, 0, 0, 1])
     rotations = np.stack([rotation_z(0), rotation_z(10), rotation_z(90), rotation_z(0)])
     coverage = np.array([0.4, 0.4, 0.3, 0.5])
-    e = evidence_of(match_evidence(0, scores, objects, rotations, coverage, shift_cells=1.5, scale=1.25))
+    e = evidence_of(match_evidence(0, scores, objects, rotations, coverage, shift_cells=1.5, scale=1.25,
+                                   align_gain=0.05))
     assert e["score"] == pytest.approx(0.60)
     assert e["object_gap"] == pytest.approx(0.10)  # 0.60 − object 1's 0.50
     assert e["pose_gap"] == pytest.approx(0.15)  # 0.60 − the 90° template's 0.45; the 10° one is the same pose
     assert e["agreement"] == pytest.approx(2 / 3)  # itself and the 10° template, of object 0's three
     assert e["coverage"] == pytest.approx(0.4)
     assert e["shift_cells"] == 1.5 and e["log_scale"] == pytest.approx(np.log(1.25))
+    assert e["median_gap"] == pytest.approx(0.02, abs=1e-6)  # 0.60 − the median of object 0's 0.60, 0.58, 0.45
+    assert e["align_gain"] == pytest.approx(0.05)
 
 
 def test_a_lone_object_and_a_lone_pose_count_their_gap_from_zero():
@@ -39,7 +42,7 @@ def test_a_lone_object_and_a_lone_pose_count_their_gap_from_zero():
     e = evidence_of(match_evidence(1, scores, np.array([0, 0]), np.stack([rotation_z(0), rotation_z(5)]),
                                    np.array([0.3, 0.3])))
     assert e["object_gap"] == pytest.approx(0.49) and e["pose_gap"] == pytest.approx(0.49)
-    assert e["agreement"] == 1.0 and e["shift_cells"] == 0.0 and e["log_scale"] == 0.0
+    assert e["agreement"] == 1.0 and e["shift_cells"] == 0.0 and e["log_scale"] == 0.0 and e["align_gain"] == 0.0
 
 
 def test_a_worse_candidate_has_a_negative_gap():
