@@ -23,8 +23,10 @@ LMO_DIR = REPO_ROOT.parent / "shared" / "data" / "lmo_bop"
 
 
 def make_settings(data_dir: Path, **overrides) -> Settings:
+    # min_confidence 0: these tests check the answers the matcher gives for toy images (a grey box, 16 templates),
+    # which the calibrated default would often call no match; rejection has its own tests (test_pose_confidence).
     values = dict(data_dir=data_dir, admin_token=ADMIN_TOKEN, views="upper-0", inplane_step_deg=360.0,
-                  ort_intra_threads=2)
+                  ort_intra_threads=2, min_confidence=0.0)
     values.update(overrides)
     return Settings(**values)
 
