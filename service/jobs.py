@@ -12,7 +12,8 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -124,6 +125,9 @@ class JobRunner:
             raise QueueFull(f"the build queue is full ({self._queue.maxsize} jobs); retry later") from None
         self._on_change()
 
+    def wake(self) -> None:
+        """For a change notice of a new job: this queue's worker is woken by ``submit`` itself."""
+
     def cancel(self, object_id: str) -> None:
         """A queued job is skipped when dequeued; a running one stops at its next progress report."""
         self._cancelled.add(object_id)
@@ -172,21 +176,163 @@ class JobRunner:
         try:
             progress("rendering", 0.0)
             bank = self._build(job, progress)
-            with self.commit_lock:
-                if self._is_cancelled(job.object_id):
-                    raise JobCancelled(job.object_id)
+            with self._finishing(job):
                 template_count = self._commit(job, bank)  # saves, marks ready, serves
+            self._committed(job)
             log.info("object %s (%s) ready: %d templates in %.1f s", job.object_id, job.name, template_count,
                      time.monotonic() - started)
         except JobCancelled:
-            log.info("object %s: build abandoned (deleted or shutting down)", job.object_id)
+            log.info("object %s: build abandoned (deleted, shutting down or taken over)", job.object_id)
         except Exception as exc:
             reason = getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
             log.warning("object %s (%s) failed: %s", job.object_id, job.name, reason,
                         exc_info=not hasattr(exc, "code"))
-            with self.commit_lock:
-                if not self._is_cancelled(job.object_id):
+            try:
+                with self._finishing(job):
                     self.repository.set_object_status(object_id=job.object_id, status=repo_status.FAILED,
                                                       reason=reason)
+            except JobCancelled:
+                pass
         finally:
             self._cancelled.discard(job.object_id)
+
+    @contextmanager
+    def _finishing(self, job: BuildJob) -> Iterator[None]:
+        """Held while a build's outcome is written: the commit lock, and the job still wanted (else
+        ``JobCancelled``)."""
+        with self.commit_lock:
+            if self._is_cancelled(job.object_id):
+                raise JobCancelled(job.object_id)
+            yield
+
+    def _committed(self, job: BuildJob) -> None:
+        """After a build's commit: nothing more on one box (commit already serves the bank)."""
+
+
+class SharedJobRunner(JobRunner):
+    """The build worker of one replica among several: jobs come from the ``jobs`` table in PostgreSQL
+    (``postgres.SharedBuildQueue``), claimed with a lease that a heartbeat thread renews while the build runs.
+
+    A replica that dies stops renewing; once the lease expires another replica claims the job and builds it
+    from the start. A worker that finds its lease gone (the object deleted, or the job taken over after a stall)
+    abandons its build, and commits only while it holds the job's row, so a job is finished once. After a commit
+    ``on_committed`` runs, which loads the new bank here; the other replicas load it on the change notice.
+    """
+
+    def __init__(self, *, queue, worker_id: str, on_committed: Callable[[str], None], poll_s: float = 2.0,
+                 **kwargs):
+        super().__init__(**kwargs)
+        self.queue = queue  # postgres.SharedBuildQueue
+        self.worker_id = worker_id
+        self._on_committed = on_committed
+        self._poll_s = poll_s
+        self._wake = threading.Event()
+        self._stopping = threading.Event()
+        self._lost: set[str] = set()
+        self._claim = None
+
+    def start(self) -> None:
+        log.info("build worker %s takes jobs from the shared queue", self.worker_id)
+        super().start()
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Stop claiming; a build in progress is abandoned and its job handed back at once."""
+        if self._thread is None:
+            return
+        self._stopping.set()
+        if self._current is not None:
+            self._cancelled.add(self._current)
+        self._wake.set()
+        self._thread.join(timeout)
+        self._thread = None
+
+    @property
+    def depth(self) -> int:
+        return self.queue.waiting()
+
+    def wait_idle(self, timeout: float | None = None) -> bool:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self._current is not None or self.depth:
+            if deadline is not None and time.monotonic() > deadline:
+                return False
+            time.sleep(0.05)
+        return True
+
+    def submit(self, job: BuildJob) -> None:
+        """The job's row is already queued (``Repository.create_object``); wake this replica's worker."""
+        self.wake()
+        self._on_change()
+
+    def wake(self) -> None:
+        self._wake.set()
+
+    def _is_cancelled(self, object_id: str) -> bool:
+        return object_id in self._cancelled or object_id in self._lost
+
+    def _run(self) -> None:
+        lower_thread_priority(self._nice)
+        while not self._stopping.is_set():
+            try:
+                claim = self.queue.claim(self.worker_id)
+            except Exception:
+                log.exception("build worker: claiming a job failed; retrying")
+                claim = None
+            if claim is None:
+                self._wake.wait(self._poll_s)
+                self._wake.clear()
+                continue
+            job = BuildJob(job_id=claim.job_id, object_id=claim.object_id, name=claim.name,
+                           mesh_ext=claim.mesh_ext, units=claim.units, views=claim.views,
+                           inplane_step_deg=claim.inplane_step_deg)
+            self._claim, self._current = claim, job.object_id
+            beating = threading.Event()
+            heartbeat = threading.Thread(target=self._heartbeat, args=(job, beating), name="posebank-lease",
+                                         daemon=True)
+            heartbeat.start()
+            self._on_change()
+            try:
+                self._run_one(job)
+            except Exception:  # never let one job kill the worker
+                log.exception("build worker: unexpected error")
+            finally:
+                beating.set()
+                heartbeat.join()
+                if self._stopping.is_set():
+                    self._release(job)
+                self._lost.discard(job.object_id)
+                self._claim, self._current = None, None
+                self._on_change()
+
+    def _release(self, job: BuildJob) -> None:
+        try:
+            self.queue.release(job.job_id, self.worker_id)
+        except Exception:  # it will expire instead
+            log.warning("could not hand job %s back; its lease will expire", job.job_id, exc_info=True)
+
+    def _heartbeat(self, job: BuildJob, done: threading.Event) -> None:
+        while not done.wait(self.queue.lease_s / 3):
+            try:
+                held = self.queue.renew(job.job_id, self.worker_id)
+            except Exception:
+                log.warning("renewing the lease of job %s failed; retrying", job.job_id, exc_info=True)
+                continue
+            if not held:
+                log.warning("object %s: lease lost (deleted or taken over); abandoning its build", job.object_id)
+                self._lost.add(job.object_id)
+                return
+
+    @contextmanager
+    def _finishing(self, job: BuildJob) -> Iterator[None]:
+        from service.store.postgres import LeaseLost
+
+        with self.commit_lock:
+            if self._is_cancelled(job.object_id):
+                raise JobCancelled(job.object_id)
+            try:
+                with self.queue.holding(job.job_id, self.worker_id):
+                    yield
+            except LeaseLost:
+                raise JobCancelled(job.object_id) from None
+
+    def _committed(self, job: BuildJob) -> None:
+        self._on_committed(job.object_id)

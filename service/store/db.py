@@ -99,6 +99,9 @@ class Database:
                 raise
             self._conn.execute("COMMIT")
 
+    def notify(self, conn: object, payload: str) -> None:
+        """Change notices are for other replicas (``postgres.PostgresDatabase``); one SQLite file has none."""
+
     def query(self, sql: str, params: tuple | dict = ()) -> list[sqlite3.Row]:
         with self.lock:
             return self._conn.execute(sql, params).fetchall()

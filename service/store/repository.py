@@ -5,8 +5,12 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from service.store.db import Database
+
+if TYPE_CHECKING:
+    from service.store.postgres import PostgresDatabase
 
 # Object lifecycle. "stale": the bank on disk was built with another feature model.
 QUEUED, RENDERING, EMBEDDING, READY, FAILED, STALE = "queued", "rendering", "embedding", "ready", "failed", "stale"
@@ -55,7 +59,11 @@ FROM objects o
 
 
 class Repository:
-    def __init__(self, db: Database):
+    """Over SQLite (``db.Database``, one box) or PostgreSQL (``postgres.PostgresDatabase``, replicas): the SQL
+    below is what both understand. Every change to an object also sends a change notice (``<status>:<id>``,
+    ``deleted:<id>``) that the replicas' listeners receive once the transaction commits."""
+
+    def __init__(self, db: Database | PostgresDatabase):
         self.db = db
 
     # --- objects
@@ -75,6 +83,7 @@ class Repository:
                 "INSERT INTO jobs (id, object_id, status, progress, created_at) VALUES (?, ?, ?, 0, ?)",
                 (job_id, object_id, QUEUED, now),
             )
+            self.db.notify(conn, f"{QUEUED}:{object_id}")
         record = self.get_object(object_id=object_id)
         assert record is not None  # just inserted, in the same connection
         return record
@@ -114,6 +123,8 @@ class Repository:
                     " WHERE id = (SELECT id FROM jobs WHERE object_id = ? ORDER BY created_at DESC LIMIT 1)",
                     (job_status, reason, progress, status, now, finished, object_id),
                 )
+            if status not in IN_PROGRESS:  # what replicas serve changes only when a build ends
+                self.db.notify(conn, f"{status}:{object_id}")
 
     def set_progress(self, *, object_id: str, progress: float) -> None:
         with self.db.transaction() as conn:
@@ -125,6 +136,7 @@ class Repository:
     def delete_object(self, *, object_id: str) -> bool:
         with self.db.transaction() as conn:
             cursor = conn.execute("DELETE FROM objects WHERE id = ?", (object_id,))
+            self.db.notify(conn, f"deleted:{object_id}")
         return cursor.rowcount > 0
 
     def fail_interrupted(self) -> list[str]:

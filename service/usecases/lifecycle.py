@@ -5,7 +5,10 @@ readiness and metrics, and close. It builds the two use-case services the routes
 from __future__ import annotations
 
 import logging
+import os
+import socket
 import threading
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -24,6 +27,7 @@ from service.usecases.pose import PoseService
 
 if TYPE_CHECKING:
     from service.pipeline import PoseEngine
+    from service.store.postgres import ChangeListener, PostgresDatabase
 
 log = logging.getLogger(__name__)
 
@@ -45,12 +49,17 @@ class Runtime:
         self.layout = DataLayout(settings.data_dir)
         self.metrics = Metrics()
         self.readiness = Readiness()
-        self.db: Database | None = None
+        self.db: Database | PostgresDatabase | None = None
         self.repository: Repository | None = None
         self.engine: PoseEngine | None = None  # once start() ran
         self.objects: ObjectService | None = None
         self.poses: PoseService | None = None
         self._loader: threading.Thread | None = None
+        self._listener: ChangeListener | None = None  # replicas only
+        self._sync_lock = threading.Lock()
+        # Replicas: ready objects whose bank would not load, by the updated_at they were tried at (not retried
+        # at every resync until the object changes).
+        self._unservable: dict[str, float] = {}
 
     @property
     def jobs(self):
@@ -65,31 +74,48 @@ class Runtime:
         from service.pipeline import PoseEngine
 
         self.layout.ensure()
-        self.db = Database(self.layout.db_path)
-        self.repository = Repository(self.db)
-        interrupted = self.repository.fail_interrupted()
-        if interrupted:
-            log.warning("marked %d interrupted build(s) failed: %s", len(interrupted), ", ".join(interrupted))
+        shared_queue = None
+        if self.settings.database_url is None:
+            self.db = Database(self.layout.db_path)
+            self.repository = Repository(self.db)
+            interrupted = self.repository.fail_interrupted()
+            if interrupted:
+                log.warning("marked %d interrupted build(s) failed: %s", len(interrupted), ", ".join(interrupted))
+        else:
+            # Replicas: another one may be building right now, so nothing is failed here; a build whose replica
+            # died is taken over when its lease expires (postgres.SharedBuildQueue).
+            from service.store.postgres import PostgresDatabase, SharedBuildQueue
+
+            self.db = PostgresDatabase(self.settings.database_url.get_secret_value())
+            self.repository = Repository(self.db)
+            shared_queue = SharedBuildQueue(self.db, self.repository, lease_s=self.settings.build_lease_s,
+                                            max_attempts=self.settings.build_max_attempts)
+            log.info("replica mode: objects and the build queue in PostgreSQL, banks in %s", self.layout.data_dir)
         model = FeatureModel.load(Path(self.settings.model), intra_threads=self.settings.ort_intra_threads,
                                    inter_threads=self.settings.ort_inter_threads)
         self.engine = engine = PoseEngine(model, self.settings)
         log.info("feature model %s (%s) loaded from %s", engine.model_info["name"], engine.model_info["hash"][:12],
                  self.settings.model)
         self.objects = ObjectService(settings=self.settings, layout=self.layout, repository=self.repository,
-                                     engine=self.engine, on_change=self.refresh_gauges)
+                                     engine=self.engine, on_change=self.refresh_gauges, shared_queue=shared_queue,
+                                     worker_id=f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}",
+                                     on_committed=lambda _object_id: self.sync_served())
         self.poses = PoseService(settings=self.settings, engine=self.engine, repository=self.repository,
                                  metrics=self.metrics,
                                  is_ready=lambda: (self.readiness.ready, self.readiness.reason))
         self.objects.start()
+        preload = self._preload_banks if shared_queue is None else self._preload_shared
         if preload_in_background:
-            self._loader = threading.Thread(target=self._preload_banks, name="posebank-preload", daemon=True)
+            self._loader = threading.Thread(target=preload, name="posebank-preload", daemon=True)
             self._loader.start()
         else:
-            self._preload_banks()
+            preload()
 
     def close(self) -> None:
         if self._loader is not None:
             self._loader.join(timeout=60)
+        if self._listener is not None:
+            self._listener.stop()
         if self.objects is not None:
             self.objects.close()
         if self.db is not None:
@@ -136,6 +162,67 @@ class Runtime:
             self.readiness.loaded, self.readiness.failed = loaded, failed
             self.readiness.done.set()
             self.refresh_gauges()
+
+    # ------------------------------------------------------------------ replicas
+    def _preload_shared(self) -> None:
+        """Replicas: serve what the database says is ready, then follow its change notices."""
+        from service.store.postgres import ChangeListener, PostgresDatabase
+
+        assert isinstance(self.db, PostgresDatabase)
+        try:
+            self.sync_served()
+            self.readiness.ready, self.readiness.reason = True, None
+            log.info("ready: %d object bank(s) loaded, %d not servable", self.readiness.loaded,
+                     self.readiness.failed)
+        except Exception as exc:
+            log.exception("preloading banks failed")
+            self.readiness.reason = f"preloading banks failed: {exc}"
+        finally:
+            self.readiness.done.set()
+        self._listener = ChangeListener(self.db, self._on_notice, resync_s=self.settings.sync_interval_s)
+        self._listener.start()
+
+    def _on_notice(self, payload: str | None) -> None:
+        """A change notice (``<status>:<id>``, ``deleted:<id>``), or None for a periodic resync."""
+        if payload is not None and payload.startswith(f"{status.QUEUED}:"):
+            if self.objects is not None:
+                self.objects.jobs.wake()
+            return
+        self.sync_served()
+
+    def sync_served(self) -> None:
+        """Replicas: serve exactly the objects the database marks ready, loading banks from the shared folder.
+
+        A bank is saved atomically and its object marked ready only after, so a bank named by a ready object
+        is complete. One that will not load (another model, an unreadable file) is logged and left unserved
+        here; its status is left alone, as other replicas may serve it."""
+        from service.engine.bank import load_bank
+
+        engine, repository = self.engine, self.repository
+        assert engine is not None and repository is not None
+        with self._sync_lock:
+            ready = {record.id: record for record in repository.list_objects(status=status.READY)}
+            served = set(engine.object_ids)
+            for object_id in served - ready.keys():
+                engine.remove(object_id)
+                log.info("object %s: no longer served (deleted or rebuilt elsewhere)", object_id)
+            unservable = 0
+            for object_id in ready.keys() - served:
+                record = ready[object_id]
+                if self._unservable.get(object_id) == record.updated_at:
+                    unservable += 1
+                    continue
+                try:
+                    bank = load_bank(self.layout.bank_path(object_id), engine.model_info["hash"])
+                except Exception as exc:
+                    log.error("object %s (%s): cannot serve its bank: %s", object_id, record.name, exc)
+                    self._unservable[object_id] = record.updated_at
+                    unservable += 1
+                    continue
+                engine.add_bank(object_id, record.name, bank)
+                log.info("object %s (%s): now served (%d templates)", object_id, record.name, len(bank))
+            self.readiness.loaded, self.readiness.failed = len(engine.object_ids), unservable
+        self.refresh_gauges()
 
     # ------------------------------------------------------------------ readiness and metrics
     def readiness_report(self) -> ReadinessBody:

@@ -14,7 +14,7 @@ import threading
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 from service.atomic import atomic_write_bytes
 from service.config import Settings
@@ -30,7 +30,7 @@ from service.errors import (
     QueueFull,
     UnsupportedMeshFormat,
 )
-from service.jobs import BuildJob, JobRunner
+from service.jobs import BuildJob, JobRunner, SharedJobRunner
 from service.store import previews
 from service.store import repository as status
 from service.store.files import MESH_EXTENSIONS, DataLayout, is_object_id
@@ -51,7 +51,10 @@ class ObjectService:
     """The object use-cases over one store, engine and build queue. ``on_change`` refreshes the metrics."""
 
     def __init__(self, *, settings: Settings, layout: DataLayout, repository: Repository, engine,
-                 on_change: Callable[[], None]):
+                 on_change: Callable[[], None], shared_queue=None, worker_id: str | None = None,
+                 on_committed: Callable[[str], None] | None = None):
+        """With ``shared_queue`` (``postgres.SharedBuildQueue``) builds come from the replicas' shared queue,
+        and a committed bank is served by ``on_committed(object_id)`` (the runtime's sync) rather than here."""
         self.settings = settings
         self.layout = layout
         self.repository = repository
@@ -60,8 +63,17 @@ class ObjectService:
         self._render_worker = None
         self._render_worker_lock = threading.Lock()
         self.builds_model = None  # the build thread's own model session, made on its first build
-        self.jobs = JobRunner(repository=repository, layout=layout, build=self.build, commit=self.commit,
-                              queue_size=settings.job_queue_size, on_change=on_change, nice=settings.build_nice)
+        runner: dict[str, Any] = dict(repository=repository, layout=layout, build=self.build, commit=self.commit,
+                                      queue_size=settings.job_queue_size, on_change=on_change,
+                                      nice=settings.build_nice)
+        self.shared = shared_queue is not None
+        self.jobs: JobRunner
+        if shared_queue is None:
+            self.jobs = JobRunner(**runner)
+        else:
+            assert worker_id is not None and on_committed is not None
+            self.jobs = SharedJobRunner(queue=shared_queue, worker_id=worker_id, on_committed=on_committed,
+                                        **runner)
 
     def start(self) -> None:
         self.jobs.start()
@@ -200,7 +212,8 @@ class ObjectService:
 
     def commit(self, job: BuildJob, built) -> int:
         """Write the view previews and the bank (atomically, last: its presence means complete), then serve
-        it, then mark it ready. Runs under jobs.commit_lock. Returns the template count."""
+        it, then mark it ready (replicas: mark it ready; the runtime serves it once that is committed). Runs
+        under jobs.commit_lock (replicas: also holding the job's row). Returns the template count."""
         from service.engine.bank import save_bank
 
         bank, view_previews = built
@@ -208,6 +221,11 @@ class ObjectService:
         if view_previews is not None:
             previews.write_view_previews(self.layout, job.object_id, view_previews)
         save_bank(self.layout.bank_path(job.object_id), bank)
+        if self.shared:
+            # Replicas: marked ready inside the job runner's transaction, served after it commits (on_committed).
+            self.repository.set_object_status(object_id=job.object_id, status=status.READY, progress=1.0,
+                                              template_count=template_count, model_hash=bank.model_hash)
+            return template_count
         # Served before it is marked ready, so a client that sees "ready" can always /pose it; if marking
         # fails the object is withdrawn again and the job is marked failed.
         self.engine.add_bank(job.object_id, job.name, bank)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
+from postgres_server import PostgresServer, PostgresUnavailable
 from service_helpers import box_ply, make_settings, register, wait_status
 
 from service.app import create_app
@@ -40,3 +41,24 @@ def served(tmp_path_factory) -> Iterator[tuple[TestClient, dict]]:
         info = wait_status(client, created["id"])
         assert info["status"] == "ready", info
         yield client, info
+
+
+@pytest.fixture(scope="session")
+def postgres_server() -> Iterator[PostgresServer]:
+    """One throw-away PostgreSQL server for the session (postgres_server.py). It failing to start fails the
+    tests that need it, with its log; they are never skipped."""
+    try:
+        server = PostgresServer()
+        server.start()
+    except PostgresUnavailable as exc:
+        pytest.fail(f"PostgreSQL could not be started for the replica tests: {exc}", pytrace=False)
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture
+def postgres_url(postgres_server: PostgresServer) -> str:
+    """A fresh, empty database for one test."""
+    return postgres_server.create_database()
