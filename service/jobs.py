@@ -219,7 +219,7 @@ class SharedJobRunner(JobRunner):
     ``on_committed`` runs, which loads the new bank here; the other replicas load it on the change notice.
     """
 
-    def __init__(self, *, queue, worker_id: str, on_committed: Callable[[str], None], poll_s: float = 2.0,
+    def __init__(self, *, queue, worker_id: str, on_committed: Callable[[str], None], poll_s: float = 1.0,
                  **kwargs):
         super().__init__(**kwargs)
         self.queue = queue  # postgres.SharedBuildQueue
@@ -229,6 +229,7 @@ class SharedJobRunner(JobRunner):
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._lost: set[str] = set()
+        self._finished: set[str] = set()
         self._claim = None
 
     def start(self) -> None:
@@ -300,6 +301,7 @@ class SharedJobRunner(JobRunner):
                 if self._stopping.is_set():
                     self._release(job)
                 self._lost.discard(job.object_id)
+                self._finished.discard(job.object_id)
                 self._claim, self._current = None, None
                 self._on_change()
 
@@ -311,6 +313,8 @@ class SharedJobRunner(JobRunner):
 
     def _heartbeat(self, job: BuildJob, done: threading.Event) -> None:
         while not done.wait(self.queue.lease_s / 3):
+            if job.object_id in self._finished:
+                return
             try:
                 held = self.queue.renew(job.job_id, self.worker_id)
             except Exception:
@@ -333,6 +337,7 @@ class SharedJobRunner(JobRunner):
                     yield
             except LeaseLost:
                 raise JobCancelled(job.object_id) from None
+            self._finished.add(job.object_id)  # the job is closed: its heartbeat has nothing left to renew
 
     def _committed(self, job: BuildJob) -> None:
         self._on_committed(job.object_id)

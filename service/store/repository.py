@@ -152,7 +152,8 @@ class Repository:
 
     # --- jobs
     def get_job(self, *, job_id: str) -> JobRecord | None:
-        rows = self.db.query("SELECT * FROM jobs WHERE id = ?", (job_id,))
+        rows = self.db.query("SELECT id, object_id, status, reason, progress, created_at, started_at, finished_at"
+                             " FROM jobs WHERE id = ?", (job_id,))
         return JobRecord(**dict(rows[0])) if rows else None
 
     def count_by_status(self) -> dict[str, int]:

@@ -32,8 +32,8 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
-def _start(data_dir: Path, port: int, log_path: Path) -> subprocess.Popen:
-    env = {**os.environ, "POSEBANK_DATA_DIR": str(data_dir), "POSEBANK_ADMIN_TOKEN": ADMIN_TOKEN}
+def _start(data_dir: Path, port: int, log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
+    env = {**os.environ, "POSEBANK_DATA_DIR": str(data_dir), "POSEBANK_ADMIN_TOKEN": ADMIN_TOKEN, **(env or {})}
     log = log_path.open("ab")
     process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1",
                                 "--port", str(port)], cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)

@@ -1,0 +1,142 @@
+"""The PostgreSQL store of replicas (service/store/postgres.py) on a throw-away server: the one repository
+behaves as over SQLite, the build queue's claims skip locked rows and honour leases, and change notices
+reach a listener."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import pytest
+
+from service.store import repository as status
+from service.store.db import Database
+from service.store.postgres import ChangeListener, LeaseLost, PostgresDatabase, SharedBuildQueue
+from service.store.repository import Repository
+
+
+def _object(repository: Repository, n: int) -> str:
+    object_id = f"{n:032x}"
+    repository.create_object(object_id=object_id, job_id=f"{n + 1000:032x}", name=f"object {n}", mesh_ext="ply",
+                             units="mm", views="upper-0", inplane_step_deg=360.0, mesh_info={"faces": n},
+                             warnings=["w"])
+    return object_id
+
+
+def _comparable(record) -> dict:
+    return {k: v for k, v in dataclasses.asdict(record).items() if k not in ("created_at", "updated_at")}
+
+
+@pytest.fixture
+def shared(postgres_url):
+    db = PostgresDatabase(postgres_url)
+    repository = Repository(db)
+    yield db, repository
+    db.close()
+
+
+def test_the_repository_answers_the_same_over_postgres_and_sqlite(shared, tmp_path):
+    _, on_postgres = shared
+    on_sqlite = Repository(Database(tmp_path / "posebank.sqlite3"))
+    answers = []
+    for repository in (on_postgres, on_sqlite):
+        ids = [_object(repository, n) for n in range(3)]
+        repository.set_object_status(object_id=ids[0], status=status.EMBEDDING, progress=0.5)
+        repository.set_progress(object_id=ids[0], progress=0.75)
+        repository.set_object_status(object_id=ids[1], status=status.READY, progress=1.0, template_count=16,
+                                     model_hash="ab" * 32)
+        repository.set_object_status(object_id=ids[2], status=status.FAILED, reason="broken")
+        assert repository.delete_object(object_id=ids[2]) and not repository.delete_object(object_id=ids[2])
+        job = repository.get_job(job_id=repository.get_object(object_id=ids[1]).job_id)
+        answers.append(([_comparable(r) for r in repository.list_objects()],
+                        [_comparable(r) for r in repository.list_objects(status=status.READY)],
+                        repository.count_by_status(), (job.status, job.progress, job.finished_at is not None)))
+    assert answers[0] == answers[1]
+    assert answers[0][3] == ("done", 1.0, True)
+
+
+def test_claims_skip_a_held_job_and_leases_are_exclusive(shared):
+    db, repository = shared
+    queue = SharedBuildQueue(db, repository, lease_s=30, max_attempts=2)
+    first, second = _object(repository, 1), _object(repository, 2)
+    assert queue.waiting() == 2
+    claim = queue.claim("w1")
+    assert claim.object_id == first and claim.attempt == 1 and claim.views == "upper-0"
+
+    # w1 holds its job's row (as while committing); another worker's claim is not blocked by it
+    holding, release = threading.Event(), threading.Event()
+
+    def hold():
+        with queue.holding(claim.job_id, "w1"):
+            holding.set()
+            release.wait(10)
+
+    holder = threading.Thread(target=hold)
+    holder.start()
+    assert holding.wait(10)
+    started = time.monotonic()
+    other = queue.claim("w2")
+    assert other.object_id == second and time.monotonic() - started < 2
+    release.set()
+    holder.join()
+
+    assert queue.claim("w3") is None and queue.waiting() == 0
+    assert queue.renew(claim.job_id, "w1") and not queue.renew(claim.job_id, "w2")
+    with pytest.raises(LeaseLost), queue.holding(claim.job_id, "w2"):
+        pass
+    # a deleted object's job is gone: its worker learns it at the next renewal
+    repository.delete_object(object_id=second)
+    assert not queue.renew(other.job_id, "w2")
+
+
+def test_an_expired_lease_is_claimed_again_then_failed_after_max_attempts(shared):
+    db, repository = shared
+    queue = SharedBuildQueue(db, repository, lease_s=1, max_attempts=2)
+    object_id = _object(repository, 1)
+    first = queue.claim("dead")
+    assert queue.claim("alive") is None  # the lease still runs
+    time.sleep(1.2)
+    again = queue.claim("alive")
+    assert (again.job_id, again.attempt) == (first.job_id, 2)
+    assert not queue.renew(first.job_id, "dead")
+    with pytest.raises(LeaseLost), queue.holding(first.job_id, "dead"):
+        pass
+    time.sleep(1.2)
+    assert queue.claim("third") is None  # two attempts spent: failed, not claimed
+    record = repository.get_object(object_id=object_id)
+    assert record.status == status.FAILED and status.INTERRUPTED_REASON in record.reason
+
+
+def test_a_released_job_is_claimed_at_once_without_spending_an_attempt(shared):
+    db, repository = shared
+    queue = SharedBuildQueue(db, repository, lease_s=60, max_attempts=1)
+    _object(repository, 1)
+    claim = queue.claim("stopping")
+    queue.release(claim.job_id, "stopping")
+    again = queue.claim("next")
+    assert (again.job_id, again.attempt) == (claim.job_id, 1)
+
+
+def test_change_notices_and_resyncs_reach_the_listener(shared):
+    db, repository = shared
+    received: list[str | None] = []
+    listener = ChangeListener(db, received.append, resync_s=0.5)
+    listener.start()
+    try:
+        deadline = time.monotonic() + 10
+        while None not in received and time.monotonic() < deadline:  # listening
+            time.sleep(0.05)
+        object_id = _object(repository, 1)
+        repository.set_object_status(object_id=object_id, status=status.EMBEDDING, progress=0.5)
+        repository.set_object_status(object_id=object_id, status=status.READY, progress=1.0)
+        repository.delete_object(object_id=object_id)
+        expected = [f"queued:{object_id}", f"ready:{object_id}", f"deleted:{object_id}"]
+        while [p for p in received if p] != expected and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert [p for p in received if p] == expected  # no notice for a build's progress
+        resyncs = received.count(None)
+        time.sleep(1.2)
+        assert received.count(None) > resyncs
+    finally:
+        listener.stop()
