@@ -20,10 +20,10 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /app
-# Runtime dependencies only (no extras): the same `pip install .` as the README, minus [export]/[train].
+# Runtime dependencies and the PostgreSQL client for replicas ([postgres]; deploy/, docs/scaling.md), no torch.
 COPY pyproject.toml ./
 COPY service ./service
-RUN pip install --no-cache-dir . \
+RUN pip install --no-cache-dir ".[postgres]" \
     && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin posebank \
     && mkdir -p /data \
     && chown posebank /data

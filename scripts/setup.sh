@@ -1,14 +1,16 @@
 #!/usr/bin/env bash
 # One-step install on a fresh Debian machine: headless GL libraries, a venv in .venv, posebank with
 # every extra (runtime, export/train side with the CPU torch wheel, test tools), qemu-user for the CPU-portability
-# test. Safe to re-run.
+# test, PostgreSQL for the replica tests. Safe to re-run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 GL_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6"
 # qemu-user: the test suite runs the int8 default on an emulated AVX2-only CPU (tests/model_export/test_int8_portability.py)
-TEST_PACKAGES=""
-[ "$(uname -m)" = x86_64 ] && TEST_PACKAGES="qemu-user"
+# postgresql: the replica tests start a throw-away server (tests/service/postgres_server.py); the package also
+# makes the unprivileged 'postgres' user it runs as when the tests run as root.
+TEST_PACKAGES="postgresql"
+[ "$(uname -m)" = x86_64 ] && TEST_PACKAGES="$TEST_PACKAGES qemu-user"
 missing=$(for p in $GL_PACKAGES $TEST_PACKAGES; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
 if [ -n "$missing" ]; then
   if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi

@@ -1,0 +1,20 @@
+# Settings every replica shares (POSEBANK_* environment variables, service/config.py). Secrets are in
+# secret.example.yaml's Secret, never here.
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: posebank-config
+  labels:
+    app.kubernetes.io/name: posebank
+data:
+  POSEBANK_HOST: "0.0.0.0"
+  POSEBANK_PORT: "8000"
+  # The shared bank store: the PersistentVolumeClaim mounted here (pvc.yaml) holds every object's mesh and bank.
+  POSEBANK_DATA_DIR: /data
+  POSEBANK_LOG_LEVEL: INFO
+  # A replica that dies mid-build stops renewing its lease; another claims the job this long after.
+  POSEBANK_BUILD_LEASE_S: "30"
+  POSEBANK_BUILD_MAX_ATTEMPTS: "2"
+  # Change notices (LISTEN/NOTIFY) arrive at once; this resync only covers a missed one.
+  POSEBANK_SYNC_INTERVAL_S: "30"
+  POSEBANK_ORT_INTRA_THREADS: "2"
