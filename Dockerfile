@@ -23,7 +23,7 @@ WORKDIR /app
 # Runtime dependencies and the PostgreSQL client for replicas ([postgres]; deploy/, docs/scaling.md), no torch.
 COPY pyproject.toml ./
 COPY service ./service
-RUN pip install --no-cache-dir ".[postgres]" \
+RUN pip install --no-cache-dir "./[postgres]" \
     && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin posebank \
     && mkdir -p /data \
     && chown posebank /data
