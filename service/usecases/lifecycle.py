@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from service.config import Settings
-from service.errors import BankMismatch
+from service.errors import BankMismatch, ObjectNotFound
 from service.metrics import Metrics
 from service.schemas import ModelInfo
 from service.schemas import Readiness as ReadinessBody
@@ -204,8 +204,12 @@ class Runtime:
             ready = {record.id: record for record in repository.list_objects(status=status.READY)}
             served = set(engine.object_ids)
             for object_id in served - ready.keys():
-                engine.remove(object_id)
-                log.info("object %s: no longer served (deleted or rebuilt elsewhere)", object_id)
+                try:
+                    engine.remove(object_id)
+                except ObjectNotFound:  # removed meanwhile by a DELETE on this replica
+                    continue
+                log.info("object %s: no longer served (deleted, or no longer ready)", object_id)
+            self._unservable = {k: v for k, v in self._unservable.items() if k in ready}
             unservable = 0
             for object_id in ready.keys() - served:
                 record = ready[object_id]

@@ -152,7 +152,10 @@ class ObjectService:
             if record.status in status.IN_PROGRESS:
                 self.jobs.cancel(object_id)
             if object_id in self.engine.object_ids:
-                self.engine.remove(object_id)
+                try:
+                    self.engine.remove(object_id)
+                except ObjectNotFound:  # replicas: the change listener removed it meanwhile
+                    pass
             self.repository.delete_object(object_id=object_id)
             self.layout.remove_object(object_id)
         self._on_change()

@@ -140,3 +140,30 @@ def test_change_notices_and_resyncs_reach_the_listener(shared):
         assert received.count(None) > resyncs
     finally:
         listener.stop()
+
+
+def test_a_replica_resyncs_a_change_whose_notice_it_missed(app_factory, postgres_url, tmp_path):
+    """A change written without a notice (as if the notice were lost) is picked up by the periodic resync."""
+    import psycopg
+    from service_helpers import box_ply, png_bytes, register, sample_image, wait_status
+
+    client = app_factory(data_dir=tmp_path / "banks", database_url=postgres_url, sync_interval_s=1.0)
+    created = register(client, box_ply(), "box")
+    assert wait_status(client, created["id"])["status"] == "ready"
+    query = {"image": ("q.png", png_bytes(sample_image()))}
+
+    def served() -> bool:
+        response = client.post("/pose", files=query, data={"object_ids": created["id"]})
+        assert response.status_code in (200, 409), response.text
+        return response.status_code == 200
+
+    deadline = time.monotonic() + 30  # ready first, then served (by the sync after the commit)
+    while not served() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert served()
+    with psycopg.connect(postgres_url, autocommit=True) as conn:
+        conn.execute("UPDATE objects SET status = 'failed', reason = 'by hand' WHERE id = %s", (created["id"],))
+    deadline = time.monotonic() + 10
+    while served() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not served(), "the replica still serves an object the database no longer marks ready"
