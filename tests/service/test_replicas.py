@@ -26,7 +26,7 @@ LEASE_S = 2.0
 REPLICA_ENV = {"POSEBANK_BUILD_LEASE_S": str(LEASE_S), "POSEBANK_SYNC_INTERVAL_S": "600"}
 # A notice arrives at once; the replica then loads and prepares the bank, which in a process's first bank
 # includes compiling the matching stages (seconds on a 2-core machine).
-NOTICE_WAIT_S = 10.0
+NOTICE_WAIT_S = 15.0
 QUERY = {"image": ("q.png", png_bytes(sample_image()))}
 # 71 templates: a build of some seconds, long enough to be caught and killed in its embedding stage.
 SLOW_VIEWS = {"views": "upper-1", "inplane_step_deg": "360"}

@@ -167,3 +167,18 @@ def test_a_replica_resyncs_a_change_whose_notice_it_missed(app_factory, postgres
     while served() and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not served(), "the replica still serves an object the database no longer marks ready"
+
+
+def test_a_replica_that_stops_mid_build_hands_the_job_back(app_factory, postgres_url, tmp_path):
+    import psycopg
+    from service_helpers import cylinder_ply, register, wait_status
+
+    client = app_factory(data_dir=tmp_path / "banks", database_url=postgres_url)
+    created = register(client, cylinder_ply(), "cylinder", views="upper-1")
+    assert wait_status(client, created["id"], statuses=("embedding", "ready", "failed"))["status"] == "embedding"
+    client.__exit__(None, None, None)  # a graceful stop, as on SIGTERM
+    with psycopg.connect(postgres_url, autocommit=True) as conn:
+        row = conn.execute("SELECT lease_owner, attempts, finished_at FROM jobs WHERE object_id = %s",
+                           (created["id"],)).fetchone()
+    assert row == (None, 0, None)  # claimable at once by another replica, no attempt spent
+    assert not (tmp_path / "banks" / "objects" / created["id"] / "bank.npz").exists()
