@@ -230,7 +230,6 @@ class SharedJobRunner(JobRunner):
         self._stopping = threading.Event()
         self._lost: set[str] = set()
         self._finished: set[str] = set()
-        self._claim = None
 
     def start(self) -> None:
         log.info("build worker %s takes jobs from the shared queue", self.worker_id)
@@ -285,7 +284,7 @@ class SharedJobRunner(JobRunner):
             job = BuildJob(job_id=claim.job_id, object_id=claim.object_id, name=claim.name,
                            mesh_ext=claim.mesh_ext, units=claim.units, views=claim.views,
                            inplane_step_deg=claim.inplane_step_deg)
-            self._claim, self._current = claim, job.object_id
+            self._current = job.object_id
             beating = threading.Event()
             heartbeat = threading.Thread(target=self._heartbeat, args=(job, beating), name="posebank-lease",
                                          daemon=True)
@@ -302,7 +301,7 @@ class SharedJobRunner(JobRunner):
                     self._release(job)
                 self._lost.discard(job.object_id)
                 self._finished.discard(job.object_id)
-                self._claim, self._current = None, None
+                self._current = None
                 self._on_change()
 
     def _release(self, job: BuildJob) -> None:

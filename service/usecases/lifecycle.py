@@ -74,7 +74,7 @@ class Runtime:
         from service.pipeline import PoseEngine
 
         self.layout.ensure()
-        shared_queue = None
+        shared_queue, worker_id = None, None
         if self.settings.database_url is None:
             self.db = Database(self.layout.db_path)
             self.repository = Repository(self.db)
@@ -90,6 +90,7 @@ class Runtime:
             self.repository = Repository(self.db)
             shared_queue = SharedBuildQueue(self.db, self.repository, lease_s=self.settings.build_lease_s,
                                             max_attempts=self.settings.build_max_attempts)
+            worker_id = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"  # names its leases
             log.info("replica mode: objects and the build queue in PostgreSQL, banks in %s", self.layout.data_dir)
         model = FeatureModel.load(Path(self.settings.model), intra_threads=self.settings.ort_intra_threads,
                                    inter_threads=self.settings.ort_inter_threads)
@@ -98,7 +99,7 @@ class Runtime:
                  self.settings.model)
         self.objects = ObjectService(settings=self.settings, layout=self.layout, repository=self.repository,
                                      engine=self.engine, on_change=self.refresh_gauges, shared_queue=shared_queue,
-                                     worker_id=f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}",
+                                     worker_id=worker_id,
                                      on_committed=lambda _object_id: self.sync_served())
         self.poses = PoseService(settings=self.settings, engine=self.engine, repository=self.repository,
                                  metrics=self.metrics,
@@ -171,10 +172,9 @@ class Runtime:
         assert isinstance(self.db, PostgresDatabase)
         try:
             self.sync_served()
-            self.readiness.ready, self.readiness.reason = True, None
             log.info("ready: %d object bank(s) loaded, %d not servable", self.readiness.loaded,
                      self.readiness.failed)
-        except Exception as exc:
+        except Exception as exc:  # not ready until a later sync (a notice or the resync) succeeds
             log.exception("preloading banks failed")
             self.readiness.reason = f"preloading banks failed: {exc}"
         finally:
@@ -191,7 +191,8 @@ class Runtime:
         self.sync_served()
 
     def sync_served(self) -> None:
-        """Replicas: serve exactly the objects the database marks ready, loading banks from the shared folder.
+        """Replicas: serve exactly the objects the database marks ready, loading banks from the shared folder;
+        ready once that is done.
 
         A bank is saved atomically and its object marked ready only after, so a bank named by a ready object
         is complete. One that will not load (another model, an unreadable file) is logged and left unserved
@@ -226,6 +227,7 @@ class Runtime:
                 engine.add_bank(object_id, record.name, bank)
                 log.info("object %s (%s): now served (%d templates)", object_id, record.name, len(bank))
             self.readiness.loaded, self.readiness.failed = len(engine.object_ids), unservable
+            self.readiness.ready, self.readiness.reason = True, None
         self.refresh_gauges()
 
     # ------------------------------------------------------------------ readiness and metrics

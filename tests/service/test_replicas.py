@@ -84,7 +84,7 @@ def test_two_replicas_share_objects_builds_and_a_crash(tmp_path: Path, postgres_
         box = _register(a, box_ply(), "box", SMALL_VIEWS)
         _until(lambda: _status(a, box)["status"] == "ready", 60, "the box built")
         _until(lambda: _serves(b, box), NOTICE_WAIT_S, "B serves the box registered on A")
-        assert _serves(a, box)
+        _until(lambda: _serves(a, box), NOTICE_WAIT_S, "A serves it too")  # by notice, or after its own commit
         assert _status(b, box)["status"] == "ready"
 
         # delete on B → A stops serving it
