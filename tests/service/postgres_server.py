@@ -76,8 +76,11 @@ class PostgresServer:
         command = [str(self.bindir / args[0]), *args[1:]]
         if self.user is not None:
             command = ["runuser", "-u", self.user, "--", *command]
-        result = subprocess.run(command, cwd=self.root, capture_output=True, text=True, timeout=120,
-                                env={**os.environ, "LC_ALL": "C.UTF-8", "LANG": "C.UTF-8"})
+        try:
+            result = subprocess.run(command, cwd=self.root, capture_output=True, text=True, timeout=120,
+                                    env={**os.environ, "LC_ALL": "C.UTF-8", "LANG": "C.UTF-8"})
+        except (OSError, subprocess.TimeoutExpired) as exc:  # runuser missing, a hung server...
+            raise PostgresUnavailable(f"{' '.join(command)}: {exc}") from exc
         if result.returncode != 0:
             log = self.log.read_text()[-2000:] if self.log.exists() else ""
             raise PostgresUnavailable(f"{' '.join(command)} failed ({result.returncode}):\n{result.stdout}"
