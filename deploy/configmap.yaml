@@ -18,3 +18,6 @@ data:
   # Change notices (LISTEN/NOTIFY) arrive at once; this resync only covers a missed one.
   POSEBANK_SYNC_INTERVAL_S: "30"
   POSEBANK_ORT_INTRA_THREADS: "2"
+  # Database connections per replica at most, plus one for change notices: PostgreSQL's max_connections must
+  # cover the HPA's maxReplicas x (this + 1).
+  POSEBANK_DATABASE_POOL_SIZE: "8"

@@ -2,9 +2,10 @@
 plus each job's lease), the build queue's claims, and change notices (``LISTEN/NOTIFY``).
 
 ``PostgresDatabase`` offers what ``Repository`` uses of ``Database`` (``transaction``, ``query``, ``notify``),
-so one repository serves both. Each thread gets its own connection (API threads, the build worker and its
-heartbeat do not wait on each other); a transaction opened inside another on the same thread joins it, so the
-build queue can hold a job's row lock while the repository marks its object ready.
+so one repository serves both. Each transaction borrows a connection from a bounded pool (API threads, the
+build worker and its heartbeat do not wait on each other's transactions); a transaction opened inside another
+on the same thread joins it, so the build queue can hold a job's row lock while the repository marks its object
+ready.
 """
 
 from __future__ import annotations
@@ -15,10 +16,11 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import psycopg
 from psycopg.rows import dict_row
+from psycopg_pool import ConnectionPool
 
 from service.store import repository as status
 from service.store.repository import Repository
@@ -81,14 +83,31 @@ class _Connection:
 
 
 class PostgresDatabase:
-    """Per-thread connections to one PostgreSQL database with the posebank schema applied."""
+    """A bounded pool of connections to one PostgreSQL database with the posebank schema applied.
 
-    def __init__(self, url: str, connect_timeout_s: int = 10):
+    A transaction borrows one connection for its length, so a replica holds at most ``pool_size`` connections
+    (plus one per ``connect()``: the change listener's); PostgreSQL's ``max_connections`` bounds replicas ×
+    (pool_size + 1). Start-up fails loudly when the database cannot be reached within ``connect_timeout_s``.
+    """
+
+    def __init__(self, url: str, *, pool_size: int = 8, connect_timeout_s: float = 10.0):
         self.url = url
         self._connect_timeout_s = connect_timeout_s
-        self._local = threading.local()
-        self._connections: list[psycopg.Connection[Row]] = []
-        self._connections_lock = threading.Lock()
+        self._local = threading.local()  # the connection of this thread's open transaction, if any
+        self._dedicated: list[psycopg.Connection[Row]] = []
+        self._dedicated_lock = threading.Lock()
+        self._pool = ConnectionPool(
+            url, min_size=1, max_size=pool_size, open=False, name="posebank",
+            kwargs={"autocommit": True, "row_factory": dict_row, "connect_timeout": int(connect_timeout_s)},
+            check=ConnectionPool.check_connection)  # a connection broken by a database restart is replaced
+        self._pool.open(wait=True, timeout=connect_timeout_s)
+        try:
+            self._migrate()
+        except BaseException:
+            self._pool.close()
+            raise
+
+    def _migrate(self) -> None:
         with self.transaction() as conn:
             conn.execute("SELECT pg_advisory_xact_lock(?)", (_MIGRATION_LOCK,))
             present = conn.execute("SELECT to_regclass('posebank_schema') IS NOT NULL AS present").fetchall()
@@ -101,32 +120,28 @@ class PostgresDatabase:
                                    f"to {SCHEMA_VERSION}")
 
     def connect(self) -> psycopg.Connection[Row]:
-        """A new autocommit connection (dict rows), closed by ``close()``."""
+        """A connection of its own, outside the pool (LISTEN needs one that stays open); closed by ``close()``."""
         conn: psycopg.Connection[Row] = psycopg.connect(self.url, autocommit=True, row_factory=dict_row,
-                                                        connect_timeout=self._connect_timeout_s)
-        with self._connections_lock:
-            self._connections = [c for c in self._connections if not c.closed] + [conn]
-        return conn
-
-    def _thread_connection(self) -> psycopg.Connection[Row]:
-        conn = getattr(self._local, "conn", None)
-        if conn is None or conn.closed or conn.broken:
-            conn = self._local.conn = self.connect()
+                                                        connect_timeout=int(self._connect_timeout_s))
+        with self._dedicated_lock:
+            self._dedicated = [c for c in self._dedicated if not c.closed] + [conn]
         return conn
 
     @contextmanager
     def transaction(self) -> Iterator[_Connection]:
-        """One transaction; one already open on this thread is joined rather than nested."""
-        conn = self._thread_connection()
-        if getattr(self._local, "in_transaction", False):
-            yield _Connection(conn)
+        """One transaction on a pooled connection; one already open on this thread is joined, not nested."""
+        current = getattr(self._local, "conn", None)
+        if current is not None:
+            yield _Connection(current)
             return
-        self._local.in_transaction = True
-        try:
-            with conn.transaction():
-                yield _Connection(conn)
-        finally:
-            self._local.in_transaction = False
+        with self._pool.connection() as pooled:
+            conn = cast("psycopg.Connection[Row]", pooled)  # its kwargs make dict rows
+            self._local.conn = conn
+            try:
+                with conn.transaction():
+                    yield _Connection(conn)
+            finally:
+                self._local.conn = None
 
     def query(self, sql: str, params: tuple | dict = ()) -> list[Row]:
         with self.transaction() as conn:
@@ -137,9 +152,10 @@ class PostgresDatabase:
         conn.execute("SELECT pg_notify(?, ?)", (CHANNEL, payload))
 
     def close(self) -> None:
-        with self._connections_lock:
-            connections, self._connections = self._connections, []
-        for conn in connections:
+        self._pool.close()
+        with self._dedicated_lock:
+            dedicated, self._dedicated = self._dedicated, []
+        for conn in dedicated:
             conn.close()
 
 

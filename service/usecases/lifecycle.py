@@ -86,7 +86,8 @@ class Runtime:
             # died is taken over when its lease expires (postgres.SharedBuildQueue).
             from service.store.postgres import PostgresDatabase, SharedBuildQueue
 
-            self.db = PostgresDatabase(self.settings.database_url.get_secret_value())
+            self.db = PostgresDatabase(self.settings.database_url.get_secret_value(),
+                                       pool_size=self.settings.database_pool_size)
             self.repository = Repository(self.db)
             shared_queue = SharedBuildQueue(self.db, self.repository, lease_s=self.settings.build_lease_s,
                                             max_attempts=self.settings.build_max_attempts)

@@ -182,3 +182,33 @@ def test_a_replica_that_stops_mid_build_hands_the_job_back(app_factory, postgres
                            (created["id"],)).fetchone()
     assert row == (None, 0, None)  # claimable at once by another replica, no attempt spent
     assert not (tmp_path / "banks" / "objects" / created["id"] / "bank.npz").exists()
+
+
+def test_a_replica_holds_at_most_pool_size_connections(postgres_url):
+    import psycopg
+
+    db = PostgresDatabase(postgres_url, pool_size=2)
+    done: list[int] = []
+    try:
+        threads = [threading.Thread(target=lambda: done.append(len(db.query("SELECT pg_sleep(0.2)"))))
+                   for _ in range(6)]
+        for thread in threads:
+            thread.start()
+        seen = []
+        with psycopg.connect(postgres_url) as probe:
+            while any(thread.is_alive() for thread in threads):
+                seen.append(probe.execute("SELECT COUNT(*) FROM pg_stat_activity WHERE datname = current_database()"
+                                          " AND pid <> pg_backend_pid()").fetchone()[0])
+                time.sleep(0.02)
+        for thread in threads:
+            thread.join()
+        assert done == [1] * 6 and seen and max(seen) <= 2, seen
+    finally:
+        db.close()
+
+
+def test_an_unreachable_database_fails_start_up():
+    from psycopg_pool import PoolTimeout
+
+    with pytest.raises(PoolTimeout):
+        PostgresDatabase("postgresql://posebank@127.0.0.1:1/posebank", connect_timeout_s=1.0)
