@@ -123,6 +123,13 @@ class QueueFull(Overloaded):
     code = "job_queue_full"
 
 
+class StoreUnavailable(PosebankError):
+    """Replicas: the PostgreSQL database cannot be reached (``/pose`` of served objects goes on without it)."""
+
+    code = "store_unavailable"
+    http_status = 503
+
+
 class RenderError(PosebankError):
     code = "render_error"
     http_status = 500

@@ -17,7 +17,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
-from service.errors import QueueFull
+from service.errors import QueueFull, StoreUnavailable
 from service.store import repository as repo_status
 from service.store.files import DataLayout
 from service.store.repository import Repository
@@ -274,6 +274,9 @@ class SharedJobRunner(JobRunner):
         while not self._stopping.is_set():
             try:
                 claim = self.queue.claim(self.worker_id)
+            except StoreUnavailable as exc:
+                log.warning("build worker: %s", exc.message)
+                claim = None
             except Exception:
                 log.exception("build worker: claiming a job failed; retrying")
                 claim = None

@@ -20,8 +20,9 @@ from typing import Any, cast
 
 import psycopg
 from psycopg.rows import dict_row
-from psycopg_pool import ConnectionPool
+from psycopg_pool import ConnectionPool, PoolTimeout
 
+from service.errors import StoreUnavailable
 from service.store import repository as status
 from service.store.repository import Repository
 
@@ -87,7 +88,8 @@ class PostgresDatabase:
 
     A transaction borrows one connection for its length, so a replica holds at most ``pool_size`` connections
     (plus one per ``connect()``: the change listener's); PostgreSQL's ``max_connections`` bounds replicas ×
-    (pool_size + 1). Start-up fails loudly when the database cannot be reached within ``connect_timeout_s``.
+    (pool_size + 1). Start-up fails loudly when the database cannot be reached within ``connect_timeout_s``,
+    and so does a transaction that waits longer than that for a connection.
     """
 
     def __init__(self, url: str, *, pool_size: int = 8, connect_timeout_s: float = 10.0):
@@ -97,7 +99,7 @@ class PostgresDatabase:
         self._dedicated: list[psycopg.Connection[Row]] = []
         self._dedicated_lock = threading.Lock()
         self._pool = ConnectionPool(
-            url, min_size=1, max_size=pool_size, open=False, name="posebank",
+            url, min_size=1, max_size=pool_size, open=False, name="posebank", timeout=connect_timeout_s,
             kwargs={"autocommit": True, "row_factory": dict_row, "connect_timeout": int(connect_timeout_s)},
             check=ConnectionPool.check_connection)  # a connection broken by a database restart is replaced
         self._pool.open(wait=True, timeout=connect_timeout_s)
@@ -134,14 +136,17 @@ class PostgresDatabase:
         if current is not None:
             yield _Connection(current)
             return
-        with self._pool.connection() as pooled:
-            conn = cast("psycopg.Connection[Row]", pooled)  # its kwargs make dict rows
-            self._local.conn = conn
-            try:
-                with conn.transaction():
-                    yield _Connection(conn)
-            finally:
-                self._local.conn = None
+        try:
+            with self._pool.connection() as pooled:
+                conn = cast("psycopg.Connection[Row]", pooled)  # its kwargs make dict rows
+                self._local.conn = conn
+                try:
+                    with conn.transaction():
+                        yield _Connection(conn)
+                finally:
+                    self._local.conn = None
+        except (PoolTimeout, psycopg.OperationalError) as exc:
+            raise StoreUnavailable(f"the database is unavailable; retry later ({exc})") from exc
 
     def query(self, sql: str, params: tuple | dict = ()) -> list[Row]:
         with self.transaction() as conn:
@@ -273,6 +278,8 @@ class ChangeListener:
     def _call(self, payload: str | None) -> None:
         try:
             self._on_notice(payload)
+        except StoreUnavailable as exc:  # retried at the next resync
+            log.warning("handling change notice %r: %s", payload, exc.message)
         except Exception:  # a failed sync is retried at the next notice or resync
             log.exception("handling change notice %r failed", payload)
 

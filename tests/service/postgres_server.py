@@ -87,11 +87,13 @@ class PostgresServer:
                                       f"{result.stderr}{log}")
 
     def start(self) -> None:
-        if self.user is not None:
-            entry = pwd.getpwnam(self.user)
-            os.chown(self.root, entry.pw_uid, entry.pw_gid)
-        self._run("initdb", "-D", str(self.data), "-U", "posebank", "--auth=trust", "-E", "UTF8", "--no-sync",
-                  "--locale=C")
+        """Make the cluster (the first time) and start the server on ``port``."""
+        if not self.data.exists():
+            if self.user is not None:
+                entry = pwd.getpwnam(self.user)
+                os.chown(self.root, entry.pw_uid, entry.pw_gid)
+            self._run("initdb", "-D", str(self.data), "-U", "posebank", "--auth=trust", "-E", "UTF8", "--no-sync",
+                      "--locale=C")
         options = (f"-c listen_addresses=127.0.0.1 -p {self.port} -c unix_socket_directories='' -c fsync=off "
                    "-c synchronous_commit=off -c full_page_writes=off")
         self._run("pg_ctl", "-D", str(self.data), "-l", str(self.log), "-w", "-t", "60", "-o", options, "start")
@@ -108,9 +110,13 @@ class PostgresServer:
             conn.execute(f"CREATE DATABASE {name}")
         return f"postgresql://posebank@127.0.0.1:{self.port}/{name}"
 
+    def kill(self) -> None:
+        """Stop the server at once, as a crash would (``start()`` brings it back with its data)."""
+        self._run("pg_ctl", "-D", str(self.data), "-m", "immediate", "-w", "stop")
+
     def stop(self) -> None:
         try:
-            if self.data.exists():
-                self._run("pg_ctl", "-D", str(self.data), "-m", "immediate", "-w", "stop")
+            if (self.data / "postmaster.pid").exists():
+                self.kill()
         finally:
             shutil.rmtree(self.root, ignore_errors=True)

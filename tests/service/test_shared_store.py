@@ -212,3 +212,40 @@ def test_an_unreachable_database_fails_start_up():
 
     with pytest.raises(PoolTimeout):
         PostgresDatabase("postgresql://posebank@127.0.0.1:1/posebank", connect_timeout_s=1.0)
+
+
+@pytest.mark.slow
+def test_a_replica_rides_out_a_database_outage(app_factory, tmp_path):
+    """While its database is down a replica answers /pose for what it serves and 503 for what needs the
+    database; once it is back, the replica builds and serves again (its listener reconnected)."""
+    from postgres_server import PostgresServer
+    from service_helpers import AUTH, assert_error, box_ply, png_bytes, register, sample_image, wait_status
+
+    server = PostgresServer()  # its own: this test stops it
+    try:
+        server.start()
+        client = app_factory(data_dir=tmp_path / "banks", database_url=server.create_database(),
+                             sync_interval_s=1.0)
+        query = {"image": ("q.png", png_bytes(sample_image()))}
+
+        def served(object_id: str) -> bool:
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                if client.post("/pose", files=query, data={"object_ids": object_id}).status_code == 200:
+                    return True
+                time.sleep(0.2)
+            return False
+
+        box = register(client, box_ply(), "box")
+        assert wait_status(client, box["id"])["status"] == "ready" and served(box["id"])
+        server.kill()
+        assert client.post("/pose", files=query, data={"object_ids": box["id"]}).status_code == 200
+        assert_error(client.get("/objects", headers=AUTH), 503, "store_unavailable")
+        server.start()
+        deadline = time.monotonic() + 60
+        while client.get("/objects", headers=AUTH).status_code != 200 and time.monotonic() < deadline:
+            time.sleep(0.5)
+        cube = register(client, box_ply((30.0, 30.0, 30.0)), "cube")
+        assert wait_status(client, cube["id"])["status"] == "ready" and served(cube["id"])
+    finally:
+        server.stop()
