@@ -34,7 +34,8 @@ SMALL_VIEWS = {"views": "upper-0", "inplane_step_deg": "360"}
 
 
 def _serves(client: httpx.Client, object_id: str) -> bool:
-    response = client.post("/pose", files=QUERY, data={"object_ids": object_id})
+    # min_confidence 0: whether the object is served, not whether the toy query convinces the calibration
+    response = client.post("/pose", files=QUERY, data={"object_ids": object_id, "min_confidence": "0"})
     if response.status_code == 200:
         assert response.json()["object_id"] == object_id
         return True
