@@ -26,12 +26,12 @@ class Settings(BaseSettings):
     # notices in PostgreSQL, and ``data_dir`` must then be one folder every replica shares (it holds the meshes
     # and banks). Unset: SQLite in ``data_dir`` and an in-process queue, one box.
     database_url: SecretStr | None = None
-    # With a database_url: a build's lease on its job (renewed while it runs; a replica that dies stops
-    # renewing and another claims the job once it expires), the claims a job gets before it is marked failed,
-    # and how often a replica re-reads which objects are ready in case it missed a change notice.
     # Connections each replica keeps to the database at most (plus one for change notices); the database's
     # max_connections must cover replicas x (database_pool_size + 1).
     database_pool_size: int = Field(8, ge=1, le=100)
+    # With a database_url: a build's lease on its job (renewed while it runs; a replica that dies stops
+    # renewing and another claims the job once it expires), the claims a job gets before it is marked failed,
+    # and how often a replica re-reads which objects are ready in case it missed a change notice.
     build_lease_s: float = Field(30.0, ge=1.0, le=3600.0)
     build_max_attempts: int = Field(2, ge=1, le=10)
     sync_interval_s: float = Field(30.0, ge=0.5, le=3600.0)
