@@ -532,6 +532,52 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
           description: Conflict
+  /objects/{object_id}/coarse-mesh:
+    get:
+      tags:
+      - objects
+      summary: The mesh reduced to at most 3,000 faces, to draw its outline
+      operationId: get_coarse_mesh
+      security:
+      - AdminToken: []
+      parameters:
+      - name: object_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Object Id
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/CoarseMesh'
+        '401':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Unauthorized
+        '403':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Forbidden
+        '422':
+          description: invalid parameters (validation_error)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '404':
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+          description: Not Found
   /metrics:
     get:
       tags:
@@ -594,6 +640,52 @@ components:
       - mesh
       - name
       title: Body_register_object
+    CoarseMesh:
+      properties:
+        vertices_mm:
+          items:
+            items:
+              type: number
+            type: array
+          type: array
+          title: Vertices Mm
+          description: '(x, y, z) in millimetres, in the frame the rotations and translations refer to:
+            the mesh''s own axes, centred at its bounding-box centre'
+        faces:
+          items:
+            items:
+              type: integer
+            type: array
+          type: array
+          title: Faces
+          description: triangles as indices into vertices_mm, the mesh's winding
+        bounds_mm:
+          items:
+            items:
+              type: number
+            type: array
+          type: array
+          title: Bounds Mm
+          description: 'the full mesh''s axis-aligned bounds: [min xyz, max xyz]'
+        source_faces:
+          type: integer
+          title: Source Faces
+          description: faces of the full mesh
+        cell_mm:
+          type: number
+          title: Cell Mm
+          description: 'the vertex-clustering grid''s cell: the outline is right to about this; 0 when
+            the mesh was small enough to send whole'
+      type: object
+      required:
+      - vertices_mm
+      - faces
+      - bounds_mm
+      - source_faces
+      - cell_mm
+      title: CoarseMesh
+      description: A coarse copy of an object's mesh, for drawing its outline over an image (the /ui page
+        does).
     ErrorBody:
       properties:
         code:

@@ -163,6 +163,19 @@ def record_warnings(record) -> list[str]:
     return json.loads(record.warnings) if record.warnings else []
 
 
+class CoarseMesh(BaseModel):
+    """A coarse copy of an object's mesh, for drawing its outline over an image (the /ui page does)."""
+
+    vertices_mm: list[list[float]] = Field(
+        description="(x, y, z) in millimetres, in the frame the rotations and translations refer to: the mesh's "
+                    "own axes, centred at its bounding-box centre")
+    faces: list[list[int]] = Field(description="triangles as indices into vertices_mm, the mesh's winding")
+    bounds_mm: list[list[float]] = Field(description="the full mesh's axis-aligned bounds: [min xyz, max xyz]")
+    source_faces: int = Field(description="faces of the full mesh")
+    cell_mm: float = Field(description="the vertex-clustering grid's cell: the outline is right to about this; 0 "
+                                       "when the mesh was small enough to send whole")
+
+
 class ObjectList(BaseModel):
     objects: list[ObjectInfo]
 

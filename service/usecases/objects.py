@@ -16,8 +16,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
+import numpy as np
+
 from service.atomic import atomic_write_bytes
 from service.config import Settings
+from service.engine.coarse_mesh import CoarseMesh, coarse_mesh
 from service.engine.mesh import load_mesh_upload
 from service.engine.viewpoints import HEMISPHERES, MAX_LEVEL, count_templates
 from service.errors import (
@@ -43,6 +46,8 @@ UNITS = ("mm", "cm", "m")
 # one digit, as MAX_LEVEL is 4.
 VIEWS_PATTERN = rf"^[ \t]*(?:{'|'.join(HEMISPHERES)})-0*[0-{MAX_LEVEL}][ \t]*$"
 _VIEWS = re.compile(VIEWS_PATTERN.removeprefix("^").removesuffix("$"))
+# The coarse copy a browser draws the outline from: small enough to send and project on every pose.
+COARSE_MESH_MAX_FACES = 3000
 # A name keeps one character once stripped; stated for the ASCII white space JSON Schema engines agree on.
 NAME_PATTERN = r"[^ \t\n\r\f\v]"
 
@@ -159,6 +164,18 @@ class ObjectService:
         if image is None:
             raise ObjectNotFound(f"template image {index} of object {object_id} is not on disk")
         return image
+
+    def coarse_mesh(self, object_id: str) -> tuple[CoarseMesh, np.ndarray]:
+        """The object's mesh as the engine sees it (millimetres, centred at its bounding-box centre), reduced
+        to at most ``COARSE_MESH_MAX_FACES`` faces, and the full mesh's bounds ((2, 3): min, max). Any
+        status: the mesh is stored at registration."""
+        record = self.get(object_id)
+        try:
+            data = self.layout.mesh_path(object_id, record.mesh_ext).read_bytes()
+        except FileNotFoundError:  # deleted since the lookup
+            raise ObjectNotFound(f"no object with id {object_id!r}") from None
+        mesh = self._load(data, record.mesh_ext, record.units, record.name).trimesh
+        return coarse_mesh(mesh.vertices, mesh.faces, COARSE_MESH_MAX_FACES), np.asarray(mesh.bounds)
 
     def _load(self, data: bytes, ext: str, units: str | None, name: str):
         """The upload as a Mesh; its references come from its own archive only, never from the disk."""

@@ -12,6 +12,7 @@ from service.api.deps import AdminDep, ObjectsDep
 from service.config import Settings
 from service.schemas import (
     MALFORMED_BODY,
+    CoarseMesh,
     ErrorResponse,
     ObjectCreated,
     ObjectInfo,
@@ -20,7 +21,7 @@ from service.schemas import (
     record_warnings,
 )
 from service.store.files import MESH_EXTENSIONS
-from service.usecases.objects import NAME_PATTERN, VIEWS_PATTERN
+from service.usecases.objects import COARSE_MESH_MAX_FACES, NAME_PATTERN, VIEWS_PATTERN
 
 VIEWS_DESCRIPTION = ("viewpoint set, e.g. upper-2 or full-2; views × in-plane copies may not exceed "
                      f"max_templates_per_object ({Settings.model_fields['max_templates_per_object'].default:,} "
@@ -122,3 +123,13 @@ def delete_object(objects: ObjectsDep, object_id: str) -> None:
                        409: {"model": ErrorResponse}})
 def get_template_image(objects: ObjectsDep, object_id: str, index: int) -> Response:
     return Response(objects.template_png(object_id, index), media_type="image/png")
+
+
+@router.get("/{object_id}/coarse-mesh", response_model=CoarseMesh,
+            summary=f"The mesh reduced to at most {COARSE_MESH_MAX_FACES:,} faces, to draw its outline",
+            responses={404: {"model": ErrorResponse}})
+def get_coarse_mesh(objects: ObjectsDep, object_id: str) -> CoarseMesh:
+    coarse, bounds = objects.coarse_mesh(object_id)
+    return CoarseMesh(vertices_mm=coarse.vertices.round(2).tolist(), faces=coarse.faces.tolist(),
+                      bounds_mm=bounds.round(3).tolist(), source_faces=coarse.source_faces,
+                      cell_mm=round(coarse.cell, 3))

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 from PIL import Image
 from service_helpers import (
     AUTH,
@@ -20,6 +21,8 @@ from service_helpers import (
     sample_image,
     wait_status,
 )
+
+from service.usecases.objects import COARSE_MESH_MAX_FACES
 
 
 def test_admin_auth(app_factory):
@@ -249,3 +252,26 @@ def test_a_zipped_textured_obj_registers_and_reports_what_was_understood(app_fac
     response = client.post("/objects", headers=AUTH, data={"name": "evil", **SMALL_VIEWS},
                            files={"mesh": ("evil.zip", evil.getvalue())})
     assert "'..'" in assert_error(response, 422, "invalid_archive")["message"]
+
+
+def test_coarse_mesh_is_the_engine_frame_in_mm_and_bounded(app_factory):
+    client = app_factory()
+    # a 6 cm × 4 cm × 2 cm box in centimetres, off-centre: served in mm, centred at its bounding-box centre
+    box = trimesh.creation.box(extents=(6.0, 4.0, 2.0))
+    box.apply_translation((10.0, 0.0, 0.0))
+    created = register(client, box.export(file_type="ply"), "box", units="cm")
+    body = client.get(f"/objects/{created['id']}/coarse-mesh", headers=AUTH)  # any status: no wait for the build
+    assert body.status_code == 200, body.text
+    coarse = body.json()
+    assert coarse["bounds_mm"] == [[-30.0, -20.0, -10.0], [30.0, 20.0, 10.0]]
+    assert coarse["source_faces"] == 12 and coarse["cell_mm"] == 0 and len(coarse["faces"]) == 12
+    assert np.allclose(np.abs(coarse["vertices_mm"]), [30.0, 20.0, 10.0])
+
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=40.0)  # 20,480 faces
+    created = register(client, sphere.export(file_type="ply"), "ball", units="mm")
+    coarse = client.get(f"/objects/{created['id']}/coarse-mesh", headers=AUTH).json()
+    assert coarse["source_faces"] == 20480 and 0 < len(coarse["faces"]) <= COARSE_MESH_MAX_FACES
+    assert coarse["cell_mm"] > 0 and np.abs(coarse["vertices_mm"]).max() <= 40.0
+
+    assert_error(client.get(f"/objects/{'0' * 32}/coarse-mesh", headers=AUTH), 404, "object_not_found")
+    assert_error(client.get(f"/objects/{created['id']}/coarse-mesh"), 401, "unauthorized")
