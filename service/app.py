@@ -15,7 +15,7 @@ from starlette.routing import Match
 from service.api.errors import Unauthorized
 from service.api.limits import BODY_TOO_LARGE_SCOPE_KEY, BodySizeLimit
 from service.api.pose_request import validation_message
-from service.api.routes import health, metrics, objects, pose
+from service.api.routes import health, metrics, objects, pose, ui
 from service.config import Settings, get_settings
 from service.errors import PayloadTooLarge, PosebankError
 from service.metrics import MetricsMiddleware
@@ -137,7 +137,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         generate_unique_id_function=operation_id,
     )
     app.state.runtime = runtime
-    for router_module in (health, pose, objects, metrics):
+    for router_module in (health, pose, objects, metrics, ui):
         app.include_router(router_module.router)
     app.add_exception_handler(PosebankError, _posebank_error)
     app.add_exception_handler(RequestValidationError, _validation_error)

@@ -23,6 +23,13 @@ class AdminDisabled(PosebankError):
     http_status = 403
 
 
+class PageNotFound(PosebankError):
+    """A /ui path that is not one of the page's files."""
+
+    code = "not_found"
+    http_status = 404
+
+
 class UnsupportedMediaType(InvalidInput):
     code = "unsupported_media_type"
     http_status = 415

@@ -3,10 +3,17 @@
 from __future__ import annotations
 
 import io
+import os
+import signal
+import socket
 import struct
+import subprocess
+import sys
 import time
 import zlib
 from pathlib import Path
+
+import httpx
 
 import numpy as np
 import trimesh
@@ -88,3 +95,40 @@ def png_header_only(width: int, height: int) -> bytes:
     """A PNG claiming width×height with only a few bytes of pixel data: header readable, undecodable."""
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
     return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", zlib.compress(b"\0" * 16))
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def start_server(data_dir: Path, port: int, log_path: Path) -> subprocess.Popen:
+    """A real ``posebank serve`` on 127.0.0.1:``port`` over ``data_dir`` with the tests' admin token, its output
+    appended to ``log_path``; returns once /readyz answers 200."""
+    env = {**os.environ, "POSEBANK_DATA_DIR": str(data_dir), "POSEBANK_ADMIN_TOKEN": ADMIN_TOKEN}
+    log = log_path.open("ab")
+    process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1",
+                                "--port", str(port)], cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        assert process.poll() is None, log_path.read_text()[-3000:]
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
+                return process
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    process.kill()
+    raise AssertionError("server did not become ready:\n" + log_path.read_text()[-3000:])
+
+
+def stop_server(process: subprocess.Popen, log_path: Path) -> None:
+    """Graceful stop. uvicorn re-raises the caught SIGTERM after its shutdown, hence -SIGTERM, not 0."""
+    process.send_signal(signal.SIGTERM)
+    try:
+        assert process.wait(30) in (0, -signal.SIGTERM)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        raise
+    assert "Application shutdown complete" in log_path.read_text()

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,7 +11,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from service_helpers import ADMIN_TOKEN, AUTH, LMO_DIR
+from service_helpers import ADMIN_TOKEN, AUTH, LMO_DIR, free_port, start_server, stop_server
 
 from service.config import REPO_ROOT
 
@@ -24,41 +21,6 @@ SCENE = LMO_DIR / "test" / "000002"
 IMAGE_ID = "3"   # the can (obj 5) is 96 % visible here and stands clear of the driller
 CAN, DRILLER = 5, 8
 VIEWS = {"views": "upper-1", "inplane_step_deg": "360"}  # 71 templates each: ~10 s per object to build
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def _start(data_dir: Path, port: int, log_path: Path) -> subprocess.Popen:
-    env = {**os.environ, "POSEBANK_DATA_DIR": str(data_dir), "POSEBANK_ADMIN_TOKEN": ADMIN_TOKEN}
-    log = log_path.open("ab")
-    process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1",
-                                "--port", str(port)], cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        assert process.poll() is None, log_path.read_text()[-3000:]
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
-                return process
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
-    process.kill()
-    raise AssertionError("server did not become ready:\n" + log_path.read_text()[-3000:])
-
-
-def _stop(process: subprocess.Popen, log_path: Path) -> None:
-    """Graceful stop. uvicorn re-raises the caught SIGTERM after its shutdown, hence -SIGTERM, not 0."""
-    process.send_signal(signal.SIGTERM)
-    try:
-        assert process.wait(30) in (0, -signal.SIGTERM)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        raise
-    assert "Application shutdown complete" in log_path.read_text()
 
 
 def _pose(client: httpx.Client) -> dict:
@@ -88,9 +50,9 @@ def _cli(*args: str) -> dict:
 
 def test_real_server_register_pose_restart(tmp_path):
     assert SCENE.is_dir(), f"LM-O test data missing at {SCENE}"
-    data_dir, port, log_path = tmp_path / "data", _free_port(), tmp_path / "server.log"
+    data_dir, port, log_path = tmp_path / "data", free_port(), tmp_path / "server.log"
     base = f"http://127.0.0.1:{port}"
-    process = _start(data_dir, port, log_path)
+    process = start_server(data_dir, port, log_path)
     try:
         with httpx.Client(base_url=base, timeout=60) as client:
             names = {}
@@ -119,7 +81,7 @@ def test_real_server_register_pose_restart(tmp_path):
             assert from_cli["object_id"] == first["object_id"]
             assert from_cli["template_index"] == first["template_index"]
     finally:
-        _stop(process, log_path)
+        stop_server(process, log_path)
 
     R = np.array(first["rotation"]["matrix"])
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-5) and np.isclose(np.linalg.det(R), 1.0, atol=1e-5)
@@ -128,14 +90,14 @@ def test_real_server_register_pose_restart(tmp_path):
     error_deg = np.degrees(np.arccos(np.clip((np.trace(R.T @ first["gt_R"]) - 1) / 2, -1, 1)))
     assert error_deg < 30, f"rotation {error_deg:.1f}° from ground truth"
 
-    process = _start(data_dir, _free_port(), log_path)  # restart on the same data dir (new port)
+    process = start_server(data_dir, free_port(), log_path)  # restart on the same data dir (new port)
     try:
         port = process.args[process.args.index("--port") + 1]
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
             assert client.get("/readyz").json()["objects_loaded"] == 2
             again = _pose(client)
     finally:
-        _stop(process, log_path)
+        stop_server(process, log_path)
     assert again["object_id"] == first["object_id"] and again["template_index"] == first["template_index"]
     assert np.allclose(again["rotation"]["matrix"], first["rotation"]["matrix"])
     assert np.allclose(again["translation_mm"], first["translation_mm"])
