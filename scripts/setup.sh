@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # One-step install on a fresh Debian machine: headless GL libraries, a venv in .venv, posebank with
 # every extra (runtime, export/train side with the CPU torch wheel, test tools), qemu-user for the CPU-portability
-# test. Safe to re-run.
+# test, Debian's chromium for the /ui browser tests. Safe to re-run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 GL_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6"
 # qemu-user: the test suite runs the int8 default on an emulated AVX2-only CPU (tests/model_export/test_int8_portability.py)
-TEST_PACKAGES=""
-[ "$(uname -m)" = x86_64 ] && TEST_PACKAGES="qemu-user"
+# chromium: the /ui page's tests drive it headless with Playwright (tests/service/ui; never `playwright install`)
+TEST_PACKAGES="chromium"
+[ "$(uname -m)" = x86_64 ] && TEST_PACKAGES="$TEST_PACKAGES qemu-user"
 missing=$(for p in $GL_PACKAGES $TEST_PACKAGES; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
 if [ -n "$missing" ]; then
   if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi

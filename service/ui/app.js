@@ -206,11 +206,12 @@ async function estimate() {
     pose.K = parseK(kText);
     pose.box = parseBox(boxText_) || (pose.bitmap ? [0, 0, pose.bitmap.width, pose.bitmap.height] : null);
     showAnswer(result, roundTrip);
-    say("pose-message", result.object_id === null || result.object_id === undefined
+    say("pose-message", !matched(result)
       ? "no match: no object scored high enough"
       : `${result.object_name}: score ${fmt(result.score)}${"confidence" in result ? `, confidence ${fmt(result.confidence)}` : ""}`,
     "ok");
-    await showCandidate(0);
+    // "No match" answers draw nothing at first; their candidates can still be drawn one by one.
+    await showCandidate(matched(result) ? 0 : null);
   } catch (error) {
     pose.result = null;
     clearAnswer();
@@ -225,7 +226,7 @@ function showAnswer(result, roundTrip) {
   clearAnswer();
   const answer = $("answer");
   const add = (term, value) => { answer.append(element("dt", term), element("dd", value)); };
-  if (result.object_id === null || result.object_id === undefined) add("object", "no match");
+  if (!matched(result)) add("object", "no match");
   else add("object", `${result.object_name} (${result.object_id})`);
   if (result.rotation) {
     add("rotation frame", result.rotation.frame);
@@ -239,7 +240,7 @@ function showAnswer(result, roundTrip) {
   (result.candidates || []).forEach((candidate, rank) => {
     const row = element("tr");
     row.dataset.rank = rank;
-    row.append(element("td", rank + 1), element("td", candidate.object_id ? candidate.object_name : "no match"),
+    row.append(element("td", rank + 1), element("td", matched(candidate) ? candidate.object_name : "no match"),
       element("td", fmt(candidate.score)),
       element("td", "confidence" in candidate ? fmt(candidate.confidence) : "–"),
       element("td", candidate.template_index ?? "–"),
@@ -259,9 +260,13 @@ function showAnswer(result, roundTrip) {
   timing.append(row);
 }
 
+// An answer or candidate names an object (a "no match" answer has object_id null).
+const matched = (answer) => answer.object_id !== null && answer.object_id !== undefined;
+
+// rank null: the answer itself.
 function candidateAt(rank) {
   const result = pose.result;
-  return (result.candidates && result.candidates[rank]) || result;
+  return (rank !== null && result.candidates && result.candidates[rank]) || result;
 }
 
 async function showCandidate(rank) {
@@ -270,7 +275,7 @@ async function showCandidate(rank) {
   const candidate = candidateAt(rank);
   drawCrop("crop-canvas", pose.bitmap);
   await showTemplate(candidate);
-  if (candidate.object_id && !meshState.has(candidate.object_id)) await loadMeshState(candidate.object_id);
+  if (matched(candidate) && !meshState.has(candidate.object_id)) await loadMeshState(candidate.object_id);
   redraw();
 }
 
@@ -278,7 +283,7 @@ async function showCandidate(rank) {
 function drawShown(ctx) {
   const candidate = candidateAt(pose.shown);
   const note = $("overlay-note");
-  if (!candidate.object_id || !candidate.rotation || !pose.box) {
+  if (!matched(candidate) || !candidate.rotation || !pose.box) {
     note.textContent = "no match: nothing to draw";
     return;
   }
@@ -325,7 +330,7 @@ async function showTemplate(candidate) {
   if (img.src.startsWith("blob:")) URL.revokeObjectURL(img.src);
   img.removeAttribute("src");
   const caption = $("template-caption");
-  if (!candidate.object_id) { caption.textContent = "no match"; return; }
+  if (!matched(candidate)) { caption.textContent = "no match"; return; }
   if (!credentials.adminToken) {
     caption.textContent = `template ${candidate.template_index}: enter the admin token to see it`;
     return;

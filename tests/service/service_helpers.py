@@ -14,7 +14,6 @@ import zlib
 from pathlib import Path
 
 import httpx
-
 import numpy as np
 import trimesh
 from fastapi.testclient import TestClient

@@ -276,3 +276,28 @@ def test_bad_files_and_credentials_show_the_apis_message(page, server):
     page.wait_for_selector("#objects-message.error")
     message = page.text_content("#objects-message")
     assert message.startswith("422 ") and "broken" not in page.text_content("#objects-table")
+
+
+def test_a_no_match_answer_and_confidence_are_shown(page):
+    """Answers the service may give beside today's: ``object_id`` null ("no match") and a ``confidence`` per
+    candidate (the API's answer is stood in for here, as no served model answers so yet)."""
+    rotation = {"matrix": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "quaternion": [1, 0, 0, 0], "frame": "crop"}
+    candidate = {"object_id": "a" * 32, "object_name": "can", "score": 0.21, "confidence": 0.04,
+                 "rotation": rotation, "translation_mm": None, "template_index": 4}
+    answer = {"object_id": None, "object_name": None, "score": None, "confidence": None, "rotation": None,
+              "translation_mm": None, "template_index": None, "candidates": [candidate],
+              "model": {"name": "m", "hash": "0" * 64}, "timing_ms": {"total": 1.5}}
+    page.route("**/pose", lambda route: route.fulfill(status=200, json=answer))
+    page.goto("/ui")
+    page.set_input_files("#image-file", str(SCENE / "rgb" / f"{int(IMAGE_ID):06d}.png"))
+    page.wait_for_function("() => document.querySelector('#image-canvas').width === 640")
+    page.fill("#bbox", "376,226,60,91")
+    page.click("#pose-submit")
+    page.wait_for_selector("#pose-message.ok")
+    assert page.text_content("#pose-message") == "no match: no object scored high enough"
+    assert page.text_content("#overlay-note") == "no match: nothing to draw"
+    assert page.text_content("#template-caption") == "no match"
+    cells = [cell.text_content() for cell in page.locator("#candidates tbody tr td").all()]
+    assert cells[:5] == ["1", "can", "0.210", "0.040", "4"], cells
+    page.locator("#candidates tbody tr").first.click()  # a candidate of a no-match answer can still be drawn
+    page.wait_for_function("() => document.querySelector('#overlay-note').textContent.startsWith('can, template 4')")
