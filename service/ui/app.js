@@ -2,7 +2,7 @@
 // meshes, watch their builds, see their templates, delete). Plain ES modules; same-origin API calls only.
 
 import { call, callJson, credentials, imageUrl } from "/ui/api.js";
-import { drawPose, meshEdges, parseBox, parseK, squareCrop } from "/ui/draw.js";
+import { drawPose, parseBox, parseK, squareCrop } from "/ui/draw.js";
 
 const $ = (id) => document.getElementById(id);
 const K_KEY = "posebank.K";
@@ -72,7 +72,7 @@ const pose = {
   box: null,        // the box the answer was computed with
   dragStart: null,
 };
-const meshState = new Map(); // object id → {mesh} (its coarse mesh and edges) | {error}
+const meshState = new Map(); // object id → {mesh} (its coarse mesh) | {error}
 
 function setUpPose() {
   $("K").value = sessionStorage.getItem(K_KEY) || "";
@@ -302,13 +302,13 @@ function drawShown(ctx) {
   note.textContent = `${candidate.object_name}, template ${candidate.template_index}: ${frameText}; axes x red, y green, z blue${why}`;
 }
 
-// The coarse mesh (an admin resource) of an object, with its edges, into meshState; a failure is kept too
+// The coarse mesh (an admin resource) of an object into meshState; a failure is kept too
 // (and says why the outline is missing) until the token changes.
 async function loadMeshState(objectId) {
   if (!credentials.adminToken) { meshState.set(objectId, { error: "no admin token" }); return; }
   try {
     const mesh = await callJson(`/objects/${encodeURIComponent(objectId)}/coarse-mesh`, { admin: true });
-    meshState.set(objectId, { mesh: { ...mesh, edges: meshEdges(mesh.faces) } });
+    meshState.set(objectId, { mesh });
   } catch (error) {
     meshState.set(objectId, { error: error.message });
   }

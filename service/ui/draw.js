@@ -1,5 +1,5 @@
-// Drawing a pose over the image: the object's projected silhouette and outline (from the service's coarse
-// mesh) and its axes. Frames as docs/conventions.md states them:
+// Drawing a pose over the image: the object's projected silhouette and its outline (from the service's
+// coarse mesh, GET /objects/{id}/coarse-mesh) and its axes. Frames as docs/conventions.md states them:
 //   * frame "camera" (K given): X_cam = R·X + t, pixels = K·X_cam / z (perspective, the image's own camera);
 //   * frame "crop" (no K): R is the pose seen by a virtual camera looking through the box centre, with no
 //     depth, so the object is drawn orthographically at the box centre, scaled so its outline fits the box.
@@ -7,19 +7,6 @@
 const AXIS_COLOURS = ["#e53935", "#43a047", "#1e88e5"]; // x, y, z: red, green, blue
 const OUTLINE_COLOUR = "#ffeb3b";
 const FILL_COLOUR = "#00e5ff";
-
-// Edge → the (up to two) faces beside it, computed once per coarse mesh.
-export function meshEdges(faces) {
-  const byEdge = new Map();
-  faces.forEach(([a, b, c], face) => {
-    for (const [i, j] of [[a, b], [b, c], [c, a]]) {
-      const key = i < j ? `${i},${j}` : `${j},${i}`;
-      const entry = byEdge.get(key);
-      if (entry) { if (entry.length < 4) entry.push(face); } else byEdge.set(key, [Math.min(i, j), Math.max(i, j), face]);
-    }
-  });
-  return [...byEdge.values()]; // [i, j, face, face?]
-}
 
 function matVec(R, [x, y, z]) {
   return [R[0][0] * x + R[0][1] * y + R[0][2] * z, R[1][0] * x + R[1][1] * y + R[1][2] * z,
@@ -76,7 +63,7 @@ export function projector(pose, K, box, vertices) {
   };
 }
 
-// Draw the pose on ctx (image pixels). mesh: {vertices_mm, faces, edges, bounds_mm} or null.
+// Draw the pose on ctx (image pixels). mesh: {vertices_mm, faces, bounds_mm} (the coarse mesh) or null.
 // Returns what was drawn: {outline: bool, axisLengthPx}.
 export function drawPose(ctx, pose, K, box, mesh) {
   const vertices = mesh ? mesh.vertices_mm : null;
@@ -86,9 +73,7 @@ export function drawPose(ctx, pose, K, box, mesh) {
   if (mesh && vertices.length) {
     const camera = vertices.map(view.toCamera);
     if (!view.perspective || camera.every((p) => p[2] > 1)) {
-      const pixels = camera.map(view.toPixel);
-      drawSilhouette(ctx, pixels, mesh.faces);
-      drawOutline(ctx, camera, pixels, mesh, view.perspective, lineWidth);
+      drawSilhouette(ctx, camera.map(view.toPixel), mesh.faces, lineWidth);
       outline = true;
     }
   }
@@ -117,58 +102,99 @@ export function drawPose(ctx, pose, K, box, mesh) {
   return { outline, axisLengthPx: Math.hypot(axes[0][0] - originPx[0], axes[0][1] - originPx[1]) };
 }
 
-function drawSilhouette(ctx, pixels, faces) {
-  // Every triangle filled on a layer of its own, then laid over at one opacity (overlaps do not darken).
+// The projected mesh: every triangle filled into a mask, the mask's pinholes (where the coarse mesh's
+// clustering dropped a face) closed, then laid over the image translucent, with its boundary — the outer
+// edge and the holes of real size — opaque: the outline.
+function drawSilhouette(ctx, pixels, faces, lineWidth) {
+  const thickness = Math.max(1, Math.round(lineWidth));
+  // Work on the projection's bounding rectangle only (with a margin of outside around it).
+  const pad = thickness + 2;
+  const xs = pixels.map((q) => q[0]);
+  const ys = pixels.map((q) => q[1]);
+  const left = Math.max(0, Math.floor(Math.min(...xs)) - pad);
+  const top = Math.max(0, Math.floor(Math.min(...ys)) - pad);
+  const width = Math.min(ctx.canvas.width, Math.ceil(Math.max(...xs)) + pad) - left;
+  const height = Math.min(ctx.canvas.height, Math.ceil(Math.max(...ys)) + pad) - top;
+  if (width <= 0 || height <= 0) return;
   const layer = document.createElement("canvas");
-  layer.width = ctx.canvas.width;
-  layer.height = ctx.canvas.height;
-  const layerCtx = layer.getContext("2d");
-  layerCtx.fillStyle = FILL_COLOUR;
-  layerCtx.strokeStyle = FILL_COLOUR;
-  layerCtx.lineWidth = 0.5; // closes the hairline seams between filled triangles
-  layerCtx.beginPath();
+  layer.width = width;
+  layer.height = height;
+  const layerCtx = layer.getContext("2d", { willReadFrequently: true });
+  layerCtx.fillStyle = "#000";
+  // One path per triangle: in one path, front- and back-facing triangles wind oppositely and cancel out.
   for (const [a, b, c] of faces) {
-    layerCtx.moveTo(pixels[a][0], pixels[a][1]);
-    layerCtx.lineTo(pixels[b][0], pixels[b][1]);
-    layerCtx.lineTo(pixels[c][0], pixels[c][1]);
-    layerCtx.closePath();
+    layerCtx.beginPath();
+    layerCtx.moveTo(pixels[a][0] - left, pixels[a][1] - top);
+    layerCtx.lineTo(pixels[b][0] - left, pixels[b][1] - top);
+    layerCtx.lineTo(pixels[c][0] - left, pixels[c][1] - top);
+    layerCtx.fill();
   }
-  layerCtx.fill("nonzero");
-  layerCtx.stroke();
-  ctx.save();
-  ctx.globalAlpha = 0.3;
-  ctx.drawImage(layer, 0, 0);
-  ctx.restore();
+  const { data } = layerCtx.getImageData(0, 0, width, height);
+  const mask = new Uint8Array(width * height);
+  for (let i = 0; i < mask.length; i++) mask[i] = data[i * 4 + 3] > 127 ? 1 : 0;
+  const outside = outsideOf(mask, width, height);
+  const seesOutside = (x, y) => x < 0 || y < 0 || x >= width || y >= height || outside[y * width + x] === 1;
+  const fill = hexColour(FILL_COLOUR);
+  const line = hexColour(OUTLINE_COLOUR);
+  const overlay = new ImageData(width, height);
+  for (let y = 0; y < height; y++) {
+    for (let x = 0; x < width; x++) {
+      if (outside[y * width + x]) continue;
+      let edge = false;
+      for (let d = 1; d <= thickness && !edge; d++) {
+        edge = seesOutside(x - d, y) || seesOutside(x + d, y) || seesOutside(x, y - d) || seesOutside(x, y + d);
+      }
+      const i = (y * width + x) * 4;
+      const [r, g, b] = edge ? line : fill;
+      overlay.data[i] = r; overlay.data[i + 1] = g; overlay.data[i + 2] = b; overlay.data[i + 3] = edge ? 255 : 77;
+    }
+  }
+  layerCtx.clearRect(0, 0, width, height);
+  layerCtx.putImageData(overlay, 0, 0);
+  ctx.drawImage(layer, left, top);
 }
 
-function facesSeenFront(camera, faces, perspective) {
-  return faces.map(([a, b, c]) => {
-    const A = camera[a]; const B = camera[b]; const C = camera[c];
-    const u = [B[0] - A[0], B[1] - A[1], B[2] - A[2]];
-    const v = [C[0] - A[0], C[1] - A[1], C[2] - A[2]];
-    const n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
-    const toFace = perspective ? A : [0, 0, 1];
-    return n[0] * toFace[0] + n[1] * toFace[1] + n[2] * toFace[2] < 0;
-  });
-}
+const hexColour = (hex) => [1, 3, 5].map((i) => parseInt(hex.slice(i, i + 2), 16));
 
-// The outline: edges between a face seen from the front and one seen from the back (the contour), and
-// open edges of front faces.
-function drawOutline(ctx, camera, pixels, mesh, perspective, lineWidth) {
-  const front = facesSeenFront(camera, mesh.faces, perspective);
-  ctx.save();
-  ctx.strokeStyle = OUTLINE_COLOUR;
-  ctx.lineWidth = lineWidth;
-  ctx.lineJoin = "round";
-  ctx.beginPath();
-  for (const [i, j, first, second] of mesh.edges) {
-    const contour = second === undefined ? front[first] : front[first] !== front[second];
-    if (!contour) continue;
-    ctx.moveTo(pixels[i][0], pixels[i][1]);
-    ctx.lineTo(pixels[j][0], pixels[j][1]);
+// 1 where a pixel is outside the silhouette: unmasked and reached from the border, or in a hole of the mask
+// at least MIN_HOLE_FRACTION of the silhouette's area (a smaller hole is a pinhole and counts as inside).
+const MIN_HOLE_FRACTION = 0.01;
+function outsideOf(mask, width, height) {
+  const state = new Uint8Array(mask.length); // 0 unvisited, 1 outside, 2 pinhole
+  const stack = new Int32Array(mask.length);
+  const region = [];
+  const flood = (start) => { // the unmasked, unvisited region around start, as pixel indices
+    region.length = 0;
+    let top = 0;
+    stack[top++] = start;
+    state[start] = 3;
+    while (top) {
+      const i = stack[--top];
+      region.push(i);
+      const x = i % width;
+      for (const j of [x > 0 ? i - 1 : -1, x < width - 1 ? i + 1 : -1, i - width, i + width]) {
+        if (j >= 0 && j < mask.length && !mask[j] && !state[j]) { state[j] = 3; stack[top++] = j; }
+      }
+    }
+    return region;
+  };
+  for (let x = 0; x < width; x++) {
+    for (const i of [x, (height - 1) * width + x]) if (!mask[i] && !state[i]) for (const j of flood(i)) state[j] = 1;
   }
-  ctx.stroke();
-  ctx.restore();
+  for (let y = 0; y < height; y++) {
+    for (const i of [y * width, y * width + width - 1]) if (!mask[i] && !state[i]) for (const j of flood(i)) state[j] = 1;
+  }
+  let area = 0;
+  for (let i = 0; i < mask.length; i++) area += mask[i];
+  const minHole = Math.max(16, MIN_HOLE_FRACTION * area);
+  for (let i = 0; i < mask.length; i++) {
+    if (mask[i] || state[i]) continue;
+    const hole = flood(i);
+    const mark = hole.length >= minHole ? 1 : 2;
+    for (const j of hole) state[j] = mark;
+  }
+  for (let i = 0; i < state.length; i++) state[i] = state[i] === 1 ? 1 : 0;
+  return state;
 }
 
 // The box as the form holds it: [x, y, w, h] or null.
