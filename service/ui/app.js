@@ -67,6 +67,7 @@ const pose = {
   file: null,       // the chosen image File
   bitmap: null,     // its decoded pixels
   result: null,     // the last /pose answer
+  overlay: null,    // the shown candidate's drawing: {candidate, mesh, layer, drawn}
   shown: 0,         // which candidate is drawn
   K: null,          // the K the answer was computed with
   box: null,        // the box the answer was computed with
@@ -287,10 +288,21 @@ function drawShown(ctx) {
     note.textContent = "no match: nothing to draw";
     return;
   }
-  const view = { R: candidate.rotation.matrix, t: candidate.translation_mm, frame: candidate.rotation.frame };
   const entry = meshState.get(candidate.object_id);
-  const drawn = drawPose(ctx, view, pose.K, pose.box, entry && entry.mesh);
-  const frameText = view.frame === "camera" && view.t
+  const mesh = entry && entry.mesh;
+  // The drawing depends on the answer, the candidate and its mesh only: made once, laid over at each redraw
+  // (a box being dragged redraws at every pointer move).
+  if (!pose.overlay || pose.overlay.candidate !== candidate || pose.overlay.mesh !== mesh) {
+    const layer = document.createElement("canvas");
+    layer.width = ctx.canvas.width;
+    layer.height = ctx.canvas.height;
+    const view = { R: candidate.rotation.matrix, t: candidate.translation_mm, frame: candidate.rotation.frame };
+    pose.overlay = { candidate, mesh, layer, drawn: drawPose(layer.getContext("2d"), view, pose.K, pose.box, mesh) };
+  }
+  ctx.drawImage(pose.overlay.layer, 0, 0);
+  const { drawn } = pose.overlay;
+  const view = candidate.rotation;
+  const frameText = view.frame === "camera" && candidate.translation_mm
     ? "projected with K at the estimated rotation and translation"
     : "crop frame (no K): drawn at the box centre, scaled to the box";
   let why = "";

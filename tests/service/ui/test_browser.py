@@ -262,6 +262,17 @@ def test_bad_files_and_credentials_show_the_apis_message(page, server):
     error = expected.json()["error"]
     assert page.text_content("#pose-message").startswith(f"{expected.status_code} {error['code']}: {error['message']}")
 
+    # a dropped file is taken as a chosen one
+    page.goto("/ui")
+    page.evaluate("""() => {
+      const transfer = new DataTransfer();
+      transfer.items.add(new File(['not an image either'], 'dropped.png', {type: 'image/png'}));
+      document.querySelector('#drop-zone').dispatchEvent(new DragEvent('drop', {dataTransfer: transfer, bubbles: true}));
+    }""")
+    page.click("#pose-submit")
+    page.wait_for_selector("#pose-message.error")
+    assert page.text_content("#pose-message").startswith(f"{expected.status_code} {error['code']}: ")
+
     page.goto("/ui#objects")
     assert "enter the admin token" in page.text_content("#objects-message")
     _enter_token(page, "wrong-token")
@@ -276,6 +287,24 @@ def test_bad_files_and_credentials_show_the_apis_message(page, server):
     page.wait_for_selector("#objects-message.error")
     message = page.text_content("#objects-message")
     assert message.startswith("422 ") and "broken" not in page.text_content("#objects-table")
+    assert TOKEN not in page.url and page.evaluate("() => localStorage.length") == 0
+
+
+def test_a_failed_build_shows_its_reason(page):
+    """A build that failed (the objects list is stood in for: a real build fails only on a broken renderer)."""
+    failed = {"id": "b" * 32, "name": "unlucky", "status": "failed", "reason": "render failed: GL context lost",
+              "progress": 0.5, "template_count": 0, "views": "upper-0", "inplane_step_deg": 360.0, "units": "mm",
+              "mesh": None, "warnings": [], "job": "c" * 32, "created_at": 0.0, "updated_at": 0.0}
+    page.route("**/objects", lambda route: route.fulfill(status=200, json={"objects": [failed]}))
+    page.goto("/ui#objects")
+    _enter_token(page)
+    row = _object_row(page, "unlucky")
+    row.wait_for()
+    cells = row.locator("td")
+    assert cells.nth(2).text_content() == "failed" and cells.nth(2).get_attribute("class") == "status-failed"
+    assert cells.nth(3).text_content().strip() == "50 %"
+    assert cells.nth(6).text_content() == "render failed: GL context lost"
+    assert row.locator("button", has_text="Templates").count() == 0  # a failed object has no templates
 
 
 def test_a_no_match_answer_and_confidence_are_shown(page):
