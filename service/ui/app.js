@@ -8,6 +8,7 @@ const $ = (id) => document.getElementById(id);
 const K_KEY = "posebank.K";
 const POLL_MS = 1000;
 const GALLERY_SIZE = 24;
+const MIN_DRAG_PX = 3;
 
 function element(tag, text, className) {
   const node = document.createElement(tag);
@@ -71,7 +72,8 @@ const pose = {
   shown: 0,         // which candidate is drawn
   K: null,          // the K the answer was computed with
   box: null,        // the box the answer was computed with
-  dragStart: null,
+  dragStart: null,  // where a box drag began (image pixels)
+  boxBeforeDrag: "",
 };
 const meshState = new Map(); // object id → {mesh} (its coarse mesh) | {error}
 
@@ -100,6 +102,7 @@ function setUpPose() {
     if (!pose.bitmap) return;
     canvas.setPointerCapture(event.pointerId);
     pose.dragStart = imagePoint(event);
+    pose.boxBeforeDrag = $("bbox").value;
   });
   canvas.addEventListener("pointermove", (event) => {
     if (!pose.dragStart) return;
@@ -110,7 +113,9 @@ function setUpPose() {
     if (!pose.dragStart) return;
     const text = boxText(pose.dragStart, imagePoint(event));
     pose.dragStart = null;
-    if (parseBox(text)) $("bbox").value = text;
+    const box = parseBox(text);
+    // A click (or a slip of a few pixels) keeps the box there was.
+    $("bbox").value = box && box[2] >= MIN_DRAG_PX && box[3] >= MIN_DRAG_PX ? text : pose.boxBeforeDrag;
     redraw();
   });
   $("bbox").addEventListener("input", redraw);
@@ -189,9 +194,9 @@ async function estimate() {
   if (!pose.file) { say("pose-message", "choose an image first", "error"); return; }
   const form = new FormData();
   form.append("image", pose.file, pose.file.name);
-  const boxText_ = $("bbox").value.trim();
+  const boxField = $("bbox").value.trim();
   const kText = $("K").value.trim();
-  if (boxText_) form.append("bbox", boxText_);
+  if (boxField) form.append("bbox", boxField);
   if (kText) form.append("K", kText);
   const ids = $("object-ids").value.trim();
   if (ids) form.append("object_ids", ids);
@@ -205,7 +210,7 @@ async function estimate() {
     pose.result = result;
     pose.shown = 0;
     pose.K = parseK(kText);
-    pose.box = parseBox(boxText_) || (pose.bitmap ? [0, 0, pose.bitmap.width, pose.bitmap.height] : null);
+    pose.box = parseBox(boxField) || (pose.bitmap ? [0, 0, pose.bitmap.width, pose.bitmap.height] : null);
     showAnswer(result, roundTrip);
     say("pose-message", !matched(result)
       ? "no match: no object scored high enough"

@@ -195,6 +195,9 @@ def test_pose_an_lmo_frame_with_a_dragged_box_draws_the_outline_on_the_object(pa
     _drag_box(page, box)
     dragged = [int(v) for v in page.input_value("#bbox").split(",")]
     assert all(abs(a - b) <= 2 for a, b in zip(dragged, box)), (dragged, box)
+    rect = page.locator("#image-canvas").bounding_box()
+    page.mouse.click(rect["x"] + 20, rect["y"] + 20)  # a click is not a box: the dragged one stays
+    assert [int(v) for v in page.input_value("#bbox").split(",")] == dragged
     page.fill("#bbox", ",".join(map(str, box)))  # typed, as a user corrects a box
     page.fill("#K", ",".join(map(str, K)))
     page.press("#K", "Tab")
