@@ -9,8 +9,8 @@ import time
 import httpx
 import numpy as np
 import pytest
-from service_helpers import AUTH, LMO_DIR
-from test_server_process import CAN, DRILLER, VIEWS, _free_port, _pose, _start, _stop
+from service_helpers import AUTH, LMO_DIR, free_port, start_server, stop_server
+from test_server_process import CAN, DRILLER, VIEWS, _pose
 
 pytestmark = pytest.mark.slow
 
@@ -26,8 +26,8 @@ def _wait(client: httpx.Client, object_id: str, done, timeout_s: float = 600.0) 
 
 def test_sigkill_during_a_build_loses_nothing_ready(tmp_path):
     data_dir, log_path = tmp_path / "data", tmp_path / "server.log"
-    port = _free_port()
-    process = _start(data_dir, port, log_path)
+    port = free_port()
+    process = start_server(data_dir, port, log_path)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
             can = client.post("/objects", headers=AUTH, data={"name": "can", **VIEWS},
@@ -49,8 +49,8 @@ def test_sigkill_during_a_build_loses_nothing_ready(tmp_path):
         process.wait(30)
 
     assert not (data_dir / "objects" / driller_id / "bank.npz").exists()
-    port = _free_port()
-    process = _start(data_dir, port, log_path)
+    port = free_port()
+    process = start_server(data_dir, port, log_path)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
             assert client.get("/readyz").json()["objects_loaded"] == 1
@@ -64,4 +64,4 @@ def test_sigkill_during_a_build_loses_nothing_ready(tmp_path):
             assert client.delete(f"/objects/{driller_id}", headers=AUTH).status_code == 204
             assert client.get(f"/objects/{driller_id}", headers=AUTH).status_code == 404
     finally:
-        _stop(process, log_path)
+        stop_server(process, log_path)
