@@ -109,7 +109,7 @@ def test_operation_ids_are_stable():
     spec = yaml.safe_load((REPO_ROOT / "openapi.yaml").read_text())
     ids = {op["operationId"] for path in spec["paths"].values() for op in path.values()}
     assert ids == {"healthz", "readyz", "estimate_pose", "register_object", "list_objects", "get_object",
-                   "delete_object", "get_template_image", "metrics"}
+                   "delete_object", "get_template_image", "get_coarse_mesh", "metrics"}
 
 
 def test_dockerfile_lints_clean():
