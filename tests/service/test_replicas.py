@@ -14,8 +14,7 @@ from pathlib import Path
 import httpx
 import psycopg
 import pytest
-from service_helpers import AUTH, box_ply, cylinder_ply, png_bytes, sample_image
-from test_server_process import _free_port, _start, _stop
+from service_helpers import AUTH, box_ply, cylinder_ply, free_port, png_bytes, sample_image, start_server, stop_server
 
 from service.engine.bank import load_bank
 
@@ -68,11 +67,11 @@ def test_two_replicas_share_objects_builds_and_a_crash(tmp_path: Path, postgres_
     data_dir = tmp_path / "banks"  # the shared bank folder
     env = {**REPLICA_ENV, "POSEBANK_DATABASE_URL": postgres_url}
     logs = {name: tmp_path / f"{name}.log" for name in ("a", "b")}
-    ports = {name: _free_port() for name in logs}
+    ports = {name: free_port() for name in logs}
     processes: dict[str, subprocess.Popen] = {}
     try:
         with ThreadPoolExecutor(2) as pool:  # start both at once
-            starting = {name: pool.submit(_start, data_dir, ports[name], logs[name], env) for name in logs}
+            starting = {name: pool.submit(start_server, data_dir, ports[name], logs[name], env) for name in logs}
             for name, future in starting.items():
                 if future.exception() is None:
                     processes[name] = future.result()
@@ -135,4 +134,4 @@ def test_two_replicas_share_objects_builds_and_a_crash(tmp_path: Path, postgres_
     finally:
         for name, process in processes.items():
             if process.poll() is None:
-                _stop(process, logs[name])
+                stop_server(process, logs[name])
