@@ -69,6 +69,8 @@ def page(browser, server):
     """A fresh tab on the page; any script error or CSP violation fails the test at teardown."""
     context = browser.new_context(viewport={"width": 1360, "height": 900}, base_url=server)
     tab = context.new_page()
+    # Playwright's 30 s default is too short for a 2-core machine running the suite (one wait timed out there)
+    tab.set_default_timeout(90_000)
     problems: list[str] = []
     tab.on("pageerror", lambda error: problems.append(f"page error: {error}"))
     tab.on("console", lambda message: problems.append(f"console: {message.text}")
