@@ -9,8 +9,9 @@ GL_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6"
 # qemu-user: the test suite runs the int8 default on an emulated AVX2-only CPU (tests/model_export/test_int8_portability.py)
 # postgresql: the replica tests start a throw-away server (tests/service/postgres_server.py); the package also
 # makes the unprivileged 'postgres' user it runs as when the tests run as root.
-# chromium: the /ui page's tests drive it headless with Playwright (tests/service/ui; never `playwright install`)
-TEST_PACKAGES="postgresql chromium"
+# chromium: the /ui page's tests drive it headless with Playwright (tests/service/ui; never `playwright install`);
+# fonts-liberation (only a recommendation of chromium's, which --no-install-recommends skips): text in its screenshots
+TEST_PACKAGES="postgresql chromium fonts-liberation"
 [ "$(uname -m)" = x86_64 ] && TEST_PACKAGES="$TEST_PACKAGES qemu-user"
 missing=$(for p in $GL_PACKAGES $TEST_PACKAGES; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
 if [ -n "$missing" ]; then
