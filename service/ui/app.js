@@ -213,7 +213,7 @@ async function estimate() {
     pose.box = parseBox(boxField) || (pose.bitmap ? [0, 0, pose.bitmap.width, pose.bitmap.height] : null);
     showAnswer(result, roundTrip);
     say("pose-message", !matched(result)
-      ? "no match: no object scored high enough"
+      ? noMatchMessage(result)
       : `${result.object_name}: score ${fmt(result.score)}${"confidence" in result ? `, confidence ${fmt(result.confidence)}` : ""}`,
     "ok");
     // "No match" answers draw nothing at first; their candidates can still be drawn one by one.
@@ -264,6 +264,15 @@ function showAnswer(result, roundTrip) {
   const row = element("tr");
   row.append(element("th", "round trip (this browser)"), element("td", fmt(roundTrip, 1)));
   timing.append(row);
+}
+
+// Why an answer names no object: its best candidate's confidence is below the threshold the server applied.
+function noMatchMessage(result) {
+  const best = (result.candidates || [])[0];
+  if (best && best.confidence != null && result.min_confidence != null) {
+    return `no match: the best candidate's confidence ${fmt(best.confidence)} is below min_confidence ${fmt(result.min_confidence)}`;
+  }
+  return "no match: no object scored high enough";
 }
 
 // An answer or candidate names an object (a "no match" answer has object_id null).

@@ -229,6 +229,13 @@ def test_pose_an_lmo_frame_with_a_dragged_box_draws_the_outline_on_the_object(pa
     assert inside > 100 and outside <= 0.05 * inside, (inside, outside)
     _save(page, screenshots, "ui-pose.png")
 
+    # a box on the table beside the objects: the service's real "no match" (confidence below min_confidence)
+    page.fill("#bbox", "20,20,60,91")
+    page.click("#pose-submit")
+    page.wait_for_function("() => document.querySelector('#pose-message').textContent.startsWith('no match')")
+    assert "below min_confidence 0.500" in page.text_content("#pose-message")
+    assert page.text_content("#overlay-note") == "no match: nothing to draw"
+
     # K is remembered for the tab's session; the token is not written to localStorage
     page.reload()
     assert page.input_value("#K") == ",".join(map(str, K))
@@ -313,13 +320,13 @@ def test_a_failed_build_shows_its_reason(page):
 
 
 def test_a_no_match_answer_and_confidence_are_shown(page):
-    """Answers the service may give beside today's: ``object_id`` null ("no match") and a ``confidence`` per
-    candidate (the API's answer is stood in for here, as no served model answers so yet)."""
+    """A "no match" answer (``object_id`` null) with a candidate's ``confidence``, stood in for here so that its
+    every field is known; the pose test gets a real one from a box on the table."""
     rotation = {"matrix": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "quaternion": [1, 0, 0, 0], "frame": "crop"}
     candidate = {"object_id": "a" * 32, "object_name": "can", "score": 0.21, "confidence": 0.04,
                  "rotation": rotation, "translation_mm": None, "template_index": 4}
     answer = {"object_id": None, "object_name": None, "score": None, "confidence": None, "rotation": None,
-              "translation_mm": None, "template_index": None, "candidates": [candidate],
+              "translation_mm": None, "template_index": None, "min_confidence": 0.5, "candidates": [candidate],
               "model": {"name": "m", "hash": "0" * 64}, "timing_ms": {"total": 1.5}}
     page.route("**/pose", lambda route: route.fulfill(status=200, json=answer))
     page.goto("/ui")
@@ -328,7 +335,8 @@ def test_a_no_match_answer_and_confidence_are_shown(page):
     page.fill("#bbox", "376,226,60,91")
     page.click("#pose-submit")
     page.wait_for_selector("#pose-message.ok")
-    assert page.text_content("#pose-message") == "no match: no object scored high enough"
+    assert page.text_content("#pose-message") == ("no match: the best candidate's confidence 0.040 is below "
+                                                   "min_confidence 0.500")
     assert page.text_content("#overlay-note") == "no match: nothing to draw"
     assert page.text_content("#template-caption") == "no match"
     cells = [cell.text_content() for cell in page.locator("#candidates tbody tr td").all()]
