@@ -14,13 +14,12 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 from typing import Any
 
 from service.errors import QueueFull, StoreUnavailable
 from service.store import repository as repo_status
 from service.store.files import DataLayout
-from service.store.repository import Repository
+from service.store.repository import BuildJob, Repository
 
 log = logging.getLogger(__name__)
 
@@ -28,17 +27,6 @@ log = logging.getLogger(__name__)
 # so "rendering" lasts only until the first chunk is rendered, and the embedding sets the pace after that.
 _STAGE_SPAN = {"rendering": (0.0, 0.05), "embedding": (0.05, 0.98)}
 _PROGRESS_WRITE_EVERY = 0.02
-
-
-@dataclass(frozen=True)
-class BuildJob:
-    job_id: str
-    object_id: str
-    name: str
-    mesh_ext: str
-    units: str | None
-    views: str
-    inplane_step_deg: float
 
 
 def lower_thread_priority(nice: int) -> None:
@@ -284,9 +272,7 @@ class SharedJobRunner(JobRunner):
                 self._wake.wait(self._poll_s)
                 self._wake.clear()
                 continue
-            job = BuildJob(job_id=claim.job_id, object_id=claim.object_id, name=claim.name,
-                           mesh_ext=claim.mesh_ext, units=claim.units, views=claim.views,
-                           inplane_step_deg=claim.inplane_step_deg)
+            job = claim  # a Claim is the BuildJob it leases
             self._current = job.object_id
             beating = threading.Event()
             heartbeat = threading.Thread(target=self._heartbeat, args=(job, beating), name="posebank-lease",

@@ -10,7 +10,7 @@ model's manifest, turns them into a probability. A model without a calibration a
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -74,6 +74,7 @@ class Calibrator:
     scale: np.ndarray
     weights: np.ndarray
     bias: float
+    _columns: np.ndarray = field(init=False, repr=False, compare=False)  # EVIDENCE positions of ``features``
 
     def __post_init__(self) -> None:
         unknown = set(self.features) - set(EVIDENCE)
@@ -82,6 +83,8 @@ class Calibrator:
         n = len(self.features)
         if not (self.mean.shape == self.scale.shape == self.weights.shape == (n,)) or not np.all(self.scale > 0):
             raise ValueError("calibration mean, scale and weights must be one positive-scale value per feature")
+        # found once, not at every answer
+        object.__setattr__(self, "_columns", np.array([EVIDENCE.index(name) for name in self.features], np.intp))
 
     @classmethod
     def from_manifest(cls, block: dict | None) -> "Calibrator | None":
@@ -96,10 +99,7 @@ class Calibrator:
         return {"features": list(self.features), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
                 "weights": self.weights.tolist(), "bias": self.bias}
 
-    def columns(self) -> list[int]:
-        return [EVIDENCE.index(name) for name in self.features]
-
     def probability(self, evidence: np.ndarray) -> np.ndarray:
         """P(right) for (..., len(EVIDENCE)) evidence vectors."""
-        x = (np.asarray(evidence, np.float64)[..., self.columns()] - self.mean) / self.scale
+        x = (np.asarray(evidence, np.float64)[..., self._columns] - self.mean) / self.scale
         return 1.0 / (1.0 + np.exp(-(x @ self.weights + self.bias)))

@@ -24,7 +24,7 @@ from psycopg_pool import ConnectionPool, PoolTimeout
 
 from service.errors import StoreUnavailable
 from service.store import repository as status
-from service.store.repository import Repository
+from service.store.repository import BuildJob, Repository
 
 log = logging.getLogger(__name__)
 
@@ -165,16 +165,9 @@ class PostgresDatabase:
 
 
 @dataclass(frozen=True)
-class Claim:
-    """A job this worker holds the lease on, with what its build needs."""
+class Claim(BuildJob):
+    """A job this worker holds the lease on: the build it needs, and which claim of the job this is (1 = first)."""
 
-    job_id: str
-    object_id: str
-    name: str
-    mesh_ext: str
-    units: str | None
-    views: str
-    inplane_step_deg: float
     attempt: int
 
 

@@ -21,6 +21,19 @@ INTERRUPTED_REASON = "interrupted by restart"
 
 
 @dataclass(frozen=True)
+class BuildJob:
+    """What a build needs of its job: the ids, and the object's name, mesh format and template set."""
+
+    job_id: str
+    object_id: str
+    name: str
+    mesh_ext: str
+    units: str | None
+    views: str
+    inplane_step_deg: float
+
+
+@dataclass(frozen=True)
 class ObjectRecord:
     id: str
     name: str
