@@ -288,9 +288,14 @@ class QueryCamera:
     t_m2c_mm: np.ndarray
 
 
-def sample_query_cameras(count: int, diameter_mm: float, size: int, rng: np.random.Generator) -> QueryCamera:
+def sample_query_cameras(count: int, diameter_mm: float, size: int, rng: np.random.Generator,
+                         upright: bool = False) -> QueryCamera:
     """Random rotation, distance (2.5-8 diameters: the object spans ~20-70 % of the image) and image
-    position (origin anywhere that keeps the object inside), for ``count`` queries of one object."""
+    position (origin anywhere that keeps the object inside), for ``count`` queries of one object.
+
+    ``upright`` keeps the camera above the object's equator (camera centre at object z > 0), as for an object
+    standing on its base and seen from above; the rotation stays uniform over that half of SO(3).
+    """
     focal = 0.45 * size * 4.0  # at 4 diameters the object spans ~45 % of the image
     K = np.array([[focal, 0.0, size / 2], [0.0, focal, size / 2], [0.0, 0.0, 1.0]])
     distance = diameter_mm * rng.uniform(2.5, 8.0, count)
@@ -299,7 +304,14 @@ def sample_query_cameras(count: int, diameter_mm: float, size: int, rng: np.rand
     offsets = rng.uniform(-1, 1, (count, 2)) * room[:, None] * size
     rays = np.concatenate([offsets / focal, np.ones((count, 1))], axis=1)
     t = rays / np.linalg.norm(rays, axis=1, keepdims=True) * distance[:, None]
-    return QueryCamera(K, random_rotations(count, rng), t)
+    R = random_rotations(count, rng)
+    if upright:
+        # Camera centre in the object frame is -R^T t. Where it lies below the equator, turn the object 180°
+        # about its x axis: R·Rx(180°) mirrors that centre's z, and right-multiplying by a fixed rotation
+        # keeps the distribution uniform.
+        below = np.einsum("nji,nj->ni", R, -t)[:, 2] < 0
+        R[below] = R[below] @ np.diag([1.0, -1.0, -1.0])
+    return QueryCamera(K, R, t)
 
 
 def jitter_box(box: np.ndarray, rng: np.random.Generator, amount: float = 0.1) -> np.ndarray:

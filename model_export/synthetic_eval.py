@@ -78,10 +78,11 @@ class SyntheticQueries:
 
 
 def render_queries(mesh, count: int, seed: int, worker, backgrounds: BackgroundSource,
-                   size: int = IMAGE_SIZE) -> SyntheticQueries:
-    """``count`` full query images of ``mesh`` (see the module docstring); deterministic for a seed."""
+                   size: int = IMAGE_SIZE, upright: bool = False) -> SyntheticQueries:
+    """``count`` full query images of ``mesh`` (see the module docstring); deterministic for a seed.
+    ``upright``: cameras above the object's equator only (``sample_query_cameras``)."""
     rng = np.random.default_rng(seed)
-    cameras = sample_query_cameras(count, mesh.diameter_mm, size, rng)
+    cameras = sample_query_cameras(count, mesh.diameter_mm, size, rng, upright=upright)
     query_mesh = perturbed_appearance(mesh, rng)
     lights = [random_light_rig(rng) for _ in range(count)]
     renders = worker.render_views(query_mesh, cameras.R_m2c, cameras.t_m2c_mm, cameras.K, size, size, lights=lights)
@@ -113,9 +114,11 @@ def split_sources(val_objects: int = 4) -> tuple[list, list]:
 
 
 def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects: int = 4,
-            backend: str = "egl", sources: list | None = None) -> dict[str, SyntheticQueries]:
+            backend: str = "egl", sources: list | None = None, upright: bool = False,
+            ) -> dict[str, SyntheticQueries]:
     """Register the objects' banks in ``engine`` and return their queries (both cached); the objects are
-    ``sources`` (``model_export.data.ObjectSource``), by default the split's validation objects."""
+    ``sources`` (``model_export.data.ObjectSource``), by default the split's validation objects.
+    ``upright``: queries seen from above the object's equator only."""
     if sources is None:
         sources = split_sources(val_objects)[1]
     workers = LazyRenderWorker(backend)  # no GL context when everything is cached
@@ -125,7 +128,8 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
         for source in sources:
             mesh = load_training_mesh(source)
             bank_path = cache_dir / f"bank-{_key(source.name, engine.model.hash, spec.to_dict())}.npz"
-            query_path = cache_dir / f"queries-{_key(source.name, count, source.seed, IMAGE_SIZE, 1)}.npz"
+            query_key = (source.name, count, source.seed, IMAGE_SIZE, 1) + (("upright",) if upright else ())
+            query_path = cache_dir / f"queries-{_key(*query_key)}.npz"
             if bank_path.is_file():
                 bank = load_bank(bank_path, engine.model.hash)
             else:
@@ -135,7 +139,8 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
             if query_path.is_file():
                 queries[source.name] = SyntheticQueries.load(query_path)
             else:
-                queries[source.name] = render_queries(mesh, count, source.seed + 1, workers(), backgrounds)
+                queries[source.name] = render_queries(mesh, count, source.seed + 1, workers(), backgrounds,
+                                                      upright=upright)
                 queries[source.name].save(query_path)
     finally:
         workers.close()
@@ -163,28 +168,40 @@ def run_protocol(engine, queries: dict[str, SyntheticQueries], box_kind: str, ji
             "engine_ms_p50": round(1e3 * float(np.median(times)), 1)}
 
 
+def _setting_value(text: str):
+    """A ``--set`` value: JSON where it parses (``[1.0, 1.2]``, ``0.5``), else the text itself."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=Settings().model)
     parser.add_argument("--queries", type=int, default=60, help="queries per validation object")
     parser.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE)
     parser.add_argument("--protocols", default="bbox,visib,detector")
+    parser.add_argument("--upright", action="store_true",
+                        help="queries seen from above the object's equator only (an object standing on its base)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="engine setting override (repeatable), e.g. align_passes=0")
+                        help="engine setting override (repeatable, JSON values), e.g. align_passes=0 or search_scales=[1.0]")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from service.inference.onnx_model import FeatureModel
     from service.pipeline import PoseEngine
 
-    overrides = dict(item.split("=", 1) for item in args.set)
+    overrides = {name: _setting_value(value) for name, value in (item.split("=", 1) for item in args.set)}
     settings = Settings(**overrides)
     model = FeatureModel.load(args.model, intra_threads=settings.ort_intra_threads,
                               inter_threads=settings.ort_inter_threads)
     engine = PoseEngine(model, settings)
     spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
                         render_size=settings.render_size, crop_margin=settings.crop_margin)
-    queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend)
-    print(f"| protocol | queries | Acc15 % | class % | median deg | engine p50 ms |  ({overrides or 'defaults'})")
+    queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend,
+                      upright=args.upright)
+    label = f"{overrides or 'defaults'}{', upright queries' if args.upright else ''}"
+    print(f"| protocol | queries | Acc15 % | class % | median deg | engine p50 ms |  ({label})")
     for name in args.protocols.split(","):
         box_kind, jitter = PROTOCOLS[name]
         r = run_protocol(engine, queries, box_kind, jitter)

@@ -82,6 +82,14 @@ class Settings(BaseSettings):
     align_max_shift_cells: float = Field(2.0, ge=0, le=7)
     align_max_scale: float = Field(1.25, ge=1.0, le=2.0)
     align_templates: int = Field(5, ge=1, le=10)  # the best matches aligned; the best-aligned one decides
+    # Box search: the query is also cropped from the given box scaled by each further factor about its centre
+    # (each crop matched and aligned on its own, the answer whose best template scores highest kept), which
+    # recovers objects a detector's box cuts or misplaces. The first factor is the box as given. The further
+    # crops are only tried when the first answer's confidence is below ``search_below_confidence`` (always
+    # for a model without a calibration). Chosen on synthetic validation renders, not on LM-O; each crop costs
+    # one or two more embeddings.
+    search_scales: list[float] = Field(default_factory=lambda: [1.0, 1.2, 0.85], min_length=1, max_length=5)
+    search_below_confidence: float = Field(0.7, ge=0, le=1)
     # Confidence (service/engine/confidence.py): /pose answers "no match" (null answer fields) when the best
     # candidate's calibrated confidence is below this; a request's min_confidence overrides it. Only models whose
     # manifest carries a calibration reject; 0 = always answer. Chosen on synthetic validation renders
@@ -113,6 +121,13 @@ class Settings(BaseSettings):
         from service.engine.viewpoints import parse_views
 
         parse_views(value)
+        return value
+
+    @field_validator("search_scales")
+    @classmethod
+    def _search_scales_positive(cls, value: list[float]) -> list[float]:
+        if any(not 0.25 <= scale <= 4.0 for scale in value):
+            raise ValueError(f"search_scales must lie in [0.25, 4], got {value}")
         return value
 
 

@@ -23,7 +23,7 @@ from service.config import Settings
 from service.engine.alignment import Warp, aligned_square, best_warp, warp_grid
 from service.engine.bank import TemplateBank
 from service.engine.confidence import Calibrator, match_evidence
-from service.engine.crop import mask_to_grid, square_crop, validate_box
+from service.engine.crop import mask_to_grid, scaled_box, square_crop, validate_box
 from service.engine.geometry import (
     check_intrinsics,
     ray_alignment_rotation,
@@ -150,6 +150,16 @@ class ServedTemplates:
 
     def __len__(self) -> int:
         return len(self.R_m2c)
+
+
+@dataclass
+class _Answer:
+    """One crop's answer inside ``PoseEngine.estimate``: its candidates, the centre of the crop they were read
+    from, and the best template's score (what the box search compares)."""
+
+    candidates: list[Candidate]
+    crop_centre: np.ndarray
+    best_score: float
 
 
 @dataclass
@@ -338,8 +348,31 @@ class PoseEngine:
                     raise InvalidInput(f"mask shape {mask.shape} must equal the image's {(height, width)}")
                 image = image * mask[..., None].astype(np.uint8)
             K = None if K is None else check_intrinsics(K)
-            crop, crop_box = square_crop(image, box, self.model.input_size, self.settings.crop_margin)
         index = self._index
+        answer = None
+        for number, scale in enumerate(self.settings.search_scales):
+            if answer is not None and not self._worth_searching(answer):
+                break
+            hypothesis = self._answer(image, scaled_box(box, scale), box, K, index, top_k, object_ids, timer)
+            if answer is None or hypothesis.best_score > answer.best_score:
+                answer = hypothesis
+        assert answer is not None  # search_scales has at least one factor
+        return PoseEstimate(answer.candidates, timer.rounded(), answer.crop_centre)
+
+    def _worth_searching(self, answer: "_Answer") -> bool:
+        """Whether to try the box search's further crops after ``answer``: its best candidate is not confident
+        enough (or has no calibrated confidence)."""
+        if not answer.candidates:
+            return True
+        confidence = answer.candidates[0].confidence
+        return confidence is None or confidence < self.settings.search_below_confidence
+
+    def _answer(self, image: np.ndarray, crop_source: np.ndarray, box: np.ndarray, K: np.ndarray | None,
+                index: BankIndex, top_k: int, object_ids: list[str] | None, timer: StageTimer) -> "_Answer":
+        """Crop ``crop_source`` (a box in ``image``) → features → match → alignment passes → candidates.
+        ``box`` is the given object box: the translation reads its size."""
+        with timer("crop"):
+            crop, crop_box = square_crop(image, crop_source, self.model.input_size, self.settings.crop_margin)
         with timer("features"):
             query = self.model.embed(crop[None])[0]
         with timer("match"):
@@ -376,7 +409,7 @@ class PoseEngine:
         with timer("confidence"):
             align_gain = (matches[0].score - first_best) if matches else 0.0
             self._add_confidence(candidates, rows, scored, index, shift_cells, scale, align_gain)
-        return PoseEstimate(candidates, timer.rounded(), crop_box.centre)
+        return _Answer(candidates, crop_box.centre, matches[0].score if matches else -np.inf)
 
     def _add_confidence(self, candidates: list[Candidate], rows: list[int], scored: ScoredTemplates,
                         index: BankIndex, shift_cells: float, scale: float, align_gain: float) -> None:

@@ -60,6 +60,13 @@ def validate_box(box: ArrayLike, image_shape: tuple[int, ...] | None = None) -> 
     return box
 
 
+def scaled_box(box: np.ndarray, scale: float) -> np.ndarray:
+    """[x, y, w, h] scaled by ``scale`` about its centre (at least 1 pixel a side)."""
+    x, y, w, h = np.asarray(box, dtype=np.float64)
+    w_new, h_new = max(1.0, w * scale), max(1.0, h * scale)
+    return np.array([x + (w - w_new) / 2, y + (h - h_new) / 2, w_new, h_new])
+
+
 def square_box(box: np.ndarray, margin: float) -> CropBox:
     """The integer square region around ``box`` (side = margin · max(w, h)), output size unset (0)."""
     box = np.asarray(box, dtype=np.float64)

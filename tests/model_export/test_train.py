@@ -387,3 +387,19 @@ def test_anchor_distance_and_anchored_pair_loss():
     moved_plain, _ = pair_loss(aggregator, split, index, 0.1)
     moved_anchored, _ = pair_loss(aggregator, split, index, 0.1, reference, anchor_weight=5.0)
     assert float(moved_anchored) > float(moved_plain) + 1e-3
+
+
+def test_upright_query_cameras_stay_above_the_equator_and_keep_the_rest():
+    from model_export.data import sample_query_cameras
+
+    free = sample_query_cameras(400, 100.0, 480, np.random.default_rng(3))
+    upright = sample_query_cameras(400, 100.0, 480, np.random.default_rng(3), upright=True)
+    centre_z = lambda cam: np.einsum("nji,nj->ni", cam.R_m2c, -cam.t_m2c_mm)[:, 2]  # noqa: E731
+    assert (centre_z(free) < 0).sum() > 100  # uniform rotations put about half the cameras below
+    assert (centre_z(upright) > 0).all()
+    np.testing.assert_allclose(upright.t_m2c_mm, free.t_m2c_mm)  # same distances and image positions
+    kept = centre_z(free) > 0
+    np.testing.assert_allclose(upright.R_m2c[kept], free.R_m2c[kept])
+    for R in upright.R_m2c[:20]:
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(R) > 0

@@ -252,7 +252,8 @@ def test_alignment_recovers_the_pose_from_a_shifted_box(engine, worker, driller)
             x, y, w, h = mask_bbox(mask)
             box = np.array([x + 0.1 * w - 0.075 * w, y - 0.1 * h - 0.075 * h, 1.15 * w, 1.15 * h])
             for passes in (0, 1):
-                engine.settings = default.model_copy(update={"align_passes": passes, "align_templates": 3})
+                engine.settings = default.model_copy(update={"align_passes": passes, "align_templates": 3,
+                                                             "search_scales": [1.0]})
                 best = engine.estimate(rgb, bbox=box, K=K_LM).best
                 errors[passes].append((float(geodesic_deg(best.R_m2c, R_true)), ray_angle_deg(best.translation_mm, t)))
     finally:
@@ -261,3 +262,69 @@ def test_alignment_recovers_the_pose_from_a_shifted_box(engine, worker, driller)
     assert np.sum(aligned[:, 0] < 15) >= 5, aligned
     assert np.median(aligned[:, 0]) < 0.5 * np.median(plain[:, 0]), (aligned, plain)
     assert np.median(aligned[:, 1]) < 0.7 * np.median(plain[:, 1]), (aligned, plain)
+
+
+def test_box_search_recovers_the_pose_from_a_box_that_cuts_the_object(engine, worker, driller):
+    """A box 25 % too small and off-centre cuts the object: trying the box 1.2 times larger as well, and keeping
+    the crop whose best template scores highest, brings the rotation back where the given box alone fails."""
+    bank = engine.built_bank
+    default = engine.settings
+    rng = np.random.default_rng(11)
+    errors: dict[str, list] = {"given box": [], "search": []}
+    try:
+        for template in rng.choice(len(bank), size=6, replace=False):
+            t = np.array([rng.uniform(-150, 150), rng.uniform(-100, 100), rng.uniform(700, 1000)])
+            uv = (K_LM @ t)[:2] / t[2]
+            R_true = ray_alignment_rotation(K_LM, uv).T @ bank.R_m2c[template]
+            rgb, mask = render_query(worker, driller, R_true, t)
+            x, y, w, h = mask_bbox(mask)
+            box = np.array([x + 0.2 * w, y + 0.05 * h, 0.75 * w, 0.75 * h])
+            for name, scales in (("given box", [1.0]), ("search", [1.0, 1.2])):
+                engine.settings = default.model_copy(update={"search_scales": scales, "align_passes": 0})
+                best = engine.estimate(rgb, bbox=box, K=K_LM).best
+                errors[name].append(float(geodesic_deg(best.R_m2c, R_true)))
+    finally:
+        engine.settings = default
+    searched, given = np.array(errors["search"]), np.array(errors["given box"])
+    assert np.sum(searched < 15) > np.sum(given < 15), (searched, given)
+    assert np.median(searched) < 0.7 * np.median(given), (searched, given)
+
+
+def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine, monkeypatch):
+    """The search tries the scaled boxes in order, stops as soon as an answer is confident enough, and keeps
+    the answer whose best template scores highest; without a confidence it tries every box."""
+    from service import pipeline
+
+    default = engine.settings
+    tried: list[float] = []
+    answers = {1.0: (0.30, 0.2), 1.2: (0.50, 0.9), 0.85: (0.40, 0.3)}  # box scale → (best score, confidence)
+
+    def fake_answer(image, crop_source, box, K, index, top_k, object_ids, timer):
+        scale = round(float(crop_source[2] / box[2]), 2)
+        tried.append(scale)
+        score, confidence = answers[scale]
+        candidate = pipeline.Candidate("o", "o", 0, score, np.eye(3), np.array([1.0, 0, 0, 0]), "crop", None,
+                                       np.zeros(0), confidence)
+        return pipeline._Answer([candidate], np.zeros(2), score)
+
+    monkeypatch.setattr(engine, "_answer", fake_answer)
+    image = np.zeros((100, 100, 3), np.uint8)
+    try:
+        engine.settings = default.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_below_confidence": 0.7})
+        assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.50
+        assert tried == [1.0, 1.2]  # 1.2's confidence 0.9 ends the search
+        tried.clear()
+        answers[1.2] = (0.50, 0.6)
+        assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.50
+        assert tried == [1.0, 1.2, 0.85]
+        tried.clear()
+        answers[1.0] = (0.30, None)
+        engine.settings = default.model_copy(update={"search_scales": [1.0, 0.85], "search_below_confidence": 0.0})
+        assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.40  # no confidence: search on
+        assert tried == [1.0, 0.85]
+        tried.clear()
+        answers[1.0] = (0.30, 0.2)
+        assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.30  # 0.2 is not below 0.0
+        assert tried == [1.0]
+    finally:
+        engine.settings = default

@@ -10,6 +10,7 @@ from service.engine.crop import (
     gt_pose_crop,
     mask_bbox,
     mask_to_grid,
+    scaled_box,
     square_box,
     square_crop,
     validate_box,
@@ -33,6 +34,12 @@ def test_square_box_centre_and_side():
     np.testing.assert_allclose(region.centre, [70.0, 70.0])
     assert (region.x0, region.y0) == (40, 40)
     assert square_box(np.array([0, 0, 0.2, 0.2]), margin=1.0).side == 1
+
+
+def test_scaled_box_keeps_the_centre():
+    np.testing.assert_allclose(scaled_box(np.array([50.0, 60.0, 40.0, 20.0]), 1.5), [40.0, 55.0, 60.0, 30.0])
+    np.testing.assert_allclose(scaled_box(np.array([50.0, 60.0, 40.0, 20.0]), 1.0), [50.0, 60.0, 40.0, 20.0])
+    np.testing.assert_allclose(scaled_box(np.array([10.0, 10.0, 1.0, 1.0]), 0.5), [10.0, 10.0, 1.0, 1.0])  # >= 1 px
 
 
 # ---------------------------------------------------------------------------------------- square_crop
