@@ -455,6 +455,7 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
         estimate = engine.estimate(image, bbox=box, K=inst.K, object_ids=restrict)
         t2 = time.perf_counter()
         best = estimate.best
+        record["boxes_tried"] = estimate.boxes_tried
         record["error_deg"] = rotation_error_deg(best.R_m2c, inst.R_m2c, sym)
         # Secondary: viewpoint only (in-plane ignored), both poses seen along the GT line of sight.
         record["viewpoint_error_deg"] = viewpoint_error_deg(pose_view_direction(best.R_m2c, inst.t_m2c_mm),

@@ -117,12 +117,14 @@ class StageTimer:
 
 @dataclass
 class PoseEstimate:
-    """The candidates, best first; the time of each stage; and the centre (u, v) of the crop the answer was
-    read from (the given box's square, or the alignment's re-crop), in the image's pixels."""
+    """The candidates, best first; the time of each stage; the centre (u, v) of the crop the answer was
+    read from (the given box's square, or the alignment's re-crop), in the image's pixels; and how many of the
+    box search's scaled boxes were tried."""
 
     candidates: list[Candidate]
     timing_ms: dict[str, float]
     crop_centre: np.ndarray
+    boxes_tried: int = 1
 
     @property
     def best(self) -> Candidate:
@@ -349,15 +351,16 @@ class PoseEngine:
                 image = image * mask[..., None].astype(np.uint8)
             K = None if K is None else check_intrinsics(K)
         index = self._index
-        answer = None
-        for number, scale in enumerate(self.settings.search_scales):
+        answer, tried = None, 0
+        for scale in self.settings.search_scales:
             if answer is not None and not self._worth_searching(answer):
                 break
             hypothesis = self._answer(image, scaled_box(box, scale), box, K, index, top_k, object_ids, timer)
+            tried += 1
             if answer is None or hypothesis.best_score > answer.best_score:
                 answer = hypothesis
         assert answer is not None  # search_scales has at least one factor
-        return PoseEstimate(answer.candidates, timer.rounded(), answer.crop_centre)
+        return PoseEstimate(answer.candidates, timer.rounded(), answer.crop_centre, tried)
 
     def _worth_searching(self, answer: "_Answer") -> bool:
         """Whether to try the box search's further crops after ``answer``: its best candidate is not confident

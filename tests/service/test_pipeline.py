@@ -311,7 +311,8 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
     image = np.zeros((100, 100, 3), np.uint8)
     try:
         engine.settings = default.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_below_confidence": 0.7})
-        assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.50
+        estimate = engine.estimate(image, bbox=[10, 10, 50, 50])
+        assert estimate.best.score == 0.50 and estimate.boxes_tried == 2
         assert tried == [1.0, 1.2]  # 1.2's confidence 0.9 ends the search
         tried.clear()
         answers[1.2] = (0.50, 0.6)
