@@ -88,10 +88,12 @@ def template_spec(protocol: str, settings: Settings, views: str | None = None,
 
 
 def engine_settings(protocol: str, shortlist: int | None = None) -> Settings:
-    """Service settings (``POSEBANK_*`` env honoured); the paper protocol feeds its crop with no extra margin."""
+    """Service settings (``POSEBANK_*`` env honoured); the paper protocol feeds its crop with no extra margin and
+    no box search (its ground-truth-pose crop has the templates' metric size by construction)."""
     overrides: dict = {}
     if protocol == "paper":
         overrides["crop_margin"] = 1.0
+        overrides["search_scales"] = [1.0]
     if shortlist is not None:
         overrides["shortlist"] = shortlist
     return Settings(**overrides)
@@ -102,7 +104,7 @@ def engine_settings_record(settings: Settings) -> dict:
     return {key: getattr(settings, key) for key in (
         "crop_margin", "match_threshold", "shortlist", "exact_per_object", "exact_objects", "coarse_int8",
         "refine_candidates", "refine_temperature", "refine_radius_deg", "align_passes", "align_max_shift_cells",
-        "align_max_scale", "align_templates", "min_confidence")}
+        "align_max_scale", "align_templates", "search_scales", "search_below_confidence", "min_confidence")}
 
 
 def file_sha256(path: Path) -> str:

@@ -84,6 +84,8 @@ def test_protocol_specs_and_settings():
     assert (paper.views, paper.inplane_step_deg, paper.metric_crop_mm) == ("upper-2", 360.0, 200.0)
     assert engine_settings("paper").crop_margin == 1.0  # the GT-pose crop is the model input as is
     assert engine_settings("bbox").crop_margin == settings.crop_margin
+    assert engine_settings("paper").search_scales == [1.0]  # its crop has the templates' metric size: no search
+    assert engine_settings("bbox").search_scales == settings.search_scales
     with pytest.raises(InvalidInput):
         template_spec("nope", settings)
 
