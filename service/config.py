@@ -84,10 +84,10 @@ class Settings(BaseSettings):
     align_templates: int = Field(5, ge=1, le=10)  # the best matches aligned; the best-aligned one decides
     # Box search: the query is also cropped from the given box scaled by each further factor about its centre
     # (each crop matched and aligned on its own, the answer whose best template scores highest kept), which
-    # recovers objects a detector's box cuts or misplaces. The first factor is the box as given. The further
-    # crops are only tried when the first answer's confidence is below ``search_below_confidence`` (always
-    # for a model without a calibration). Chosen on synthetic validation renders, not on LM-O; each crop costs
-    # one or two more embeddings.
+    # recovers objects a detector's box cuts or misplaces. The first factor is the box as given. Each further
+    # crop is only tried while the best answer so far has a confidence below ``search_below_confidence``
+    # (always for a model without a calibration). Chosen on synthetic validation renders, not on LM-O; each crop
+    # costs one or two more embeddings.
     search_scales: list[float] = Field(default_factory=lambda: [1.0, 1.2, 0.85], min_length=1, max_length=5)
     search_below_confidence: float = Field(0.7, ge=0, le=1)
     # Confidence (service/engine/confidence.py): /pose answers "no match" (null answer fields) when the best

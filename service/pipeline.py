@@ -3,7 +3,8 @@
 Registration: mesh → views → renders (RenderWorker) → in-plane crops → ONNX descriptors → TemplateBank.
 Query: image + box → square crop → ONNX descriptors → masked matching against every served template →
 template pose, refined between the best templates → off-axis correction (with K) → rotation, quaternion and
-translation.
+translation → calibrated confidence. While that confidence is low, the same path runs again from the box scaled
+by each further ``search_scales`` factor, and the answer whose best template scores highest is kept.
 """
 
 from __future__ import annotations
@@ -363,8 +364,8 @@ class PoseEngine:
         return PoseEstimate(answer.candidates, timer.rounded(), answer.crop_centre, tried)
 
     def _worth_searching(self, answer: "_Answer") -> bool:
-        """Whether to try the box search's further crops after ``answer``: its best candidate is not confident
-        enough (or has no calibrated confidence)."""
+        """Whether to try the box search's next crop after ``answer`` (the best so far): its best candidate is not
+        confident enough, or has no calibrated confidence."""
         if not answer.candidates:
             return True
         confidence = answer.candidates[0].confidence
