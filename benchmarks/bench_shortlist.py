@@ -66,7 +66,8 @@ def main() -> None:
     owner = np.array([index.objects[s].object_id for s in index.template_object])
     dim = queries.shape[-1]
     started = time.perf_counter()
-    exact = np.stack([index.masked.scores(q.reshape(-1, dim), settings.match_threshold)
+    every_row = np.arange(len(index))
+    exact = np.stack([index.exact_scores(q.reshape(-1, dim), every_row, settings.match_threshold)
                       for q in queries])
     exhaustive_ms = (time.perf_counter() - started) / len(queries) * 1e3
     best = exact.argmax(axis=1)

@@ -55,7 +55,7 @@ from model_export.metrics import (
     viewpoint_error_deg,
 )
 from service.config import Settings
-from service.engine.bank import BANK_FORMAT_VERSION, TemplateBank, load_bank, save_bank
+from service.engine.bank import BANK_FORMAT_VERSION, CompactBank, TemplateBank, load_bank, save_bank
 from service.engine.crop import gt_pose_crop
 from service.engine.geometry import ray_alignment_rotation
 from service.engine.templates import TemplateSpec
@@ -122,7 +122,7 @@ def bank_cache_path(cache_dir: Path, model_hash: str, obj_id: int, mesh_sha256: 
 
 
 def load_or_build_bank(engine, dataset_dir: Path, obj_id: int, spec: TemplateSpec, cache_dir: Path | None,
-                       worker_factory, rebuild: bool = False) -> tuple[TemplateBank, dict]:
+                       worker_factory, rebuild: bool = False) -> tuple[TemplateBank | CompactBank, dict]:
     """One object's bank from the cache, or built the service's way (``load_mesh`` → ``build_bank``) and cached.
 
     Returns:

@@ -21,7 +21,7 @@ import numpy as np
 
 from service.config import Settings
 from service.engine.alignment import Warp, aligned_square, best_warp, warp_grid
-from service.engine.bank import TemplateBank
+from service.engine.bank import CompactBank, TemplateBank, compact_bank
 from service.engine.confidence import Calibrator, match_evidence
 from service.engine.crop import mask_to_grid, square_crop, validate_box
 from service.engine.geometry import (
@@ -36,10 +36,10 @@ from service.engine.matching import (
     Match,
     PreparedBank,
     ScoredTemplates,
-    prepare_bank,
     score_templates,
     top_matches,
 )
+from service.engine.routing import ObjectRouter
 from service.engine.templates import TemplateSpec, iter_template_crops, render_setup
 from service.engine.viewpoints import template_rotations
 from service.errors import InvalidInput, ObjectNotFound
@@ -145,7 +145,7 @@ class ServedTemplates:
     meta: dict
 
     @classmethod
-    def of(cls, bank: TemplateBank) -> "ServedTemplates":
+    def of(cls, bank: TemplateBank | CompactBank) -> "ServedTemplates":
         return cls(bank.R_m2c, bank.view_index, bank.inplane_deg, bank.boxes, bank.meta)
 
     def __len__(self) -> int:
@@ -169,6 +169,8 @@ class PoseEngine:
         self._served: dict[str, _Served] = {}
         self._order: list[str] = []
         self._index = BankIndex.build([])
+        self.router = ObjectRouter(self.settings.route_objects, self.settings.route_candidates,
+                                   self.model.grid)
         self.calibrator = Calibrator.from_manifest(model.manifest.get("confidence"))
 
     # ---------------------------------------------------------------- registry
@@ -196,31 +198,45 @@ class PoseEngine:
     def template_count(self) -> int:
         return len(self._index)
 
-    def add_bank(self, object_id: str, name: str, bank: TemplateBank) -> None:
+    def add_bank(self, object_id: str, name: str, bank: TemplateBank | CompactBank) -> None:
         """Serve ``bank`` from the next request on (replaces an object with the same id). The engine keeps
         its poses and its prepared descriptors, not ``bank`` itself: save it first if it must last."""
-        if bank.model_hash != self.model.hash:
-            raise InvalidInput(f"bank for {object_id} was built with another model ({bank.model_hash[:12]})")
-        if bank.descriptors.shape[1:3] != self.model.grid:
-            raise InvalidInput(f"bank grid {bank.descriptors.shape[1:3]} != model grid {self.model.grid}")
-        prepared = prepare_bank(bank.descriptors, bank.masks)
+        self.add_banks([(object_id, name, bank)])
+
+    def add_banks(self, banks: list[tuple[str, str, TemplateBank | CompactBank]]) -> None:
+        """``add_bank`` for several (object_id, name, bank) at once, rebuilding the index once (start-up)."""
+        served = []
+        for object_id, name, bank in banks:
+            if bank.model_hash != self.model.hash:
+                raise InvalidInput(f"bank for {object_id} was built with another model ({bank.model_hash[:12]})")
+            compact = compact_bank(bank)
+            if compact.grid != self.model.grid:
+                raise InvalidInput(f"bank grid {compact.grid} != model grid {self.model.grid}")
+            served.append((object_id, _Served(name, ServedTemplates.of(compact), compact.prepared)))
         with self._lock:
-            self._served[object_id] = _Served(name, ServedTemplates.of(bank), prepared)
-            if object_id not in self._order:
-                self._order.append(object_id)
+            for object_id, entry in served:
+                self._served[object_id] = entry
+                if object_id not in self._order:
+                    self._order.append(object_id)
+                self.router.remove(object_id)
             self._rebuild_index()
+            self.router.add([(object_id, entry.prepared.masked) for object_id, entry in served], self._index)
 
     def remove(self, object_id: str) -> None:
         with self._lock:
             if self._served.pop(object_id, None) is None:
                 raise ObjectNotFound(f"object {object_id} is not served")
             self._order.remove(object_id)
+            self.router.remove(object_id)
             self._rebuild_index()
 
     def _rebuild_index(self) -> None:
         # Readers take a reference to the old index, so swapping it in is atomic for them.
         entries = [(oid, self._served[oid].name, self._served[oid].prepared) for oid in self._order]
-        self._index = BankIndex.build(entries, int8_coarse=self.settings.coarse_int8,
+        # With the first stage routing, the coarse stage scores only the routed objects, in numpy: an ORT
+        # session holding every object's coarse weights would go unused.
+        int8_coarse = self.settings.coarse_int8 and not self.router.routes(len(entries))
+        self._index = BankIndex.build(entries, int8_coarse=int8_coarse,
                                       threads=self.settings.ort_intra_threads)
         # Each object's prepared arrays now point into the new index, so the stacked copy is the only one;
         # the previous index lives on only while a query still reads it.
@@ -386,8 +402,7 @@ class PoseEngine:
             return
         objects = index.template_object[scored.rows]
         rotations = np.empty((len(scored.rows), 3, 3))
-        offsets = index.masked.offsets
-        coverage = (offsets[scored.rows + 1] - offsets[scored.rows]) / index.masked.grid[0]  # mask share of the grid
+        coverage = index.mask_sizes[scored.rows] / index.grid[0]  # mask share of the grid
         for slot in np.unique(objects):
             entry = index.objects[slot]
             served = self._served.get(entry.object_id)
@@ -406,14 +421,15 @@ class PoseEngine:
         """The warp that best aligns the best ``align_templates`` matches' masked descriptors with ``query``."""
         templates = []
         for m in matches[:self.settings.align_templates]:
-            first, last = index.masked.offsets[m.row], index.masked.offsets[m.row + 1]
-            templates.append((index.masked.values[first:last], index.masked.locations[first:last]))
+            templates.append(index.template_rows(m.row))
         grid = warp_grid(self.settings.align_max_shift_cells, self.settings.align_max_scale)
         return best_warp(query, templates, grid, self.settings.match_threshold)[1]
 
     def _match(self, query: np.ndarray, index: BankIndex, top_k: int, object_ids: list[str] | None,
                ) -> tuple[ScoredTemplates, list[Match]]:
         s = self.settings
+        if object_ids is None:
+            object_ids = self.router.route(query, index)  # None: every object
         scored = score_templates(query, index, object_ids, s.match_threshold, s.shortlist, s.exact_per_object,
                                  s.exact_objects)
         return scored, top_matches(index, scored, max(top_k, s.refine_candidates))

@@ -3,7 +3,8 @@ masked score (``matching.py`` holds what they compute and why).
 
 numpy has no segment-wise dot product, so in numpy these stages gather every row they read into a new array
 first (the exact stage also a copy of the query row each masked row meets), then multiply and reduce in
-further passes. Here each row is read once, where it lies, and reduced at once.
+further passes. Here each row is read once, where it lies, and reduced at once. ``add_rows_at``
+helps re-derive the pre-stages' pooled vectors from a bank's int8 rows when it is loaded.
 
 The signatures are compiled when this module is first imported, so no query pays for compilation: about
 1 s the first time, then loaded from numba's cache (next to this file, else in ``NUMBA_CACHE_DIR`` or the
@@ -29,46 +30,46 @@ def _compiled(signatures):
     return compile_
 
 
-# float16 bits shifted into float32 bits give the value times 2**-112 (the exponent biases differ by 112),
-# subnormals included; the query is scaled by 2**112 once instead. numba has no float16 type.
-_HALF_TO_SINGLE_SCALE = np.float32(2.0 ** 112)
-
-
 @_compiled([
-    "void(uint16[:, ::1], int16[::1], int64[::1], float32[:, ::1], int64[::1], float32, float32[::1])",
-    "void(uint16[:, ::1], int32[::1], int64[::1], float32[:, ::1], int64[::1], float32, float32[::1])",
+    "void(int8[:, ::1], float32[::1], int16[::1], int64[::1], float32[:, ::1], int64[::1], float32, float32[::1])",
+    "void(int8[:, ::1], float32[::1], int32[::1], int64[::1], float32[:, ::1], int64[::1], float32, float32[::1])",
 ])
-def masked_cosine_scores(half_values, locations, offsets, query, templates, threshold, out):
+def masked_cosine_scores(codes, scales, locations, offsets, query, templates, threshold, out):
     """out[i] = the mean over template ``templates[i]``'s masked rows of cos · 1[cos > threshold].
 
     Args:
-        half_values: (K, D) masked descriptor rows as float16 bits (``values.view(np.uint16)``), template
-            n's in [offsets[n], offsets[n + 1]). float16 halves the bytes a query reads; the banks are
-            float16 already, so the scores equal those of their float32 upcast.
-        locations: (K,) each row's location on the flattened grid, a row of ``query``.
-        query: (P, D) L2-normalised query descriptors (|values| < 2**16: scaled by 2**112 inside).
+        codes: (K, D) masked descriptor rows as int8 codes, row k standing for ``codes[k] · scales[k]``
+            (unit length), template n's in [offsets[n], offsets[n + 1]). One byte per value halves what a
+            query reads against float16, and lets the rows stay in a memory-mapped bank file.
+        scales: (K,) float32. locations: (K,) each row's location on the flattened grid, a row of ``query``.
+        query: (P, D) L2-normalised query descriptors.
         out: (len(templates),) written; 0 for a template with no masked row.
     """
-    dim = half_values.shape[1]
-    scaled_query = query * _HALF_TO_SINGLE_SCALE
-    row_bits = np.empty(dim, np.uint32)  # one row widened at a time, in L1
-    row = row_bits.view(np.float32)
+    dim = codes.shape[1]
     for i in range(templates.shape[0]):
         start = offsets[templates[i]]
         stop = offsets[templates[i] + 1]
         total = 0.0
         for k in range(start, stop):
-            for d in range(dim):
-                half = np.uint32(half_values[k, d])
-                sign = (half & np.uint32(0x8000)) << np.uint32(16)
-                row_bits[d] = sign | ((half & np.uint32(0x7FFF)) << np.uint32(13))
             location = locations[k]
-            cos = np.float32(0.0)
+            dot = np.float32(0.0)
             for d in range(dim):
-                cos += row[d] * scaled_query[location, d]
+                dot += np.float32(codes[k, d]) * query[location, d]
+            cos = dot * scales[k]
             if cos > threshold:
                 total += cos
         out[i] = total / max(stop - start, 1)
+
+
+@_compiled("void(float32[:, ::1], int64[::1], float32[::1], float32[:, ::1])")
+def add_rows_at(values, keys, weights, out):
+    """out[keys[k]] += values[k] · weights[k] for every row k (numpy's ``np.add.at``, without its overhead)."""
+    width = values.shape[1]
+    for k in range(values.shape[0]):
+        key = keys[k]
+        weight = weights[k]
+        for j in range(width):
+            out[key, j] += values[k, j] * weight
 
 
 @_compiled("void(int8[:, ::1], float32[::1], int64[::1], int64[::1], float32[:, ::1], float32[::1])")

@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.engine.checks import check_shape
-from service.engine.kernels import masked_cosine_scores, scaled_int8_dots
+from service.engine.kernels import add_rows_at, masked_cosine_scores, scaled_int8_dots
 from service.engine.quantised_gemv import ZERO_POINT, QuantisedGemv, QuantisedRows, quantise_rows
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
 
@@ -195,51 +195,97 @@ def score_reference(query: np.ndarray, descriptors: np.ndarray, masks: np.ndarra
     return scores
 
 
+def quantise_unit_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K, D) float rows → (K, D) int8 codes (absmax 127 per row) and (K,) float32 scales such that
+    ``codes[k] · scales[k]`` has unit length: the int8 row's own direction, so cosines stay cosines
+    (a zero row gets scale 0)."""
+    rows = np.asarray(rows, np.float32)
+    peak = np.abs(rows).max(axis=1, keepdims=True) if len(rows) else np.zeros((0, 1), np.float32)
+    codes = np.clip(np.round(rows / np.where(peak > 0, peak, 1) * 127), -127, 127).astype(np.int8)
+    norms = np.linalg.norm(codes.astype(np.float32), axis=1)
+    scales = np.where(norms > 0, 1 / np.maximum(norms, 1e-12), 0).astype(np.float32)
+    return codes, scales
+
+
 @dataclass
 class MaskedDescriptors:
-    """Templates' descriptors at their mask's locations only, template after template.
+    """Templates' descriptors at their mask's locations only, template after template, as int8 rows.
 
     The exact score reads nothing else, so this layout holds (and reads per query) only the masked share of
-    the grid (``benchmarks/bench_shortlist.py`` prints the index's memory for the LM-O banks).
+    the grid; one byte per value with one scale per row (``quantise_unit_rows``) is what the bank file
+    stores too, so ``codes`` may be a memory map of the file (``service/engine/bank.py``): only the pages
+    of the templates a query scores exactly are then read.
 
     Attributes:
-        values: (K, D) float16 (the banks' own precision), template n's masked descriptors in rows
-            [offsets[n], offsets[n + 1]), in grid order.
+        codes: (K, D) int8, template n's masked descriptors in rows [offsets[n], offsets[n + 1]), in grid
+            order; row k stands for ``codes[k] · scales[k]``, unit length.
+        scales: (K,) float32.
         locations: (K,) int16 (int32 above 32,767 locations), each row's location p on the flattened H·W grid.
         offsets: (N + 1,) int64. grid: (P, D), the dense shape of one template.
     """
 
-    values: np.ndarray
+    codes: np.ndarray
+    scales: np.ndarray
     locations: np.ndarray
     offsets: np.ndarray
     grid: tuple[int, int]
 
     def __post_init__(self) -> None:
-        # the exact kernel reads the values' float16 bits: any other dtype would be read as garbage
-        self.values = np.ascontiguousarray(self.values, dtype=np.float16)
+        # the kernels take exactly these dtypes; a memory map (writable copy-on-write) passes unchanged
+        if self.codes.dtype != np.int8 or not self.codes.flags.c_contiguous:
+            self.codes = np.ascontiguousarray(self.codes, dtype=np.int8)
+        self.scales = np.ascontiguousarray(self.scales, dtype=np.float32)
+        location_type = np.int16 if self.grid[0] <= np.iinfo(np.int16).max else np.int32
+        self.locations = np.ascontiguousarray(self.locations, dtype=location_type)
+        self.offsets = np.ascontiguousarray(self.offsets, dtype=np.int64)
+        check_shape(self.codes, (len(self.scales), self.grid[1]), "codes")
+        check_shape(self.locations, (len(self.scales),), "locations")
+        if len(self.offsets) < 1 or self.offsets[0] != 0 or self.offsets[-1] != len(self.scales) or (
+                np.diff(self.offsets) < 0).any():
+            raise InvalidInput("masked descriptor offsets must rise from 0 to the row count")
 
     @classmethod
     def from_dense(cls, descriptors: np.ndarray, masks: np.ndarray) -> "MaskedDescriptors":
-        """(N, P, D) descriptors and (N, P) bool masks → their masked rows."""
+        """(N, P, D) L2-normalised descriptors and (N, P) bool masks → their masked rows, quantised."""
         n, locations, dim = descriptors.shape
         masks = masks.astype(bool)
         offsets = np.concatenate([[0], np.cumsum(masks.sum(axis=1))]).astype(np.int64)
-        location_type = np.int16 if locations <= np.iinfo(np.int16).max else np.int32
-        return cls(descriptors[masks], np.nonzero(masks)[1].astype(location_type), offsets, (locations, dim))
-
-    @classmethod
-    def concatenate(cls, parts: list["MaskedDescriptors"]) -> "MaskedDescriptors":
-        offsets = [parts[0].offsets[:1]]
-        for part, base in zip(parts, np.cumsum([0] + [len(p.values) for p in parts[:-1]])):
-            offsets.append(part.offsets[1:] + base)
-        return cls(np.concatenate([p.values for p in parts]), np.concatenate([p.locations for p in parts]),
-                   np.concatenate(offsets), parts[0].grid)
+        codes, scales = quantise_unit_rows(descriptors[masks])
+        return cls(codes, scales, np.nonzero(masks)[1], offsets, (locations, dim))
 
     def __len__(self) -> int:
         return len(self.offsets) - 1
 
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.codes, self.scales, self.locations, self.offsets))
+
     def mask_sizes(self) -> np.ndarray:
         return np.diff(self.offsets)
+
+    def template_rows(self, template: int) -> tuple[np.ndarray, np.ndarray]:
+        """Template ``template``'s masked descriptors as (M, D) float32 unit rows, and their (M,) locations."""
+        first, last = self.offsets[template], self.offsets[template + 1]
+        return self.codes[first:last].astype(np.float32) * self.scales[first:last, None], self.locations[first:last]
+
+    def pooled(self, basis: np.ndarray, cells: int, height: int, width: int) -> np.ndarray:
+        """Every template's pooled vector (``pooled_template_vectors``) from the int8 rows: (N, cells·cells·d)."""
+        rows, cols = _cell_slices(height, cells), _cell_slices(width, cells)
+        cell_of = np.zeros((height, width), np.int64)
+        for i, r in enumerate(rows):
+            for j, c in enumerate(cols):
+                cell_of[np.ix_(r, c)] = i * len(cols) + j
+        n_cells = len(rows) * len(cols)
+        template_of_row = np.repeat(np.arange(len(self), dtype=np.int64), self.mask_sizes())
+        keys = template_of_row * n_cells + cell_of.reshape(-1)[self.locations]
+        weights = self.scales / np.maximum(self.mask_sizes(), 1).astype(np.float32)[template_of_row]
+        out = np.zeros((len(self) * n_cells, basis.shape[1]), np.float32)
+        basis = np.ascontiguousarray(basis, np.float32)
+        for first in range(0, len(self.scales), 1 << 16):  # bounded float32 copies of the rows
+            chunk = slice(first, first + (1 << 16))
+            add_rows_at(np.ascontiguousarray(self.codes[chunk].astype(np.float32) @ basis), keys[chunk],
+                        np.ascontiguousarray(weights[chunk]), out)
+        return out.reshape(len(self), -1)
 
     def scores(self, query: np.ndarray, threshold: float, rows: np.ndarray | None = None) -> np.ndarray:
         """The paper's thresholded masked cosine score of these templates against (P, D) ``query``.
@@ -253,7 +299,7 @@ class MaskedDescriptors:
         """
         templates = np.arange(len(self)) if rows is None else np.ascontiguousarray(rows, dtype=np.int64)
         out = np.empty(len(templates), np.float32)
-        masked_cosine_scores(self.values.view(np.uint16), self.locations, self.offsets,
+        masked_cosine_scores(self.codes, self.scales, self.locations, self.offsets,
                              np.ascontiguousarray(query, np.float32), templates, np.float32(threshold), out)
         return out
 
@@ -291,7 +337,7 @@ def quantise_per_row(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def prepare_bank(descriptors: np.ndarray, masks: np.ndarray) -> PreparedBank:
-    """Flatten, upcast and pool a bank once, when it is added, so queries never convert anything.
+    """Quantise and pool a dense bank once, when it is added, so queries never convert anything.
 
     Args:
         descriptors: (N, H, W, D) L2-normalised. masks: (N, H, W) bool.
@@ -302,13 +348,27 @@ def prepare_bank(descriptors: np.ndarray, masks: np.ndarray) -> PreparedBank:
     masks = masks.astype(bool)
     flat = np.ascontiguousarray(descriptors.reshape(n, height * width, dim), dtype=np.float32)
     basis = principal_directions(flat, masks.reshape(n, -1), FINE_STAGE.dim)
-    pooled = pooled_template_vectors(flat.reshape(n, height, width, dim), masks, FINE_STAGE.cells, basis)
-    coarse_basis = top_directions(pooled, COARSE_RANK)
+    masked = MaskedDescriptors.from_dense(flat, masks.reshape(n, -1))
+    return prepare_masked(masked, basis, (height, width))
+
+
+def prepare_masked(masked: MaskedDescriptors, basis: np.ndarray, grid: tuple[int, int],
+                   coarse_basis: np.ndarray | None = None) -> PreparedBank:
+    """The pre-stages of a bank already in its served form (a compact bank file holds ``masked``, ``basis``
+    and ``coarse_basis``): pooled vectors from the int8 rows, then the coarse directions (fitted here when
+    ``coarse_basis`` is None), the coarse vectors and the 8-bit rows.
+
+    Args:
+        masked: the bank's masked rows. basis: (D, d) its per-location principal directions.
+        grid: (H, W) the descriptor grid.
+    """
+    pooled = masked.pooled(basis, FINE_STAGE.cells, *grid)
+    if coarse_basis is None:
+        coarse_basis = top_directions(pooled, COARSE_RANK)
+    coarse_basis = np.ascontiguousarray(coarse_basis, dtype=np.float32)
     coarse = np.ascontiguousarray(pooled @ coarse_basis, dtype=np.float32)
     fine_codes, fine_scales = quantise_per_row(pooled)
-    # the masked rows straight from the bank's float16 values, not converted back from the float32 ``flat``
-    masked = MaskedDescriptors.from_dense(descriptors.reshape(n, height * width, dim), masks.reshape(n, -1))
-    return PreparedBank(masked=masked, basis=basis,
+    return PreparedBank(masked=masked, basis=np.ascontiguousarray(basis, dtype=np.float32),
                         fine_codes=fine_codes, fine_scales=fine_scales, coarse_basis=coarse_basis, coarse=coarse,
                         coarse_chain=[quantise_rows(coarse_basis.T), quantise_rows(coarse)])
 
@@ -323,20 +383,25 @@ class ObjectEntry:
 
 @dataclass
 class BankIndex:
-    """All served templates stacked, so the exact stage scores any mix of objects in one pass.
+    """All served templates, so the pre-stages score any mix of objects in one pass.
+
+    The pre-stages' rows are stacked (one row per template, in RAM); the exact stage's masked rows stay one
+    ``MaskedDescriptors`` per object, never copied together, so that they can be memory maps of the objects'
+    bank files.
 
     Attributes:
-        masked: every template's masked descriptors (``MaskedDescriptors``), float16 L2-normalised.
+        masked: per slot, the object's masked descriptors (``MaskedDescriptors``), int8 unit rows.
         fine_codes, fine_scales: (N, G) int8 and (N,) float32 pooled vectors (``PreparedBank``).
         coarse: (N, r_max) float32 coarse vectors, zero-padded past each object's own rank (what the float32
-            fallback scores; ``r_max`` floats per template, small beside its masked rows, kept so that the
-            index does not depend on ORT);
+            path scores; ``r_max`` floats per template, kept so that the index does not depend on ORT);
         coarse_bases: one (G, r) per object; bases: one (D, d) per object.
         template_object: (N,) int row → object slot. objects: one entry per object, rows [start, start + count).
+        mask_sizes: (N,) int32 each template's masked location count.
+        grid: (P, D) the dense shape of one template.
         coarse_gemv: the coarse stage on 8-bit weights for every object (``QuantisedGemv``), or None = float32.
     """
 
-    masked: MaskedDescriptors
+    masked: list[MaskedDescriptors]
     fine_codes: np.ndarray
     fine_scales: np.ndarray
     coarse: np.ndarray
@@ -348,12 +413,17 @@ class BankIndex:
     basis_columns: list[tuple[int, int]] = field(default_factory=list)  # per slot, columns of stacked_bases
     coarse_gemv: QuantisedGemv | None = None
     coarse_chains: list[list[QuantisedRows]] = field(default_factory=list)  # per slot, for ``prepared``
+    mask_sizes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    grid: tuple[int, int] = (0, 0)
 
     def __post_init__(self) -> None:
         if self.bases:
             self.stacked_bases = np.ascontiguousarray(np.concatenate(self.bases, axis=1), dtype=np.float32)
             edges = np.cumsum([0] + [b.shape[1] for b in self.bases])
             self.basis_columns = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+        if self.masked:
+            self.mask_sizes = np.concatenate([m.mask_sizes() for m in self.masked]).astype(np.int32)
+            self.grid = self.masked[0].grid
 
     @classmethod
     def build(cls, banks: list[tuple[str, str, "PreparedBank"]], int8_coarse: bool = False,
@@ -363,10 +433,8 @@ class BankIndex:
         ``int8_coarse`` runs the coarse stage on 8-bit weights with ``threads`` ORT threads (float32 numpy
         if ONNX Runtime cannot)."""
         if not banks:
-            nothing = MaskedDescriptors(np.zeros((0, 0), np.float16), np.zeros(0, np.int16), np.zeros(1, np.int64),
-                                        (0, 0))
-            return cls(nothing, np.zeros((0, 0), np.int8),
-                       np.zeros(0, np.float32), np.zeros((0, 0), np.float32), [], [], np.zeros(0, np.int32), [])
+            return cls([], np.zeros((0, 0), np.int8), np.zeros(0, np.float32), np.zeros((0, 0), np.float32),
+                       [], [], np.zeros(0, np.int32), [])
         objects, start = [], 0
         for object_id, name, prepared in banks:
             objects.append(ObjectEntry(object_id, name, start, len(prepared.masked)))
@@ -383,7 +451,7 @@ class BankIndex:
             except Exception as exc:  # an ORT build without MatMulNBits: float32 ranks nearly the same
                 logger.warning("8-bit coarse stage unavailable (%s); using float32", exc)
         return cls(
-            MaskedDescriptors.concatenate([p.masked for _, _, p in banks]),
+            [p.masked for _, _, p in banks],
             np.concatenate([p.fine_codes for _, _, p in banks]),
             np.concatenate([p.fine_scales for _, _, p in banks]),
             coarse,
@@ -400,26 +468,43 @@ class BankIndex:
 
     def prepared(self, slot: int) -> PreparedBank:
         """Object ``slot``'s ``PreparedBank`` as views into this index's arrays (what ``build`` stacked from
-        it, without a second copy; only the offsets are copied, shifted to start at 0)."""
+        it, without a second copy)."""
         entry = self.objects[slot]
         rows = slice(entry.start, entry.start + entry.count)
-        first, last = self.masked.offsets[entry.start], self.masked.offsets[entry.start + entry.count]
-        masked = MaskedDescriptors(self.masked.values[first:last], self.masked.locations[first:last],
-                                   self.masked.offsets[entry.start:entry.start + entry.count + 1] - first,
-                                   self.masked.grid)
         coarse_basis = self.coarse_bases[slot]
-        return PreparedBank(masked=masked, basis=self.bases[slot], fine_codes=self.fine_codes[rows],
+        return PreparedBank(masked=self.masked[slot], basis=self.bases[slot], fine_codes=self.fine_codes[rows],
                             fine_scales=self.fine_scales[rows], coarse_basis=coarse_basis,
                             coarse=self.coarse[rows, :coarse_basis.shape[1]], coarse_chain=self.coarse_chains[slot])
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the arrays the index holds in numpy (its ORT session holds a copy of the 8-bit coarse weights;
-        the numpy one is kept to rebuild the index)."""
+        """Bytes of the arrays the index holds in numpy, memory-mapped masked rows included (its ORT session
+        holds a copy of the 8-bit coarse weights; the numpy one is kept to rebuild the index)."""
         chains = [array for chain in self.coarse_chains for rows in chain for array in (rows.codes, rows.scales)]
-        arrays = [self.masked.values, self.masked.locations, self.masked.offsets, self.fine_codes, self.fine_scales,
-                  self.coarse, self.template_object, self.stacked_bases, *self.coarse_bases, *self.bases, *chains]
-        return sum(a.nbytes for a in arrays)
+        arrays = [self.fine_codes, self.fine_scales, self.coarse, self.template_object, self.mask_sizes,
+                  self.stacked_bases, *self.coarse_bases, *self.bases, *chains]
+        return sum(a.nbytes for a in arrays) + sum(m.nbytes for m in self.masked)
+
+    def template_rows(self, row: int) -> tuple[np.ndarray, np.ndarray]:
+        """Index row ``row``'s masked descriptors, (M, D) float32 unit rows, and their (M,) grid locations."""
+        slot = int(self.template_object[row])
+        return self.masked[slot].template_rows(row - self.objects[slot].start)
+
+    def exact_scores(self, query: np.ndarray, rows: np.ndarray, threshold: float) -> np.ndarray:
+        """The exact score of (P, D) ``query`` against index rows ``rows``, in their order: one kernel call
+        per object met (each object's rows are its own array)."""
+        rows = np.asarray(rows, np.int64)
+        out = np.empty(len(rows), np.float32)
+        if not len(rows):
+            return out
+        slots = self.template_object[rows]
+        order = np.argsort(slots, kind="stable")
+        sorted_slots = slots[order]
+        edges = np.flatnonzero(np.diff(sorted_slots)) + 1
+        for group in np.split(order, edges):
+            slot = int(slots[group[0]])
+            out[group] = self.masked[slot].scores(query, threshold, rows[group] - self.objects[slot].start)
+        return out
 
     def slots_for(self, object_ids: list[str] | None) -> list[int]:
         """Object slots of the listed objects (None = all); unknown ids raise ObjectNotFound."""
@@ -435,7 +520,10 @@ class BankIndex:
         """Row indices of the listed objects (None = all rows); unknown ids raise ObjectNotFound."""
         if object_ids is None:
             return None
-        return np.concatenate([self._rows(slot) for slot in self.slots_for(object_ids)])
+        return self.rows_of_slots(self.slots_for(object_ids))
+
+    def rows_of_slots(self, slots: list[int]) -> np.ndarray:
+        return np.concatenate([self._rows(slot) for slot in slots]) if slots else np.zeros(0, np.int64)
 
     def _rows(self, slot: int) -> np.ndarray:
         entry = self.objects[slot]
@@ -464,9 +552,18 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
     theirs gets the fine score."""
     # Every object's pooled query vector from one matmul against the stacked bases, not one per object;
     # ascontiguousarray: contiguous vectors for the BLAS and ORT calls.
-    projected = cell_means(query, FINE_STAGE.cells).reshape(-1, query.shape[-1]) @ index.stacked_bases
-    pooled = [np.ascontiguousarray(projected[:, start:stop]).ravel() for start, stop in index.basis_columns]
-    coarse_by_slot = index.coarse_gemv(pooled) if index.coarse_gemv is not None else None  # one ORT call
+    means = cell_means(query, FINE_STAGE.cells).reshape(-1, query.shape[-1])
+    pooled: dict[int, np.ndarray] = {}
+    coarse_by_slot = None
+    if len(slots) * 4 < len(index.objects):  # a first stage picked these few: project on their bases only
+        for slot in slots:
+            pooled[slot] = np.ascontiguousarray(means @ index.bases[slot]).ravel()
+    else:
+        projected = means @ index.stacked_bases
+        pooled = {slot: np.ascontiguousarray(projected[:, start:stop]).ravel()
+                  for slot, (start, stop) in enumerate(index.basis_columns)}
+        if index.coarse_gemv is not None:  # one ORT call scores every object's coarse stage
+            coarse_by_slot = index.coarse_gemv([pooled[slot] for slot in range(len(index.objects))])
     shortlisted = []
     for slot in slots:
         entry = index.objects[slot]
@@ -494,7 +591,7 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
 
 
 def _exact(query: np.ndarray, index: BankIndex, rows: np.ndarray, threshold: float) -> np.ndarray:
-    return index.masked.scores(query.reshape(-1, query.shape[-1]), threshold, rows)
+    return index.exact_scores(query.reshape(-1, query.shape[-1]), rows, threshold)
 
 
 @dataclass(frozen=True)
@@ -523,8 +620,8 @@ def score_templates(
         raise InvalidInput(f"shortlist must be >= 0, exact_per_object and exact_objects >= 1, got "
                            f"{shortlist}, {exact_per_object}, {exact_objects}")
     height, width, dim = query.shape
-    if index.masked.grid != (height * width, dim):
-        raise InvalidInput(f"query grid {query.shape} does not match the bank grid {index.masked.grid}")
+    if index.grid != (height * width, dim):
+        raise InvalidInput(f"query grid {query.shape} does not match the bank grid {index.grid}")
     query = query.astype(np.float32, copy=False)
     slots = index.slots_for(object_ids)
     if shortlist == 0:

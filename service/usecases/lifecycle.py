@@ -30,6 +30,7 @@ if TYPE_CHECKING:
     from service.store.postgres import ChangeListener, PostgresDatabase
 
 log = logging.getLogger(__name__)
+PRELOAD_BATCH = 32  # banks added to the engine at once while loading many (one index rebuild each batch)
 
 
 @dataclass
@@ -130,12 +131,22 @@ class Runtime:
         assert engine is not None and repository is not None, "start() opens the store and the engine first"
         expected_hash = engine.model_info["hash"]
         loaded = failed = 0
+        pending: list = []  # added in batches: each addition rebuilds the engine's index
+
+        def serve_pending() -> None:
+            engine.add_banks([(record.id, record.name, bank) for record, bank in pending])
+            for record, bank in pending:
+                if record.status != status.READY:
+                    repository.set_object_status(object_id=record.id, status=status.READY,
+                                                 progress=1.0, template_count=len(bank))
+            pending.clear()
+
         try:
             # Stale objects are retried too: the model they were built with may be back.
             for record in repository.list_objects(status=status.READY) + \
                     repository.list_objects(status=status.STALE):
                 try:
-                    bank = load_bank(self.layout.bank_path(record.id), expected_hash)
+                    bank = load_bank(self.layout.bank_path(record.id), expected_hash, mmap=self.settings.bank_mmap)
                 except BankMismatch as exc:
                     log.warning("object %s (%s) is stale: %s", record.id, record.name, exc.message)
                     repository.set_object_status(
@@ -150,11 +161,11 @@ class Runtime:
                                                       reason=f"template bank unreadable: {exc}")
                     failed += 1
                     continue
-                engine.add_bank(record.id, record.name, bank)
-                if record.status != status.READY:
-                    repository.set_object_status(object_id=record.id, status=status.READY,
-                                                      progress=1.0, template_count=len(bank))
+                pending.append((record, bank))
                 loaded += 1
+                if len(pending) == PRELOAD_BATCH:
+                    serve_pending()
+            serve_pending()
             self.readiness.ready, self.readiness.reason = True, None
             log.info("ready: %d object bank(s) loaded, %d not servable", loaded, failed)
         except Exception as exc:
@@ -213,23 +224,35 @@ class Runtime:
                 log.info("object %s: no longer served (deleted, or no longer ready)", object_id)
             self._unservable = {k: v for k, v in self._unservable.items() if k in ready}
             unservable = 0
-            for object_id in ready.keys() - served:
+            pending: list = []
+            for object_id in sorted(ready.keys() - served):
                 record = ready[object_id]
                 if self._unservable.get(object_id) == record.updated_at:
                     unservable += 1
                     continue
                 try:
-                    bank = load_bank(self.layout.bank_path(object_id), engine.model_info["hash"])
+                    bank = load_bank(self.layout.bank_path(object_id), engine.model_info["hash"],
+                                     mmap=self.settings.bank_mmap)
                 except Exception as exc:
                     log.error("object %s (%s): cannot serve its bank: %s", object_id, record.name, exc)
                     self._unservable[object_id] = record.updated_at
                     unservable += 1
                     continue
-                engine.add_bank(object_id, record.name, bank)
-                log.info("object %s (%s): now served (%d templates)", object_id, record.name, len(bank))
+                pending.append((object_id, record.name, bank))
+                if len(pending) == PRELOAD_BATCH:
+                    self._serve(pending)
+            self._serve(pending)
             self.readiness.loaded, self.readiness.failed = len(engine.object_ids), unservable
             self.readiness.ready, self.readiness.reason = True, None
         self.refresh_gauges()
+
+    def _serve(self, pending: list) -> None:
+        """Replicas: serve the loaded (object_id, name, bank) of ``pending`` in one index rebuild; empties it."""
+        assert self.engine is not None
+        self.engine.add_banks(pending)
+        for object_id, name, bank in pending:
+            log.info("object %s (%s): now served (%d templates)", object_id, name, len(bank))
+        pending.clear()
 
     # ------------------------------------------------------------------ readiness and metrics
     def readiness_report(self) -> ReadinessBody:

@@ -234,12 +234,13 @@ class ObjectService:
         """Write the view previews and the bank (atomically, last: its presence means complete), then serve
         it, then mark it ready (replicas: mark it ready; the runtime serves it once that is committed). Runs
         under jobs.commit_lock (replicas: also holding the job's row). Returns the template count."""
-        from service.engine.bank import save_bank
+        from service.engine.bank import compact_bank, load_bank, save_bank
 
         bank, view_previews = built
         template_count = len(bank)
         if view_previews is not None:
             previews.write_view_previews(self.layout, job.object_id, view_previews)
+        bank = compact_bank(bank)
         save_bank(self.layout.bank_path(job.object_id), bank)
         if self.shared:
             # Replicas: marked ready inside the job runner's transaction, served after it commits (on_committed).
@@ -248,6 +249,8 @@ class ObjectService:
             return template_count
         # Served before it is marked ready, so a client that sees "ready" can always /pose it; if marking
         # fails the object is withdrawn again and the job is marked failed.
+        if self.settings.bank_mmap:  # served from the file, as after a restart
+            bank = load_bank(self.layout.bank_path(job.object_id), bank.model_hash, mmap=True)
         self.engine.add_bank(job.object_id, job.name, bank)
         try:
             self.repository.set_object_status(object_id=job.object_id, status=status.READY, progress=1.0,

@@ -220,7 +220,8 @@ def test_bank_round_trip_serves_the_same_answer(engine, worker, driller, tmp_pat
     other.add_bank("copy", "copy", load_bank(tmp_path / "bank.npz"))
     other.remove("driller")
     assert other.object_ids == ["copy"]
-    assert np.shares_memory(other._served["copy"].prepared.masked.values, other.index.masked.values)
+    assert other._served["copy"].prepared.masked is other.index.masked[0]
+    assert np.shares_memory(other._served["copy"].prepared.fine_codes, other.index.fine_codes)
     c = other.estimate(rgb, bbox=mask_bbox(mask), K=K_LM).best
     assert (c.object_id, c.template_index, c.score) == ("copy", b.template_index, b.score)
     other.remove("copy")

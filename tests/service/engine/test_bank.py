@@ -9,7 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.engine.bank import BANK_FORMAT_VERSION, TemplateBank, load_bank, save_bank
+from service.engine.bank import (
+    BANK_FORMAT_VERSION,
+    DENSE_FORMAT_VERSION,
+    CompactBank,
+    TemplateBank,
+    compact_bank,
+    load_bank,
+    save_bank,
+)
 from service.engine.checks import ShapeError
 from service.engine.matching import l2_normalise
 from service.errors import BankMismatch, InvalidInput
@@ -42,29 +50,94 @@ def make_bank(n: int = 6, seed: int = 0, model_hash: str = MODEL_HASH) -> Templa
     )
 
 
-def test_round_trip(tmp_path: Path):
+def save_dense(path: Path, bank: TemplateBank) -> None:
+    """Write ``bank`` as format 1 did (dense float16 descriptors and masks): the banks on users' disks."""
+    meta = dict(bank.meta, format_version=DENSE_FORMAT_VERSION)
+    np.savez(path, descriptors=bank.descriptors.astype(np.float16), masks=bank.masks.astype(bool),
+             R_m2c=bank.R_m2c.astype(np.float64), view_index=bank.view_index.astype(np.int32),
+             inplane_deg=bank.inplane_deg.astype(np.float32), boxes=bank.boxes.astype(np.float32),
+             meta_json=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))
+
+
+def assert_same_served_bank(loaded: CompactBank, expected: CompactBank) -> None:
+    got, want = loaded.prepared, expected.prepared
+    for name in ("codes", "scales", "locations", "offsets"):
+        np.testing.assert_array_equal(getattr(got.masked, name), getattr(want.masked, name))
+    assert got.masked.grid == want.masked.grid
+    for name in ("basis", "coarse_basis", "fine_codes", "fine_scales", "coarse"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    for name in ("R_m2c", "view_index", "inplane_deg", "boxes"):
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(expected, name))
+
+
+@pytest.mark.parametrize("mmap", [False, True])
+def test_round_trip(tmp_path: Path, mmap: bool):
+    """Saved (format 2) and loaded, a bank is served exactly as the dense bank it came from would be: the
+    same int8 rows, bases and re-derived pre-stages, the same poses and meta."""
     bank = make_bank()
     path = tmp_path / "nested" / "dir" / "bank.npz"
     save_bank(path, bank)
-    loaded = load_bank(path, expected_model_hash=MODEL_HASH)
-    assert len(loaded) == len(bank)
-    assert loaded.descriptors.dtype == np.float16
-    np.testing.assert_array_equal(loaded.descriptors, bank.descriptors.astype(np.float16))
-    np.testing.assert_allclose(loaded.descriptors, bank.descriptors, atol=1e-3)
-    assert loaded.masks.dtype == bool
-    np.testing.assert_array_equal(loaded.masks, bank.masks)
-    assert loaded.R_m2c.dtype == np.float64
-    np.testing.assert_array_equal(loaded.R_m2c, bank.R_m2c)
-    assert loaded.view_index.dtype == np.int32
-    np.testing.assert_array_equal(loaded.view_index, bank.view_index)
-    assert loaded.inplane_deg.dtype == np.float32
-    np.testing.assert_array_equal(loaded.inplane_deg, bank.inplane_deg.astype(np.float32))
-    assert loaded.boxes.dtype == np.float32
-    np.testing.assert_array_equal(loaded.boxes, bank.boxes.astype(np.float32))
-    assert loaded.meta == dict(bank.meta, format_version=BANK_FORMAT_VERSION)
+    loaded = load_bank(path, expected_model_hash=MODEL_HASH, mmap=mmap)
+    assert isinstance(loaded, CompactBank) and len(loaded) == len(bank) and loaded.grid == (4, 5)
+    assert_same_served_bank(loaded, compact_bank(bank))
+    masked = loaded.prepared.masked
+    assert masked.codes.dtype == np.int8
+    assert isinstance(masked.codes.base, np.memmap) == mmap
+    # the int8 rows stand for the bank's descriptors at its masks' locations
+    restored = masked.codes.astype(np.float32) * masked.scales[:, None]
+    np.testing.assert_allclose(restored, bank.descriptors[bank.masks], atol=0.02)
+    np.testing.assert_array_equal(masked.mask_sizes(), bank.masks.reshape(len(bank), -1).sum(axis=1))
+    assert loaded.R_m2c.dtype == np.float64 and loaded.view_index.dtype == np.int32
+    assert loaded.inplane_deg.dtype == np.float32 and loaded.boxes.dtype == np.float32
+    assert loaded.meta == dict(bank.meta, format_version=BANK_FORMAT_VERSION, grid=[4, 5])
     assert loaded.model_hash == MODEL_HASH
-    # saving does not alter the bank in memory
+    # saving does not alter the bank in memory; a loaded bank saves to the same file again
     assert "format_version" not in bank.meta
+    save_bank(tmp_path / "again.npz", loaded)
+    assert_same_served_bank(load_bank(tmp_path / "again.npz"), loaded)
+
+
+def test_format_1_banks_are_converted_on_load(tmp_path: Path):
+    """A dense (format 1) bank still loads, served as if it had been saved in format 2 (and mmap, which it
+    cannot honour, reads it whole)."""
+    bank = make_bank(seed=5)
+    path = tmp_path / "old.npz"
+    save_dense(path, bank)
+    for mmap in (False, True):
+        loaded = load_bank(path, expected_model_hash=MODEL_HASH, mmap=mmap)
+        dense = TemplateBank(bank.descriptors.astype(np.float16), bank.masks, bank.R_m2c, bank.view_index,
+                             bank.inplane_deg.astype(np.float32), bank.boxes.astype(np.float32), bank.meta)
+        assert_same_served_bank(loaded, compact_bank(dense))
+        assert loaded.meta["format_version"] == DENSE_FORMAT_VERSION
+    with pytest.raises(BankMismatch):
+        load_bank(path, expected_model_hash="ef" * 32)
+
+
+def test_compact_file_is_smaller_than_the_dense_one(tmp_path: Path):
+    """Only masked locations, one byte per value (plus the bases, fixed in size): at D = 64 and masks
+    covering half the grid, under 40 % of the dense float16 file."""
+    rng = np.random.default_rng(7)
+    n = 1000
+    bank = make_bank(n=n)
+    bank.descriptors = l2_normalise(rng.normal(size=(n, 8, 8, 64))).astype(np.float32)
+    bank.masks = rng.random((n, 8, 8)) < 0.5
+    save_bank(tmp_path / "new.npz", bank)
+    save_dense(tmp_path / "old.npz", bank)
+    assert (tmp_path / "new.npz").stat().st_size < 0.4 * (tmp_path / "old.npz").stat().st_size
+
+
+def test_mapped_member_corruption_is_caught(tmp_path: Path):
+    """A memory-mapped member is never read by zipfile, so its CRC is checked on load instead."""
+    path = tmp_path / "bank.npz"
+    save_bank(path, make_bank())
+    data = bytearray(path.read_bytes())
+    start = data.index(b"\x93NUMPY") + 140  # inside the first member's (codes') payload
+    data[start] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(InvalidInput, match="corrupt|CRC"):
+        load_bank(path, mmap=True)
+    with pytest.raises(InvalidInput):
+        load_bank(path)
 
 
 def test_round_trip_without_hash_check(tmp_path: Path):
@@ -77,10 +150,13 @@ def test_file_has_no_pickle(tmp_path: Path):
     save_bank(path, make_bank())
     with np.load(path, allow_pickle=False) as data:
         names = set(data.files)
-        assert {"descriptors", "masks", "R_m2c", "view_index", "inplane_deg", "boxes", "meta_json"} <= names
+        assert {"codes", "row_scales", "locations", "offsets", "basis", "coarse_basis", "R_m2c", "view_index",
+                "inplane_deg", "boxes", "meta_json"} <= names
         for name in names:
             assert data[name].dtype != object
         json.loads(bytes(data["meta_json"]).decode())
+    with zipfile.ZipFile(path) as archive:  # stored, not deflated: what lets load_bank map the rows
+        assert {info.compress_type for info in archive.infolist()} == {zipfile.ZIP_STORED}
 
 
 def test_atomic_write_leaves_no_temp_file(tmp_path: Path):
@@ -88,7 +164,7 @@ def test_atomic_write_leaves_no_temp_file(tmp_path: Path):
     save_bank(path, make_bank(seed=1))
     save_bank(path, make_bank(seed=2))  # overwrite in place
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bank.npz"]
-    np.testing.assert_array_equal(load_bank(path).masks, make_bank(seed=2).masks)
+    assert_same_served_bank(load_bank(path), compact_bank(make_bank(seed=2)))
 
 
 def test_failing_write_keeps_old_file(tmp_path: Path, monkeypatch):
@@ -107,7 +183,7 @@ def test_failing_write_keeps_old_file(tmp_path: Path, monkeypatch):
     monkeypatch.undo()
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bank.npz"]
-    np.testing.assert_array_equal(load_bank(path).masks, old.masks)
+    assert_same_served_bank(load_bank(path), compact_bank(old))
 
 
 def test_hash_mismatch(tmp_path: Path):
@@ -176,6 +252,12 @@ def test_pickled_npz_is_refused(tmp_path: Path):
     np.savez(path, meta_json=np.array([{"format_version": 1}], dtype=object), **arrays)
     with pytest.raises(InvalidInput):
         load_bank(path)
+    save_bank(path, bank)
+    with np.load(path) as data:
+        arrays = {name: data[name] for name in data.files}
+    np.savez(path, **dict(arrays, codes=np.array([{"codes": 1}], dtype=object)))
+    with pytest.raises(InvalidInput):
+        load_bank(path)
 
 
 def test_wrong_format_version(tmp_path: Path):
@@ -190,7 +272,7 @@ def test_wrong_format_version(tmp_path: Path):
     arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     np.savez(path, **arrays)
     assert contents  # the original was a zip of .npy members
-    with pytest.raises(InvalidInput, match="format"):
+    with pytest.raises(InvalidInput, match="format 99 is not readable.*re-register"):
         load_bank(path)
 
 

@@ -20,6 +20,7 @@ from service.engine.matching import (
     prepare_bank,
     principal_directions,
     quantise_per_row,
+    quantise_unit_rows,
     score_reference,
     shortlist_rows,
     top_directions,
@@ -39,15 +40,17 @@ def random_masks(rng, n, h=H, w=W, p=0.6) -> np.ndarray:
     return masks
 
 
-def half_precision(x: np.ndarray) -> np.ndarray:
-    """float32 values that float16 holds exactly: what a bank stores, so what the index scores."""
-    return x.astype(np.float16).astype(np.float32)
+def served_precision(x: np.ndarray) -> np.ndarray:
+    """float32 unit rows that the index's int8 rows hold exactly (``quantise_unit_rows`` gives them back
+    unchanged): what a bank stores, so what the index scores."""
+    codes, scales = quantise_unit_rows(x.reshape(-1, x.shape[-1]))
+    return (codes.astype(np.float32) * scales[:, None]).reshape(x.shape)
 
 
 def make_index(rng, sizes=(("a", 30), ("b", 20), ("c", 25)), d=D, int8_coarse=False):
     banks, raw = [], {}
     for object_id, n in sizes:
-        desc, masks = half_precision(random_descriptors(rng, n, d=d)), random_masks(rng, n)
+        desc, masks = served_precision(random_descriptors(rng, n, d=d)), random_masks(rng, n)
         raw[object_id] = (desc, masks)
         banks.append((object_id, object_id.upper(), prepare_bank(desc, masks)))
     return BankIndex.build(banks, int8_coarse=int8_coarse), raw
@@ -124,11 +127,11 @@ def test_exact_scores_accepts_float16_descriptors():
 
 
 def test_masked_descriptors_score_like_the_dense_definition():
-    """The masked-rows layout gives the dense score for any rows, in their order, for all templates at once
-    (in chunks), for empty masks (0) and after concatenation (offsets shifted)."""
+    """The masked-rows layout gives the dense score of what it stores for any rows, in their order, for all
+    templates at once and for empty masks (0)."""
     rng = np.random.default_rng(25)
     n = 40
-    desc, masks = half_precision(random_descriptors(rng, n)), random_masks(rng, n)
+    desc, masks = served_precision(random_descriptors(rng, n)), random_masks(rng, n)
     masks[5] = False  # an empty mask scores 0, like the dense definition
     masks[6] = True
     flat_desc, flat_masks = desc.reshape(n, -1, D), masks.reshape(n, -1)
@@ -142,19 +145,47 @@ def test_masked_descriptors_score_like_the_dense_definition():
         np.testing.assert_allclose(masked.scores(query, threshold), dense, atol=1e-6)
     assert masked.scores(query, 0.2, rows)[1] == 0.0
     assert masked.scores(query, 0.2, np.zeros(0, np.int64)).shape == (0,)
-    second = MaskedDescriptors.from_dense(flat_desc[::-1].copy(), flat_masks[::-1].copy())
-    both = MaskedDescriptors.concatenate([masked, second])
-    assert len(both) == 2 * n and both.offsets[-1] == 2 * masks.sum()
-    dense = exact_scores(query, flat_desc, flat_masks, 0.2)
-    np.testing.assert_allclose(both.scores(query, 0.2, np.array([n, 2 * n - 1, 3])), dense[[n - 1, 0, 3]], atol=1e-6)
 
 
-def test_masked_descriptors_store_float16_whatever_they_are_given():
-    """The exact kernel reads float16 bits, so float32 values are converted on construction, not misread."""
+def test_int8_rows_are_unit_int8_codes_whatever_they_are_given():
+    """Rows are stored as int8 codes with one float32 scale each, the code row scaled to unit length; a
+    quantised row quantises to itself (so storing a served bank again loses nothing more)."""
     unit = np.full((2, 3), 1 / np.sqrt(3), np.float32)
-    masked = MaskedDescriptors(unit, np.array([0, 1], np.int16), np.array([0, 1, 2], np.int64), (2, 3))
-    assert masked.values.dtype == np.float16 and masked.values.flags["C_CONTIGUOUS"]
-    np.testing.assert_allclose(masked.scores(unit, 0.2), [1.0, 1.0], atol=1e-3)
+    masked = MaskedDescriptors.from_dense(unit[None], np.ones((1, 2), bool))
+    assert masked.codes.dtype == np.int8 and masked.codes.flags["C_CONTIGUOUS"]
+    np.testing.assert_array_equal(masked.codes, 127)
+    np.testing.assert_allclose(masked.scores(unit, 0.2), [1.0], atol=1e-6)
+    rng = np.random.default_rng(31)
+    rows = l2_normalise(rng.normal(size=(500, 120))).astype(np.float32)
+    codes, scales = quantise_unit_rows(rows)
+    restored = codes.astype(np.float32) * scales[:, None]
+    np.testing.assert_allclose(np.linalg.norm(restored, axis=1), 1.0, atol=1e-6)
+    assert np.abs(codes).max(axis=1).min() == 127
+    again_codes, again_scales = quantise_unit_rows(restored)
+    np.testing.assert_array_equal(again_codes, codes)
+    np.testing.assert_allclose(again_scales, scales, rtol=1e-6)
+    zero_codes, zero_scales = quantise_unit_rows(np.zeros((1, 4), np.float32))
+    assert not zero_codes.any() and zero_scales[0] == 0
+
+
+INT8_SCORE_TOLERANCE = 0.01  # |exact score from int8 rows − from the float rows|, at 120-d (docs/scaling.md)
+
+
+def test_int8_exact_scores_are_close_to_float_scores():
+    """At the model's 120 dimensions the int8 rows' score stays within INT8_SCORE_TOLERANCE of the float
+    score, thresholded or not, for queries near the templates (the cosines a match is made of)."""
+    rng = np.random.default_rng(32)
+    n, h, w, d = 60, 14, 14, 120
+    desc = random_descriptors(rng, n, h, w, d)
+    masks = random_masks(rng, n, h, w, p=0.45)
+    masked = MaskedDescriptors.from_dense(desc.reshape(n, -1, d), masks.reshape(n, -1))
+    for template in (0, 17, 59):
+        query = l2_normalise(desc[template] + rng.normal(scale=0.08, size=(h, w, d))).astype(np.float32)
+        for threshold in (0.2, -1.0):
+            dense = exact_scores(query.reshape(-1, d), desc.reshape(n, -1, d), masks.reshape(n, -1), threshold)
+            quantised = masked.scores(query.reshape(-1, d), threshold)
+            assert np.abs(quantised - dense).max() <= INT8_SCORE_TOLERANCE
+            assert int(np.argmax(quantised)) == template == int(np.argmax(dense))
 
 
 def test_masked_locations_widen_past_int16_grids():
@@ -171,6 +202,7 @@ def test_masked_scores_with_int32_locations_equal_the_dense_definition():
     desc = l2_normalise(rng.normal(size=(3, locations, dim))).astype(np.float32)
     masks = rng.random((3, locations)) > 0.5
     query = l2_normalise(rng.normal(size=(locations, dim))).astype(np.float32)
+    desc = served_precision(desc)
     masked = MaskedDescriptors.from_dense(desc, masks)
     assert masked.locations.dtype == np.int32
     np.testing.assert_allclose(masked.scores(query, 0.2), exact_scores(query, desc, masks, 0.2), atol=1e-5)
@@ -366,7 +398,7 @@ def test_shortlist_equals_the_stage_definitions_for_banks_of_any_size():
     for object_id, n in (("big", 600), ("small", 40), ("mid", 450), ("rank", COARSE_RANK + 60)):
         # descriptors around a shared direction; queries alternate along and against it, so the scores are
         # all above or all below zero (an implementation that confused a missing score with 0 would fail)
-        desc = l2_normalise(random_descriptors(rng, n, d=32) + 2 * common).astype(np.float32)
+        desc = served_precision(l2_normalise(random_descriptors(rng, n, d=32) + 2 * common).astype(np.float32))
         raw[object_id] = (desc, random_masks(rng, n))
         banks.append((object_id, object_id, prepare_bank(*raw[object_id])))
     index = BankIndex.build(banks)
@@ -430,11 +462,11 @@ def test_principal_directions_orthonormal_and_deterministic():
 
 def test_prepare_bank_shapes():
     rng = np.random.default_rng(11)
-    desc, masks = random_descriptors(rng, 7).astype(np.float16), random_masks(rng, 7)
+    desc, masks = served_precision(random_descriptors(rng, 7)), random_masks(rng, 7)
     prepared = prepare_bank(desc, masks)
     masked = prepared.masked
-    assert masked.values.shape == (masks.sum(), D) and masked.values.dtype == np.float16
-    assert masked.values.flags["C_CONTIGUOUS"] and masked.grid == (H * W, D)
+    assert masked.codes.shape == (masks.sum(), D) and masked.codes.dtype == np.int8
+    assert masked.codes.flags["C_CONTIGUOUS"] and masked.grid == (H * W, D)
     np.testing.assert_array_equal(masked.mask_sizes(), masks.reshape(7, -1).sum(axis=1))
     # D = 8 caps the projections at 8; the 6x6 grid caps 7x7 cells at 6x6
     assert prepared.basis.shape == (D, min(FINE_STAGE.dim, D))
@@ -445,7 +477,7 @@ def test_prepare_bank_shapes():
     assert prepared.coarse.shape == (7, 7) and prepared.coarse.dtype == np.float32
     first, second = prepared.coarse_chain  # the coarse stage's two products, quantised: (r, G) then (N, r)
     assert (first.rows, first.cols, second.rows, second.cols) == (7, pooled_width(), 7, 7)
-    np.testing.assert_array_equal(masked.values, desc[masks])
+    np.testing.assert_allclose(masked.codes * masked.scales[:, None], desc[masks], atol=1e-6)
     # the int8 rows stand for the pooled vectors within half a step
     pooled = pooled_template_vectors(desc.astype(np.float32), masks, FINE_STAGE.cells, prepared.basis)
     restored = prepared.fine_codes.astype(np.float32) * prepared.fine_scales[:, None]
@@ -465,7 +497,7 @@ def test_bank_index_build_layout():
     rng = np.random.default_rng(13)
     index, raw = make_index(rng)
     assert len(index) == 75
-    assert len(index.masked) == 75 and index.masked.grid == (H * W, D)
+    assert [len(m) for m in index.masked] == [30, 20, 25] and index.grid == (H * W, D)
     assert index.fine_codes.shape == (75, pooled_width()) and index.fine_scales.shape == (75,)
     # each object's coarse rank is capped by its templates (30, 20, 25); shorter rows are zero-padded
     assert index.coarse.shape == (75, 30)
@@ -476,9 +508,16 @@ def test_bank_index_build_layout():
         ("a", "A", 0, 30), ("b", "B", 30, 20), ("c", "C", 50, 25)]
     np.testing.assert_array_equal(index.template_object, np.repeat([0, 1, 2], [30, 20, 25]))
     b_desc, b_masks = raw["b"]
-    b_values = index.masked.values[index.masked.offsets[30]:index.masked.offsets[50]]
-    np.testing.assert_array_equal(b_values, b_desc[b_masks])
-    np.testing.assert_array_equal(index.masked.mask_sizes()[30:50], b_masks.reshape(20, -1).sum(axis=1))
+    b_values = np.concatenate([index.template_rows(row)[0] for row in range(30, 50)])
+    np.testing.assert_allclose(b_values, b_desc[b_masks], atol=1e-6)
+    np.testing.assert_array_equal(index.mask_sizes[30:50], b_masks.reshape(20, -1).sum(axis=1))
+    # exact scores of rows of several objects, in any order, are each object's own
+    query = random_descriptors(rng, 1)[0].reshape(-1, D)
+    rows = np.array([60, 3, 31, 74, 3, 49])
+    expected = exact_scores(query, np.concatenate([d for d, _ in raw.values()]).reshape(75, -1, D),
+                            np.concatenate([m for _, m in raw.values()]).reshape(75, -1), 0.2)[rows]
+    np.testing.assert_allclose(index.exact_scores(query, rows, 0.2), expected, atol=1e-5)
+    assert index.exact_scores(query, np.zeros(0, np.int64), 0.2).shape == (0,)
     np.testing.assert_array_equal(index.rows_for(["c", "a"]), np.r_[50:75, 0:30])
     assert index.rows_for(None) is None
     assert index.slots_for(["c", "a", "c"]) == [2, 0]
@@ -493,14 +532,13 @@ def test_index_rebuilt_from_its_prepared_views_is_the_same(int8_coarse):
     index, raw = make_index(rng, sizes=sizes, d=16, int8_coarse=int8_coarse)
     views = [index.prepared(slot) for slot in range(3)]
     b = views[1]
-    assert len(b.masked) == 40 and b.masked.offsets[0] == 0 and b.masked.grid == index.masked.grid
-    for view, stacked in [(b.masked.values, index.masked.values), (b.fine_codes, index.fine_codes),
-                          (b.coarse, index.coarse), (b.masked.locations, index.masked.locations)]:
+    assert len(b.masked) == 40 and b.masked.offsets[0] == 0 and b.masked.grid == index.grid
+    assert b.masked is index.masked[1]
+    for view, stacked in [(b.fine_codes, index.fine_codes), (b.coarse, index.coarse)]:
         assert np.shares_memory(view, stacked)
-    np.testing.assert_array_equal(b.masked.values, raw["b"][0][raw["b"][1]])
     rebuilt = BankIndex.build([(o, o.upper(), v) for (o, _), v in zip(sizes, views)], int8_coarse=int8_coarse)
-    np.testing.assert_array_equal(rebuilt.masked.offsets, index.masked.offsets)
-    np.testing.assert_array_equal(rebuilt.masked.values, index.masked.values)
+    np.testing.assert_array_equal(rebuilt.mask_sizes, index.mask_sizes)
+    assert all(left is right for left, right in zip(rebuilt.masked, index.masked))
     np.testing.assert_array_equal(rebuilt.coarse, index.coarse)
     fresh = BankIndex.build([(o, o.upper(), prepare_bank(*raw[o])) for o in ("a", "c")], int8_coarse=int8_coarse)
     without_b = BankIndex.build([("a", "A", views[0]), ("c", "C", views[2])], int8_coarse=int8_coarse)
@@ -534,7 +572,7 @@ def test_both_stages_are_the_unthresholded_score_when_cells_equal_grid():
     directions then span every pooled vector)."""
     rng = np.random.default_rng(19)
     d = FINE_STAGE.dim
-    desc, masks = random_descriptors(rng, 12, d=d), random_masks(rng, 12)
+    desc, masks = served_precision(random_descriptors(rng, 12, d=d)), random_masks(rng, 12)
     query = random_descriptors(rng, 1, d=d)[0]
     prepared = prepare_bank(desc, masks)
     unthresholded = score_reference(query, desc, masks, -2.0)
