@@ -30,11 +30,12 @@ from service.store.files import DataLayout
 LMO_APE = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo_bop" / "models" / "obj_000001.ply"
 
 
-def rss_mb() -> float:
+def rss_mb(field: str = "VmRSS") -> float:
+    """The process's resident set (``VmRSS``), or its anonymous (``RssAnon``) or file-backed (``RssFile``) part, MB."""
     for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(f"{field}:"):
             return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS in /proc/self/status")
+    raise RuntimeError(f"no {field} in /proc/self/status")
 
 
 def folder_bytes(path: Path) -> int:
@@ -80,22 +81,30 @@ def main() -> None:
 
 
 def add_banks(engine: PoseEngine, paths: list[Path]) -> None:
-    """Load and serve each bank under its own id; a table row per bank: RSS and load + prepare time."""
-    print("| objects served | templates served | RSS MB | RSS growth MB | load + prepare s |")
-    print("|---|---|---|---|---|")
+    """Load and serve each bank under its own id (memory-mapped where ``POSEBANK_BANK_MMAP``, as the service
+    does); a table row per bank: RSS (and its anonymous part: what the engine holds, not the page cache of
+    the mapped rows) and load + prepare time."""
+    mmap = engine.settings.bank_mmap
+    print(f"bank_mmap {mmap}")
+    print("| objects served | templates served | RSS MB | RSS growth MB | anon RSS MB | anon growth MB | "
+          "load + prepare s |")
+    print("|---|---|---|---|---|---|---|")
     first = before = rss_mb()
-    print(f"| 0 | 0 | {before:.1f} | – | – |")
+    first_anon = before_anon = rss_mb("RssAnon")
+    print(f"| 0 | 0 | {before:.1f} | – | {before_anon:.1f} | – | – |")
     for count, path in enumerate(paths, start=1):
         start = time.perf_counter()
-        loaded = load_bank(path, engine.model_info["hash"])
+        loaded = load_bank(path, engine.model_info["hash"], mmap=mmap)
         engine.add_bank(f"{count:032x}", path.stem, loaded)
         del loaded
         gc.collect()
         seconds = time.perf_counter() - start
-        now = rss_mb()
-        print(f"| {count} | {engine.template_count} | {now:.1f} | {now - before:+.1f} | {seconds:.2f} |")
-        before = now
-    print(f"mean growth per object: {(before - first) / len(paths):.1f} MB")
+        now, anon = rss_mb(), rss_mb("RssAnon")
+        print(f"| {count} | {engine.template_count} | {now:.1f} | {now - before:+.1f} | {anon:.1f} | "
+              f"{anon - before_anon:+.1f} | {seconds:.2f} |")
+        before, before_anon = now, anon
+    print(f"mean growth per object: {(before - first) / len(paths):.1f} MB RSS, "
+          f"{(before_anon - first_anon) / len(paths):.1f} MB anonymous")
 
 
 if __name__ == "__main__":

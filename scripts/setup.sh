@@ -26,5 +26,5 @@ command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 # torch is pinned to 2.13.0 (the CPU wheel on this machine's disk) in pyproject.toml.
-.venv/bin/python -m pip install -q -e ".[train,dev]"
+.venv/bin/python -m pip install -q -e ".[train,dev,bench]"
 echo "posebank installed in .venv ($(.venv/bin/python -c 'import service; print(service.__version__)'))"

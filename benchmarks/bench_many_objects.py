@@ -1,0 +1,200 @@
+"""Many objects on one box: memory, start-up, match time and recall against exhaustive scoring, at 10 / 100 /
+1,000 objects of the default template set, with and without the cross-object first stage.
+
+The objects are the real LM-O banks given (``--banks``: the four eval-cached ones of the default set) and
+synthetic copies of them, written as format-2 bank files under ``--work-dir`` (reused across runs): copy k of
+a bank has every descriptor rotated by its own random rotation of the descriptor space near the identity
+(``--spread`` sets how near; the bases rotated with it), so it keeps the bank's structure, scores like a
+similar but different object, and is a plausible distractor. The queries are real: crops of LM-O test
+images of the real banks' objects (the ``posebank eval --protocol bbox`` crops), embedded by the model.
+
+For each object count the process loads the banks as ``posebank serve`` does at start-up (memory-mapped,
+``PoseEngine.add_banks`` in batches) and reports, per query on one thread: the cascade over every object
+(the first stage off) and the cascade behind the first stage, each as p50 / p90 time, and the share of
+queries whose answer is the exhaustive best template (every template scored exactly) and the share whose
+object is. Memory is the process's resident set split in anonymous memory (what the engine holds) and
+file-backed pages (the page cache of the mapped rows, which the kernel may drop), plus the graph's bytes.
+
+Usage: python benchmarks/bench_many_objects.py [--counts 10 100 1000] [--queries 100] [--banks NPZ ...]
+    [--work-dir /tmp/posebank-many] [--exhaustive-queries N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import time
+from pathlib import Path
+
+import numpy as np
+
+import model_export.evaluate as ev
+from model_export import bop
+from service.config import Settings
+from service.engine.bank import CompactBank, load_bank, save_bank
+from service.engine.crop import square_crop
+from service.engine.matching import MaskedDescriptors, PreparedBank, quantise_unit_rows, score_templates, top_matches
+from service.inference.onnx_model import FeatureModel
+from service.pipeline import PoseEngine
+from service.usecases.lifecycle import PRELOAD_BATCH
+
+DATASET = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo_bop"
+
+
+def memory_mb() -> dict[str, float]:
+    """The process's resident set: anonymous and file-backed, MB."""
+    fields = {}
+    for line in Path("/proc/self/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "RssAnon", "RssFile"):
+            fields[key] = int(value.split()[0]) / 1024
+    return fields
+
+
+def near_identity_rotation(rng: np.random.Generator, dim: int, spread: float) -> np.ndarray:
+    """A random rotation of R^dim: exp of a random skew-symmetric matrix scaled so that a unit vector moves
+    by about ``spread`` (cosine ≈ 1 - spread²/2)."""
+    skew = rng.normal(size=(dim, dim))
+    skew = (skew - skew.T) / np.sqrt(2 * dim)
+    values, vectors = np.linalg.eig(skew * spread)
+    return np.real(vectors @ np.diag(np.exp(values)) @ np.linalg.inv(vectors)).astype(np.float32)
+
+
+def synthetic_copy(source: CompactBank, rotation: np.ndarray, copy: int) -> CompactBank:
+    """``source`` with every masked row rotated by ``rotation`` (and the bases with it, so its pre-stages
+    project the same descriptors); re-quantised as a bank build would."""
+    masked = source.prepared.masked
+    rows = np.empty(masked.codes.shape, np.int8)
+    scales = np.empty(len(masked.scales), np.float32)
+    for first in range(0, len(scales), 1 << 16):
+        chunk = slice(first, first + (1 << 16))
+        rotated = (masked.codes[chunk].astype(np.float32) * masked.scales[chunk, None]) @ rotation
+        rows[chunk], scales[chunk] = quantise_unit_rows(rotated)
+    moved = MaskedDescriptors(rows, scales, masked.locations, masked.offsets, masked.grid)
+    prepared = PreparedBank(moved, rotation.T @ source.prepared.basis, source.prepared.fine_codes,
+                            source.prepared.fine_scales, source.prepared.coarse_basis, source.prepared.coarse,
+                            source.prepared.coarse_chain)
+    meta = dict(source.meta, name=f"{source.meta.get('name', 'copy')} copy {copy}")
+    return CompactBank(prepared, source.grid, source.R_m2c, source.view_index, source.inplane_deg, source.boxes,
+                       meta)
+
+
+def bank_paths(sources: list[Path], count: int, work_dir: Path, spread: tuple[float, float], model_hash: str,
+               ) -> list[Path]:
+    """The real banks and synthetic copies of them, ``count`` in all (copies written once, reused)."""
+    paths = list(sources[:count])
+    missing = [k for k in range(len(paths), count) if not (work_dir / f"copy-{k:05d}.npz").is_file()]
+    loaded: dict[int, CompactBank] = {}
+    started = time.perf_counter()
+    for k in missing:
+        source = k % len(sources)
+        if source not in loaded:
+            loaded[source] = load_bank(sources[source], model_hash)
+        rng = np.random.default_rng(k)
+        rotation = near_identity_rotation(rng, loaded[source].prepared.masked.grid[1], rng.uniform(*spread))
+        save_bank(work_dir / f"copy-{k:05d}.npz", synthetic_copy(loaded[source], rotation, k))
+    if missing:
+        print(f"wrote {len(missing)} synthetic banks to {work_dir} in {time.perf_counter() - started:.0f} s")
+    return paths + [work_dir / f"copy-{k:05d}.npz" for k in range(len(paths), count)]
+
+
+def real_queries(model: FeatureModel, settings: Settings, obj_ids: list[int], limit: int):
+    """LM-O test crops of these objects (the bbox protocol's), embedded: (Q, H, W, D), and their object ids."""
+    instances = ev.select_evenly(bop.load_instances(DATASET, obj_ids, 0.5), limit)
+    crops = [square_crop(bop.read_rgb(i.rgb_path), i.bbox_obj, model.input_size, settings.crop_margin)[0]
+             for i in instances]
+    return model.embed(np.stack(crops)), [str(i.obj_id) for i in instances]
+
+
+def timed_matches(engine: PoseEngine, queries: np.ndarray, routed: bool) -> tuple[list[int], np.ndarray]:
+    """Best index row per query and the seconds each took (route + cascade, as ``PoseEngine`` does)."""
+    s, index = engine.settings, engine.index
+    rows, seconds = [], []
+    for query in queries:
+        started = time.perf_counter()
+        object_ids = engine.router.route(query, index) if routed else None
+        scored = score_templates(query, index, object_ids, s.match_threshold, s.shortlist, s.exact_per_object,
+                                 s.exact_objects)
+        best = top_matches(index, scored, 1)[0]
+        seconds.append(time.perf_counter() - started)
+        rows.append(best.row)
+    return rows, np.asarray(seconds)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--counts", type=int, nargs="+", default=[10, 100, 1000])
+    parser.add_argument("--queries", type=int, default=100)
+    parser.add_argument("--exhaustive-queries", type=int, default=None,
+                        help="queries scored exhaustively for recall (default all; fewer at 1,000 objects)")
+    parser.add_argument("--banks", type=Path, nargs="+", help="real default-set banks (format 1 or 2)")
+    parser.add_argument("--obj-ids", type=int, nargs="+", default=[1, 5, 6, 8], help="the real banks' LM-O ids")
+    parser.add_argument("--work-dir", type=Path, default=Path("/tmp/posebank-many"))
+    parser.add_argument("--spread", type=float, nargs=2, default=(0.3, 0.9))
+    args = parser.parse_args()
+    settings = Settings()
+    model = FeatureModel.load(settings.model)
+    sources = args.banks or sorted(Path("cache/banks").glob(f"{model.hash[:16]}/obj_*.npz"))
+    args.work_dir.mkdir(parents=True, exist_ok=True)
+    queries, truth = real_queries(model, settings, args.obj_ids, args.queries)
+    print(f"model {model.name}; {len(queries)} LM-O queries of objects {args.obj_ids}; real banks: "
+          + ", ".join(p.name for p in sources))
+    print(f"settings: route_objects {settings.route_objects}, route_candidates {settings.route_candidates}, "
+          f"shortlist {settings.shortlist}, exact_per_object {settings.exact_per_object}, exact_objects "
+          f"{settings.exact_objects}, bank_mmap {settings.bank_mmap}; one thread per query")
+    print("| objects | templates | start-up s | RSS anon MB | RSS file MB | anon per object MB | bank file MB "
+          "(mean) | graph MB | cascade p50 / p90 ms | best found | routed p50 / p90 ms | best found | "
+          "object found |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for count in args.counts:
+        paths = bank_paths(sources, count, args.work_dir, tuple(args.spread), model.hash)
+        gc.collect()
+        engine = PoseEngine(model, settings)
+        before = memory_mb()
+        started = time.perf_counter()
+        pending = []
+        for k, path in enumerate(paths):
+            pending.append((f"{k:05d}", path.stem, load_bank(path, model.hash, mmap=settings.bank_mmap)))
+            if len(pending) == PRELOAD_BATCH:
+                engine.add_banks(pending)
+                pending = []
+        if pending:
+            engine.add_banks(pending)
+        del pending
+        gc.collect()
+        startup_s = time.perf_counter() - started
+        loaded = memory_mb()
+        index = engine.index
+        graph_mb = engine.router._index.memory_usage / 1e6 if engine.router.fitted else 0.0
+        exhaustive_n = min(args.exhaustive_queries or len(queries), len(queries))
+        every_row = np.arange(len(index))
+        best = [int(np.argmax(index.exact_scores(q.reshape(-1, q.shape[-1]), every_row, settings.match_threshold)))
+                for q in queries[:exhaustive_n]]
+        cascade_rows, cascade_s = timed_matches(engine, queries, routed=False)
+        routed_rows, routed_s = timed_matches(engine, queries, routed=True)
+        after = memory_mb()
+        owner = index.template_object
+
+        def found(rows: list[int]) -> str:
+            return f"{np.mean(np.asarray(rows[:exhaustive_n]) == best) * 100:.1f} %"
+
+        object_found = np.mean([owner[r] == owner[b] for r, b in zip(routed_rows, best)]) * 100
+        file_mb = np.mean([p.stat().st_size for p in paths]) / 1e6
+        print(f"| {count} | {len(index)} | {startup_s:.1f} | {after['RssAnon']:.0f} | {after['RssFile']:.0f} | "
+              f"{(loaded['RssAnon'] - before['RssAnon']) / count:.2f} | {file_mb:.1f} | {graph_mb:.0f} | "
+              f"{np.percentile(cascade_s, 50) * 1e3:.1f} / {np.percentile(cascade_s, 90) * 1e3:.1f} | "
+              f"{found(cascade_rows)} | {np.percentile(routed_s, 50) * 1e3:.1f} / "
+              f"{np.percentile(routed_s, 90) * 1e3:.1f} | {found(routed_rows)} | {object_found:.1f} % |", flush=True)
+        if exhaustive_n < len(queries):
+            print(f"  (recall over the first {exhaustive_n} queries: exhaustive scoring of {len(index)} templates "
+                  f"per query)")
+        real_id = {str(obj_id): f"{k:05d}" for k, obj_id in enumerate(args.obj_ids)}
+        right = [index.objects[owner[r]].object_id == real_id[t] for r, t in zip(routed_rows, truth)]
+        print(f"  class accuracy of the routed answers: {np.mean(right) * 100:.1f} % (a synthetic copy of the right "
+              f"object counts as wrong)", flush=True)
+        del engine, index
+        gc.collect()
+
+
+if __name__ == "__main__":
+    main()
