@@ -3,9 +3,9 @@
 
 The objects are the real LM-O banks given (``--banks``: the four eval-cached ones of the default set) and
 synthetic copies of them, written as format-2 bank files under ``--work-dir`` (reused across runs): copy k of
-a bank has every descriptor rotated by its own random rotation of the descriptor space near the identity
-(``--spread`` sets how near; the bases rotated with it), so it keeps the bank's structure, scores like a
-similar but different object, and is a plausible distractor. The queries are real: crops of LM-O test
+a bank has every descriptor moved by its own rotation of the descriptor space, a signed permutation of a
+random share (``--spread``) of the axes (the basis moved with it), so it keeps the bank's structure, scores
+like a similar but different object, and is a plausible distractor. The queries are real: crops of LM-O test
 images of the real banks' objects (the ``posebank eval --protocol bbox`` crops), embedded by the model.
 
 For each object count the process loads the banks as ``posebank serve`` does at start-up (memory-mapped,
@@ -16,7 +16,7 @@ object is. Memory is the process's resident set split in anonymous memory (what 
 file-backed pages (the page cache of the mapped rows, which the kernel may drop), plus the graph's bytes.
 
 Usage: python benchmarks/bench_many_objects.py [--counts 10 100 1000] [--queries 100] [--banks NPZ ...]
-    [--work-dir /tmp/posebank-many] [--exhaustive-queries N]
+    [--work-dir /tmp/posebank-many-objects] [--exhaustive-queries N]
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from model_export import bop
 from service.config import Settings
 from service.engine.bank import CompactBank, load_bank, save_bank
 from service.engine.crop import square_crop
-from service.engine.matching import MaskedDescriptors, PreparedBank, quantise_unit_rows, score_templates, top_matches
+from service.engine.matching import MaskedDescriptors, PreparedBank, score_templates, top_matches
 from service.inference.onnx_model import FeatureModel
 from service.pipeline import PoseEngine
 from service.usecases.lifecycle import PRELOAD_BATCH
@@ -51,29 +51,28 @@ def memory_mb() -> dict[str, float]:
     return fields
 
 
-def near_identity_rotation(rng: np.random.Generator, dim: int, spread: float) -> np.ndarray:
-    """A random rotation of R^dim: exp of a random skew-symmetric matrix scaled so that a unit vector moves
-    by about ``spread`` (cosine ≈ 1 - spread²/2)."""
-    skew = rng.normal(size=(dim, dim))
-    skew = (skew - skew.T) / np.sqrt(2 * dim)
-    values, vectors = np.linalg.eig(skew * spread)
-    return np.real(vectors @ np.diag(np.exp(values)) @ np.linalg.inv(vectors)).astype(np.float32)
+def signed_permutation(rng: np.random.Generator, dim: int, moved: float) -> tuple[np.ndarray, np.ndarray]:
+    """A rotation of R^dim that is a signed permutation: ``round(moved · dim / 2)`` random pairs of axes
+    swapped, one axis of each pair negated (so that a swap does not leave symmetric values alike).
+    Returns (order, signs): x ↦ x[order] · signs."""
+    order = np.arange(dim)
+    signs = np.ones(dim, np.int8)
+    axes = rng.permutation(dim)[:2 * max(1, round(moved * dim / 2))].reshape(-1, 2)
+    order[axes[:, 0]], order[axes[:, 1]] = axes[:, 1], axes[:, 0]
+    signs[axes[:, 0]] = -1
+    return order, signs
 
 
-def synthetic_copy(source: CompactBank, rotation: np.ndarray, copy: int) -> CompactBank:
-    """``source`` with every masked row rotated by ``rotation`` (and the bases with it, so its pre-stages
-    project the same descriptors); re-quantised as a bank build would."""
+def synthetic_copy(source: CompactBank, order: np.ndarray, signs: np.ndarray, copy: int) -> CompactBank:
+    """``source`` with every masked row rotated by the signed permutation (``order``, ``signs``) and the
+    basis with it, so its pre-stages project the same descriptors. A signed permutation keeps int8 codes
+    exact, so a copy costs no re-quantisation (which is why it is one, not a general rotation)."""
     masked = source.prepared.masked
-    rows = np.empty(masked.codes.shape, np.int8)
-    scales = np.empty(len(masked.scales), np.float32)
-    for first in range(0, len(scales), 1 << 16):
-        chunk = slice(first, first + (1 << 16))
-        rotated = (masked.codes[chunk].astype(np.float32) * masked.scales[chunk, None]) @ rotation
-        rows[chunk], scales[chunk] = quantise_unit_rows(rotated)
-    moved = MaskedDescriptors(rows, scales, masked.locations, masked.offsets, masked.grid)
-    prepared = PreparedBank(moved, rotation.T @ source.prepared.basis, source.prepared.fine_codes,
-                            source.prepared.fine_scales, source.prepared.coarse_basis, source.prepared.coarse,
-                            source.prepared.coarse_chain)
+    moved = MaskedDescriptors(np.ascontiguousarray(masked.codes[:, order] * signs), masked.scales, masked.locations,
+                              masked.offsets, masked.grid)
+    basis = source.prepared.basis[order] * signs[:, None]  # (x[order]·signs) @ basis' = x @ basis
+    prepared = PreparedBank(moved, basis, source.prepared.fine_codes, source.prepared.fine_scales,
+                            source.prepared.coarse_basis, source.prepared.coarse, source.prepared.coarse_chain)
     meta = dict(source.meta, name=f"{source.meta.get('name', 'copy')} copy {copy}")
     return CompactBank(prepared, source.grid, source.R_m2c, source.view_index, source.inplane_deg, source.boxes,
                        meta)
@@ -84,6 +83,7 @@ def bank_paths(sources: list[Path], count: int, work_dir: Path, spread: tuple[fl
     """The real banks and synthetic copies of them, ``count`` in all (copies written once, reused)."""
     paths = list(sources[:count])
     missing = [k for k in range(len(paths), count) if not (work_dir / f"copy-{k:05d}.npz").is_file()]
+    cosines = []
     loaded: dict[int, CompactBank] = {}
     started = time.perf_counter()
     for k in missing:
@@ -91,10 +91,17 @@ def bank_paths(sources: list[Path], count: int, work_dir: Path, spread: tuple[fl
         if source not in loaded:
             loaded[source] = load_bank(sources[source], model_hash)
         rng = np.random.default_rng(k)
-        rotation = near_identity_rotation(rng, loaded[source].prepared.masked.grid[1], rng.uniform(*spread))
-        save_bank(work_dir / f"copy-{k:05d}.npz", synthetic_copy(loaded[source], rotation, k))
+        order, signs = signed_permutation(rng, loaded[source].prepared.masked.grid[1], rng.uniform(*spread))
+        copy = synthetic_copy(loaded[source], order, signs, k)
+        save_bank(work_dir / f"copy-{k:05d}.npz", copy)
+        sample = slice(0, 2_000)  # how far a copy's descriptors moved: cosine to the source's, per row
+        a, b = (m.codes[sample].astype(np.float32) * m.scales[sample, None]
+                for m in (loaded[source].prepared.masked, copy.prepared.masked))
+        cosines.append(float(np.mean(np.sum(a * b, axis=1))))
     if missing:
-        print(f"wrote {len(missing)} synthetic banks to {work_dir} in {time.perf_counter() - started:.0f} s")
+        print(f"wrote {len(missing)} synthetic banks to {work_dir} in {time.perf_counter() - started:.0f} s; "
+              f"cosine of a copy's descriptor to its source's: mean {np.mean(cosines):.2f} "
+              f"(copies {np.min(cosines):.2f}-{np.max(cosines):.2f})")
     return paths + [work_dir / f"copy-{k:05d}.npz" for k in range(len(paths), count)]
 
 
@@ -129,8 +136,9 @@ def main() -> None:
                         help="queries scored exhaustively for recall (default all; fewer at 1,000 objects)")
     parser.add_argument("--banks", type=Path, nargs="+", help="real default-set banks (format 1 or 2)")
     parser.add_argument("--obj-ids", type=int, nargs="+", default=[1, 5, 6, 8], help="the real banks' LM-O ids")
-    parser.add_argument("--work-dir", type=Path, default=Path("/tmp/posebank-many"))
-    parser.add_argument("--spread", type=float, nargs=2, default=(0.3, 0.9))
+    parser.add_argument("--work-dir", type=Path, default=Path("/tmp/posebank-many-objects"))
+    parser.add_argument("--spread", type=float, nargs=2, default=(0.1, 0.5),
+                        help="range of the share of descriptor axes a copy moves (drawn per copy)")
     args = parser.parse_args()
     settings = Settings()
     model = FeatureModel.load(settings.model)

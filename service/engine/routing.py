@@ -115,7 +115,7 @@ class ObjectRouter:
                 self._next_serial += 1
                 keys = (np.uint64(serial) << np.uint64(_TEMPLATE_BITS)) + np.arange(len(masked), dtype=np.uint64)
                 assert self._index is not None
-                self._index.add(keys, self.template_vectors(masked), threads=1)
+                self._index.add(keys, self.template_vectors(masked), threads=0)  # 0: every core (start-up)
                 self._serials[object_id], self._object_of_serial[serial] = serial, object_id
                 self._counts[object_id] = len(masked)
 
