@@ -20,14 +20,16 @@ descriptors projected on the object's first 32 principal directions, summed over
 2. *fine*: the full pooled score for those, from pooled vectors stored as int8 with one scale per row;
    keeps ``exact_per_object`` per object;
 3. the exact paper score on what is left (with more than ``exact_objects`` objects, only on the objects
-   whose best few fine candidates score highest exactly), from each template's float16 descriptors at its
-   mask's locations only (``MaskedDescriptors``); the best template overall gives the class.
+   whose best few fine candidates score highest exactly), from each template's descriptors at its mask's
+   locations only, as int8 unit rows with one scale each (``MaskedDescriptors``: what a bank file stores, so
+   they may be a memory map of it); the best template overall gives the class.
 
 The fine and exact stages read rows scattered over the index, so they run as compiled loops
 (``service/engine/kernels.py``) that read each row where it lies instead of gathering copies.
 
 The pre-stages are the un-thresholded score with descriptors averaged per cell, so with one location per
-cell and full dimension they equal it exactly (tested). An object's directions come from its own templates,
+cell and full dimension they equal it exactly (tested). Which objects' cascades run at all is the caller's
+choice (``object_ids``): with many objects served, ``routing.py`` picks them. An object's directions come from its own templates,
 so each object's stages need nothing from any other object. ``shortlist=0`` scores every template exactly.
 """
 

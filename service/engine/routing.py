@@ -25,7 +25,7 @@ import numpy as np
 from service.engine.matching import BankIndex, MaskedDescriptors, cell_means, principal_directions, top_directions
 
 CELLS = 7
-DESCRIPTOR_DIM = 16
+DESCRIPTOR_DIM = 32
 VECTOR_DIM = 64
 FIT_OBJECTS = 64  # objects whose templates the global bases are fitted on, at most
 FIT_TEMPLATES = 256  # templates per object in that fit
@@ -42,7 +42,7 @@ class ObjectRouter:
     """
 
     def __init__(self, objects: int, candidates: int, grid: tuple[int, int], connectivity: int = 16,
-                 expansion_add: int = 64, expansion_search: int = 128):
+                 expansion_add: int = 64, expansion_search: int = 256):
         self.objects = objects
         self.candidates = max(candidates, objects)
         self.grid = grid
