@@ -13,6 +13,8 @@ means projected the same way, so their inner product approximates the un-thresho
 are fitted once, on a fixed-seed sample of the objects served when the stage first switches on (it is on
 only with more than 4 × ``objects`` objects served), and kept: objects added later are projected on them.
 A query's objects are those of its ``candidates`` nearest templates (by inner product), ranked by their best.
+The graph is searched with a wide expansion (1,024 candidates kept while searching): inner product is not a
+metric, and a narrow search missed the query's object noticeably more often (docs/results.md).
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ class ObjectRouter:
     """
 
     def __init__(self, objects: int, candidates: int, grid: tuple[int, int], connectivity: int = 16,
-                 expansion_add: int = 64, expansion_search: int = 256):
+                 expansion_add: int = 64, expansion_search: int = 1024):
         self.objects = objects
         self.candidates = max(candidates, objects)
         self.grid = grid
