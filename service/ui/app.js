@@ -462,7 +462,10 @@ function renderObjects(objects) {
       element("td", notes), actions);
     rows.append(row);
   }
-  if (!objects.length && !$("view-objects").hidden) say("objects-message", "no objects yet: register a mesh");
+  // The hint never replaces a message the user has not seen yet (e.g. "deleted ape" of the last object).
+  if (!objects.length && !$("view-objects").hidden && !$("objects-message").textContent) {
+    say("objects-message", "no objects yet: register a mesh");
+  }
 }
 
 // Ready objects as checkboxes of the pose view's subset field.

@@ -137,6 +137,8 @@ def test_register_a_mesh_watch_it_build_see_its_templates_and_delete_it(page, se
     row.locator("button", has_text="Delete").click()
     page.wait_for_function("() => document.querySelector('#objects-message').textContent === 'deleted ape'")
     page.wait_for_function("() => document.querySelectorAll('#objects-table tbody tr').length === 0")
+    # The empty table's hint must not replace the message of the delete that emptied it.
+    assert page.text_content("#objects-message") == "deleted ape"
     objects = httpx.get(f"{server}/objects", headers=AUTH).json()["objects"]
     assert "ape" not in [o["name"] for o in objects]
 
