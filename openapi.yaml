@@ -81,7 +81,7 @@ paths:
                     type: string
                     maxLength: 16384
                   type: array
-                  maxItems: 60
+                  maxItems: 59
                   description: 'restrict to these objects; comma list or repeated field (empty: all objects)'
                 top_k:
                   type: integer
@@ -96,6 +96,16 @@ paths:
                     below it the answer fields are null and the candidates are still listed. Default:
                     the server''s min_confidence setting. A model without a confidence calibration refuses
                     a value above 0 (422 invalid_input)'
+                box_search:
+                  type: string
+                  enum:
+                  - 'true'
+                  - 'false'
+                  description: 'true (default): when the first answer is unsure, also crop from the box
+                    scaled by the server''s search_scales and keep the best-scoring answer (more accurate
+                    with a detector''s boxes, up to three times the time); false: the box as given only
+                    (exact boxes, tight latency). Also accepted: 1/0, yes/no, on/off'
+                  default: 'true'
               additionalProperties: false
               type: object
               required:
@@ -191,6 +201,14 @@ paths:
                     below it the answer fields are null and the candidates are still listed. Default:
                     the server''s min_confidence setting. A model without a confidence calibration refuses
                     a value above 0 (422 invalid_input)'
+                box_search:
+                  type: boolean
+                  title: Box Search
+                  description: 'true (default): when the first answer is unsure, also crop from the box
+                    scaled by the server''s search_scales and keep the best-scoring answer (more accurate
+                    with a detector''s boxes, up to three times the time); false: the box as given only
+                    (exact boxes, tight latency)'
+                  default: true
               additionalProperties: false
               type: object
               required:
@@ -1021,6 +1039,11 @@ components:
           title: Min Confidence
           description: 'the threshold applied: the request''s, else the server''s default (0 when the
             model has no calibration)'
+        boxes_tried:
+          type: integer
+          title: Boxes Tried
+          description: 'crops the box search matched: 1 is the box as given only (the first answer was
+            confident enough, or box_search was false)'
         candidates:
           items:
             $ref: '#/components/schemas/PoseCandidate'
@@ -1044,6 +1067,7 @@ components:
       - translation_mm
       - template_index
       - min_confidence
+      - boxes_tried
       - candidates
       - model
       - timing_ms

@@ -345,7 +345,7 @@ class PoseEngine:
 
     # ---------------------------------------------------------------- query
     def estimate(self, image: np.ndarray, bbox=None, K=None, mask=None, object_ids: list[str] | None = None,
-                 top_k: int = 1) -> PoseEstimate:
+                 top_k: int = 1, box_search: bool = True) -> PoseEstimate:
         """Pose of the object in ``image``.
 
         Args:
@@ -355,6 +355,8 @@ class PoseEngine:
             mask: optional (H, W) bool object mask; background pixels are blacked out like templates.
             object_ids: restrict the search to these objects.
             top_k: number of candidates returned.
+            box_search: try the further boxes of ``search_scales`` while unsure; False: the first one only
+                (the box as given), for boxes known to be exact or a tighter latency budget.
         """
         timer = StageTimer()
         with timer("crop"):
@@ -369,7 +371,8 @@ class PoseEngine:
             K = None if K is None else check_intrinsics(K)
         index = self._index
         answer, tried = None, 0
-        for scale in self.settings.search_scales:
+        scales = self.settings.search_scales if box_search else self.settings.search_scales[:1]
+        for scale in scales:
             if answer is not None and not self._worth_searching(answer):
                 break
             hypothesis = self._answer(image, scaled_box(box, scale), box, K, index, top_k, object_ids, timer)

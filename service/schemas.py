@@ -73,6 +73,8 @@ class PoseResponse(BaseModel):
     template_index: int | None = Field(description=_TEMPLATE_DESCRIPTION + _NO_MATCH)
     min_confidence: float = Field(description="the threshold applied: the request's, else the server's default "
                                               "(0 when the model has no calibration)")
+    boxes_tried: int = Field(description="crops the box search matched: 1 is the box as given only (the first "
+                                         "answer was confident enough, or box_search was false)")
     candidates: list[PoseCandidate] = Field(description="top-k, best score first; candidates[0] is the answer "
                                                         "unless it is below min_confidence")
     model: ModelInfo
@@ -128,6 +130,7 @@ class PoseJsonRequest(BaseModel):
     object_ids: list[str] | str | None = Field(None, description="restrict to these objects (empty: all objects)")
     top_k: int = Field(1, ge=1, le=inputs.MAX_TOP_K)
     min_confidence: float | None = Field(None, ge=0, le=1, description=inputs.MIN_CONFIDENCE_DESCRIPTION)
+    box_search: bool = Field(True, description=inputs.BOX_SEARCH_DESCRIPTION)
 
 
 class MeshInfo(BaseModel):

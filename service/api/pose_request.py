@@ -82,7 +82,8 @@ async def read_pose_request(request: Request, settings: Settings) -> PoseRequest
             return PoseRequest(image_bytes=image_bytes, bbox=_single(form, "bbox"), K=_single(form, "K"),
                                mask_bytes=mask_bytes, object_ids=inputs.parse_object_ids(form.getlist("object_ids")),
                                top_k=inputs.parse_top_k(_single(form, "top_k")),
-                               min_confidence=inputs.parse_min_confidence(_single(form, "min_confidence")))
+                               min_confidence=inputs.parse_min_confidence(_single(form, "min_confidence")),
+                               box_search=inputs.parse_box_search(_single(form, "box_search")))
         finally:
             await form.close()
     if content_type == "application/json" or content_type.endswith("+json"):
@@ -103,7 +104,7 @@ async def read_pose_request(request: Request, settings: Settings) -> PoseRequest
             mask_bytes=None if body.mask_base64 is None else _b64(body.mask_base64, "mask_base64", settings,
                                                                   InvalidMask),
             object_ids=inputs.parse_object_ids(body.object_ids), top_k=body.top_k,
-            min_confidence=body.min_confidence)
+            min_confidence=body.min_confidence, box_search=body.box_search)
     raise UnsupportedMediaType(
         f"Content-Type must be multipart/form-data or application/json, got {content_type or '(none)'!r}")
 
@@ -120,10 +121,10 @@ def validation_message(errors: Sequence[Any]) -> str:
 
 
 # The form parser's limits (read_pose_request): 2 files, 64 other fields, 64 KiB a text field; a body over
-# them is malformed (400). The schema keeps inside them: one bbox, K, top_k and min_confidence leave 60 object_ids fields,
-# and 16,384 characters are at most 64 KiB in UTF-8.
+# them is malformed (400). The schema keeps inside them: one bbox, K, top_k, min_confidence and box_search leave 59
+# object_ids fields, and 16,384 characters are at most 64 KiB in UTF-8.
 FORM_MAX_FILES, FORM_MAX_FIELDS, FORM_MAX_PART_BYTES = 2, 64, 64 * 1024
-FORM_FIELDS = ("image", "mask", "bbox", "K", "object_ids", "top_k", "min_confidence")
+FORM_FIELDS = ("image", "mask", "bbox", "K", "object_ids", "top_k", "min_confidence", "box_search")
 _TEXT_FIELD_MAX_CHARS = FORM_MAX_PART_BYTES // 4
 
 _MULTIPART_SCHEMA = {
@@ -143,12 +144,14 @@ _MULTIPART_SCHEMA = {
                              "list); a pinhole matrix: fx, fy > 0, K[1][0] = 0, last row 0,0,1 (else 422 "
                              "invalid_intrinsics)",
               "example": "572.4,0,325.3,0,573.6,242.0,0,0,1"},
-        "object_ids": {"type": "array", "maxItems": FORM_MAX_FIELDS - 4,
+        "object_ids": {"type": "array", "maxItems": FORM_MAX_FIELDS - 5,
                        "items": {"type": "string", "maxLength": _TEXT_FIELD_MAX_CHARS},
                        "description": "restrict to these objects; comma list or repeated field (empty: all objects)"},
         "top_k": {"type": "integer", "minimum": 1, "maximum": inputs.MAX_TOP_K, "default": 1},
         "min_confidence": {"type": "number", "minimum": 0, "maximum": 1,
                            "description": inputs.MIN_CONFIDENCE_DESCRIPTION},
+        "box_search": {"type": "string", "enum": ["true", "false"], "default": "true",
+                       "description": inputs.BOX_SEARCH_DESCRIPTION + ". Also accepted: 1/0, yes/no, on/off"},
     },
     # Any other field is refused (422 invalid_input).
     "additionalProperties": False,

@@ -201,6 +201,24 @@ MIN_CONFIDENCE_DESCRIPTION = ("answer only when the best candidate's confidence 
                               "above 0 (422 invalid_input)")
 
 
+BOX_SEARCH_DESCRIPTION = ("true (default): when the first answer is unsure, also crop from the box scaled by the "
+                          "server's search_scales and keep the best-scoring answer (more accurate with a detector's "
+                          "boxes, up to three times the time); false: the box as given only (exact boxes, tight "
+                          "latency)")
+
+
+def parse_box_search(value: object) -> bool:
+    """The form's text: true/false (also 1/0, yes/no, on/off, any case); absent means true."""
+    if value is None or value == "":
+        return True
+    text = str(value).strip().lower() if isinstance(value, str) else None
+    if text in ("true", "1", "yes", "on"):
+        return True
+    if text in ("false", "0", "no", "off"):
+        return False
+    raise InvalidInput(f"box_search must be true or false, got {value!r}")
+
+
 def parse_min_confidence(value: object) -> float | None:
     """The form's text (or JSON's number) as a probability in [0, 1]; None when absent."""
     if value is None or value == "":

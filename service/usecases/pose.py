@@ -36,6 +36,7 @@ class PoseRequest:
     object_ids: list[str] | None
     top_k: int
     min_confidence: float | None = None  # None: the server's setting
+    box_search: bool = True  # False: the box as given only (PoseEngine.estimate)
 
 
 class PoseAdmission:
@@ -139,7 +140,7 @@ class PoseService:
                                       max_pixels=self.settings.max_image_pixels)
         timing["decode"] = round((time.perf_counter() - t0) * 1000, 3)
         estimate = self.engine.estimate(image, bbox=box, K=K, mask=mask, object_ids=request.object_ids,
-                                        top_k=request.top_k)
+                                        top_k=request.top_k, box_search=request.box_search)
         timing.update({k: float(v) for k, v in estimate.timing_ms.items()})
         timing["total"] = round((time.perf_counter() - t0) * 1000, 3)
         for stage, ms in timing.items():
@@ -150,8 +151,8 @@ class PoseService:
         best = candidates[0]
         accepted = threshold <= 0 or (best.confidence is not None and best.confidence >= threshold)
         answer = dict(best) if accepted else dict.fromkeys(PoseCandidate.model_fields)
-        return PoseResponse(**answer, min_confidence=threshold, candidates=candidates,
-                            model=ModelInfo(**self.engine.model_info), timing_ms=timing)
+        return PoseResponse(**answer, min_confidence=threshold, boxes_tried=estimate.boxes_tried,
+                            candidates=candidates, model=ModelInfo(**self.engine.model_info), timing_ms=timing)
 
 
 def _candidate(candidate) -> PoseCandidate:

@@ -320,6 +320,9 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
         assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.50
         assert tried == [1.0, 1.2, 0.85]
         tried.clear()
+        assert engine.estimate(image, bbox=[10, 10, 50, 50], box_search=False).best.score == 0.30
+        assert tried == [1.0]  # the request turned the search off
+        tried.clear()
         answers[1.0] = (0.30, None)
         engine.settings = default.model_copy(update={"search_scales": [1.0, 0.85], "search_below_confidence": 0.0})
         assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.40  # no confidence: search on
