@@ -201,6 +201,7 @@ async function estimate() {
   const ids = $("object-ids").value.trim();
   if (ids) form.append("object_ids", ids);
   form.append("top_k", $("top-k").value || "1");
+  if (!$("box-search").checked) form.append("box_search", "false");
   $("pose-submit").disabled = true;
   say("pose-message", "estimating…");
   const started = performance.now();
@@ -240,6 +241,7 @@ function showAnswer(result, roundTrip) {
   }
   add("translation (mm)", result.translation_mm ? result.translation_mm.map((t) => t.toFixed(1)).join(", ") : "– (needs K)");
   add("template", result.template_index ?? "–");
+  if (result.boxes_tried) add("boxes tried", result.boxes_tried);
   if (result.model) add("model", `${result.model.name} ${result.model.hash.slice(0, 12)}`);
 
   const rows = $("candidates").tBodies[0];

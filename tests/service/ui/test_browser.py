@@ -237,6 +237,11 @@ def test_pose_an_lmo_frame_with_a_dragged_box_draws_the_outline_on_the_object(pa
     page.wait_for_function("() => document.querySelector('#pose-message').textContent.startsWith('no match')")
     assert "below min_confidence 0.500" in page.text_content("#pose-message")
     assert page.text_content("#overlay-note") == "no match: nothing to draw"
+    assert "boxes tried3" in page.text_content("#answer")  # unsure at every box: the search tried them all
+    page.uncheck("#box-search")  # the box as given only
+    page.click("#pose-submit")
+    page.wait_for_function("() => document.querySelector('#answer').textContent.includes('boxes tried1')")
+    page.check("#box-search")
 
     # K is remembered for the tab's session; the token is not written to localStorage
     page.reload()
