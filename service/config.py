@@ -6,7 +6,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -24,7 +24,8 @@ class Settings(BaseSettings):
     log_level: str = "INFO"
     # Several replicas (docs/scaling.md): a postgresql://... URL puts the objects, the build queue and change
     # notices in PostgreSQL, and ``data_dir`` must then be one folder every replica shares (it holds the meshes
-    # and banks). Unset: SQLite in ``data_dir`` and an in-process queue, one box.
+    # and banks), unless ``bank_store_url`` names an S3 bank store. Unset: SQLite in ``data_dir`` and an
+    # in-process queue, one box.
     database_url: SecretStr | None = None
     # Connections each replica keeps to the database at most (plus one for change notices); the database's
     # max_connections must cover replicas x (database_pool_size + 1).
@@ -35,6 +36,13 @@ class Settings(BaseSettings):
     build_lease_s: float = Field(30.0, ge=1.0, le=3600.0)
     build_max_attempts: int = Field(2, ge=1, le=10)
     sync_interval_s: float = Field(30.0, ge=0.5, le=3600.0)
+    # Replicas without a shared folder (docs/scaling.md): an s3://bucket/prefix URL keeps every object's mesh,
+    # previews and bank in S3-compatible object storage (boto3: the ``s3`` extra), and ``data_dir`` is then each
+    # replica's own cache. Needs a database_url. Credentials come from boto3's standard chain
+    # (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, a profile, an instance or pod role). Unset or empty: the folder.
+    bank_store_url: str | None = None
+    # The S3 API's address for MinIO, Ceph or another S3-compatible store (http(s)://host:port); unset = AWS.
+    s3_endpoint_url: str | None = None
 
     # --- auth
     admin_token: SecretStr | None = None
@@ -123,6 +131,40 @@ class Settings(BaseSettings):
     # own arena and the RSS creeps up under repeated load (benchmarks/load_test.py --soak measures it;
     # docs/experiments.md has the numbers that chose 2).
     malloc_arena_max: int = Field(2, ge=0)
+
+    @field_validator("bank_store_url", "s3_endpoint_url", mode="before")
+    @classmethod
+    def _empty_is_unset(cls, value: object) -> object:
+        # A manifest lists an optional setting with an empty value; that means "not set", as unset does.
+        return None if isinstance(value, str) and not value.strip() else value
+
+    @field_validator("bank_store_url")
+    @classmethod
+    def _bank_store_url_parses(cls, value: str | None) -> str | None:
+        from service.store.blobs import parse_store_url
+
+        if value is not None:
+            parse_store_url(value)
+        return value
+
+    @field_validator("s3_endpoint_url")
+    @classmethod
+    def _endpoint_is_http(cls, value: str | None) -> str | None:
+        if value is not None and not value.startswith(("http://", "https://")):
+            raise ValueError(f"s3_endpoint_url must be an http:// or https:// URL, got {value!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _bank_store_needs_replicas(self) -> Settings:
+        # One box keeps everything in data_dir; a remote bank store only makes sense for replicas, which share
+        # the objects' metadata through the database.
+        if self.bank_store_url is not None and self.database_url is None:
+            raise ValueError("POSEBANK_BANK_STORE_URL (an S3 bank store) is for replicas and needs "
+                             "POSEBANK_DATABASE_URL (PostgreSQL); one box keeps its banks in POSEBANK_DATA_DIR")
+        if self.s3_endpoint_url is not None and self.bank_store_url is None:
+            raise ValueError("POSEBANK_S3_ENDPOINT_URL is set but POSEBANK_BANK_STORE_URL is not: set the "
+                             "s3://bucket/prefix the banks go to, or unset the endpoint")
+        return self
 
     @field_validator("views")
     @classmethod

@@ -130,6 +130,13 @@ class StoreUnavailable(PosebankError):
     http_status = 503
 
 
+class BankStoreUnavailable(StoreUnavailable):
+    """Replicas with an S3 bank store: the store cannot be reached or refuses a request (``/pose`` of served
+    objects goes on: their banks are in the local cache)."""
+
+    code = "bank_store_unavailable"
+
+
 class RenderError(PosebankError):
     code = "render_error"
     http_status = 500

@@ -52,6 +52,8 @@ CommitFn = Callable[[BuildJob, Any], int]
 
 
 class JobRunner:
+    claims_again_after_outages = False  # one box: nothing else would ever pick a job up again
+
     def __init__(self, *, repository: Repository, layout: DataLayout, build: BuildFn, commit: CommitFn,
                  queue_size: int, on_change: Callable[[], None] | None = None, nice: int = 0):
         self.repository = repository
@@ -172,6 +174,12 @@ class JobRunner:
         except JobCancelled:
             log.info("object %s: build abandoned (deleted, shutting down or taken over)", job.object_id)
         except Exception as exc:
+            if isinstance(exc, StoreUnavailable) and self.claims_again_after_outages:
+                # Replicas: an outage of the database or the bank store is not the mesh's fault, so the job is
+                # not failed; its lease runs out and it is claimed again (an attempt spent).
+                log.warning("object %s: build cut short, to be claimed again once its lease expires: %s",
+                            job.object_id, exc.message)
+                return
             reason = getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
             log.warning("object %s (%s) failed: %s", job.object_id, job.name, reason,
                         exc_info=not hasattr(exc, "code"))
@@ -206,6 +214,8 @@ class SharedJobRunner(JobRunner):
     abandons its build, and commits only while it holds the job's row, so a job is finished once. After a commit
     ``on_committed`` runs, which loads the new bank here; the other replicas load it on the change notice.
     """
+
+    claims_again_after_outages = True
 
     def __init__(self, *, queue, worker_id: str, on_committed: Callable[[str], None], poll_s: float = 1.0,
                  **kwargs):

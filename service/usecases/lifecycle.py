@@ -14,13 +14,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from service.config import Settings
-from service.errors import BankMismatch, ObjectNotFound
+from service.errors import BankMismatch, BankStoreUnavailable, ObjectNotFound
 from service.metrics import Metrics
 from service.schemas import ModelInfo
 from service.schemas import Readiness as ReadinessBody
 from service.store import repository as status
+from service.store.blobs import FolderStore, S3Store, open_store
 from service.store.db import Database
-from service.store.files import DataLayout
+from service.store.files import DataLayout, is_object_id
 from service.store.repository import Repository
 from service.usecases.objects import ObjectService
 from service.usecases.pose import PoseService
@@ -48,6 +49,7 @@ class Runtime:
     def __init__(self, settings: Settings):
         self.settings = settings
         self.layout = DataLayout(settings.data_dir)
+        self.bank_store: FolderStore | S3Store = FolderStore()  # start() opens the one the settings name
         self.metrics = Metrics()
         self.readiness = Readiness()
         self.db: Database | PostgresDatabase | None = None
@@ -93,7 +95,14 @@ class Runtime:
             shared_queue = SharedBuildQueue(self.db, self.repository, lease_s=self.settings.build_lease_s,
                                             max_attempts=self.settings.build_max_attempts)
             worker_id = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"  # names its leases
-            log.info("replica mode: objects and the build queue in PostgreSQL, banks in %s", self.layout.data_dir)
+            self.bank_store = open_store(self.settings, self.layout)
+            self.bank_store.check()  # an unreachable bank store fails start-up, as an unreachable database does
+            if isinstance(self.bank_store, S3Store):
+                log.info("replica mode: objects and the build queue in PostgreSQL, banks in %s (cached in %s)",
+                         self.bank_store.url, self.layout.data_dir)
+            else:
+                log.info("replica mode: objects and the build queue in PostgreSQL, banks in %s",
+                         self.layout.data_dir)
         model = FeatureModel.load(Path(self.settings.model), intra_threads=self.settings.ort_intra_threads,
                                    inter_threads=self.settings.ort_inter_threads)
         self.engine = engine = PoseEngine(model, self.settings)
@@ -102,7 +111,8 @@ class Runtime:
         self.objects = ObjectService(settings=self.settings, layout=self.layout, repository=self.repository,
                                      engine=self.engine, on_change=self.refresh_gauges, shared_queue=shared_queue,
                                      worker_id=worker_id,
-                                     on_committed=lambda _object_id: self.sync_served())
+                                     on_committed=self._serve_committed,
+                                     bank_store=self.bank_store)
         self.poses = PoseService(settings=self.settings, engine=self.engine, repository=self.repository,
                                  metrics=self.metrics,
                                  is_ready=lambda: (self.readiness.ready, self.readiness.reason))
@@ -194,6 +204,13 @@ class Runtime:
         self._listener = ChangeListener(self.db, self._on_notice, resync_s=self.settings.sync_interval_s)
         self._listener.start()
 
+    def _serve_committed(self, object_id: str) -> None:
+        """Replicas: after this replica's build of ``object_id`` committed, serve it (and whatever else is due)."""
+        try:
+            self.sync_served()
+        except BankStoreUnavailable as exc:  # another object's bank; this one's is local
+            log.warning("serving after the build of %s: %s (retried at the next sync)", object_id, exc.message)
+
     def _on_notice(self, payload: str | None) -> None:
         """A change notice (``<status>:<id>``, ``deleted:<id>``), or None for a periodic resync."""
         if payload is not None and payload.startswith(f"{status.QUEUED}:"):
@@ -201,14 +218,25 @@ class Runtime:
                 self.objects.jobs.wake()
             return
         self.sync_served()
+        if payload is not None and payload.startswith("deleted:"):
+            # Also an object this replica cached but never served (a mesh fetched for a build that failed).
+            self._drop_cached(payload.removeprefix("deleted:"))
+
+    def _drop_cached(self, object_id: str) -> None:
+        """S3 bank store: remove a deleted object's files from this replica's cache (the folder store is shared:
+        only the DELETE removes files there)."""
+        if self.bank_store.is_cache and is_object_id(object_id):
+            self.layout.remove_object(object_id)
 
     def sync_served(self) -> None:
-        """Replicas: serve exactly the objects the database marks ready, loading banks from the shared folder;
-        ready once that is done.
+        """Replicas: serve exactly the objects the database marks ready, loading banks from the shared folder
+        (S3 bank store: from the local cache, downloading those not in it); ready once that is done.
 
-        A bank is saved atomically and its object marked ready only after, so a bank named by a ready object
-        is complete. One that will not load (another model, an unreadable file) is logged and left unserved
-        here; its status is left alone, as other replicas may serve it."""
+        A bank is saved (and published) atomically and its object marked ready only after, so a bank named by a
+        ready object is complete. One that will not load (another model, an unreadable file, absent from the
+        store) is logged and left unserved here; its status is left alone, as other replicas may serve it. A
+        bank store outage stops the sync after serving what loaded, and raises ``BankStoreUnavailable``: the
+        next sync (a notice or the resync) tries the rest again."""
         from service.engine.bank import load_bank
 
         engine, repository = self.engine, self.repository
@@ -222,17 +250,25 @@ class Runtime:
                 except ObjectNotFound:  # removed meanwhile by a DELETE on this replica
                     continue
                 log.info("object %s: no longer served (deleted, or no longer ready)", object_id)
+                if self.bank_store.is_cache and repository.get_object(object_id=object_id) is None:
+                    self._drop_cached(object_id)  # deleted: its deleted notice may have been missed
             self._unservable = {k: v for k, v in self._unservable.items() if k in ready}
             unservable = 0
             pending: list = []
+            outage: BankStoreUnavailable | None = None
             for object_id in sorted(ready.keys() - served):
                 record = ready[object_id]
                 if self._unservable.get(object_id) == record.updated_at:
                     unservable += 1
                     continue
+                bank_path = self.layout.bank_path(object_id)
                 try:
-                    bank = load_bank(self.layout.bank_path(object_id), engine.model_info["hash"],
-                                     mmap=self.settings.bank_mmap)
+                    if not self.bank_store.fetch(bank_path):
+                        raise FileNotFoundError(f"{bank_path} is in neither this replica's folder nor the bank store")
+                    bank = load_bank(bank_path, engine.model_info["hash"], mmap=self.settings.bank_mmap)
+                except BankStoreUnavailable as exc:  # not the bank's fault: retried at the next sync
+                    outage = exc
+                    break
                 except Exception as exc:
                     log.error("object %s (%s): cannot serve its bank: %s", object_id, record.name, exc)
                     self._unservable[object_id] = record.updated_at
@@ -243,6 +279,9 @@ class Runtime:
                     self._serve(pending)
             self._serve(pending)
             self.readiness.loaded, self.readiness.failed = len(engine.object_ids), unservable
+            if outage is not None:
+                self.refresh_gauges()
+                raise outage
             self.readiness.ready, self.readiness.reason = True, None
         self.refresh_gauges()
 

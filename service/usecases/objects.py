@@ -4,6 +4,10 @@ list, inspect and delete, and serve its template images.
 The build side runs on ``JobRunner``'s one worker thread: ``build`` renders and embeds (``PoseEngine.build_bank``
 with the worker's own, lower-priority model session), ``commit`` writes the previews and the bank (the bank
 last: its presence means complete), serves it, then marks the object ready.
+
+Every file goes through the bank store (``service/store/blobs.py``): with the folder store that is ``data_dir``
+itself; with an S3 store a file is published (uploaded) once written and fetched (downloaded into ``data_dir``,
+this replica's cache) where it is read and not yet local.
 """
 
 from __future__ import annotations
@@ -31,11 +35,13 @@ from service.errors import (
     ObjectNotReady,
     PayloadTooLarge,
     QueueFull,
+    StoreUnavailable,
     UnsupportedMeshFormat,
 )
 from service.jobs import BuildJob, JobRunner, SharedJobRunner
 from service.store import previews
 from service.store import repository as status
+from service.store.blobs import FolderStore, S3Store
 from service.store.files import MESH_EXTENSIONS, DataLayout, is_object_id
 from service.store.repository import ObjectRecord, Repository
 
@@ -57,11 +63,13 @@ class ObjectService:
 
     def __init__(self, *, settings: Settings, layout: DataLayout, repository: Repository, engine,
                  on_change: Callable[[], None], shared_queue=None, worker_id: str | None = None,
-                 on_committed: Callable[[str], None] | None = None):
+                 on_committed: Callable[[str], None] | None = None, bank_store: FolderStore | S3Store | None = None):
         """With ``shared_queue`` (``postgres.SharedBuildQueue``) builds come from the replicas' shared queue,
-        and a committed bank is served by ``on_committed(object_id)`` (the runtime's sync) rather than here."""
+        and a committed bank is served by ``on_committed(object_id)`` (the runtime's sync) rather than here.
+        ``bank_store`` is where the object files are published and fetched (default: the folder itself)."""
         self.settings = settings
         self.layout = layout
+        self.bank_store = bank_store or FolderStore()
         self.repository = repository
         self.engine = engine
         self._on_change = on_change
@@ -127,16 +135,23 @@ class ObjectService:
         mesh = self._load(data, ext, units, name)
 
         object_id, job_id = uuid.uuid4().hex, uuid.uuid4().hex
-        atomic_write_bytes(self.layout.mesh_path(object_id, ext), data)
-        record = self.repository.create_object(object_id=object_id, job_id=job_id, name=name, mesh_ext=ext,
-                                               units=mesh.source_units, views=views, inplane_step_deg=step,
-                                               mesh_info=mesh.info(), warnings=mesh.warnings())
+        mesh_path = self.layout.mesh_path(object_id, ext)
+        atomic_write_bytes(mesh_path, data)
+        try:
+            # Published before the job is queued, so whichever replica claims it can fetch the mesh.
+            self.bank_store.publish(mesh_path)
+            record = self.repository.create_object(object_id=object_id, job_id=job_id, name=name, mesh_ext=ext,
+                                                   units=mesh.source_units, views=views, inplane_step_deg=step,
+                                                   mesh_info=mesh.info(), warnings=mesh.warnings())
+        except Exception:
+            self._discard_files(object_id)
+            raise
         try:
             self.jobs.submit(BuildJob(job_id=job_id, object_id=object_id, name=name, mesh_ext=ext, units=units,
                                       views=views, inplane_step_deg=step))
         except QueueFull:
             self.repository.delete_object(object_id=object_id)
-            self.layout.remove_object(object_id)
+            self._discard_files(object_id)
             raise
         self._on_change()
         return record
@@ -162,8 +177,19 @@ class ObjectService:
                 except ObjectNotFound:  # replicas: the change listener removed it meanwhile
                     pass
             self.repository.delete_object(object_id=object_id)
-            self.layout.remove_object(object_id)
+            self._discard_files(object_id)
         self._on_change()
+
+    def _discard_files(self, object_id: str) -> None:
+        """Remove an object's files from the bank store, then from the local folder. The object's row is gone
+        (or was never made) by now, so keys the store fails to delete are only garbage: logged with their
+        prefix, never an error for the request."""
+        try:
+            self.bank_store.remove_object(object_id)
+        except StoreUnavailable as exc:
+            log.error("object %s: its files stay in the bank store (delete them by hand): %s", object_id,
+                      exc.message)
+        self.layout.remove_object(object_id)
 
     def template_png(self, object_id: str, index: int) -> bytes:
         """PNG of template ``index``: its view's preview crop (stored at build time), rotated by the
@@ -174,8 +200,9 @@ class ObjectService:
         if not 0 <= index < record.template_count:
             raise ObjectNotFound(f"object {object_id} has templates 0..{record.template_count - 1}, not {index}")
         templates = self.engine.templates(object_id)
-        image = previews.template_png(self.layout, object_id, int(templates.view_index[index]),
-                                      float(templates.inplane_deg[index]))
+        view = int(templates.view_index[index])
+        self.bank_store.fetch(self.layout.view_preview_png(object_id, view))  # a replica that did not build it
+        image = previews.template_png(self.layout, object_id, view, float(templates.inplane_deg[index]))
         if image is None:
             raise ObjectNotFound(f"template image {index} of object {object_id} is not on disk")
         return image
@@ -185,8 +212,11 @@ class ObjectService:
         to at most ``COARSE_MESH_MAX_FACES`` faces, and the full mesh's bounds ((2, 3): min, max). Any
         status: the mesh is stored at registration."""
         record = self.get(object_id)
+        path = self.layout.mesh_path(object_id, record.mesh_ext)
         try:
-            data = self.layout.mesh_path(object_id, record.mesh_ext).read_bytes()
+            if not self.bank_store.fetch(path):
+                raise FileNotFoundError(path)
+            data = path.read_bytes()
         except FileNotFoundError:  # deleted since the lookup
             raise ObjectNotFound(f"no object with id {object_id!r}") from None
         mesh = self._load(data, record.mesh_ext, record.units, record.name).trimesh
@@ -223,25 +253,31 @@ class ObjectService:
         """Render and embed ``job``'s templates: (bank, previews). Runs on the build thread."""
         from service.engine.templates import TemplateSpec
 
-        mesh = self._load(self.layout.mesh_path(job.object_id, job.mesh_ext).read_bytes(), job.mesh_ext, job.units,
-                          job.name)
+        mesh_path = self.layout.mesh_path(job.object_id, job.mesh_ext)
+        if not self.bank_store.fetch(mesh_path):  # registered on another replica: fetched from the store
+            raise ObjectNotFound(f"the mesh of object {job.object_id} is in neither {mesh_path} nor the bank store")
+        mesh = self._load(mesh_path.read_bytes(), job.mesh_ext, job.units, job.name)
         spec = TemplateSpec(views=job.views, inplane_step_deg=job.inplane_step_deg,
                             render_size=self.settings.render_size, crop_margin=self.settings.crop_margin)
         return self.engine.build_bank(mesh, spec, self._worker(), progress=progress, keep_previews=True,
                                       model=self._build_model())
 
     def commit(self, job: BuildJob, built) -> int:
-        """Write the view previews and the bank (atomically, last: its presence means complete), then serve
-        it, then mark it ready (replicas: mark it ready; the runtime serves it once that is committed). Runs
-        under jobs.commit_lock (replicas: also holding the job's row). Returns the template count."""
+        """Write and publish the view previews and the bank (atomically, last: its presence means complete),
+        then serve it, then mark it ready (replicas: mark it ready; the runtime serves it once that is
+        committed). With an S3 store the bank's upload has returned before the object is marked ready, so a
+        ready object's bank is whole in the store. Runs under jobs.commit_lock (replicas: also holding the
+        job's row). Returns the template count."""
         from service.engine.bank import compact_bank, load_bank, save_bank
 
         bank, view_previews = built
         template_count = len(bank)
         if view_previews is not None:
             previews.write_view_previews(self.layout, job.object_id, view_previews)
+            self.bank_store.publish_folder(self.layout.templates_dir(job.object_id))
         bank = compact_bank(bank)
         save_bank(self.layout.bank_path(job.object_id), bank)
+        self.bank_store.publish(self.layout.bank_path(job.object_id))
         if self.shared:
             # Replicas: marked ready inside the job runner's transaction, served after it commits (on_committed).
             self.repository.set_object_status(object_id=job.object_id, status=status.READY, progress=1.0,
