@@ -15,7 +15,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    import sys
+
     import uvicorn
+    from pydantic import ValidationError
 
     from service.app import create_app
     from service.config import Settings
@@ -23,7 +26,13 @@ def main(args: argparse.Namespace) -> int:
     overrides = {key: value for key, value in (("host", args.host), ("port", args.port),
                                                ("data_dir", args.data_dir), ("model", args.model),
                                                ("log_level", args.log_level)) if value is not None}
-    settings = Settings(**overrides)
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:  # a setting, or a combination of them, that makes no sense: say which
+        problems = "; ".join(f"{'.'.join(map(str, error['loc'])) or 'settings'}: {error['msg']}"
+                             for error in exc.errors())
+        print(f"posebank serve: invalid settings: {problems}", file=sys.stderr)
+        return 2
     app = create_app(settings)
     # One process: the model, the banks and the build worker live in it (workers would duplicate them).
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level.lower(),

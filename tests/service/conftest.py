@@ -12,6 +12,11 @@ from service_helpers import box_ply, make_settings, register, wait_status
 
 from service.app import create_app
 
+# moto accepts any credentials; set so that boto3 never looks further (a profile, instance metadata).
+S3_TEST_ENV = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
+               "AWS_CONFIG_FILE": "/dev/null", "AWS_SHARED_CREDENTIALS_FILE": "/dev/null",
+               "AWS_EC2_METADATA_DISABLED": "true"}
+
 
 @pytest.fixture
 def app_factory(tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
@@ -62,3 +67,35 @@ def postgres_server() -> Iterator[PostgresServer]:
 def postgres_url(postgres_server: PostgresServer) -> str:
     """A fresh, empty database for one test."""
     return postgres_server.create_database()
+
+
+@pytest.fixture(scope="session")
+def moto_endpoint() -> Iterator[str]:
+    """moto's S3 server on a free loopback port for the session: a real HTTP S3 endpoint (no AWS here)."""
+    from moto.server import ThreadedMotoServer
+    from service_helpers import free_port
+
+    port = free_port()
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.stop()
+
+
+@pytest.fixture
+def s3_bucket(moto_endpoint: str, monkeypatch) -> dict:
+    """A fresh bucket on the moto server, and the credentials boto3's standard chain finds (environment
+    variables, which the replica processes inherit): {"endpoint", "bucket", "url" (s3://bucket/posebank),
+    "client" (a boto3 client to inspect the bucket)}."""
+    import uuid
+
+    import boto3
+
+    for name, value in S3_TEST_ENV.items():
+        monkeypatch.setenv(name, value)
+    client = boto3.client("s3", endpoint_url=moto_endpoint)
+    bucket = f"posebank-test-{uuid.uuid4().hex[:12]}"
+    client.create_bucket(Bucket=bucket)
+    return {"endpoint": moto_endpoint, "bucket": bucket, "url": f"s3://{bucket}/posebank", "client": client}
