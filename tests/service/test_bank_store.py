@@ -5,13 +5,17 @@ and the settings refuse the combinations that make no sense."""
 
 from __future__ import annotations
 
+import shutil
+import time
 import uuid
 from pathlib import Path
 
+import boto3
+import psycopg
 import pytest
 from botocore.exceptions import ClientError, EndpointConnectionError
 from pydantic import ValidationError
-from service_helpers import free_port
+from service_helpers import AUTH, assert_error, box_ply, free_port, png_bytes, register, sample_image, wait_status
 
 from service.config import Settings
 from service.errors import BankStoreUnavailable
@@ -180,3 +184,87 @@ def test_serve_refuses_a_bank_store_without_a_database(monkeypatch, tmp_path, ca
     monkeypatch.delenv("POSEBANK_DATABASE_URL", raising=False)
     assert main(["serve", "--data-dir", str(tmp_path)]) == 2
     assert "POSEBANK_BANK_STORE_URL (an S3 bank store) is for replicas" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------- one replica with the S3 store, in process
+def _replica(app_factory, tmp_path: Path, postgres_url: str, s3_bucket: dict, **overrides):
+    return app_factory(data_dir=tmp_path / "cache", database_url=postgres_url, bank_store_url=s3_bucket["url"],
+                       s3_endpoint_url=s3_bucket["endpoint"], **overrides)
+
+
+def _served(client, object_id: str) -> bool:
+    response = client.post("/pose", files={"image": ("q.png", png_bytes(sample_image()))},
+                           data={"object_ids": object_id})
+    assert response.status_code in (200, 409), response.text
+    return response.status_code == 200
+
+
+def _until(condition, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"not within {timeout_s} s: {what}"
+        time.sleep(0.1)
+
+
+@pytest.mark.slow
+def test_a_bank_whose_upload_fails_is_never_ready_and_is_built_again(app_factory, tmp_path, postgres_url,
+                                                                      s3_bucket):
+    """The bank's upload fails once: the object is not marked ready (nor served) without its bank in the store;
+    the job is not failed either (a store outage is not the mesh's fault) but claimed again after its lease."""
+    client = _replica(app_factory, tmp_path, postgres_url, s3_bucket, build_lease_s=1.0)
+    store = client.app.state.runtime.bank_store
+    publish, failures = store.publish, []
+
+    def publish_failing_the_first_bank(path: Path) -> None:
+        if path.name == "bank.npz" and not failures:
+            failures.append(path)
+            raise BankStoreUnavailable("the bank store is unavailable (test)")
+        publish(path)
+
+    store.publish = publish_failing_the_first_bank
+    object_id = register(client, box_ply(), "box")["id"]
+    bank_key = f"posebank/objects/{object_id}/bank.npz"
+    assert f"posebank/objects/{object_id}/mesh.ply" in _keys(s3_bucket)  # published when registered
+
+    def not_ready_without_its_bank() -> bool:
+        info = client.get(f"/objects/{object_id}", headers=AUTH).json()
+        if info["status"] == "ready":
+            return True
+        assert info["status"] in ("queued", "rendering", "embedding"), info
+        assert not _served(client, object_id), "served before it is ready"
+        return False
+
+    _until(not_ready_without_its_bank, 120, "the box built after its bank's upload failed once")
+    assert failures, "the failing upload never ran"
+    assert bank_key in _keys(s3_bucket)
+    with psycopg.connect(postgres_url, autocommit=True) as db:
+        assert db.execute("SELECT attempts FROM jobs WHERE object_id = %s", (object_id,)).fetchone() == (2,)
+    stored = s3_bucket["client"].get_object(Bucket=s3_bucket["bucket"], Key=bank_key)["Body"].read()
+    assert stored == (tmp_path / "cache" / "objects" / object_id / "bank.npz").read_bytes()
+    previews = [key for key in _keys(s3_bucket) if "/templates/" in key]
+    assert len(previews) == 16  # upper-0: one preview per view
+    _until(lambda: _served(client, object_id), 30, "the replica serves the box it built")
+
+
+@pytest.mark.slow
+def test_a_bank_store_outage_is_a_503_and_pose_goes_on(app_factory, tmp_path, postgres_url, s3_bucket):
+    client = _replica(app_factory, tmp_path, postgres_url, s3_bucket)
+    object_id = register(client, box_ply(), "box")["id"]
+    assert wait_status(client, object_id)["status"] == "ready"
+    _until(lambda: _served(client, object_id), 30, "the replica serves the box")
+    cached = tmp_path / "cache" / "objects" / object_id
+    shutil.rmtree(cached / "templates")
+    (cached / "mesh.ply").unlink()
+    # from here on the store does not answer
+    store = client.app.state.runtime.bank_store
+    store.client = boto3.client("s3", endpoint_url=f"http://127.0.0.1:{free_port()}")
+
+    for path in (f"/objects/{object_id}/templates/0.png", f"/objects/{object_id}/coarse-mesh"):
+        response = client.get(path, headers=AUTH)
+        assert_error(response, 503, "bank_store_unavailable")
+        assert response.headers["Retry-After"] == "1"
+    assert _served(client, object_id)  # from the bank in the cache
+    # the delete goes through (the object is gone); its keys stay in the store, logged to be removed by hand
+    assert client.delete(f"/objects/{object_id}", headers=AUTH).status_code == 204
+    assert not cached.exists()
+    assert f"posebank/objects/{object_id}/bank.npz" in _keys(s3_bucket)
