@@ -1,7 +1,8 @@
 """Two ``posebank serve`` replicas on loopback over one PostgreSQL database and one bank folder: an object
 registered on one is served by the other within seconds, one deleted on the other stops being served, and
 when the replica building an object is SIGKILLed its lease expires and the other builds it, with no bank
-ever served before it is complete."""
+ever served before it is complete. The same register/serve/delete round also runs with no shared folder:
+each replica its own data dir, every object file through the S3 bank store (moto's server on loopback)."""
 
 from __future__ import annotations
 
@@ -129,6 +130,67 @@ def test_two_replicas_share_objects_builds_and_a_crash(tmp_path: Path, postgres_
             assert not [p.name for p in bank.parent.iterdir() if p.name.endswith(".tmp")]
             _until(lambda: _serves(alive, slow), NOTICE_WAIT_S, "the survivor serves the object it built")
         assert "lease expired" in logs[survivor].read_text()
+        for client in clients.values():
+            client.close()
+    finally:
+        for name, process in processes.items():
+            if process.poll() is None:
+                stop_server(process, logs[name])
+
+
+def test_two_replicas_with_their_own_folders_share_objects_through_the_s3_store(tmp_path: Path, postgres_url: str,
+                                                                                 s3_bucket: dict):
+    """No shared folder: each replica has its own data dir (its cache), and every object file goes through the
+    S3 bank store (moto's server). Registered on A → B serves it and returns its template images and coarse mesh
+    (fetched from the store); deleted on B → A stops serving it, and its keys and cached files are gone."""
+    env = {**REPLICA_ENV, "POSEBANK_DATABASE_URL": postgres_url, "POSEBANK_BANK_STORE_URL": s3_bucket["url"],
+           "POSEBANK_S3_ENDPOINT_URL": s3_bucket["endpoint"]}
+    data_dirs = {name: tmp_path / f"cache-{name}" for name in ("a", "b")}
+    logs = {name: tmp_path / f"{name}.log" for name in data_dirs}
+    ports = {name: free_port() for name in data_dirs}
+    processes: dict[str, subprocess.Popen] = {}
+
+    def keys() -> list[str]:
+        answer = s3_bucket["client"].list_objects_v2(Bucket=s3_bucket["bucket"])
+        return sorted(item["Key"] for item in answer.get("Contents", []))
+
+    try:
+        for name in data_dirs:  # one at a time: the point here is the store, not a simultaneous start
+            processes[name] = start_server(data_dirs[name], ports[name], logs[name], env)
+        clients = {name: httpx.Client(base_url=f"http://127.0.0.1:{ports[name]}", timeout=60) for name in data_dirs}
+        a, b = clients["a"], clients["b"]
+
+        box = _register(a, box_ply(), "box", SMALL_VIEWS)
+        info = _until(lambda: (lambda i: i if i["status"] == "ready" else None)(_status(a, box)), 60, "the box built")
+        prefix = f"posebank/objects/{box}/"
+        # ready means whole in the store: the mesh, one preview per view, and the bank
+        assert {f"{prefix}mesh.ply", f"{prefix}bank.npz"} <= set(keys())
+        assert len([k for k in keys() if k.startswith(f"{prefix}templates/")]) == info["template_count"] == 16
+        with psycopg.connect(postgres_url, autocommit=True) as db:
+            (owner,) = db.execute("SELECT lease_owner FROM jobs WHERE object_id = %s", (box,)).fetchone()
+        builder = next(name for name, process in processes.items() if f":{process.pid}:" in owner)
+        other, other_dir = clients["b" if builder == "a" else "a"], data_dirs["b" if builder == "a" else "a"]
+
+        _until(lambda: _serves(b, box), NOTICE_WAIT_S, "B serves the box registered on A")
+        _until(lambda: _serves(a, box), NOTICE_WAIT_S, "A serves it too")
+        # the replica that did not build it downloaded the bank, and fetches previews and the mesh on demand
+        assert (other_dir / "objects" / box / "bank.npz").is_file()
+        assert not (other_dir / "objects" / box / "templates").exists()
+        for client in (a, b):
+            png = client.get(f"/objects/{box}/templates/3.png", headers=AUTH)
+            assert png.status_code == 200 and png.content.startswith(b"\x89PNG"), png.text
+            assert client.get(f"/objects/{box}/coarse-mesh", headers=AUTH).status_code == 200
+        stored = s3_bucket["client"].get_object(Bucket=s3_bucket["bucket"], Key=f"{prefix}templates/view_00003.png")
+        assert (other_dir / "objects" / box / "templates" / "view_00003.png").read_bytes() == stored["Body"].read()
+        assert other.get(f"/objects/{box}", headers=AUTH).json()["status"] == "ready"
+
+        # delete on B → A stops serving it; the store and both caches lose its files
+        assert b.delete(f"/objects/{box}", headers=AUTH).status_code == 204
+        _until(lambda: not _serves(a, box), NOTICE_WAIT_S, "A stops serving the box deleted on B")
+        assert a.get(f"/objects/{box}", headers=AUTH).status_code == 404
+        assert not [k for k in keys() if k.startswith(prefix)]
+        _until(lambda: not any((d / "objects" / box).exists() for d in data_dirs.values()), NOTICE_WAIT_S,
+               "both replicas drop the deleted box from their caches")
         for client in clients.values():
             client.close()
     finally:
