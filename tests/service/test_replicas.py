@@ -9,7 +9,10 @@ from __future__ import annotations
 import signal
 import subprocess
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
@@ -64,21 +67,45 @@ def _status(client: httpx.Client, object_id: str) -> dict:
     return client.get(f"/objects/{object_id}", headers=AUTH).json()
 
 
-def test_two_replicas_share_objects_builds_and_a_crash(tmp_path: Path, postgres_url: str):
-    data_dir = tmp_path / "banks"  # the shared bank folder
-    env = {**REPLICA_ENV, "POSEBANK_DATABASE_URL": postgres_url}
-    logs = {name: tmp_path / f"{name}.log" for name in ("a", "b")}
-    ports = {name: free_port() for name in logs}
+@dataclass
+class Replicas:
+    processes: dict[str, subprocess.Popen]
+    clients: dict[str, httpx.Client]
+    logs: dict[str, Path]
+
+
+@contextmanager
+def _replicas(data_dirs: dict[str, Path], tmp_path: Path, env: dict[str, str]) -> Iterator[Replicas]:
+    """One ``posebank serve`` per entry of ``data_dirs`` (name → its data dir), started at once, with ``env``;
+    the ones still running are stopped (gracefully) at the end."""
+    logs = {name: tmp_path / f"{name}.log" for name in data_dirs}
+    ports = {name: free_port() for name in data_dirs}
     processes: dict[str, subprocess.Popen] = {}
+    clients: dict[str, httpx.Client] = {}
     try:
-        with ThreadPoolExecutor(2) as pool:  # start both at once
-            starting = {name: pool.submit(start_server, data_dir, ports[name], logs[name], env) for name in logs}
+        with ThreadPoolExecutor(len(data_dirs)) as pool:
+            starting = {name: pool.submit(start_server, data_dirs[name], ports[name], logs[name], env)
+                        for name in data_dirs}
             for name, future in starting.items():
                 if future.exception() is None:
                     processes[name] = future.result()
             for future in starting.values():
-                future.result()  # raises a failed start's error once the other is in ``processes``
-        clients = {name: httpx.Client(base_url=f"http://127.0.0.1:{ports[name]}", timeout=60) for name in logs}
+                future.result()  # raises a failed start's error once the others are in ``processes``
+        clients = {name: httpx.Client(base_url=f"http://127.0.0.1:{ports[name]}", timeout=60) for name in data_dirs}
+        yield Replicas(processes, clients, logs)
+    finally:
+        for client in clients.values():
+            client.close()
+        for name, process in processes.items():
+            if process.poll() is None:
+                stop_server(process, logs[name])
+
+
+def test_two_replicas_share_objects_builds_and_a_crash(tmp_path: Path, postgres_url: str):
+    data_dir = tmp_path / "banks"  # the shared bank folder
+    env = {**REPLICA_ENV, "POSEBANK_DATABASE_URL": postgres_url}
+    with _replicas({"a": data_dir, "b": data_dir}, tmp_path, env) as replicas:
+        processes, clients, logs = replicas.processes, replicas.clients, replicas.logs
         a, b = clients["a"], clients["b"]
 
         # register on A → B serves it, by notice
@@ -130,12 +157,6 @@ def test_two_replicas_share_objects_builds_and_a_crash(tmp_path: Path, postgres_
             assert not [p.name for p in bank.parent.iterdir() if p.name.endswith(".tmp")]
             _until(lambda: _serves(alive, slow), NOTICE_WAIT_S, "the survivor serves the object it built")
         assert "lease expired" in logs[survivor].read_text()
-        for client in clients.values():
-            client.close()
-    finally:
-        for name, process in processes.items():
-            if process.poll() is None:
-                stop_server(process, logs[name])
 
 
 def test_two_replicas_with_their_own_folders_share_objects_through_the_s3_store(tmp_path: Path, postgres_url: str,
@@ -146,18 +167,13 @@ def test_two_replicas_with_their_own_folders_share_objects_through_the_s3_store(
     env = {**REPLICA_ENV, "POSEBANK_DATABASE_URL": postgres_url, "POSEBANK_BANK_STORE_URL": s3_bucket["url"],
            "POSEBANK_S3_ENDPOINT_URL": s3_bucket["endpoint"]}
     data_dirs = {name: tmp_path / f"cache-{name}" for name in ("a", "b")}
-    logs = {name: tmp_path / f"{name}.log" for name in data_dirs}
-    ports = {name: free_port() for name in data_dirs}
-    processes: dict[str, subprocess.Popen] = {}
 
     def keys() -> list[str]:
         answer = s3_bucket["client"].list_objects_v2(Bucket=s3_bucket["bucket"])
         return sorted(item["Key"] for item in answer.get("Contents", []))
 
-    try:
-        for name in data_dirs:  # one at a time: the point here is the store, not a simultaneous start
-            processes[name] = start_server(data_dirs[name], ports[name], logs[name], env)
-        clients = {name: httpx.Client(base_url=f"http://127.0.0.1:{ports[name]}", timeout=60) for name in data_dirs}
+    with _replicas(data_dirs, tmp_path, env) as replicas:
+        processes, clients = replicas.processes, replicas.clients
         a, b = clients["a"], clients["b"]
 
         box = _register(a, box_ply(), "box", SMALL_VIEWS)
@@ -191,9 +207,3 @@ def test_two_replicas_with_their_own_folders_share_objects_through_the_s3_store(
         assert not [k for k in keys() if k.startswith(prefix)]
         _until(lambda: not any((d / "objects" / box).exists() for d in data_dirs.values()), NOTICE_WAIT_S,
                "both replicas drop the deleted box from their caches")
-        for client in clients.values():
-            client.close()
-    finally:
-        for name, process in processes.items():
-            if process.poll() is None:
-                stop_server(process, logs[name])
