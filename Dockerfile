@@ -20,10 +20,11 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /app
-# Runtime dependencies and the PostgreSQL client for replicas ([postgres]; deploy/, docs/scaling.md), no torch.
+# Runtime dependencies, the PostgreSQL client for replicas ([postgres]) and boto3 for an S3 bank store ([s3];
+# deploy/, docs/scaling.md), no torch.
 COPY pyproject.toml ./
 COPY service ./service
-RUN pip install --no-cache-dir "./[postgres]" \
+RUN pip install --no-cache-dir "./[postgres,s3]" \
     && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin posebank \
     && mkdir -p /data \
     && chown posebank /data

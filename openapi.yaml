@@ -330,6 +330,13 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '503':
+          description: 'replicas: the database or the S3 bank store cannot be reached (store_unavailable,
+            bank_store_unavailable)'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
       security:
       - AdminToken: []
     post:
@@ -399,6 +406,13 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '503':
+          description: 'the build queue is full (job_queue_full); replicas: the database or the S3 bank
+            store cannot be reached (store_unavailable, bank_store_unavailable)'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '400':
           description: 'a body that cannot be parsed (bad_request): multipart without a boundary or with
             broken framing, or over the form parser''s limits'
@@ -414,12 +428,6 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '415':
           description: Unsupported Media Type
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorResponse'
-        '503':
-          description: the build queue is full (job_queue_full)
           content:
             application/json:
               schema:
@@ -466,6 +474,13 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '503':
+          description: 'replicas: the database or the S3 bank store cannot be reached (store_unavailable,
+            bank_store_unavailable)'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '404':
           content:
             application/json:
@@ -503,6 +518,13 @@ paths:
           description: Forbidden
         '422':
           description: invalid parameters (validation_error)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '503':
+          description: 'replicas: the database or the S3 bank store cannot be reached (store_unavailable,
+            bank_store_unavailable)'
           content:
             application/json:
               schema:
@@ -557,6 +579,13 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '503':
+          description: 'replicas: the database or the S3 bank store cannot be reached (store_unavailable,
+            bank_store_unavailable)'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '404':
           content:
             application/json:
@@ -605,6 +634,13 @@ paths:
           description: Forbidden
         '422':
           description: invalid parameters (validation_error)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '503':
+          description: 'replicas: the database or the S3 bank store cannot be reached (store_unavailable,
+            bank_store_unavailable)'
           content:
             application/json:
               schema:

@@ -11,6 +11,12 @@ data:
   POSEBANK_PORT: "8000"
   # The shared bank store: the PersistentVolumeClaim mounted here (pvc.yaml) holds every object's mesh and bank.
   POSEBANK_DATA_DIR: /data
+  # Optional, instead of a shared volume: an S3 bank store (s3://bucket/prefix) keeps every object's files, and
+  # POSEBANK_DATA_DIR is then each replica's own cache (an emptyDir will do; pvc.yaml is not needed). The
+  # endpoint is for MinIO, Ceph or another S3-compatible store (empty = AWS). Credentials: the Secret's
+  # aws-access-key-id / aws-secret-access-key, or a pod role (IRSA, workload identity). Empty = unset.
+  POSEBANK_BANK_STORE_URL: ""
+  POSEBANK_S3_ENDPOINT_URL: ""
   POSEBANK_LOG_LEVEL: INFO
   # A replica that dies mid-build stops renewing its lease; another claims the job this long after.
   POSEBANK_BUILD_LEASE_S: "30"

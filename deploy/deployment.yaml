@@ -55,6 +55,19 @@ spec:
                   name: posebank-secrets
                   key: api-key
                   optional: true
+            # The S3 bank store's credentials, if any (boto3's standard variables; empty = look further).
+            - name: AWS_ACCESS_KEY_ID
+              valueFrom:
+                secretKeyRef:
+                  name: posebank-secrets
+                  key: aws-access-key-id
+                  optional: true
+            - name: AWS_SECRET_ACCESS_KEY
+              valueFrom:
+                secretKeyRef:
+                  name: posebank-secrets
+                  key: aws-secret-access-key
+                  optional: true
           # 503 until the model and every ready object's bank are loaded, so a new replica gets no traffic
           # before it can answer for every object.
           readinessProbe:

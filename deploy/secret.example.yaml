@@ -14,3 +14,7 @@ stringData:
   admin-token: CHANGE-ME
   # Optional: set to require an API key on POST /pose.
   api-key: ""
+  # Optional: the S3 bank store's credentials (POSEBANK_BANK_STORE_URL in configmap.yaml), read by boto3 as
+  # AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY; leave empty to use a pod role instead.
+  aws-access-key-id: ""
+  aws-secret-access-key: ""

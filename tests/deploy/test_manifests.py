@@ -13,6 +13,8 @@ from service.config import REPO_ROOT, Settings
 
 DEPLOY = REPO_ROOT / "deploy"
 KUBERNETES_VERSION = "1.30.0"  # the oldest release still in common support that the manifests target
+# Environment variables the deployment may set that are not posebank's: boto3 reads them (an S3 bank store).
+BOTO3_CREDENTIALS = {"AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"}
 
 
 def _documents() -> list[tuple[Path, dict]]:
@@ -70,10 +72,16 @@ def test_the_deployment_probes_mounts_and_references_agree():
         assert ref["name"] == secret["metadata"]["name"] and ref["key"] in secret["stringData"]
     assert secret["stringData"]["database-url"].startswith("postgresql://")
 
-    # every POSEBANK_ variable set is a setting posebank reads
+    # every POSEBANK_ variable set is a setting posebank reads; the others are boto3's credentials
     names = set(config) | set(env)
-    known = {f"POSEBANK_{field.upper()}" for field in Settings.model_fields}
+    known = {f"POSEBANK_{field.upper()}" for field in Settings.model_fields} | BOTO3_CREDENTIALS
     assert names <= known, names - known
+
+    # the optional S3 settings are listed empty, which means unset: the manifests as given use the volume
+    settings = Settings(**{name.removeprefix("POSEBANK_").lower(): value for name, value in config.items()},
+                        database_url=secret["stringData"]["database-url"])
+    assert settings.bank_store_url is None and settings.s3_endpoint_url is None
+    assert {"POSEBANK_BANK_STORE_URL", "POSEBANK_S3_ENDPOINT_URL"} <= config.keys()
 
     service, hpa, pdb = kinds["Service"], kinds["HorizontalPodAutoscaler"], kinds["PodDisruptionBudget"]
     assert service["spec"]["selector"].items() <= labels.items()

@@ -65,7 +65,9 @@ def _links(object_id: str) -> dict:
 
 router = APIRouter(prefix="/objects", tags=["objects"], dependencies=[AdminDep],
                    responses={401: {"model": ErrorResponse}, 403: {"model": ErrorResponse},
-                              422: {"model": ErrorResponse, "description": "invalid parameters (validation_error)"}})
+                              422: {"model": ErrorResponse, "description": "invalid parameters (validation_error)"},
+                              503: {"model": ErrorResponse, "description": "replicas: the database or the S3 bank "
+                                    "store cannot be reached (store_unavailable, bank_store_unavailable)"}})
 
 
 @router.post("", status_code=status.HTTP_202_ACCEPTED, response_model=ObjectCreated,
@@ -76,7 +78,9 @@ router = APIRouter(prefix="/objects", tags=["objects"], dependencies=[AdminDep],
                               "description": "invalid fields, a file that is not a mesh of its extension's format "
                                              "(invalid_mesh and its subcodes), or more templates than "
                                              "max_templates_per_object"},
-                        503: {"model": ErrorResponse, "description": "the build queue is full (job_queue_full)"}},
+                        503: {"model": ErrorResponse, "description": "the build queue is full (job_queue_full); "
+                              "replicas: the database or the S3 bank store cannot be reached (store_unavailable, "
+                              "bank_store_unavailable)"}},
              openapi_extra={"requestBody": {"content": {"multipart/form-data": {
                  "encoding": {"mesh": _MESH_PART_ENCODING}}}}})
 def register_object(
