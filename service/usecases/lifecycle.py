@@ -217,14 +217,18 @@ class Runtime:
             if self.objects is not None:
                 self.objects.jobs.wake()
             return
-        self.sync_served()
-        if payload is not None and payload.startswith("deleted:"):
-            # Also an object this replica cached but never served (a mesh fetched for a build that failed).
-            self._drop_cached(payload.removeprefix("deleted:"))
+        try:
+            self.sync_served()
+        finally:
+            if payload is not None and payload.startswith("deleted:"):
+                # Also an object this replica cached but never served (a mesh fetched for a failed build), and
+                # even if the sync met an outage.
+                with self._sync_lock:  # not while a sync may be downloading into the folder
+                    self._drop_cached(payload.removeprefix("deleted:"))
 
     def _drop_cached(self, object_id: str) -> None:
         """S3 bank store: remove a deleted object's files from this replica's cache (the folder store is shared:
-        only the DELETE removes files there)."""
+        only the DELETE removes files there). The caller holds ``_sync_lock``."""
         if self.bank_store.is_cache and is_object_id(object_id):
             self.layout.remove_object(object_id)
 

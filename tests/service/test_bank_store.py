@@ -264,7 +264,30 @@ def test_a_bank_store_outage_is_a_503_and_pose_goes_on(app_factory, tmp_path, po
         assert_error(response, 503, "bank_store_unavailable")
         assert response.headers["Retry-After"] == "1"
     assert _served(client, object_id)  # from the bank in the cache
+    # a registration cannot publish its mesh: refused, nothing kept (no row, no file)
+    response = client.post("/objects", headers=AUTH, data={"name": "second box"},
+                           files={"mesh": ("m.ply", box_ply((30.0, 30.0, 30.0)))})
+    assert_error(response, 503, "bank_store_unavailable")
+    assert [o["id"] for o in client.get("/objects", headers=AUTH).json()["objects"]] == [object_id]
+    assert sorted(p.name for p in (tmp_path / "cache" / "objects").iterdir()) == [object_id]
     # the delete goes through (the object is gone); its keys stay in the store, logged to be removed by hand
     assert client.delete(f"/objects/{object_id}", headers=AUTH).status_code == 204
     assert not cached.exists()
     assert f"posebank/objects/{object_id}/bank.npz" in _keys(s3_bucket)
+
+
+def test_one_box_never_imports_boto3():
+    """boto3 is imported by the S3 store only: the service, its settings and the folder store run without it."""
+    import subprocess
+    import sys
+
+    from service.config import REPO_ROOT
+
+    code = ("import sys, tempfile; from service.app import create_app; from service.config import Settings; "
+            "from service.store.blobs import open_store; from service.store.files import DataLayout; "
+            "d = tempfile.mkdtemp(); open_store(Settings(data_dir=d), DataLayout(d)).fetch(DataLayout(d).db_path); "
+            "create_app(Settings(data_dir=d)); "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('boto3', 'botocore', 'torch')))")
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
