@@ -109,12 +109,12 @@ class S3Store:
     # ------------------------------------------------------------------ operations
     def check(self) -> None:
         """Start-up: the bucket answers with these credentials (else ``BankStoreUnavailable``)."""
-        with self._mapped(f"checking bucket {self.bucket!r}"):
+        with _store_errors(f"checking bucket {self.bucket!r}", self.url):
             self.client.head_bucket(Bucket=self.bucket)
 
     def publish(self, path: Path) -> None:
         """Upload the local file ``path`` to its key; once this returns every replica can fetch all of it."""
-        with self._mapped(f"uploading {self.key(path)}"):
+        with _store_errors(f"uploading {self.key(path)}", self.url):
             self.client.upload_file(str(path), self.bucket, self.key(path))
 
     def publish_folder(self, folder: Path) -> None:
@@ -129,7 +129,7 @@ class S3Store:
         if path.is_file():
             return True
         key = self.key(path)
-        with self._mapped(f"downloading {key}"):
+        with _store_errors(f"downloading {key}", self.url):
             try:
                 atomic_write(path, lambda handle: self.client.download_fileobj(self.bucket, key, handle))
             except Exception as exc:
@@ -142,7 +142,7 @@ class S3Store:
     def remove_object(self, object_id: str) -> None:
         """Delete every key of the object (its mesh, previews and bank)."""
         prefix = self.object_prefix(object_id)
-        with self._mapped(f"deleting {prefix}"):
+        with _store_errors(f"deleting {prefix}", self.url):
             pages = self.client.get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=prefix)
             for page in pages:
                 keys = [{"Key": item["Key"]} for item in page.get("Contents", [])]
@@ -151,9 +151,6 @@ class S3Store:
                     if answer.get("Errors"):
                         raise BankStoreUnavailable(f"the bank store kept {len(answer['Errors'])} key(s) under "
                                                    f"{prefix}: {answer['Errors'][0]}")
-
-    def _mapped(self, doing: str):
-        return _store_errors(doing, self.url)
 
 
 @contextmanager
