@@ -231,7 +231,6 @@ class PoseEngine:
                 self._served[object_id] = entry
                 if object_id not in self._order:
                     self._order.append(object_id)
-                self.router.remove(object_id)
             self._rebuild_index()
             self.router.add([(object_id, entry.prepared.masked) for object_id, entry in served], self._index)
 

@@ -400,6 +400,7 @@ class BankIndex:
         template_object: (N,) int row → object slot. objects: one entry per object, rows [start, start + count).
         mask_sizes: (N,) int32 each template's masked location count.
         grid: (P, D) the dense shape of one template.
+        slot_of: object id → slot (built once here, not per request).
         coarse_gemv: the coarse stage on 8-bit weights for every object (``QuantisedGemv``), or None = float32.
     """
 
@@ -417,8 +418,10 @@ class BankIndex:
     coarse_chains: list[list[QuantisedRows]] = field(default_factory=list)  # per slot, for ``prepared``
     mask_sizes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     grid: tuple[int, int] = (0, 0)
+    slot_of: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.slot_of = {entry.object_id: slot for slot, entry in enumerate(self.objects)}
         if self.bases:
             self.stacked_bases = np.ascontiguousarray(np.concatenate(self.bases, axis=1), dtype=np.float32)
             edges = np.cumsum([0] + [b.shape[1] for b in self.bases])
@@ -512,11 +515,10 @@ class BankIndex:
         """Object slots of the listed objects (None = all); unknown ids raise ObjectNotFound."""
         if object_ids is None:
             return list(range(len(self.objects)))
-        known = {o.object_id: slot for slot, o in enumerate(self.objects)}
-        missing = [i for i in object_ids if i not in known]
+        missing = [i for i in object_ids if i not in self.slot_of]
         if missing:
             raise ObjectNotFound(f"unknown object id(s): {', '.join(missing)}")
-        return [known[i] for i in dict.fromkeys(object_ids)]
+        return [self.slot_of[i] for i in dict.fromkeys(object_ids)]
 
     def rows_for(self, object_ids: list[str] | None) -> np.ndarray | None:
         """Row indices of the listed objects (None = all rows); unknown ids raise ObjectNotFound."""

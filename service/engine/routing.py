@@ -143,10 +143,9 @@ class ObjectRouter:
             found = self._index.search(vector, self.candidates, threads=1)
             keys = np.asarray(found.keys, np.uint64)
             owners = [self._object_of_serial.get(int(serial)) for serial in (keys >> np.uint64(_TEMPLATE_BITS))]
-        served = {entry.object_id for entry in index.objects}
         picked: list[str] = []
         for owner in owners:  # nearest first, so each object's first key is its best
-            if owner is not None and owner in served and owner not in picked:
+            if owner is not None and owner in index.slot_of and owner not in picked:
                 picked.append(owner)
                 if len(picked) == self.objects:
                     break
