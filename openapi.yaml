@@ -1004,6 +1004,17 @@ components:
           - type: 'null'
           title: Translation Mm
           description: object origin in camera coordinates; needs K and bbox
+        pose_source:
+          type: string
+          enum:
+          - correspondences
+          - templates
+          title: Pose Source
+          description: 'what the pose was solved from: ''correspondences'' (the best templates'' patches
+            paired with the query''s and lifted to 3D with the templates'' depth, then PnP: the rotation,
+            and with K the translation; setting pose_from) or ''templates'' (the templates'' refined rotation,
+            and with K the translation from the box''s size and centre: where too few patch pairs agreed,
+            or pose_from is box)'
         template_index:
           type: integer
           title: Template Index
@@ -1017,6 +1028,7 @@ components:
       - confidence
       - rotation
       - translation_mm
+      - pose_source
       - template_index
       title: PoseCandidate
     PoseResponse:
@@ -1062,6 +1074,19 @@ components:
           title: Translation Mm
           description: object origin in camera coordinates; needs K and bbox; null when no candidate reached
             min_confidence (no match)
+        pose_source:
+          anyOf:
+          - type: string
+            enum:
+            - correspondences
+            - templates
+          - type: 'null'
+          title: Pose Source
+          description: 'what the pose was solved from: ''correspondences'' (the best templates'' patches
+            paired with the query''s and lifted to 3D with the templates'' depth, then PnP: the rotation,
+            and with K the translation; setting pose_from) or ''templates'' (the templates'' refined rotation,
+            and with K the translation from the box''s size and centre: where too few patch pairs agreed,
+            or pose_from is box); null when no candidate reached min_confidence (no match)'
         template_index:
           anyOf:
           - type: integer
@@ -1101,6 +1126,7 @@ components:
       - confidence
       - rotation
       - translation_mm
+      - pose_source
       - template_index
       - min_confidence
       - boxes_tried

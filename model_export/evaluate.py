@@ -104,7 +104,8 @@ def engine_settings_record(settings: Settings) -> dict:
     return {key: getattr(settings, key) for key in (
         "crop_margin", "match_threshold", "shortlist", "exact_per_object", "exact_objects", "coarse_int8",
         "refine_candidates", "refine_temperature", "refine_radius_deg", "align_passes", "align_max_shift_cells",
-        "align_max_scale", "align_templates", "search_scales", "search_below_confidence", "min_confidence")}
+        "align_max_scale", "align_templates", "search_scales", "search_below_confidence", "min_confidence",
+        "pose_from", "correspondence_min_cosine", "correspondence_inlier_cells")}
 
 
 def file_sha256(path: Path) -> str:
@@ -458,6 +459,7 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
         t2 = time.perf_counter()
         best = estimate.best
         record["boxes_tried"] = estimate.boxes_tried
+        record["pose_source"] = best.pose_source
         record["error_deg"] = rotation_error_deg(best.R_m2c, inst.R_m2c, sym)
         # Secondary: viewpoint only (in-plane ignored), both poses seen along the GT line of sight.
         record["viewpoint_error_deg"] = viewpoint_error_deg(pose_view_direction(best.R_m2c, inst.t_m2c_mm),
@@ -470,6 +472,7 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
         if best.translation_mm is not None and shape is not None:
             t_est = np.asarray(best.translation_mm, dtype=np.float64)
             record["translation_error_mm"] = round(float(np.linalg.norm(t_est - inst.t_m2c_mm)), 2)
+            record["depth_error_mm"] = round(float(t_est[2] - inst.t_m2c_mm[2]), 2)  # signed: + is too far
             if int(best.object_id) == inst.obj_id:
                 record["add_mm"] = round(shape.add(best.R_m2c, t_est, inst.R_m2c, inst.t_m2c_mm), 2)
     else:
@@ -478,6 +481,7 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
         estimate = engine.estimate(crop, bbox=None, K=None, object_ids=restrict)
         t2 = time.perf_counter()
         best = estimate.best
+        record["pose_source"] = best.pose_source
         view_gt = pose_view_direction(inst.R_m2c, inst.t_m2c_mm)
         record["error_deg"] = viewpoint_error_deg(template_view_direction(best.R_m2c), view_gt, sym)
         record["oracle_error_deg"] = oracle_viewpoint_error_deg(-gt_object_R[:, 2, :], view_gt, sym)
@@ -539,13 +543,16 @@ def translation_summary(records: list[dict], objects: list[int], shapes: dict[in
             return {"n": len(rows), "median_mm": None, "median_pct_diameter": None, "add_recall_01d": None}
         pct = [100 * r["translation_error_mm"] / shapes[r["obj_id"]].diameter_mm for r in right]
         hits = [r for r in right if r.get("add_mm", np.inf) < ADD_RECALL_FRACTION * shapes[r["obj_id"]].diameter_mm]
+        from_pairs = [r for r in rows if r.get("pose_source") == "correspondences"]
         return {"n": len(rows), "median_mm": float(np.median([r["translation_error_mm"] for r in right])),
-                "median_pct_diameter": float(np.median(pct)), "add_recall_01d": 100.0 * len(hits) / len(rows)}
+                "median_pct_diameter": float(np.median(pct)), "add_recall_01d": 100.0 * len(hits) / len(rows),
+                "from_correspondences_pct": 100.0 * len(from_pairs) / len(rows)}
 
     out = summary(records)
     out["per_object"] = {str(o): summary([r for r in records if r["obj_id"] == o]) for o in objects}
-    out["note"] = ("translation of the box-based estimate (template distance scaled by the box, off-axis "
-                   "corrected with K); median over right-class answers; ADD-S for objects with symmetries")
+    out["note"] = ("the engine's pose (setting pose_from: from the best template's patch correspondences where "
+                   "enough pairs agree, else from the box: template distance scaled by the box, off-axis corrected "
+                   "with K); median over right-class answers; ADD-S for objects with symmetries")
     return out
 
 
@@ -685,7 +692,8 @@ def markdown_table(report: dict) -> str:
     if translation and translation.get("median_mm") is not None:
         lines += ["", f"translation (right class): median {translation['median_mm']:.1f} mm "
                       f"({translation['median_pct_diameter']:.1f} % of the diameter); ADD(-S) < 0.1 d: "
-                      f"{translation['add_recall_01d']:.1f} % of all queries"]
+                      f"{translation['add_recall_01d']:.1f} % of all queries; pose from correspondences for "
+                      f"{translation.get('from_correspondences_pct', 0.0):.1f} % of them"]
     confidence = report.get("confidence") or {}
     if confidence.get("available"):
         kept = confidence["at_threshold"]

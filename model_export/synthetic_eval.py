@@ -43,7 +43,7 @@ from model_export.data import (
 )
 from model_export.evaluate import LazyRenderWorker, jitter_box
 from service.config import Settings
-from service.engine.bank import load_bank, save_bank
+from service.engine.bank import BANK_FORMAT_VERSION, load_bank, save_bank
 from service.engine.crop import mask_bbox
 from service.engine.geometry import geodesic_deg
 from service.engine.templates import TemplateSpec
@@ -127,7 +127,7 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
     try:
         for source in sources:
             mesh = load_training_mesh(source)
-            bank_path = cache_dir / f"bank-{_key(source.name, engine.model.hash, spec.to_dict())}.npz"
+            bank_path = cache_dir / f"bank-{_key(source.name, engine.model.hash, spec.to_dict(), BANK_FORMAT_VERSION)}.npz"
             query_key = (source.name, count, source.seed, IMAGE_SIZE, 1) + (("upright",) if upright else ())
             query_path = cache_dir / f"queries-{_key(*query_key)}.npz"
             if bank_path.is_file():
@@ -149,11 +149,14 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
 
 def run_protocol(engine, queries: dict[str, SyntheticQueries], box_kind: str, jitter: float,
                  seed: int = 0) -> dict:
-    """Class-and-pose Acc15, class accuracy, median error and engine time of one protocol."""
+    """Class-and-pose Acc15, class accuracy, median rotation error, translation error (right-class answers:
+    median in % of the object's diameter, the share of all queries within 10 % of it, and the median signed
+    depth error, + too far) and engine time of one protocol."""
     rng = np.random.default_rng(seed)
-    errors, right_class, times = [], [], []
+    errors, right_class, times, t_errors, t_close, depth_errors = [], [], [], [], [], []
     for name, q in queries.items():
         boxes = q.boxes_obj if box_kind == "obj" else q.boxes_visib
+        diameter = float(engine.templates(name).meta["diameter_mm"])
         for i in range(len(q.images)):
             box = jitter_box(boxes[i], jitter, rng)
             started = time.perf_counter()
@@ -161,10 +164,18 @@ def run_protocol(engine, queries: dict[str, SyntheticQueries], box_kind: str, ji
             times.append(time.perf_counter() - started)
             right_class.append(best.object_id == name)
             errors.append(float(geodesic_deg(best.R_m2c, q.R_m2c[i])))
+            t_error = 100 * float(np.linalg.norm(best.translation_mm - q.t_m2c_mm[i])) / diameter
+            if best.object_id == name:
+                t_errors.append(t_error)
+                depth_errors.append(100 * float(best.translation_mm[2] - q.t_m2c_mm[i, 2]) / diameter)
+            t_close.append(best.object_id == name and t_error < 10)
     errors_arr, right = np.array(errors), np.array(right_class)
     return {"queries": len(errors), "acc15": round(100 * float(np.mean(right & (errors_arr < 15))), 1),
             "class": round(100 * float(right.mean()), 1),
             "median_deg": round(float(np.median(errors_arr[right])) if right.any() else float("nan"), 1),
+            "t_median_pct_diameter": round(float(np.median(t_errors)) if t_errors else float("nan"), 1),
+            "t_within_10pct": round(100 * float(np.mean(t_close)), 1),
+            "depth_bias_pct_diameter": round(float(np.median(depth_errors)) if depth_errors else float("nan"), 1),
             "engine_ms_p50": round(1e3 * float(np.median(times)), 1)}
 
 
@@ -201,12 +212,15 @@ def main(argv: list[str] | None = None) -> int:
     queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend,
                       upright=args.upright)
     label = f"{overrides or 'defaults'}{', upright queries' if args.upright else ''}"
-    print(f"| protocol | queries | Acc15 % | class % | median deg | engine p50 ms |  ({label})")
+    print(f"| protocol | queries | Acc15 % | class % | median deg | t median % d | t < 0.1 d % | depth bias % d | "
+          f"engine p50 ms |  "
+          f"({label})")
     for name in args.protocols.split(","):
         box_kind, jitter = PROTOCOLS[name]
         r = run_protocol(engine, queries, box_kind, jitter)
-        print(f"| {name} | {r['queries']} | {r['acc15']} | {r['class']} | {r['median_deg']} | {r['engine_ms_p50']} |",
-              flush=True)
+        print(f"| {name} | {r['queries']} | {r['acc15']} | {r['class']} | {r['median_deg']} | "
+              f"{r['t_median_pct_diameter']} | {r['t_within_10pct']} | {r['depth_bias_pct_diameter']} | "
+              f"{r['engine_ms_p50']} |", flush=True)
     return 0
 
 

@@ -107,6 +107,20 @@ class Settings(BaseSettings):
     # costs one or two more embeddings.
     search_scales: list[float] = Field(default_factory=lambda: [1.0, 1.2, 0.85], min_length=1, max_length=5)
     search_below_confidence: float = Field(0.7, ge=0, le=1)
+    # Where the pose comes from once the templates have matched (service/engine/correspondence.py), with K:
+    # "box": the templates' rotation, the translation from the box's size and centre; "translation": the same
+    # rotation, the translation solved from the best template's cell correspondences; "pnp": rotation and
+    # translation both from those correspondences (RANSAC PnP started from the templates' pose). Either falls
+    # back to "box" where the pairs are too few (or the bank has no cell points). Pairs below
+    # ``correspondence_min_cosine`` are dropped; a pair within ``correspondence_inlier_cells`` grid cells of
+    # its reprojection is an inlier; the pairs of the answer's ``correspondence_templates`` best templates (of
+    # its object, among the refine_candidates best matches) are solved together. Chosen on synthetic validation
+    # renders (model_export/synthetic_eval.py), not on LM-O.
+    pose_from: Literal["box", "translation", "pnp"] = "pnp"
+    correspondence_min_cosine: float = Field(0.3, ge=-1.0, lt=1.0)
+    correspondence_inlier_cells: float = Field(1.0, gt=0, le=7)
+    correspondence_templates: int = Field(3, ge=1, le=10)
+    correspondence_depth_correction: bool = True  # correspondence.spread_depth_correction after the PnP
     # Confidence (service/engine/confidence.py): /pose answers "no match" (null answer fields) when the best
     # candidate's calibrated confidence is below this; a request's min_confidence overrides it. Only models whose
     # manifest carries a calibration reject; 0 = always answer. Chosen on synthetic validation renders

@@ -24,7 +24,14 @@ from service.config import Settings
 from service.engine.alignment import Warp, aligned_square, best_warp, warp_grid
 from service.engine.bank import CompactBank, TemplateBank, compact_bank
 from service.engine.confidence import Calibrator, match_evidence
-from service.engine.crop import mask_to_grid, scaled_box, square_crop, validate_box
+from service.engine.correspondence import (
+    cell_correspondences,
+    grid_to_image,
+    lift_cells,
+    pnp_pose,
+    translation_given_rotation,
+)
+from service.engine.crop import CropBox, mask_to_grid, scaled_box, square_crop, validate_box
 from service.engine.geometry import (
     check_intrinsics,
     ray_alignment_rotation,
@@ -81,6 +88,10 @@ class Candidate:
             (``geometry.refine_rotation``), or that pose as is with ``refine_candidates`` 0.
         quaternion: (4,) (w, x, y, z) of R_m2c.
         translation_mm: (3,) t_m2c in mm in the full camera frame, only when K was given.
+        pose_source: what the pose was solved from (``Settings.pose_from``): "correspondences" (the rotation,
+            and with K the translation, from the template's cell pairs; "translation": the translation only) or
+            "templates" (the templates' rotation, the translation from the box with K).
+        pair_inliers, pairs: the correspondence solve's inliers among its cell pairs (0, 0 where none ran).
         evidence: (len(confidence.EVIDENCE),) what the engine knew of this match (``match_evidence``).
         confidence: calibrated P(right object and rotation error < 15°); None when the model has no
             calibration.
@@ -96,6 +107,9 @@ class Candidate:
     translation_mm: np.ndarray | None
     evidence: np.ndarray
     confidence: float | None
+    pose_source: str = "templates"
+    pair_inliers: int = 0
+    pairs: int = 0
 
 
 class StageTimer:
@@ -134,11 +148,13 @@ class PoseEstimate:
 
 @dataclass(frozen=True)
 class ServedTemplates:
-    """What the engine keeps of a served bank: each template's pose, view, in-plane angle and box, and the
-    render facts translation needs. Its descriptors live in the index once prepared (only the masked rows); the
-    dense float16 grid they came from is larger, and nothing reads it again, so it is not kept.
+    """What the engine keeps of a served bank: each template's pose, view, in-plane angle and box, the render
+    facts translation needs, and its masked cells' object-frame points. Its descriptors live in the index once
+    prepared (only the masked rows); the dense float16 grid they came from is larger, and nothing reads it
+    again, so it is not kept.
 
-    Attributes: as ``TemplateBank``'s of the same names.
+    Attributes: as ``TemplateBank``'s of the same names; ``cell_points`` and ``row_offsets`` (N + 1,) as the
+    compact bank's (template n's points are rows [row_offsets[n], row_offsets[n + 1])), None without points.
     """
 
     R_m2c: np.ndarray
@@ -146,13 +162,22 @@ class ServedTemplates:
     inplane_deg: np.ndarray
     boxes: np.ndarray
     meta: dict
+    cell_points: np.ndarray | None = None
+    row_offsets: np.ndarray | None = None
 
     @classmethod
-    def of(cls, bank: TemplateBank | CompactBank) -> "ServedTemplates":
-        return cls(bank.R_m2c, bank.view_index, bank.inplane_deg, bank.boxes, bank.meta)
+    def of(cls, bank: CompactBank) -> "ServedTemplates":
+        return cls(bank.R_m2c, bank.view_index, bank.inplane_deg, bank.boxes, bank.meta, bank.cell_points,
+                   bank.prepared.masked.offsets if bank.cell_points is not None else None)
 
     def __len__(self) -> int:
         return len(self.R_m2c)
+
+    def points_of(self, template: int) -> np.ndarray | None:
+        """(M, 3) float32 object-frame points of template ``template``'s masked cells (NaN where no depth)."""
+        if self.cell_points is None or self.row_offsets is None:
+            return None
+        return self.cell_points[self.row_offsets[template]:self.row_offsets[template + 1]].astype(np.float32)
 
 
 @dataclass
@@ -300,10 +325,10 @@ class PoseEngine:
 
         def view_crops():  # a view ahead of the embedding
             for first, renders in prefetch_next(rendered_chunks()):
-                yield from iter_template_crops(renders, setup, spec, first_view=first)
+                yield from iter_template_crops(renders, setup, spec, first_view=first, grid=self.model.grid)
 
         report("rendering", 0.0)
-        descriptors, masks, views, angles, boxes, previews = [], [], [], [], [], []
+        descriptors, masks, views, angles, boxes, squares, depths, previews = [], [], [], [], [], [], [], []
         embed_seconds = 0.0
         for view, crops in prefetch_next(view_crops()):
             embed_started = time.perf_counter()
@@ -313,10 +338,13 @@ class PoseEngine:
             views.append(np.full(len(crops.angles), view, np.int32))
             angles.append(crops.angles)
             boxes.append(crops.boxes)
+            squares.append(crops.squares)
+            depths.append(crops.depths)
             if keep_previews:
                 previews.append(crops.crops[0])
             report("embedding", (view + 1) / view_count)
         R_m2c = template_rotations(setup.R_m2c, angles[0])
+        points = lift_cells(np.concatenate(depths), np.concatenate(squares), setup.K, R_m2c, setup.distance_mm)
         bank = TemplateBank(
             descriptors=np.concatenate(descriptors),
             masks=np.concatenate(masks),
@@ -337,6 +365,7 @@ class PoseEngine:
                 "embed_s": round(embed_seconds, 3),
                 "build_s": round(time.perf_counter() - started, 3),
             },
+            points=points.astype(np.float16),
         )
         logger.info("built %d templates for %s in %.1fs (render %.1fs and embed %.1fs, overlapped)", len(bank),
                     mesh.name, bank.meta["build_s"], bank.meta["render_s"], bank.meta["embed_s"])
@@ -425,8 +454,14 @@ class PoseEngine:
                 if served is None:  # removed between matching and here
                     continue
                 R_crop = self._refined_rotation(m, matches, served.templates)
-                candidates.append(self._candidate(entry.object_id, served, m.template_index, m.score, box, K,
-                                                  R_align, R_crop))
+                candidate = self._candidate(entry.object_id, served, m.template_index, m.score, box, K, R_align,
+                                            R_crop)
+                if self.settings.pose_from != "box":
+                    pool = [m] + [other for other in matches[:self.settings.refine_candidates]
+                                  if other.object_slot == m.object_slot and other is not m]
+                    pool = pool[:self.settings.correspondence_templates]
+                    self._pose_from_correspondences(candidate, served.templates, pool, index, query, crop_box, K)
+                candidates.append(candidate)
                 rows.append(m.row)
         with timer("confidence"):
             align_gain = (matches[0].score - first_best) if matches else 0.0
@@ -452,7 +487,7 @@ class PoseEngine:
         for candidate, row in zip(candidates, rows):
             position = int(np.flatnonzero(scored.rows == row)[0])
             candidate.evidence = match_evidence(position, scored.scores, objects, rotations, coverage, shift_cells,
-                                                scale, align_gain)
+                                                scale, align_gain, candidate.pair_inliers, candidate.pairs)
             if self.calibrator is not None:
                 candidate.confidence = float(self.calibrator.probability(candidate.evidence))
 
@@ -498,5 +533,50 @@ class PoseEngine:
                                                  bank.meta["distance_mm"], offset)
         return Candidate(object_id, served.name, int(template), float(score), R, rotmat_to_quat(R), frame,
                          translation, np.zeros(0), None)
+
+    def _pose_from_correspondences(self, candidate: Candidate, templates: ServedTemplates, pool: list[Match],
+                                   index: BankIndex, query: np.ndarray, crop_box: CropBox, K: np.ndarray | None,
+                                   ) -> None:
+        """Replace ``candidate``'s translation (``pose_from`` "translation") or whole pose ("pnp") with the one
+        solved from the cell correspondences of the ``pool`` templates (its own first, then more of its object's
+        best matches: their points share the object's frame) with ``query`` (the features of ``crop_box``),
+        where the bank has cell points and enough pairs agree; else leave the templates' pose.
+
+        Without K, "pnp" solves the rotation in the crop's frame: a virtual camera looking through the crop
+        centre, its focal length the template render's scaled by the ratio of crop to template square sides
+        (the object then appears at the templates' distance); the translation stays unknown."""
+        if templates.cell_points is None or (K is None and self.settings.pose_from != "pnp"):
+            return
+        if K is not None and candidate.translation_mm is not None:
+            camera, t_guess = K, candidate.translation_mm
+        else:
+            template_side = self.settings.crop_margin * float(templates.boxes[candidate.template_index, 2:].max())
+            focal = float(templates.meta["focal_px"]) * crop_box.side / template_side
+            camera = np.array([[focal, 0.0, crop_box.centre[0]], [0.0, focal, crop_box.centre[1]], [0.0, 0.0, 1.0]])
+            t_guess = np.array([0.0, 0.0, float(templates.meta["distance_mm"])])
+        s, grid = self.settings, self.model.grid
+        flat_query = query.reshape(-1, query.shape[-1])
+        matched_points, matched_pixels = [], []
+        for m in pool:
+            points = templates.points_of(m.template_index)
+            assert points is not None  # the bank has cell points
+            rows = index.template_rows(m.row)[0]
+            known = np.isfinite(points).all(axis=1)
+            pairs = cell_correspondences(rows[known], flat_query, grid, s.correspondence_min_cosine)
+            matched_points.append(points[known][pairs.template_rows])
+            matched_pixels.append(grid_to_image(pairs.query_cells, crop_box.x0, crop_box.y0, crop_box.side, grid))
+        matched, pixels = np.concatenate(matched_points), np.concatenate(matched_pixels)
+        inlier_px = s.correspondence_inlier_cells * crop_box.side / grid[1]
+        if s.pose_from == "pnp":
+            solved = pnp_pose(matched, pixels, camera, candidate.R_m2c, t_guess, inlier_px,
+                              correct_depth=s.correspondence_depth_correction)
+        else:
+            solved = translation_given_rotation(matched, pixels, camera, candidate.R_m2c, inlier_px)
+        if solved is None:
+            return
+        candidate.R_m2c, candidate.quaternion = solved.R_m2c, rotmat_to_quat(solved.R_m2c)
+        if K is not None:
+            candidate.translation_mm = solved.t_m2c_mm
+        candidate.pose_source, candidate.pair_inliers, candidate.pairs = "correspondences", solved.inliers, solved.pairs
 
 

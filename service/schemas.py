@@ -36,6 +36,11 @@ class Rotation(BaseModel):
 
 _CONFIDENCE_DESCRIPTION = ("calibrated probability (0-1) that the object is right and the rotation within 15°, "
                            "fitted with the model on synthetic renders; null when the model has no calibration")
+_POSE_SOURCE_DESCRIPTION = ("what the pose was solved from: 'correspondences' (the best templates' patches paired "
+                            "with the query's and lifted to 3D with the templates' depth, then PnP: the rotation, and "
+                            "with K the translation; setting pose_from) or 'templates' (the templates' refined "
+                            "rotation, and with K the translation from the box's size and centre: where too few "
+                            "patch pairs agreed, or pose_from is box)")
 _TEMPLATE_DESCRIPTION = ("the best-matching template; the rotation is its pose refined towards its best-scoring "
                          "neighbours (setting refine_candidates; 0 returns the template's pose as is)")
 
@@ -48,6 +53,7 @@ class PoseCandidate(BaseModel):
     confidence: float | None = Field(description=_CONFIDENCE_DESCRIPTION)
     rotation: Rotation
     translation_mm: list[float] | None = Field(description="object origin in camera coordinates; needs K and bbox")
+    pose_source: Literal["correspondences", "templates"] = Field(description=_POSE_SOURCE_DESCRIPTION)
     template_index: int = Field(description=_TEMPLATE_DESCRIPTION)
 
 
@@ -70,6 +76,8 @@ class PoseResponse(BaseModel):
     rotation: Rotation | None = Field(description="the answer's rotation" + _NO_MATCH)
     translation_mm: list[float] | None = Field(description="object origin in camera coordinates; needs K and bbox"
                                                + _NO_MATCH)
+    pose_source: Literal["correspondences", "templates"] | None = Field(
+        description=_POSE_SOURCE_DESCRIPTION + _NO_MATCH)
     template_index: int | None = Field(description=_TEMPLATE_DESCRIPTION + _NO_MATCH)
     min_confidence: float = Field(description="the threshold applied: the request's, else the server's default "
                                               "(0 when the model has no calibration)")

@@ -4,13 +4,15 @@ A bank is built dense (``TemplateBank``: every grid location of every template, 
 format 2, the way the engine serves it (``CompactBank``): only the masked locations' descriptors, as int8
 unit rows with one scale each (``matching.MaskedDescriptors``), plus the two small per-object bases the
 pre-stages project on. The pre-stages' pooled vectors are re-derived from those rows when a bank is loaded
-(``matching.prepare_masked``), not stored. The zip members are stored uncompressed, so the masked rows can
-be memory-mapped straight from the file (``load_bank(..., mmap=True)``): a process then holds in its own
-memory only the pre-stages, and reads the rows of the templates a query scores exactly from the page cache.
+(``matching.prepare_masked``), not stored. Format 3 adds each masked row's object-frame point
+(``cell_points``, for the pose from correspondences); a format 2 bank has none and is served with the pose
+from the box only. The zip members are stored uncompressed, so the masked rows can be memory-mapped straight
+from the file (``load_bank(..., mmap=True)``): a process then holds in its own memory only the pre-stages, and
+reads the rows of the templates a query scores exactly from the page cache.
 
 Format 1 banks (dense float16, written before) still load: they are converted on load (the slow path:
 the bases are fitted again, as when a bank is built) and served the same; re-registering the object, or
-saving the loaded bank again, writes format 2.
+saving the loaded bank again, writes the current format (a converted bank still has no cell points).
 
 A bank is tied to the feature model that embedded it by the model's content hash; loading a bank made
 by another model is refused (``BankMismatch``) so stale descriptors are never matched.
@@ -31,8 +33,9 @@ from service.engine.checks import check_shape
 from service.engine.matching import FINE_STAGE, MaskedDescriptors, PreparedBank, prepare_bank, prepare_masked
 from service.errors import BankMismatch, InvalidInput
 
-BANK_FORMAT_VERSION = 2
+BANK_FORMAT_VERSION = 3
 DENSE_FORMAT_VERSION = 1  # still read, converted on load
+READABLE_COMPACT_VERSIONS = (2, BANK_FORMAT_VERSION)  # 2: as 3 without cell points
 _POSES = ("R_m2c", "view_index", "inplane_deg", "boxes")
 _DENSE_ARRAYS = ("descriptors", "masks", *_POSES)
 _COMPACT_ARRAYS = ("codes", "row_scales", "locations", "offsets", "basis", "coarse_basis", *_POSES)
@@ -51,6 +54,8 @@ class TemplateBank:
         boxes: (N, 4) float32 silhouette box [x, y, w, h] in the (rotated) render, pixels.
         meta: JSON-able facts: model_hash, model_name, focal_px, distance_mm, render_size, views,
             inplane_step_deg, crop_margin, diameter_mm, object name.
+        points: (N, H, W, 3) float16 object-frame point (mm) each cell centre shows, NaN where the cell has no
+            depth (``correspondence.lift_cells``); None for a bank built without them.
     """
 
     descriptors: np.ndarray
@@ -60,12 +65,15 @@ class TemplateBank:
     inplane_deg: np.ndarray
     boxes: np.ndarray
     meta: dict = field(default_factory=dict)
+    points: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.descriptors)
         check_shape(self.descriptors, (n, "H", "W", "D"), "descriptors")
         check_shape(self.masks, (n, self.descriptors.shape[1], self.descriptors.shape[2]), "masks")
         _check_poses(self, n)
+        if self.points is not None:
+            check_shape(self.points, (*self.masks.shape, 3), "points")
 
     def __len__(self) -> int:
         return len(self.descriptors)
@@ -81,12 +89,14 @@ class TemplateBank:
 
 @dataclass
 class CompactBank:
-    """One object's templates in their served form, with the pre-stages prepared (what format 2 stores,
+    """One object's templates in their served form, with the pre-stages prepared (what formats 2 and 3 store,
     plus the pooled vectors re-derived from it).
 
     Attributes:
         prepared: the masked int8 rows and every pre-stage array (``matching.PreparedBank``).
         grid: (H, W) the descriptor grid. R_m2c, view_index, inplane_deg, boxes, meta: as ``TemplateBank``'s.
+        cell_points: (K, 3) float16, the object-frame point of each masked row's cell (``TemplateBank.points``
+            at the masks, in the rows' order); None for a bank built without them (correspondences are off).
     """
 
     prepared: PreparedBank
@@ -96,6 +106,7 @@ class CompactBank:
     inplane_deg: np.ndarray
     boxes: np.ndarray
     meta: dict = field(default_factory=dict)
+    cell_points: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         # the dtypes the file stores, so that a bank served from memory and one loaded from disk agree
@@ -106,6 +117,9 @@ class CompactBank:
         _check_poses(self, len(self.prepared.masked))
         if self.prepared.masked.grid[0] != self.grid[0] * self.grid[1]:
             raise InvalidInput(f"masked rows on {self.prepared.masked.grid[0]} locations, grid {self.grid}")
+        if self.cell_points is not None:
+            self.cell_points = np.asarray(self.cell_points, np.float16)
+            check_shape(self.cell_points, (len(self.prepared.masked.scales), 3), "cell_points")
 
     def __len__(self) -> int:
         return len(self.prepared.masked)
@@ -126,12 +140,13 @@ def compact_bank(bank: TemplateBank | CompactBank) -> CompactBank:
     """``bank`` in its served form (a ``CompactBank`` is returned as it is)."""
     if isinstance(bank, CompactBank):
         return bank
+    points = None if bank.points is None else bank.points[bank.masks.astype(bool)]
     return CompactBank(prepare_bank(bank.descriptors, bank.masks), bank.grid, bank.R_m2c, bank.view_index,
-                       bank.inplane_deg, bank.boxes, dict(bank.meta))
+                       bank.inplane_deg, bank.boxes, dict(bank.meta), points)
 
 
 def save_bank(path: str | Path, bank: TemplateBank | CompactBank) -> None:
-    """Write ``bank`` to ``path`` atomically in format 2 (a dense bank is compacted first): a temp file in
+    """Write ``bank`` to ``path`` atomically in the current format (a dense bank is compacted first): a temp file in
     the same folder, then ``os.replace``. Uncompressed members, so that ``load_bank`` can memory-map them."""
     compact = compact_bank(bank)
     meta = dict(compact.meta, format_version=BANK_FORMAT_VERSION, grid=list(compact.grid))
@@ -149,6 +164,8 @@ def save_bank(path: str | Path, bank: TemplateBank | CompactBank) -> None:
         "boxes": compact.boxes.astype(np.float32),
         "meta_json": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
     }
+    if compact.cell_points is not None:
+        arrays["cell_points"] = compact.cell_points.astype(np.float16)
     atomic_write(path, lambda handle: np.savez(handle, **arrays))  # type: ignore[arg-type]  # numpy's stub
 
 
@@ -185,9 +202,9 @@ def _mapped_member(path: Path, archive: zipfile.ZipFile, name: str) -> np.ndarra
 
 
 def load_bank(path: str | Path, expected_model_hash: str | None = None, mmap: bool = False) -> CompactBank:
-    """Read a bank (format 2, or a format 1 one converted) with its pre-stages prepared; with
+    """Read a bank (format 3 or 2, or a format 1 one converted) with its pre-stages prepared; with
     ``expected_model_hash`` refuse one embedded by another model. ``mmap`` maps the masked rows from the
-    file instead of reading them into memory (format 2 only).
+    file instead of reading them into memory (formats 2 and 3).
 
     Raises:
         BankMismatch: the bank's model hash differs (rebuild the bank with the loaded model).
@@ -198,14 +215,15 @@ def load_bank(path: str | Path, expected_model_hash: str | None = None, mmap: bo
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(bytes(data["meta_json"]).decode())
             version = meta.get("format_version")
-            if version not in (DENSE_FORMAT_VERSION, BANK_FORMAT_VERSION):
+            if version not in (DENSE_FORMAT_VERSION, *READABLE_COMPACT_VERSIONS):
                 raise InvalidInput(f"{path}: bank format {version} is not readable by this version (it reads "
-                                   f"{DENSE_FORMAT_VERSION} and {BANK_FORMAT_VERSION}); re-register the object")
+                                   f"{DENSE_FORMAT_VERSION}, {READABLE_COMPACT_VERSIONS}); re-register the object")
             _check_model(path, meta, expected_model_hash)
             if version == DENSE_FORMAT_VERSION:
                 dense = TemplateBank(meta=meta, **{name: data[name] for name in _DENSE_ARRAYS})
                 return compact_bank(dense)
             arrays = {name: data[name] for name in _COMPACT_ARRAYS if not (mmap and name == "codes")}
+            cell_points = data["cell_points"] if "cell_points" in data.files else None  # optional member
         if mmap:
             with zipfile.ZipFile(path) as archive:
                 mapped = _mapped_member(path, archive, "codes")
@@ -226,7 +244,8 @@ def load_bank(path: str | Path, expected_model_hash: str | None = None, mmap: bo
         raise InvalidInput(f"{path}: basis of {arrays['basis'].shape[1]} directions, expected "
                            f"{min(FINE_STAGE.dim, masked.grid[1])}")
     prepared = prepare_masked(masked, arrays["basis"], grid, arrays["coarse_basis"])
-    return CompactBank(prepared, grid, meta=meta, **{name: arrays[name] for name in _POSES})
+    return CompactBank(prepared, grid, meta=meta, cell_points=cell_points,
+                       **{name: arrays[name] for name in _POSES})
 
 
 def _check_model(path: Path, meta: dict, expected_model_hash: str | None) -> None:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 EVIDENCE = ("score", "object_gap", "pose_gap", "agreement", "coverage", "shift_cells", "log_scale", "median_gap",
-            "align_gain", "log_object_gap", "log_pose_gap")
+            "align_gain", "log_object_gap", "log_pose_gap", "log_pair_inliers", "pair_inlier_share")
 GAP_FLOOR = 1e-3  # the log gaps read a gap below this (a tie, or a worse candidate) as this
 OTHER_POSE_DEG = 30.0  # a template this far from the candidate's pose is "another pose"
 AGREE_DEG = 20.0  # the good templates within this angle of the candidate's pose agree with it
@@ -24,7 +24,7 @@ AGREE_POOL = 10  # how many of the object's best templates vote on agreement
 
 def match_evidence(candidate: int, scores: np.ndarray, objects: np.ndarray, rotations: np.ndarray,
                    coverage: np.ndarray, shift_cells: float = 0.0, scale: float = 1.0,
-                   align_gain: float = 0.0) -> np.ndarray:
+                   align_gain: float = 0.0, pair_inliers: int = 0, pairs: int = 0) -> np.ndarray:
     """The evidence vector (``EVIDENCE`` order) for scored template ``candidate``.
 
     Args:
@@ -35,6 +35,8 @@ def match_evidence(candidate: int, scores: np.ndarray, objects: np.ndarray, rota
         coverage: (M,) share of the grid each template's mask covers.
         shift_cells, scale: the alignment warp applied before these scores (0 and 1 without one).
         align_gain: how much the alignment raised the best score (0 without a re-crop).
+        pair_inliers, pairs: the pose from correspondences' inliers among its cell pairs (0 and 0 where it was
+            not solved): geometric agreement, which no score measures.
 
     ``median_gap`` is the candidate's lead over the median template of its object the cascade scored: the
     object's own score level for this query, which differs from object to object. The log gaps let a
@@ -56,7 +58,8 @@ def match_evidence(candidate: int, scores: np.ndarray, objects: np.ndarray, rota
     median_gap = score - float(middle.mean())
     return np.array([score, object_gap, pose_gap, agreement, float(coverage[candidate]), float(shift_cells),
                      abs(float(np.log(scale))), median_gap, float(align_gain), np.log(max(object_gap, GAP_FLOOR)),
-                     np.log(max(pose_gap, GAP_FLOOR))], np.float64)
+                     np.log(max(pose_gap, GAP_FLOOR)), float(np.log1p(pair_inliers)),
+                     pair_inliers / pairs if pairs else 0.0], np.float64)
 
 
 _COS_OTHER_POSE = float(np.cos(np.deg2rad(OTHER_POSE_DEG)))

@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
+from service.engine.correspondence import cell_depths
 from service.engine.crop import mask_bbox, square_crop
 from service.engine.viewpoints import inplane_angles, parse_views, view_directions, view_rotations
 from service.errors import InvalidInput
@@ -99,22 +100,28 @@ def rotate_about(image: np.ndarray, centre: np.ndarray, angle_deg: float, neares
 @dataclass
 class ViewCrops:
     """The in-plane copies of one view: crops (K, S, S, 3) uint8, crop masks (K, S, S) bool,
-    angles (K,) degrees and silhouette boxes (K, 4) in render pixels."""
+    angles (K,) degrees, silhouette boxes (K, 4) and crop squares (K, 3) (x0, y0, side) in render pixels, and,
+    when the render's depth and the descriptor grid were given, each crop's cell depths (K, rows, cols) in mm
+    (``correspondence.cell_depths``)."""
 
     crops: np.ndarray
     masks: np.ndarray
     angles: np.ndarray
     boxes: np.ndarray
+    squares: np.ndarray
+    depths: np.ndarray | None = None
 
 
 def inplane_crops(rgb: np.ndarray, mask: np.ndarray, principal_point: np.ndarray, angles_deg: np.ndarray,
-                  crop_size: int, crop_margin: float, fixed_side_px: float | None = None) -> ViewCrops:
+                  crop_size: int, crop_margin: float, fixed_side_px: float | None = None,
+                  depth: np.ndarray | None = None, grid: tuple[int, int] | None = None) -> ViewCrops:
     """Cut each in-plane copy of one render with the same crop function queries use.
 
     With ``fixed_side_px`` the crop is that square around the principal point (the GT-pose crop of a
-    template, whose origin is on the axis) instead of the silhouette box times the margin.
+    template, whose origin is on the axis) instead of the silhouette box times the margin. With ``depth`` (the
+    render's, mm) and ``grid``, each copy's cell depths are read too.
     """
-    crops, masks, boxes = [], [], []
+    crops, masks, boxes, squares, depths = [], [], [], [], []
     for angle in angles_deg:
         rotated_rgb = rotate_about(rgb, principal_point, angle)
         rotated_mask = rotate_about(mask, principal_point, angle, nearest=True)
@@ -123,18 +130,24 @@ def inplane_crops(rgb: np.ndarray, mask: np.ndarray, principal_point: np.ndarray
         if fixed_side_px is not None:
             crop_box = np.array([*(principal_point - fixed_side_px / 2), fixed_side_px, fixed_side_px])
             margin = 1.0
-        crop, _ = square_crop(rotated_rgb, crop_box, crop_size, margin)
+        crop, square = square_crop(rotated_rgb, crop_box, crop_size, margin)
         crop_mask, _ = square_crop(rotated_mask, crop_box, crop_size, margin)
+        if depth is not None and grid is not None:
+            rotated_depth = rotate_about(depth, principal_point, angle, nearest=True)
+            depths.append(cell_depths(rotated_depth, square.x0, square.y0, square.side, grid))
         crops.append(crop)
         masks.append(crop_mask)
         boxes.append(box)
-    return ViewCrops(np.stack(crops), np.stack(masks), np.asarray(angles_deg, np.float32), np.stack(boxes))
+        squares.append((square.x0, square.y0, square.side))
+    return ViewCrops(np.stack(crops), np.stack(masks), np.asarray(angles_deg, np.float32), np.stack(boxes),
+                     np.asarray(squares, np.float64), np.stack(depths) if depths else None)
 
 
 def iter_template_crops(renders: list, setup: RenderSetup, spec: TemplateSpec,
-                        first_view: int = 0) -> Iterator[tuple[int, ViewCrops]]:
+                        first_view: int = 0, grid: tuple[int, int] | None = None) -> Iterator[tuple[int, ViewCrops]]:
     """Yield (view index, its in-plane crops) for every render; a view with an empty silhouette fails loudly.
-    ``renders`` are views ``first_view``, ``first_view + 1``, … of the set (a chunk of it)."""
+    ``renders`` are views ``first_view``, ``first_view + 1``, … of the set (a chunk of it); with the descriptor
+    ``grid`` the crops' cell depths are read from the renders' depth as well."""
     angles = inplane_angles(spec.inplane_step_deg)
     fixed_side = None
     if spec.metric_crop_mm is not None:
@@ -143,4 +156,4 @@ def iter_template_crops(renders: list, setup: RenderSetup, spec: TemplateSpec,
         if not render.mask.any():
             raise InvalidInput(f"view {view} rendered an empty silhouette; is the mesh degenerate?")
         yield view, inplane_crops(render.rgb, render.mask, setup.principal_point, angles,
-                                  spec.crop_size, spec.crop_margin, fixed_side)
+                                  spec.crop_size, spec.crop_margin, fixed_side, render.depth, grid)

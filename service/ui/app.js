@@ -240,6 +240,7 @@ function showAnswer(result, roundTrip) {
     add("quaternion w,x,y,z", result.rotation.quaternion.map((q) => q.toFixed(4)).join(", "));
   }
   add("translation (mm)", result.translation_mm ? result.translation_mm.map((t) => t.toFixed(1)).join(", ") : "– (needs K)");
+  if (result.pose_source) add("pose from", result.pose_source === "correspondences" ? "patch correspondences" : "the templates (too few patch pairs agreed)");
   add("template", result.template_index ?? "–");
   if (result.boxes_tried) add("boxes tried", result.boxes_tried);
   if (result.model) add("model", `${result.model.name} ${result.model.hash.slice(0, 12)}`);

@@ -166,5 +166,6 @@ def _candidate(candidate) -> PoseCandidate:
         rotation=Rotation(matrix=R.tolist(), quaternion=np.asarray(candidate.quaternion, float).tolist(),
                           frame=candidate.frame),
         translation_mm=None if translation is None else np.asarray(translation, float).tolist(),
+        pose_source=candidate.pose_source,
         template_index=int(candidate.template_index),
     )

@@ -53,6 +53,17 @@ def render_query(worker, mesh, R_m2c, t_mm, size=(640, 480)):
     return result.rgb, result.mask
 
 
+def template_queries(worker, mesh, bank, rng, count: int = 6):
+    """``count`` renders that each show one of ``bank``'s templates exactly (its crop-frame pose, off-axis
+    corrected) at a random position 700–1000 mm away: (R_true, t, rgb, mask) each."""
+    for template in rng.choice(len(bank), size=count, replace=False):
+        t = np.array([rng.uniform(-150, 150), rng.uniform(-100, 100), rng.uniform(700, 1000)])
+        uv = (K_LM @ t)[:2] / t[2]
+        R_true = ray_alignment_rotation(K_LM, uv).T @ bank.R_m2c[template]
+        rgb, mask = render_query(worker, mesh, R_true, t)
+        yield R_true, t, rgb, mask
+
+
 def upper_view_rotation(rng, min_elevation_deg=15.0):
     """A random rotation whose camera sits in the upper hemisphere (what upper-* templates cover)."""
     while True:
@@ -118,8 +129,9 @@ def test_held_out_poses_are_recovered(engine, worker, driller):
 
 
 def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine, worker, driller):
-    """Held-out poses: with refinement off the answer is the best template's pose exactly; with it on (the
-    default) the answer moves off the template grid and, over these poses, closer to the truth."""
+    """Held-out poses, the pose from the templates (``pose_from`` box): with refinement off the answer is the best
+    template's pose exactly; with it on (the default) the answer moves off the template grid and, over these
+    poses, closer to the truth."""
     rng = np.random.default_rng(11)
     queries = []
     for _ in range(12):
@@ -132,7 +144,7 @@ def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine
     errors = {}
     try:
         for refine in (0, default.refine_candidates):
-            engine.settings = default.model_copy(update={"refine_candidates": refine})
+            engine.settings = default.model_copy(update={"refine_candidates": refine, "pose_from": "box"})
             errors[refine] = []
             for R, rgb, mask in queries:
                 estimate = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM)
@@ -155,19 +167,27 @@ def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine
 
 
 def test_off_axis_correction_and_translation(engine, worker, driller):
-    """A query that shows exactly template n in its crop frame: the engine returns R_align^T R_n and t within 2%."""
+    """A query that shows exactly template n in its crop frame: the templates' pose (``pose_from`` box) is
+    R_align^T R_n with t within 2 % (the box is exact here); the pose from correspondences is within 12° and 4 %
+    (it reads cell-sized pairs, and no box)."""
     bank = engine.built_bank
+    default = engine.settings
     rng = np.random.default_rng(3)
-    for template in rng.choice(len(bank), size=4, replace=False):
-        t = np.array([rng.uniform(-200, 200), rng.uniform(-120, 120), rng.uniform(600, 1100)])
-        uv = (K_LM @ t)[:2] / t[2]
-        R_true = ray_alignment_rotation(K_LM, uv).T @ bank.R_m2c[template]
-        rgb, mask = render_query(worker, driller, R_true, t)
-        best = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM, top_k=3).best
-        assert geodesic_deg(best.R_m2c, R_true) < 12
-        assert best.translation_mm is not None
-        assert abs(best.translation_mm[2] - t[2]) < 0.02 * t[2], (best.translation_mm, t)
-        assert np.linalg.norm(best.translation_mm[:2] - t[:2]) < 0.02 * t[2]
+    try:
+        for template in rng.choice(len(bank), size=4, replace=False):
+            t = np.array([rng.uniform(-200, 200), rng.uniform(-120, 120), rng.uniform(600, 1100)])
+            uv = (K_LM @ t)[:2] / t[2]
+            R_true = ray_alignment_rotation(K_LM, uv).T @ bank.R_m2c[template]
+            rgb, mask = render_query(worker, driller, R_true, t)
+            for pose_from, tolerance in (("box", 0.02), ("pnp", 0.04)):
+                engine.settings = default.model_copy(update={"pose_from": pose_from})
+                best = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM, top_k=3).best
+                assert geodesic_deg(best.R_m2c, R_true) < 12
+                assert best.translation_mm is not None
+                assert abs(best.translation_mm[2] - t[2]) < tolerance * t[2], (pose_from, best.translation_mm, t)
+                assert np.linalg.norm(best.translation_mm[:2] - t[:2]) < tolerance * t[2]
+    finally:
+        engine.settings = default
 
 
 def test_crop_without_K_is_in_crop_frame(engine, worker, driller):
@@ -181,6 +201,33 @@ def test_crop_without_K_is_in_crop_frame(engine, worker, driller):
     assert [c.score for c in estimate.candidates] == sorted((c.score for c in estimate.candidates), reverse=True)
     assert geodesic_deg(estimate.best.R_m2c, R) < 12
     assert set(estimate.timing_ms) >= {"crop", "features", "match"}
+
+
+def test_pose_from_correspondences_without_K_solves_the_rotation_in_the_crop_frame(engine, worker, driller):
+    """A crop with no K: the PnP runs in a virtual camera through the crop centre and answers a rotation (no
+    translation) closer to the truth than the templates' pose, over held-out poses seen off the template grid."""
+    rng = np.random.default_rng(21)
+    default = engine.settings
+    errors: dict[str, list] = {"box": [], "pnp": []}
+    try:
+        for _ in range(6):
+            R = upper_view_rotation(rng)
+            rgb, mask = render_query(worker, driller, R, np.array([0.0, 0.0, rng.uniform(700, 1000)]))
+            x, y, w, h = mask_bbox(mask).astype(int)
+            pad = int(0.1 * max(w, h))
+            crop = np.ascontiguousarray(rgb[max(y - pad, 0):y + h + pad, max(x - pad, 0):x + w + pad])
+            for pose_from in errors:
+                engine.settings = default.model_copy(update={"pose_from": pose_from})
+                best = engine.estimate(crop).best
+                assert best.frame == "crop" and best.translation_mm is None
+                assert best.pose_source == ("templates" if pose_from == "box" else "correspondences")
+                assert (best.pairs > 0) == (pose_from == "pnp")
+                errors[pose_from].append(float(geodesic_deg(best.R_m2c, R)))
+    finally:
+        engine.settings = default
+    solved, templates = np.array(errors["pnp"]), np.array(errors["box"])
+    assert np.sum(solved < 15) >= np.sum(templates < 15), (solved, templates)
+    assert np.median(solved) < np.median(templates), (solved, templates)
 
 
 def test_restriction_and_errors(engine):
@@ -239,22 +286,19 @@ def test_alignment_recovers_the_pose_from_a_shifted_box(engine, worker, driller)
     """A detector-like box (shifted by 10 % of its size, 15 % too large): with the alignment pass the rotation
     and the direction of the translation come out as from the exact box; without it, the translation follows
     the box off the object. (The depth still reads the box's size: the warp's scale is not pinned down well
-    enough at this grid to correct it.)"""
+    enough at this grid to correct it.) The pose from the templates, which the alignment moves (``pose_from``
+    box: correspondences solve the translation without the box)."""
     bank = engine.built_bank
     default = engine.settings
     rng = np.random.default_rng(5)
     errors: dict[int, list] = {0: [], 1: []}
     try:
-        for template in rng.choice(len(bank), size=6, replace=False):
-            t = np.array([rng.uniform(-150, 150), rng.uniform(-100, 100), rng.uniform(700, 1000)])
-            uv = (K_LM @ t)[:2] / t[2]
-            R_true = ray_alignment_rotation(K_LM, uv).T @ bank.R_m2c[template]
-            rgb, mask = render_query(worker, driller, R_true, t)
+        for R_true, t, rgb, mask in template_queries(worker, driller, bank, rng):
             x, y, w, h = mask_bbox(mask)
             box = np.array([x + 0.1 * w - 0.075 * w, y - 0.1 * h - 0.075 * h, 1.15 * w, 1.15 * h])
             for passes in (0, 1):
                 engine.settings = default.model_copy(update={"align_passes": passes, "align_templates": 3,
-                                                             "search_scales": [1.0]})
+                                                             "search_scales": [1.0], "pose_from": "box"})
                 best = engine.estimate(rgb, bbox=box, K=K_LM).best
                 errors[passes].append((float(geodesic_deg(best.R_m2c, R_true)), ray_angle_deg(best.translation_mm, t)))
     finally:
@@ -267,21 +311,20 @@ def test_alignment_recovers_the_pose_from_a_shifted_box(engine, worker, driller)
 
 def test_box_search_recovers_the_pose_from_a_box_that_cuts_the_object(engine, worker, driller):
     """A box 25 % too small and off-centre cuts the object: trying the box 1.2 times larger as well, and keeping
-    the crop whose best template scores highest, brings the rotation back where the given box alone fails."""
+    the crop whose best template scores highest, brings the rotation back where the given box alone fails.
+    With the templates' pose (``pose_from`` box): the pose from correspondences already recovers these
+    rotations from the given box alone, so it would not show what the search does."""
     bank = engine.built_bank
     default = engine.settings
     rng = np.random.default_rng(11)
     errors: dict[str, list] = {"given box": [], "search": []}
     try:
-        for template in rng.choice(len(bank), size=6, replace=False):
-            t = np.array([rng.uniform(-150, 150), rng.uniform(-100, 100), rng.uniform(700, 1000)])
-            uv = (K_LM @ t)[:2] / t[2]
-            R_true = ray_alignment_rotation(K_LM, uv).T @ bank.R_m2c[template]
-            rgb, mask = render_query(worker, driller, R_true, t)
+        for R_true, t, rgb, mask in template_queries(worker, driller, bank, rng):
             x, y, w, h = mask_bbox(mask)
             box = np.array([x + 0.2 * w, y + 0.05 * h, 0.75 * w, 0.75 * h])
             for name, scales in (("given box", [1.0]), ("search", [1.0, 1.2])):
-                engine.settings = default.model_copy(update={"search_scales": scales, "align_passes": 0})
+                engine.settings = default.model_copy(update={"search_scales": scales, "align_passes": 0,
+                                                             "pose_from": "box"})
                 best = engine.estimate(rgb, bbox=box, K=K_LM).best
                 errors[name].append(float(geodesic_deg(best.R_m2c, R_true)))
     finally:
@@ -333,3 +376,50 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
         assert tried == [1.0]
     finally:
         engine.settings = default
+
+
+def test_bank_cell_points_are_the_surface_each_template_cell_shows(engine, driller):
+    """Each masked cell's point lies on the driller's surface: a cell's depth is the mean over its object pixels,
+    so within a fraction of a cell of it (``lift_cells`` is checked against its cell centres on its own)."""
+    bank = engine.built_bank
+    assert bank.points is not None and bank.points.shape == (*bank.masks.shape, 3)
+    rng = np.random.default_rng(4)
+    vertices = np.asarray(driller.trimesh.vertices)  # dense (12,655): a few mm apart, a cell is ~20 mm
+    for template in rng.choice(len(bank), size=5, replace=False):
+        points = bank.points[template][bank.masks[template]].astype(np.float64)
+        known = np.isfinite(points).all(axis=1)
+        assert known.mean() > 0.95
+        distance = np.sqrt(((points[known][:, None, :] - vertices[None]) ** 2).sum(-1)).min(axis=1)
+        cell_mm = bank.meta["distance_mm"] * bank.boxes[template, 2:].max() * 1.1 / 14 / bank.meta["focal_px"]
+        assert np.median(distance) < 0.25 * cell_mm and np.percentile(distance, 90) < cell_mm, distance
+
+
+def test_translation_from_correspondences_does_not_read_the_box_size(engine, worker, driller):
+    """A box 20 % too large and shifted (a loose detector box): the box-based depth follows the box's size,
+    the depth solved from the template's cell correspondences does not; the rotation is the same either way
+    (``pose_from`` "translation" keeps it), and "pnp" answers a rotation of its own."""
+    bank = engine.built_bank
+    default = engine.settings
+    rng = np.random.default_rng(8)
+    depth_errors: dict[str, list] = {"box": [], "translation": [], "pnp": []}
+    sources: dict[str, list] = {"box": [], "translation": [], "pnp": []}
+    try:
+        for R_true, t, rgb, mask in template_queries(worker, driller, bank, rng):
+            x, y, w, h = mask_bbox(mask)
+            box = np.array([x - 0.05 * w, y - 0.15 * h, 1.2 * w, 1.2 * h])
+            answers = {}
+            for pose_from in depth_errors:
+                engine.settings = default.model_copy(update={"pose_from": pose_from, "search_scales": [1.0]})
+                best = engine.estimate(rgb, bbox=box, K=K_LM).best
+                depth_errors[pose_from].append(abs(best.translation_mm[2] - t[2]) / t[2])
+                sources[pose_from].append(best.pose_source)
+                answers[pose_from] = best
+            assert np.array_equal(answers["translation"].R_m2c, answers["box"].R_m2c)
+    finally:
+        engine.settings = default
+    assert set(sources["box"]) == {"templates"}
+    assert sources["translation"].count("correspondences") >= 5 and sources["pnp"].count("correspondences") >= 5
+    box_error, solved = np.array(depth_errors["box"]), np.array(depth_errors["translation"])
+    assert np.median(box_error) > 0.1, box_error  # the box's 20 % shows in its depth
+    assert np.median(solved) < 0.5 * np.median(box_error), (solved, box_error)
+    assert np.median(depth_errors["pnp"]) < 0.5 * np.median(box_error), (depth_errors["pnp"], box_error)

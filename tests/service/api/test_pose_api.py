@@ -30,6 +30,7 @@ def test_multipart_crop(served):
     assert body["object_id"] == info["id"] and body["object_name"] == "box"
     assert_rotation(body["rotation"])
     assert body["rotation"]["frame"] == "crop" and body["translation_mm"] is None
+    assert body["pose_source"] in ("correspondences", "templates")
     assert 0 <= body["template_index"] < info["template_count"]
     assert len(body["candidates"]) == 1 and body["candidates"][0]["template_index"] == body["template_index"]
     assert body["model"]["name"] and len(body["model"]["hash"]) == 64
@@ -47,6 +48,8 @@ def test_full_image_bbox_and_K_give_camera_frame_and_translation(served):
     assert body["rotation"]["frame"] == "camera"
     t = body["translation_mm"]
     assert len(t) == 3 and t[2] > 0
+    assert body["pose_source"] in ("correspondences", "templates")
+    assert body["pose_source"] == body["candidates"][0]["pose_source"]
     assert len(body["candidates"]) == 3
     scores = [c["score"] for c in body["candidates"]]
     assert scores == sorted(scores, reverse=True) and body["score"] == scores[0]

@@ -64,7 +64,8 @@ def test_below_min_confidence_the_answer_is_null_and_the_candidates_stay(app_fac
     refused = pose(client, min_confidence=str(min(1.0, confidence + 1e-3)))
     assert refused.status_code == 200, refused.text
     body = refused.json()
-    answer_fields = ("object_id", "object_name", "score", "confidence", "rotation", "translation_mm", "template_index")
+    answer_fields = ("object_id", "object_name", "score", "confidence", "rotation", "translation_mm", "pose_source",
+                     "template_index")
     assert all(body[field] is None for field in answer_fields), body
     assert body["min_confidence"] == pytest.approx(min(1.0, confidence + 1e-3))
     assert body["candidates"][0]["template_index"] == answered["template_index"]

@@ -72,7 +72,7 @@ def assert_same_served_bank(loaded: CompactBank, expected: CompactBank) -> None:
 
 @pytest.mark.parametrize("mmap", [False, True])
 def test_round_trip(tmp_path: Path, mmap: bool):
-    """Saved (format 2) and loaded, a bank is served exactly as the dense bank it came from would be: the
+    """Saved (format 3) and loaded, a bank is served exactly as the dense bank it came from would be: the
     same int8 rows, bases and re-derived pre-stages, the same poses and meta."""
     bank = make_bank()
     path = tmp_path / "nested" / "dir" / "bank.npz"
@@ -95,6 +95,33 @@ def test_round_trip(tmp_path: Path, mmap: bool):
     assert "format_version" not in bank.meta
     save_bank(tmp_path / "again.npz", loaded)
     assert_same_served_bank(load_bank(tmp_path / "again.npz"), loaded)
+
+
+def test_cell_points_round_trip_and_format_2_banks_load_without_them(tmp_path: Path):
+    """Format 3 stores each masked row's cell point (float16, in the rows' order); a format 2 file (the same
+    without them) still loads, with ``cell_points`` None, so the engine serves it with the templates' pose."""
+    bank = make_bank(seed=3)
+    rng = np.random.default_rng(3)
+    bank.points = rng.uniform(-50, 50, size=(*bank.masks.shape, 3)).astype(np.float16)
+    bank.points[0, 0, 0] = np.nan
+    save_bank(tmp_path / "v3.npz", bank)
+    for mmap in (False, True):
+        loaded = load_bank(tmp_path / "v3.npz", expected_model_hash=MODEL_HASH, mmap=mmap)
+        assert loaded.meta["format_version"] == BANK_FORMAT_VERSION == 3
+        assert loaded.cell_points is not None and loaded.cell_points.dtype == np.float16
+        np.testing.assert_array_equal(loaded.cell_points, bank.points[bank.masks])
+    with pytest.raises(ShapeError):
+        CompactBank(loaded.prepared, loaded.grid, loaded.R_m2c, loaded.view_index, loaded.inplane_deg,
+                    loaded.boxes, loaded.meta, cell_points=np.zeros((3, 3)))
+    # a format 2 file: rewrite the archive without the member and with the old version
+    with np.load(tmp_path / "v3.npz") as data:
+        members = {name: data[name] for name in data.files if name != "cell_points"}
+    meta = json.loads(bytes(members["meta_json"]).decode())
+    members["meta_json"] = np.frombuffer(json.dumps(dict(meta, format_version=2)).encode(), dtype=np.uint8)
+    np.savez(tmp_path / "v2.npz", **members)
+    old = load_bank(tmp_path / "v2.npz", expected_model_hash=MODEL_HASH, mmap=True)
+    assert old.cell_points is None and old.meta["format_version"] == 2
+    assert_same_served_bank(old, compact_bank(bank))
 
 
 def test_format_1_banks_are_converted_on_load(tmp_path: Path):

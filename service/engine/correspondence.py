@@ -1,0 +1,282 @@
+"""Pose from patch correspondences with a matched template: translation (and optionally rotation) that do not
+read the box.
+
+The idea is FoundPose's (Örnek et al., ECCV 2024): a template's patches are lifted to 3D with the depth its
+render had, matched to the query's patches by descriptor, and the pose is solved from those 2D–3D pairs. Here:
+
+- at registration, ``cell_depths`` reads each template crop's grid cells' depth from the render, and
+  ``lift_cells`` turns each cell centre into the object-frame point it shows (``TemplateBank.points``);
+- at query time, ``cell_correspondences`` pairs each masked template cell with the query cell whose descriptor
+  is its mutual nearest neighbour (sub-cell position from the cosines next to it), and
+- ``translation_given_rotation`` solves the translation with the rotation the templates gave (linear: two
+  equations per pair; the best of every pair-of-pairs hypothesis by inlier count, then least squares on its
+  inliers), or ``pnp_pose`` solves rotation and translation together (OpenCV's RANSAC PnP started from the
+  templates' pose).
+
+A detector's box is the visible part of the object and a few percent off; the box-based translation
+(``geometry.translation_from_boxes``) reads its size for the depth and so inherits both errors. The pairs read
+where the object's own patches are.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from service.engine.checks import check_shape
+
+MIN_PAIRS = 6  # fewer mutual pairs than this: no correspondence estimate (the caller keeps the box's)
+MAX_HYPOTHESES = 2048  # pair-of-pairs hypotheses tried; all of them when there are fewer
+
+
+def cell_depths(depth: np.ndarray, x0: float, y0: float, side: float, grid: tuple[int, int],
+                samples: int = 4) -> np.ndarray:
+    """Mean depth of the object pixels in each grid cell of a square crop of ``depth``.
+
+    Each cell is read at ``samples`` × ``samples`` evenly spaced points (nearest pixel, so no background is
+    blended into an edge cell's depth), and the object points among them (depth > 0) are averaged.
+
+    Args:
+        depth: (H, W) float depth in mm, 0 for background (a render, rotated like the template crop).
+        x0, y0, side: the crop's square in ``depth``'s pixels (``crop.CropBox``; may hang over the edge).
+        grid: (rows, cols) of the descriptor grid.
+
+    Returns:
+        (rows, cols) float32 depth; NaN where no sample hit the object.
+    """
+    rows, cols = grid
+    height, width = depth.shape
+    fractions = (np.arange(samples) + 0.5) / samples
+    ys = y0 + (np.arange(rows)[:, None] + fractions[None, :]) * side / rows  # (rows, samples)
+    xs = x0 + (np.arange(cols)[:, None] + fractions[None, :]) * side / cols
+    yi, xi = np.floor(ys).astype(np.int64), np.floor(xs).astype(np.int64)
+    inside = ((yi >= 0) & (yi < height))[:, :, None, None] & ((xi >= 0) & (xi < width))[None, None, :, :]
+    values = depth[np.clip(yi, 0, height - 1)[:, :, None, None], np.clip(xi, 0, width - 1)[None, None, :, :]]
+    values = np.where(inside, values, 0).astype(np.float64)  # (rows, samples, cols, samples)
+    hit = values > 0
+    count = hit.sum(axis=(1, 3))
+    total = np.where(hit, values, 0).sum(axis=(1, 3))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / count, np.nan).astype(np.float32)
+
+
+def lift_cells(depths: np.ndarray, crop_squares: np.ndarray, K: np.ndarray, R_m2c: np.ndarray,
+               distance_mm: float) -> np.ndarray:
+    """Object-frame point of each template cell centre, from its depth.
+
+    A template is a render with the object origin at ``distance_mm`` on the optical axis, rolled about the
+    principal point for its in-plane angle: the rolled image is the view of a camera with the same K and
+    translation and the template's rotation.
+
+    Args:
+        depths: (N, rows, cols) cell depths in mm (``cell_depths``), NaN where none.
+        crop_squares: (N, 3) each template crop's square (x0, y0, side) in its (rolled) render's pixels.
+        K: (3, 3) the render's intrinsics. R_m2c: (N, 3, 3) each template's rotation.
+
+    Returns:
+        (N, rows, cols, 3) float32 points in mm in the object frame; NaN where the depth is.
+    """
+    n, rows, cols = depths.shape
+    check_shape(crop_squares, (n, 3), "crop_squares")
+    check_shape(R_m2c, (n, 3, 3), "R_m2c")
+    x0, y0, side = (crop_squares[:, i, None, None] for i in range(3))
+    u = x0 + (np.arange(cols)[None, None, :] + 0.5) * side / cols
+    v = y0 + (np.arange(rows)[None, :, None] + 0.5) * side / rows
+    u, v = np.broadcast_arrays(u, v)
+    camera = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+    camera = camera * depths[..., None]
+    camera[..., 2] -= distance_mm
+    # X_object = Rᵀ (X_camera − t): row vectors times R
+    return np.einsum("nhwi,nij->nhwj", camera, R_m2c).astype(np.float32)
+
+
+def _subcell(cosine_map: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-cell offsets (−0.5…0.5) of the peaks at (rows, cols) of (K, H, W) cosine maps: a parabola through
+    each peak and its two neighbours along each axis (none at the grid edge)."""
+    k, height, width = cosine_map.shape
+    index = np.arange(k)
+
+    def offset(before: np.ndarray, peak: np.ndarray, after: np.ndarray) -> np.ndarray:
+        curvature = before - 2 * peak + after
+        with np.errstate(invalid="ignore", divide="ignore"):
+            step = np.where(curvature < 0, 0.5 * (before - after) / curvature, 0.0)
+        return np.clip(np.nan_to_num(step), -0.5, 0.5)
+
+    peak = cosine_map[index, rows, cols]
+    up = cosine_map[index, np.maximum(rows - 1, 0), cols]
+    down = cosine_map[index, np.minimum(rows + 1, height - 1), cols]
+    left = cosine_map[index, rows, np.maximum(cols - 1, 0)]
+    right = cosine_map[index, rows, np.minimum(cols + 1, width - 1)]
+    d_row = np.where((rows > 0) & (rows < height - 1), offset(up, peak, down), 0.0)
+    d_col = np.where((cols > 0) & (cols < width - 1), offset(left, peak, right), 0.0)
+    return d_row, d_col
+
+
+@dataclass(frozen=True)
+class CellPairs:
+    """Template cells paired with query positions: ``template_rows`` (K,) indices into the template's masked
+    rows, ``query_cells`` (K, 2) (row, col) positions on the query grid in cells (cell centres at +0.5), and
+    ``cosine`` (K,) the pairs' descriptor cosines."""
+
+    template_rows: np.ndarray
+    query_cells: np.ndarray
+    cosine: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.template_rows)
+
+
+def cell_correspondences(template_rows: np.ndarray, query: np.ndarray, grid: tuple[int, int],
+                         min_cosine: float) -> CellPairs:
+    """Mutual nearest neighbours between a template's masked descriptors and every query location.
+
+    Args:
+        template_rows: (M, D) unit descriptors of the template's masked cells.
+        query: (H·W, D) unit query descriptors. grid: (H, W).
+        min_cosine: pairs below this cosine are dropped.
+    """
+    height, width = grid
+    check_shape(query, (height * width, template_rows.shape[1]), "query")
+    cosine = np.asarray(template_rows, np.float32) @ np.asarray(query, np.float32).T  # (M, H·W)
+    best_query = cosine.argmax(axis=1)
+    best_template = cosine.argmax(axis=0)
+    rows = np.arange(len(template_rows))
+    keep = (best_template[best_query] == rows) & (cosine[rows, best_query] >= min_cosine)
+    rows, cells = rows[keep], best_query[keep]
+    cell_row, cell_col = np.divmod(cells, width)
+    d_row, d_col = _subcell(cosine[rows].reshape(-1, height, width), cell_row, cell_col)
+    positions = np.stack([cell_row + 0.5 + d_row, cell_col + 0.5 + d_col], axis=1)
+    return CellPairs(rows, positions, cosine[rows, cells])
+
+
+def grid_to_image(cells: np.ndarray, x0: float, y0: float, side: float, grid: tuple[int, int]) -> np.ndarray:
+    """(K, 2) (row, col) grid positions in cells → (K, 2) (u, v) pixels of the image the crop square
+    (x0, y0, side) was cut from."""
+    return np.stack([x0 + cells[:, 1] * side / grid[1], y0 + cells[:, 0] * side / grid[0]], axis=1)
+
+
+def _project(K: np.ndarray, points_camera: np.ndarray) -> np.ndarray:
+    """(..., 3) camera points → (..., 2) pixels."""
+    z = points_camera[..., 2:3]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return points_camera[..., :2] / z * K[[0, 1], [0, 1]] + K[:2, 2]
+
+
+@dataclass(frozen=True)
+class CorrespondencePose:
+    """A pose from 2D–3D pairs: R_m2c (3, 3), t_m2c_mm (3,), how many pairs were inliers of how many."""
+
+    R_m2c: np.ndarray
+    t_m2c_mm: np.ndarray
+    inliers: int
+    pairs: int
+
+
+def translation_given_rotation(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_m2c: np.ndarray,
+                               inlier_px: float, min_pairs: int = MIN_PAIRS) -> CorrespondencePose | None:
+    """The translation that projects ``points`` (rotated by ``R_m2c``) onto ``pixels``, robustly.
+
+    With the rotation fixed, each pair gives two equations linear in t (from u = fx·(Y_x + t_x)/(Y_z + t_z) + cx,
+    Y = R·X): t_x − x·t_z = x·Y_z − Y_x and t_y − y·t_z = y·Y_z − Y_y with x, y the pixel's normalised coordinates.
+    Every pair of pairs (four equations, three unknowns) gives a hypothesis — all of them when there are at
+    most ``MAX_HYPOTHESES``, else that many drawn with a fixed seed, so an answer is reproducible. The one with
+    the most pairs reprojecting within ``inlier_px`` wins, and is solved again by least squares on its inliers.
+
+    Args:
+        points: (K, 3) object-frame points in mm. pixels: (K, 2) (u, v) image pixels. K: (3, 3) intrinsics.
+        R_m2c: (3, 3) the rotation. inlier_px: reprojection error in pixels that counts as an inlier.
+
+    Returns:
+        The pose (R_m2c as given), or None with fewer than ``min_pairs`` pairs, fewer than ``min_pairs`` inliers
+        or an answer behind the camera.
+    """
+    check_shape(points, ("K", 3), "points")
+    check_shape(pixels, (len(points), 2), "pixels")
+    k = len(points)
+    if k < max(min_pairs, 2):
+        return None
+    rotated = points.astype(np.float64) @ R_m2c.T  # (K, 3)
+    x = (pixels[:, 0] - K[0, 2]) / K[0, 0]
+    y = (pixels[:, 1] - K[1, 2]) / K[1, 1]
+    # A (2K, 3), b (2K,): rows 2i (u) and 2i+1 (v)
+    A = np.zeros((k, 2, 3))
+    A[:, 0, 0], A[:, 0, 2] = 1.0, -x
+    A[:, 1, 1], A[:, 1, 2] = 1.0, -y
+    b = np.stack([x * rotated[:, 2] - rotated[:, 0], y * rotated[:, 2] - rotated[:, 1]], axis=1)
+    first, second = np.triu_indices(k, 1)
+    if len(first) > MAX_HYPOTHESES:
+        chosen = np.random.default_rng(0).choice(len(first), MAX_HYPOTHESES, replace=False)
+        first, second = first[chosen], second[chosen]
+    A_pairs = np.concatenate([A[first], A[second]], axis=1)  # (P, 4, 3)
+    b_pairs = np.concatenate([b[first], b[second]], axis=1)  # (P, 4)
+    normal = np.einsum("pki,pkj->pij", A_pairs, A_pairs)
+    rhs = np.einsum("pki,pk->pi", A_pairs, b_pairs)
+    solvable = np.abs(np.linalg.det(normal)) > 1e-12
+    if not solvable.any():
+        return None
+    t = np.linalg.solve(normal[solvable], rhs[solvable][..., None])[..., 0]  # (P', 3)
+    projected = _project(K, rotated[None] + t[:, None, :])  # (P', K, 2)
+    error = np.linalg.norm(projected - pixels[None], axis=-1)
+    in_front = (rotated[None, :, 2] + t[:, None, 2]) > 0
+    inliers = (error < inlier_px) & in_front
+    counts = inliers.sum(axis=1)
+    best = int(counts.argmax())
+    if counts[best] < min_pairs:
+        return None
+    chosen_pairs = inliers[best]
+    A_in, b_in = A[chosen_pairs].reshape(-1, 3), b[chosen_pairs].reshape(-1)
+    t_final = np.linalg.lstsq(A_in, b_in, rcond=None)[0]
+    if t_final[2] <= 0:
+        return None
+    return CorrespondencePose(np.asarray(R_m2c, np.float64), t_final, int(counts[best]), k)
+
+
+def spread_depth_correction(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R: np.ndarray,
+                            t: np.ndarray) -> np.ndarray:
+    """``t`` scaled so that the pairs' projected spread equals their observed spread (reduced major axis).
+
+    A pair's 3D point is a whole template cell, so it carries an error of up to a cell as well as its pixel;
+    least squares on errors in both (reprojection error only models the pixel's) shrinks the fitted
+    magnification by var(true) / (var(true) + var(error)) — regression dilution — and places the object too
+    far away, by a few per cent at this grid. Matching the two spreads instead treats both errors alike. The
+    scale keeps the origin's projection, so only the depth moves.
+    """
+    camera = points @ R.T + t
+    projected = _project(K, camera)
+    observed_spread = np.linalg.norm(pixels - pixels.mean(axis=0))
+    projected_spread = np.linalg.norm(projected - projected.mean(axis=0))
+    if not projected_spread > 0 or not observed_spread > 0:
+        return t
+    return t * (projected_spread / observed_spread)
+
+
+def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.ndarray, t_guess: np.ndarray,
+             inlier_px: float, min_pairs: int = MIN_PAIRS, correct_depth: bool = False) -> CorrespondencePose | None:
+    """Rotation and translation from the pairs: OpenCV's RANSAC PnP (iterative, started from the guess), then
+    a Levenberg–Marquardt refinement on its inliers (and, with ``correct_depth``, ``spread_depth_correction``
+    on them). None with fewer than ``min_pairs`` pairs or inliers."""
+    check_shape(points, ("K", 3), "points")
+    check_shape(pixels, (len(points), 2), "pixels")
+    if len(points) < max(min_pairs, 4):
+        return None
+    object_points = np.ascontiguousarray(points, np.float64)
+    image_points = np.ascontiguousarray(pixels, np.float64)
+    rvec, _ = cv2.Rodrigues(np.asarray(R_guess, np.float64))
+    tvec = np.asarray(t_guess, np.float64).reshape(3, 1).copy()
+    ok, rvec_found, tvec_found, inliers = cv2.solvePnPRansac(
+        object_points, image_points, np.asarray(K, np.float64), None, rvec, tvec, useExtrinsicGuess=True,
+        iterationsCount=100, reprojectionError=float(inlier_px), confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or inliers is None or len(inliers) < min_pairs:
+        return None
+    chosen = inliers[:, 0]
+    rvec_refined, tvec_refined = cv2.solvePnPRefineLM(object_points[chosen], image_points[chosen],
+                                                      np.asarray(K, np.float64), None, rvec_found, tvec_found)
+    R, _ = cv2.Rodrigues(rvec_refined)
+    t = np.asarray(tvec_refined, np.float64).reshape(3)
+    if t[2] <= 0:
+        return None
+    if correct_depth:
+        t = spread_depth_correction(object_points[chosen], image_points[chosen], K, np.asarray(R, np.float64), t)
+    return CorrespondencePose(np.asarray(R, np.float64), t, len(chosen), len(points))

@@ -1,0 +1,134 @@
+"""The correspondence stage's pure parts: cell depths, lifting cells to 3D, mutual pairs, and the two solvers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.engine.correspondence import (
+    cell_correspondences,
+    cell_depths,
+    grid_to_image,
+    lift_cells,
+    pnp_pose,
+    translation_given_rotation,
+)
+from service.engine.geometry import geodesic_deg, look_at_R_m2c, rot_z_deg
+
+K = np.array([[600.0, 0.0, 320.0], [0.0, 610.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+def random_rotation(rng) -> np.ndarray:
+    direction = rng.standard_normal(3)
+    return rot_z_deg(rng.uniform(0, 360)) @ look_at_R_m2c((direction / np.linalg.norm(direction))[None])[0]
+
+
+def project(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    camera = points @ R.T + t
+    return camera[:, :2] / camera[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+
+
+def test_cell_depths_average_object_pixels_only_and_mark_empty_cells():
+    depth = np.zeros((100, 100), np.float32)
+    depth[:, :50] = 400.0
+    depth[:, 50:60] = 500.0  # the cell spanning x 40..60 sees both surfaces
+    cells = cell_depths(depth, x0=0, y0=0, side=100, grid=(5, 5))
+    assert np.allclose(cells[:, :2], 400.0)
+    assert np.allclose(cells[:, 2], 450.0)  # mean of its object samples, background left out
+    assert np.isnan(cells[:, 3:]).all()
+    # a square hanging over the image edge: its outside cells have no depth, not the edge pixel's
+    over = cell_depths(depth, x0=-40, y0=0, side=100, grid=(5, 5))
+    assert np.isnan(over[:, :2]).all() and np.allclose(over[:, 2:4], 400.0)
+
+
+def test_lifted_cells_project_back_onto_their_cell_centres():
+    rng = np.random.default_rng(0)
+    R = np.stack([random_rotation(rng) for _ in range(3)])
+    depths = rng.uniform(900, 1100, size=(3, 4, 4)).astype(np.float32)
+    depths[0, 0, 0] = np.nan
+    squares = np.array([[100.0, 60.0, 120.0], [90.0, 80.0, 100.0], [0.0, 0.0, 320.0]])
+    distance = 1000.0
+    points = lift_cells(depths, squares, K, R, distance)
+    assert points.shape == (3, 4, 4, 3) and np.isnan(points[0, 0, 0]).all()
+    for n in range(3):
+        x0, y0, side = squares[n]
+        cols, rows = np.meshgrid(np.arange(4), np.arange(4))
+        centres = np.stack([x0 + (cols + 0.5) * side / 4, y0 + (rows + 0.5) * side / 4], axis=-1).reshape(-1, 2)
+        known = np.isfinite(points[n].reshape(-1, 3)).all(axis=1)
+        pixels = project(points[n].reshape(-1, 3)[known], R[n], np.array([0, 0, distance]))
+        assert np.allclose(pixels, centres[known], atol=1e-2)
+        camera_z = (points[n].reshape(-1, 3)[known] @ R[n].T)[:, 2] + distance
+        assert np.allclose(camera_z, depths[n].reshape(-1)[known], rtol=1e-5)
+
+
+def test_mutual_pairs_follow_a_shifted_query_with_subcell_positions():
+    """A query grid showing the template's cells two columns to the right pairs each cell with its shifted
+    location; a cell whose descriptor is absent from the query is dropped by the cosine floor."""
+    rng = np.random.default_rng(1)
+    grid, dim = (6, 6), 64  # random unit vectors in 64 dimensions have cosines of about ±0.13
+    template = rng.standard_normal((12, dim)).astype(np.float32)
+    template /= np.linalg.norm(template, axis=1, keepdims=True)
+    locations = np.array([r * 6 + c for r in range(1, 4) for c in range(0, 4)])
+    query = rng.standard_normal((36, dim)).astype(np.float32) * 0.05
+    for row, location in zip(template[:-1], locations[:-1]):
+        query[location + 2] = row
+    query /= np.linalg.norm(query, axis=1, keepdims=True)
+    pairs = cell_correspondences(template, query, grid, min_cosine=0.6)
+    assert set(pairs.template_rows.tolist()) == set(range(11))
+    expected = np.stack(np.divmod(locations[pairs.template_rows] + 2, 6), axis=1) + 0.5
+    assert np.abs(pairs.query_cells - expected).max() <= 0.5
+    pixels = grid_to_image(pairs.query_cells, 10.0, 20.0, 60.0, grid)
+    assert np.allclose(pixels, np.stack([10 + pairs.query_cells[:, 1] * 10, 20 + pairs.query_cells[:, 0] * 10], 1))
+
+
+@pytest.fixture
+def scene():
+    """60 points on a 200 mm object at 800 mm, their pixels with 1 px noise, 35 % of them moved far off."""
+    rng = np.random.default_rng(2)
+    R = random_rotation(rng)
+    t = np.array([60.0, -40.0, 800.0])
+    points = rng.uniform(-100, 100, size=(60, 3))
+    pixels = project(points, R, t) + rng.normal(0, 1.0, size=(60, 2))
+    wrong = rng.choice(60, size=21, replace=False)
+    pixels[wrong] += rng.uniform(40, 120, size=(21, 2)) * rng.choice([-1, 1], size=(21, 2))
+    return R, t, points, pixels, rng
+
+
+def test_translation_given_rotation_ignores_outliers(scene):
+    R, t, points, pixels, _ = scene
+    solved = translation_given_rotation(points, pixels, K, R, inlier_px=4.0)
+    assert solved is not None and solved.pairs == 60
+    assert 35 <= solved.inliers <= 42
+    assert np.linalg.norm(solved.t_m2c_mm - t) < 0.01 * t[2]
+    assert np.array_equal(solved.R_m2c, R)
+    # the plain least squares over every pair is pulled off by the outliers: the consensus is what helps
+    A_rows = np.linalg.lstsq(*_linear_system(points, pixels, R), rcond=None)[0]
+    assert np.linalg.norm(A_rows - t) > 3 * np.linalg.norm(solved.t_m2c_mm - t)
+
+
+def _linear_system(points, pixels, R):
+    rotated = points @ R.T
+    x = (pixels[:, 0] - K[0, 2]) / K[0, 0]
+    y = (pixels[:, 1] - K[1, 2]) / K[1, 1]
+    A = np.zeros((len(points), 2, 3))
+    A[:, 0, 0], A[:, 0, 2], A[:, 1, 1], A[:, 1, 2] = 1.0, -x, 1.0, -y
+    b = np.stack([x * rotated[:, 2] - rotated[:, 0], y * rotated[:, 2] - rotated[:, 1]], axis=1)
+    return A.reshape(-1, 3), b.reshape(-1)
+
+
+def test_translation_given_rotation_refuses_too_few_pairs_or_inliers(scene):
+    R, t, points, pixels, rng = scene
+    assert translation_given_rotation(points[:4], pixels[:4], K, R, inlier_px=4.0, min_pairs=6) is None
+    scattered = rng.uniform(0, 640, size=(30, 2))  # no consensus at all
+    assert translation_given_rotation(points[:30], scattered, K, R, inlier_px=1.0, min_pairs=12) is None
+
+
+def test_pnp_pose_recovers_rotation_and_translation_from_a_rough_guess(scene):
+    R, t, points, pixels, _ = scene
+    R_guess = rot_z_deg(12.0) @ R
+    solved = pnp_pose(points, pixels, K, R_guess, t * np.array([1.05, 0.95, 1.1]), inlier_px=4.0)
+    assert solved is not None
+    assert geodesic_deg(solved.R_m2c, R) < 2.0
+    assert np.linalg.norm(solved.t_m2c_mm - t) < 0.02 * t[2]
+    assert solved.inliers >= 35
+
