@@ -121,6 +121,11 @@ class Settings(BaseSettings):
     correspondence_inlier_cells: float = Field(1.0, gt=0, le=7)
     correspondence_templates: int = Field(3, ge=1, le=10)
     correspondence_depth_correction: bool = True  # correspondence.spread_depth_correction after the PnP
+    # a PnP rotation further than this from the templates' pose is taken for a wrong solve (the templates' kept)
+    correspondence_max_turn_deg: float = Field(30.0, gt=0, le=180)
+    # Without K, "pnp" can solve the rotation in a virtual camera through the crop centre. Off by default: on the
+    # paper protocol's LM-O crops (no K) it cut Acc15 from 88.8 to 79.6 % (docs/results.md).
+    correspondence_without_k: bool = False
     # Confidence (service/engine/confidence.py): /pose answers "no match" (null answer fields) when the best
     # candidate's calibrated confidence is below this; a request's min_confidence overrides it. Only models whose
     # manifest carries a calibration reject; 0 = always answer. Chosen on synthetic validation renders

@@ -34,6 +34,7 @@ from service.engine.correspondence import (
 from service.engine.crop import CropBox, mask_to_grid, scaled_box, square_crop, validate_box
 from service.engine.geometry import (
     check_intrinsics,
+    geodesic_deg,
     ray_alignment_rotation,
     refine_rotation,
     rotmat_to_quat,
@@ -172,6 +173,14 @@ class ServedTemplates:
 
     def __len__(self) -> int:
         return len(self.R_m2c)
+
+    def square_side(self, template: int) -> float:
+        """Side in render pixels of the square template ``template`` was cut from (``inplane_crops``): the
+        spec's metric crop at the render distance, or its margin times the silhouette box's longer side."""
+        spec = self.meta.get("spec", {})
+        if spec.get("metric_crop_mm") is not None:
+            return float(self.meta["focal_px"]) * float(spec["metric_crop_mm"]) / float(self.meta["distance_mm"])
+        return float(spec.get("crop_margin", 1.1)) * float(self.boxes[template, 2:].max())
 
     def points_of(self, template: int) -> np.ndarray | None:
         """(M, 3) float32 object-frame points of template ``template``'s masked cells (NaN where no depth)."""
@@ -542,16 +551,16 @@ class PoseEngine:
         best matches: their points share the object's frame) with ``query`` (the features of ``crop_box``),
         where the bank has cell points and enough pairs agree; else leave the templates' pose.
 
-        Without K, "pnp" solves the rotation in the crop's frame: a virtual camera looking through the crop
-        centre, its focal length the template render's scaled by the ratio of crop to template square sides
+        Without K (and only with ``correspondence_without_k``), "pnp" solves the rotation in the crop's frame: a
+        virtual camera looking through the crop centre, its focal length the template render's scaled by the ratio of crop to template square sides
         (the object then appears at the templates' distance); the translation stays unknown."""
-        if templates.cell_points is None or (K is None and self.settings.pose_from != "pnp"):
+        if templates.cell_points is None or (K is None and not (self.settings.pose_from == "pnp"
+                                                                  and self.settings.correspondence_without_k)):
             return
         if K is not None and candidate.translation_mm is not None:
             camera, t_guess = K, candidate.translation_mm
         else:
-            template_side = self.settings.crop_margin * float(templates.boxes[candidate.template_index, 2:].max())
-            focal = float(templates.meta["focal_px"]) * crop_box.side / template_side
+            focal = float(templates.meta["focal_px"]) * crop_box.side / templates.square_side(candidate.template_index)
             camera = np.array([[focal, 0.0, crop_box.centre[0]], [0.0, focal, crop_box.centre[1]], [0.0, 0.0, 1.0]])
             t_guess = np.array([0.0, 0.0, float(templates.meta["distance_mm"])])
         s, grid = self.settings, self.model.grid
@@ -572,7 +581,7 @@ class PoseEngine:
                               correct_depth=s.correspondence_depth_correction)
         else:
             solved = translation_given_rotation(matched, pixels, camera, candidate.R_m2c, inlier_px)
-        if solved is None:
+        if solved is None or geodesic_deg(solved.R_m2c, candidate.R_m2c) > s.correspondence_max_turn_deg:
             return
         candidate.R_m2c, candidate.quaternion = solved.R_m2c, rotmat_to_quat(solved.R_m2c)
         if K is not None:

@@ -161,14 +161,17 @@ def _check_schema(report: dict, protocol: str) -> None:
     assert "|" in markdown_table(report)
     # a right-class template within 15° means some template of that object is within 15°: the best template
     # is one of its bank poses (off-axis corrected the same way here), so its Acc15 can never beat the
-    # oracle; the refined answer may (it moves off the grid), but never by more than the refinement radius
+    # oracle; the refined answer may (it moves off the grid), but never by more than the refinement radius, and
+    # the pose from correspondences by no more than that plus its own limit on the turn from the refined pose
     assert report["template_acc15"] <= report["oracle_acc15"] + 1e-9
-    radius = report["engine_settings"]["refine_radius_deg"]
+    settings = report["engine_settings"]
     for r in records:
         R = np.array(r["R_m2c"]).reshape(3, 3)  # the answer itself (4 decimals), for error analyses
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-3) and np.linalg.det(R) == pytest.approx(1.0, abs=1e-3)
         if r["pred_obj"] == r["obj_id"]:
             assert r["oracle_error_deg"] <= r["template_error_deg"] + 1e-3, r
+            radius = settings["refine_radius_deg"] + (settings["correspondence_max_turn_deg"]
+                                                      if r["pose_source"] == "correspondences" else 0.0)
             assert abs(r["error_deg"] - r["template_error_deg"]) <= radius + 1e-3, r
         else:
             assert "template_error_deg" not in r

@@ -204,8 +204,9 @@ def test_crop_without_K_is_in_crop_frame(engine, worker, driller):
 
 
 def test_pose_from_correspondences_without_K_solves_the_rotation_in_the_crop_frame(engine, worker, driller):
-    """A crop with no K: the PnP runs in a virtual camera through the crop centre and answers a rotation (no
-    translation) closer to the truth than the templates' pose, over held-out poses seen off the template grid."""
+    """A crop with no K (``correspondence_without_k`` on; off by default): the PnP runs in a virtual camera
+    through the crop centre and answers a rotation (no translation) closer to the truth than the templates' pose,
+    over held-out renders seen off the template grid; off, the answer is the templates' pose."""
     rng = np.random.default_rng(21)
     default = engine.settings
     errors: dict[str, list] = {"box": [], "pnp": []}
@@ -217,12 +218,14 @@ def test_pose_from_correspondences_without_K_solves_the_rotation_in_the_crop_fra
             pad = int(0.1 * max(w, h))
             crop = np.ascontiguousarray(rgb[max(y - pad, 0):y + h + pad, max(x - pad, 0):x + w + pad])
             for pose_from in errors:
-                engine.settings = default.model_copy(update={"pose_from": pose_from})
+                engine.settings = default.model_copy(update={"pose_from": pose_from, "correspondence_without_k": True})
                 best = engine.estimate(crop).best
                 assert best.frame == "crop" and best.translation_mm is None
                 assert best.pose_source == ("templates" if pose_from == "box" else "correspondences")
                 assert (best.pairs > 0) == (pose_from == "pnp")
                 errors[pose_from].append(float(geodesic_deg(best.R_m2c, R)))
+            engine.settings = default
+            assert engine.estimate(crop).best.pose_source == "templates"
     finally:
         engine.settings = default
     solved, templates = np.array(errors["pnp"]), np.array(errors["box"])
