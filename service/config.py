@@ -107,6 +107,9 @@ class Settings(BaseSettings):
     # costs one or two more embeddings.
     search_scales: list[float] = Field(default_factory=lambda: [1.0, 1.2, 0.85], min_length=1, max_length=5)
     search_below_confidence: float = Field(0.7, ge=0, le=1)
+    # which crop's answer the search keeps: the best template's score, or (``inliers``) the most correspondence
+    # inliers; on synthetic validation the two were within the noise (docs/results.md), so the score stays.
+    search_keeps: Literal["score", "inliers"] = "score"
     # Where the pose comes from once the templates have matched (service/engine/correspondence.py), with K:
     # "box": the templates' rotation, the translation from the box's size and centre; "translation": the same
     # rotation, the translation solved from the best template's cell correspondences; "pnp": rotation and

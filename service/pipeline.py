@@ -414,10 +414,18 @@ class PoseEngine:
                 break
             hypothesis = self._answer(image, scaled_box(box, scale), box, K, index, top_k, object_ids, timer)
             tried += 1
-            if answer is None or hypothesis.best_score > answer.best_score:
+            if answer is None or self._search_key(hypothesis) > self._search_key(answer):
                 answer = hypothesis
         assert answer is not None  # search_scales has at least one factor
         return PoseEstimate(answer.candidates, timer.rounded(), answer.crop_centre, tried)
+
+    def _search_key(self, answer: "_Answer") -> tuple[float, float]:
+        """What the box search compares between crops (``search_keeps``): the best template's score, or the
+        best candidate's correspondence inliers first and the score only between equal counts."""
+        if self.settings.search_keeps == "inliers":
+            inliers = answer.candidates[0].pair_inliers if answer.candidates else 0
+            return float(inliers), answer.best_score
+        return answer.best_score, 0.0
 
     def _worth_searching(self, answer: "_Answer") -> bool:
         """Whether to try the box search's next crop after ``answer`` (the best so far): its best candidate is not

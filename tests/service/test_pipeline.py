@@ -351,7 +351,7 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
         tried.append(scale)
         score, confidence = answers[scale]
         candidate = pipeline.Candidate("o", "o", 0, score, np.eye(3), np.array([1.0, 0, 0, 0]), "crop", None,
-                                       np.zeros(0), confidence)
+                                       np.zeros(0), confidence, pair_inliers=int(100 * (1 - score)), pairs=100)
         return pipeline._Answer([candidate], np.zeros(2), score)
 
     monkeypatch.setattr(engine, "_answer", fake_answer)
@@ -377,6 +377,12 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
         answers[1.0] = (0.30, 0.2)
         assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.30  # 0.2 is not below 0.0
         assert tried == [1.0]
+        tried.clear()
+        # search_keeps inliers: the crop whose answer has the most correspondence inliers (here the lowest score)
+        engine.settings = default.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_keeps": "inliers"})
+        answers.update({1.0: (0.30, 0.2), 1.2: (0.50, 0.2), 0.85: (0.40, 0.2)})
+        assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.30
+        assert tried == [1.0, 1.2, 0.85]
     finally:
         engine.settings = default
 
