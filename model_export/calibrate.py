@@ -158,11 +158,12 @@ def summary(probabilities: np.ndarray, samples: Samples, thresholds=(0.5, 0.7, 0
     return out
 
 
-def write_manifest_block(model_dir: Path, calibrator: Calibrator, provenance: dict) -> None:
-    """Store the calibration in ``model_dir/manifest.json`` (the graphs and their hash are untouched)."""
+def write_manifest_block(model_dir: Path, calibrator: Calibrator, provenance: dict, block: str = "confidence") -> None:
+    """Store the calibration as ``block`` of ``model_dir/manifest.json`` (the graphs and their hash are
+    untouched)."""
     path = model_dir / "manifest.json"
     manifest = json.loads(path.read_text())
-    manifest["confidence"] = {**calibrator.to_manifest(), "fitted_on": provenance}
+    manifest[block] = {**calibrator.to_manifest(), "fitted_on": provenance}
     path.write_text(json.dumps(manifest, indent=2) + "\n")
 
 
@@ -175,6 +176,9 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"groups of {GROUP_SIZE} training-split objects added to the validation objects")
     parser.add_argument("--features", default=",".join(DEFAULT_FEATURES))
     parser.add_argument("--write", action="store_true", help="fit on every sample and write the manifest block")
+    parser.add_argument("--block", default="confidence", choices=("confidence", "confidence_without_pairs"),
+                        help="the manifest block written: confidence_without_pairs is the engine's calibration for "
+                             "banks without cell points (format 2), fitted without the pair evidence")
     parser.add_argument("--samples-out", type=Path, default=None, help="save the collected samples (.npz)")
     parser.add_argument("--samples-in", type=Path, default=None,
                         help="fit on samples saved by --samples-out instead of collecting them again")
@@ -215,8 +219,8 @@ def main(argv: list[str] | None = None) -> int:
             "data": "model_export.synthetic_eval renders of the split's validation objects and of groups of "
                     f"training objects, protocols {', '.join(CALIBRATION_PROTOCOLS)} and background boxes",
             "queries_per_object": args.queries, "objects": [[s.name for s in group] for group in groups],
-            "samples": len(samples.right)})
-        print(f"wrote the confidence block of {args.model / 'manifest.json'}")
+            "samples": len(samples.right)}, args.block)
+        print(f"wrote the {args.block} block of {args.model / 'manifest.json'}")
     return 0
 
 

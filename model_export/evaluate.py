@@ -461,6 +461,7 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
         best = estimate.best
         record["boxes_tried"] = estimate.boxes_tried
         record["pose_source"] = best.pose_source
+        record["stage_ms"] = estimate.timing_ms
         record["error_deg"] = rotation_error_deg(best.R_m2c, inst.R_m2c, sym)
         # Secondary: viewpoint only (in-plane ignored), both poses seen along the GT line of sight.
         record["viewpoint_error_deg"] = viewpoint_error_deg(pose_view_direction(best.R_m2c, inst.t_m2c_mm),

@@ -219,6 +219,9 @@ class PoseEngine:
         self.router = ObjectRouter(self.settings.route_objects, self.settings.route_candidates,
                                    self.model.grid)
         self.calibrator = Calibrator.from_manifest(model.manifest.get("confidence"))
+        # banks without cell points (format 2) have no pair evidence: their answers use this one where the
+        # manifest has it (fitted on the same answers without the pair evidence), else the main one
+        self.calibrator_without_pairs = Calibrator.from_manifest(model.manifest.get("confidence_without_pairs"))
 
     # ---------------------------------------------------------------- registry
     @property
@@ -473,11 +476,10 @@ class PoseEngine:
                 R_crop = self._refined_rotation(m, matches, served.templates)
                 candidate = self._candidate(entry.object_id, served, m.template_index, m.score, box, K, R_align,
                                             R_crop)
-                if self.settings.pose_from != "box":
-                    pool = [m] + [other for other in matches[:self.settings.refine_candidates]
-                                  if other.object_slot == m.object_slot and other is not m]
-                    pool = pool[:self.settings.correspondence_templates]
-                    self._pose_from_correspondences(candidate, served.templates, pool, index, query, crop_box, K)
+                pool = [m] + [other for other in matches[:self.settings.refine_candidates]
+                              if other.object_slot == m.object_slot and other is not m]
+                pool = pool[:self.settings.correspondence_templates]
+                self._pose_from_correspondences(candidate, served.templates, pool, index, query, crop_box, K)
                 candidates.append(candidate)
                 rows.append(m.row)
         with timer("confidence"):
@@ -505,8 +507,12 @@ class PoseEngine:
             position = int(np.flatnonzero(scored.rows == row)[0])
             candidate.evidence = match_evidence(position, scored.scores, objects, rotations, coverage, shift_cells,
                                                 scale, align_gain, candidate.pair_inliers, candidate.pairs)
-            if self.calibrator is not None:
-                candidate.confidence = float(self.calibrator.probability(candidate.evidence))
+            served = self._served.get(candidate.object_id)
+            calibrator = self.calibrator
+            if served is not None and served.templates.cell_points is None and self.calibrator_without_pairs:
+                calibrator = self.calibrator_without_pairs
+            if calibrator is not None:
+                candidate.confidence = float(calibrator.probability(candidate.evidence))
 
     def _best_warp(self, query: np.ndarray, index: BankIndex, matches: list) -> Warp:
         """The warp that best aligns the best ``align_templates`` matches' masked descriptors with ``query``."""
@@ -554,16 +560,21 @@ class PoseEngine:
     def _pose_from_correspondences(self, candidate: Candidate, templates: ServedTemplates, pool: list[Match],
                                    index: BankIndex, query: np.ndarray, crop_box: CropBox, K: np.ndarray | None,
                                    ) -> None:
-        """Replace ``candidate``'s translation (``pose_from`` "translation") or whole pose ("pnp") with the one
-        solved from the cell correspondences of the ``pool`` templates (its own first, then more of its object's
-        best matches: their points share the object's frame) with ``query`` (the features of ``crop_box``),
-        where the bank has cell points and enough pairs agree; else leave the templates' pose.
+        """Solve ``candidate``'s pose from the cell correspondences of the ``pool`` templates (its own first,
+        then more of its object's best matches: their points share the object's frame) with ``query`` (the
+        features of ``crop_box``), where the bank has cell points.
 
-        Without K (and only with ``correspondence_without_k``), "pnp" solves the rotation in the crop's frame: a
-        virtual camera looking through the crop centre, its focal length the template render's scaled by the ratio of crop to template square sides
-        (the object then appears at the templates' distance); the translation stays unknown."""
-        if templates.cell_points is None or (K is None and not (self.settings.pose_from == "pnp"
-                                                                  and self.settings.correspondence_without_k)):
+        The solve's inliers always become the candidate's ``pair_inliers`` / ``pairs`` (confidence evidence:
+        the calibration reads them whatever the pose is taken from). The pose itself is replaced (the
+        translation for ``pose_from`` "translation", the whole pose for "pnp") with K, where enough pairs agree
+        and the PnP turns no further than ``correspondence_max_turn_deg`` from the templates' pose.
+
+        Without K the solve runs in the crop's frame: a virtual camera looking through the crop centre, its
+        focal length the template render's scaled by the ratio of crop to template square sides (the object then
+        appears at the templates' distance); its rotation replaces the templates' only with
+        ``correspondence_without_k``, and there is no translation."""
+        s, grid = self.settings, self.model.grid
+        if templates.cell_points is None:
             return
         if K is not None and candidate.translation_mm is not None:
             camera, t_guess = K, candidate.translation_mm
@@ -571,7 +582,6 @@ class PoseEngine:
             focal = float(templates.meta["focal_px"]) * crop_box.side / templates.square_side(candidate.template_index)
             camera = np.array([[focal, 0.0, crop_box.centre[0]], [0.0, focal, crop_box.centre[1]], [0.0, 0.0, 1.0]])
             t_guess = np.array([0.0, 0.0, float(templates.meta["distance_mm"])])
-        s, grid = self.settings, self.model.grid
         flat_query = query.reshape(-1, query.shape[-1])
         matched_points, matched_pixels = [], []
         for m in pool:
@@ -584,16 +594,18 @@ class PoseEngine:
             matched_pixels.append(grid_to_image(pairs.query_cells, crop_box.x0, crop_box.y0, crop_box.side, grid))
         matched, pixels = np.concatenate(matched_points), np.concatenate(matched_pixels)
         inlier_px = s.correspondence_inlier_cells * crop_box.side / grid[1]
-        if s.pose_from == "pnp":
+        if s.pose_from == "translation":
+            solved = translation_given_rotation(matched, pixels, camera, candidate.R_m2c, inlier_px)
+        else:
             solved = pnp_pose(matched, pixels, camera, candidate.R_m2c, t_guess, inlier_px,
                               correct_depth=s.correspondence_depth_correction)
-        else:
-            solved = translation_given_rotation(matched, pixels, camera, candidate.R_m2c, inlier_px)
         if solved is None or geodesic_deg(solved.R_m2c, candidate.R_m2c) > s.correspondence_max_turn_deg:
             return
+        candidate.pair_inliers, candidate.pairs = solved.inliers, solved.pairs
+        with_k = K is not None and candidate.translation_mm is not None
+        if s.pose_from == "box" or not (with_k or (s.pose_from == "pnp" and s.correspondence_without_k)):
+            return
         candidate.R_m2c, candidate.quaternion = solved.R_m2c, rotmat_to_quat(solved.R_m2c)
-        if K is not None:
+        if with_k:
             candidate.translation_mm = solved.t_m2c_mm
-        candidate.pose_source, candidate.pair_inliers, candidate.pairs = "correspondences", solved.inliers, solved.pairs
-
-
+        candidate.pose_source = "correspondences"

@@ -222,7 +222,7 @@ def test_pose_from_correspondences_without_K_solves_the_rotation_in_the_crop_fra
                 best = engine.estimate(crop).best
                 assert best.frame == "crop" and best.translation_mm is None
                 assert best.pose_source == ("templates" if pose_from == "box" else "correspondences")
-                assert (best.pairs > 0) == (pose_from == "pnp")
+                assert best.pairs > 0  # the correspondence evidence is read either way
                 errors[pose_from].append(float(geodesic_deg(best.R_m2c, R)))
             engine.settings = default
             assert engine.estimate(crop).best.pose_source == "templates"
@@ -432,3 +432,28 @@ def test_translation_from_correspondences_does_not_read_the_box_size(engine, wor
     assert np.median(box_error) > 0.1, box_error  # the box's 20 % shows in its depth
     assert np.median(solved) < 0.5 * np.median(box_error), (solved, box_error)
     assert np.median(depth_errors["pnp"]) < 0.5 * np.median(box_error), (depth_errors["pnp"], box_error)
+
+
+def test_banks_without_cell_points_use_the_calibration_without_pair_evidence(engine, worker, driller):
+    """A format 2 bank (no cell points) has no pair evidence: its answers keep the templates' pose and are
+    calibrated by the manifest's ``confidence_without_pairs``; a bank with points, by the main calibration."""
+    import dataclasses
+
+    from service.engine.bank import compact_bank
+    from service.engine.confidence import EVIDENCE, Calibrator
+
+    def constant(probability: float, features: tuple[str, ...]) -> Calibrator:
+        zeros = np.zeros(len(features))
+        return Calibrator(features, zeros, np.ones(len(features)), zeros, float(np.log(probability / (1 - probability))))
+
+    with_points = compact_bank(engine.built_bank)
+    other = PoseEngine(engine.model, engine.settings)
+    other.add_bank("old", "old", dataclasses.replace(with_points, cell_points=None))
+    other.calibrator, other.calibrator_without_pairs = constant(0.9, EVIDENCE), constant(0.3, EVIDENCE[:11])
+    rgb, mask = render_query(worker, driller, engine.built_bank.R_m2c[42], np.array([20.0, -10.0, 900.0]))
+    best = other.estimate(rgb, bbox=mask_bbox(mask), K=K_LM, box_search=False).best
+    assert best.pairs == 0 and best.pose_source == "templates" and best.confidence == pytest.approx(0.3)
+    other.add_bank("new", "new", with_points)
+    other.remove("old")
+    best = other.estimate(rgb, bbox=mask_bbox(mask), K=K_LM, box_search=False).best
+    assert best.pairs > 0 and best.pose_source == "correspondences" and best.confidence == pytest.approx(0.9)
