@@ -203,8 +203,8 @@ def _mapped_member(path: Path, archive: zipfile.ZipFile, name: str) -> np.ndarra
 
 def load_bank(path: str | Path, expected_model_hash: str | None = None, mmap: bool = False) -> CompactBank:
     """Read a bank (format 3 or 2, or a format 1 one converted) with its pre-stages prepared; with
-    ``expected_model_hash`` refuse one embedded by another model. ``mmap`` maps the masked rows from the
-    file instead of reading them into memory (formats 2 and 3).
+    ``expected_model_hash`` refuse one embedded by another model. ``mmap`` maps the masked rows (and
+    the cell points) from the file instead of reading them into memory (formats 2 and 3).
 
     Raises:
         BankMismatch: the bank's model hash differs (rebuild the bank with the loaded model).
@@ -223,14 +223,18 @@ def load_bank(path: str | Path, expected_model_hash: str | None = None, mmap: bo
                 dense = TemplateBank(meta=meta, **{name: data[name] for name in _DENSE_ARRAYS})
                 return compact_bank(dense)
             arrays = {name: data[name] for name in _COMPACT_ARRAYS if not (mmap and name == "codes")}
-            cell_points = data["cell_points"] if "cell_points" in data.files else None  # optional member
+            has_points = "cell_points" in data.files  # optional member (format 3)
+            cell_points = data["cell_points"] if has_points and not mmap else None
         if mmap:
             with zipfile.ZipFile(path) as archive:
                 mapped = _mapped_member(path, archive, "codes")
-            if mapped is None:
+                mapped_points = _mapped_member(path, archive, "cell_points") if has_points else None
+            if mapped is None or (has_points and mapped_points is None):
                 with np.load(path, allow_pickle=False) as data:
-                    mapped = data["codes"]
+                    mapped = data["codes"] if mapped is None else mapped
+                    mapped_points = data["cell_points"] if has_points and mapped_points is None else mapped_points
             arrays["codes"] = mapped
+            cell_points = mapped_points
     except InvalidInput:
         raise
     except BankMismatch:

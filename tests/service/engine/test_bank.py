@@ -109,6 +109,7 @@ def test_cell_points_round_trip_and_format_2_banks_load_without_them(tmp_path: P
         loaded = load_bank(tmp_path / "v3.npz", expected_model_hash=MODEL_HASH, mmap=mmap)
         assert loaded.meta["format_version"] == BANK_FORMAT_VERSION == 3
         assert loaded.cell_points is not None and loaded.cell_points.dtype == np.float16
+        assert isinstance(loaded.cell_points.base, np.memmap) == mmap  # mapped with the rows: no process memory
         np.testing.assert_array_equal(loaded.cell_points, bank.points[bank.masks])
     with pytest.raises(ShapeError):
         CompactBank(loaded.prepared, loaded.grid, loaded.R_m2c, loaded.view_index, loaded.inplane_deg,
