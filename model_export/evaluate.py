@@ -552,7 +552,7 @@ def translation_summary(records: list[dict], objects: list[int], shapes: dict[in
 
     out = summary(records)
     out["per_object"] = {str(o): summary([r for r in records if r["obj_id"] == o]) for o in objects}
-    out["note"] = ("the engine's pose (setting pose_from: from the best template's patch correspondences where "
+    out["note"] = ("the engine's pose (setting pose_from: from the best templates' patch correspondences where "
                    "enough pairs agree, else from the box: template distance scaled by the box, off-axis corrected "
                    "with K); median over right-class answers; ADD-S for objects with symmetries")
     return out

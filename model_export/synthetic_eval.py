@@ -213,8 +213,7 @@ def main(argv: list[str] | None = None) -> int:
                       upright=args.upright)
     label = f"{overrides or 'defaults'}{', upright queries' if args.upright else ''}"
     print(f"| protocol | queries | Acc15 % | class % | median deg | t median % d | t < 0.1 d % | depth bias % d | "
-          f"engine p50 ms |  "
-          f"({label})")
+          f"engine p50 ms |  ({label})")
     for name in args.protocols.split(","):
         box_kind, jitter = PROTOCOLS[name]
         r = run_protocol(engine, queries, box_kind, jitter)

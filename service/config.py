@@ -112,9 +112,10 @@ class Settings(BaseSettings):
     search_keeps: Literal["score", "inliers"] = "score"
     # Where the pose comes from once the templates have matched (service/engine/correspondence.py), with K:
     # "box": the templates' rotation, the translation from the box's size and centre; "translation": the same
-    # rotation, the translation solved from the best template's cell correspondences; "pnp": rotation and
-    # translation both from those correspondences (RANSAC PnP started from the templates' pose). Either falls
-    # back to "box" where the pairs are too few (or the bank has no cell points). Pairs below
+    # rotation, the translation solved from the best templates' cell correspondences; "pnp": rotation and
+    # translation both from those correspondences (RANSAC PnP started from the templates' pose). Either keeps
+    # "box"'s pose where the pairs are too few (or the bank has no cell points). The pairs' inliers are
+    # confidence evidence whatever this says, and are read without K too (a virtual crop camera). Pairs below
     # ``correspondence_min_cosine`` are dropped; a pair within ``correspondence_inlier_cells`` grid cells of
     # its reprojection is an inlier; the pairs of the answer's ``correspondence_templates`` best templates (of
     # its object, among the refine_candidates best matches) are solved together. Chosen on synthetic validation
@@ -127,7 +128,7 @@ class Settings(BaseSettings):
     # a PnP rotation further than this from the templates' pose is taken for a wrong solve (the templates' kept)
     correspondence_max_turn_deg: float = Field(30.0, gt=0, le=180)
     # Without K, "pnp" can solve the rotation in a virtual camera through the crop centre. Off by default: on the
-    # paper protocol's LM-O crops (no K) it cut Acc15 from 88.8 to 79.6 % (docs/results.md).
+    # paper protocol's LM-O crops (no K) it cut Acc15 from 89.0 to 79.6 % (docs/results.md).
     correspondence_without_k: bool = False
     # Confidence (service/engine/confidence.py): /pose answers "no match" (null answer fields) when the best
     # candidate's calibrated confidence is below this; a request's min_confidence overrides it. Only models whose

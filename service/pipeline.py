@@ -31,7 +31,7 @@ from service.engine.correspondence import (
     pnp_pose,
     translation_given_rotation,
 )
-from service.engine.crop import CropBox, mask_to_grid, scaled_box, square_crop, validate_box
+from service.engine.crop import CropBox, mask_to_grid, scaled_box, square_box, square_crop, validate_box
 from service.engine.geometry import (
     check_intrinsics,
     geodesic_deg,
@@ -89,9 +89,9 @@ class Candidate:
             (``geometry.refine_rotation``), or that pose as is with ``refine_candidates`` 0.
         quaternion: (4,) (w, x, y, z) of R_m2c.
         translation_mm: (3,) t_m2c in mm in the full camera frame, only when K was given.
-        pose_source: what the pose was solved from (``Settings.pose_from``): "correspondences" (the rotation,
-            and with K the translation, from the template's cell pairs; "translation": the translation only) or
-            "templates" (the templates' rotation, the translation from the box with K).
+        pose_source: "correspondences" when the cell pairs solved the pose (``Settings.pose_from``: "pnp" the
+            rotation and translation, "translation" the translation only), else "templates" (the refined
+            templates' rotation and, with K, the translation from the box).
         pair_inliers, pairs: the correspondence solve's inliers among its cell pairs (0, 0 where none ran).
         evidence: (len(confidence.EVIDENCE),) what the engine knew of this match (``match_evidence``).
         confidence: calibrated P(right object and rotation error < 15°); None when the model has no
@@ -176,11 +176,12 @@ class ServedTemplates:
 
     def square_side(self, template: int) -> float:
         """Side in render pixels of the square template ``template`` was cut from (``inplane_crops``): the
-        spec's metric crop at the render distance, or its margin times the silhouette box's longer side."""
-        spec = self.meta.get("spec", {})
+        spec's metric crop at the render distance, or ``square_box`` of its silhouette box and the spec's margin.
+        Only banks built with cell points are asked (their meta has the spec)."""
+        spec = self.meta["spec"]
         if spec.get("metric_crop_mm") is not None:
             return float(self.meta["focal_px"]) * float(spec["metric_crop_mm"]) / float(self.meta["distance_mm"])
-        return float(spec.get("crop_margin", 1.1)) * float(self.boxes[template, 2:].max())
+        return float(square_box(self.boxes[template], float(spec["crop_margin"])).side)
 
     def points_of(self, template: int) -> np.ndarray | None:
         """(M, 3) float32 object-frame points of template ``template``'s masked cells (NaN where no depth)."""
@@ -476,9 +477,7 @@ class PoseEngine:
                 R_crop = self._refined_rotation(m, matches, served.templates)
                 candidate = self._candidate(entry.object_id, served, m.template_index, m.score, box, K, R_align,
                                             R_crop)
-                pool = [m] + [other for other in matches[:self.settings.refine_candidates]
-                              if other.object_slot == m.object_slot and other is not m]
-                pool = pool[:self.settings.correspondence_templates]
+                pool = self._object_pool(m, matches)[:self.settings.correspondence_templates]
                 self._pose_from_correspondences(candidate, served.templates, pool, index, query, crop_box, K)
                 candidates.append(candidate)
                 rows.append(m.row)
@@ -531,13 +530,18 @@ class PoseEngine:
                                  s.exact_objects)
         return scored, top_matches(index, scored, max(top_k, s.refine_candidates))
 
+    def _object_pool(self, m: Match, matches: list[Match]) -> list[Match]:
+        """``m`` first, then the other matches of its object among the best ``refine_candidates``: the templates
+        the refinement averages and the correspondence stage takes its pairs from."""
+        return [m] + [other for other in matches[:self.settings.refine_candidates]
+                      if other.object_slot == m.object_slot and other is not m]
+
     def _refined_rotation(self, m, matches: list, bank: ServedTemplates) -> np.ndarray:
         """Crop-frame rotation of match ``m``: its template's pose moved towards the poses of the other
         matched templates of its object (``geometry.refine_rotation``; the template's own pose if off)."""
         if self.settings.refine_candidates <= 1:
             return bank.R_m2c[m.template_index]
-        pool = [m] + [other for other in matches[: self.settings.refine_candidates]
-                      if other.object_slot == m.object_slot and other is not m]
+        pool = self._object_pool(m, matches)
         return refine_rotation(bank.R_m2c[[other.template_index for other in pool]],
                                np.array([other.score for other in pool]), 0, self.settings.refine_temperature,
                                self.settings.refine_radius_deg)
@@ -576,7 +580,8 @@ class PoseEngine:
         s, grid = self.settings, self.model.grid
         if templates.cell_points is None:
             return
-        if K is not None and candidate.translation_mm is not None:
+        with_k = K is not None and candidate.translation_mm is not None
+        if K is not None and candidate.translation_mm is not None:  # with_k, spelled out for the type checker
             camera, t_guess = K, candidate.translation_mm
         else:
             focal = float(templates.meta["focal_px"]) * crop_box.side / templates.square_side(candidate.template_index)
@@ -602,7 +607,6 @@ class PoseEngine:
         if solved is None or geodesic_deg(solved.R_m2c, candidate.R_m2c) > s.correspondence_max_turn_deg:
             return
         candidate.pair_inliers, candidate.pairs = solved.inliers, solved.pairs
-        with_k = K is not None and candidate.translation_mm is not None
         if s.pose_from == "box" or not (with_k or (s.pose_from == "pnp" and s.correspondence_without_k)):
             return
         candidate.R_m2c, candidate.quaternion = solved.R_m2c, rotmat_to_quat(solved.R_m2c)

@@ -5,8 +5,8 @@ format 2, the way the engine serves it (``CompactBank``): only the masked locati
 unit rows with one scale each (``matching.MaskedDescriptors``), plus the two small per-object bases the
 pre-stages project on. The pre-stages' pooled vectors are re-derived from those rows when a bank is loaded
 (``matching.prepare_masked``), not stored. Format 3 adds each masked row's object-frame point
-(``cell_points``, for the pose from correspondences); a format 2 bank has none and is served with the pose
-from the box only. The zip members are stored uncompressed, so the masked rows can be memory-mapped straight
+(``cell_points``, for the pose from correspondences); a format 2 bank has none and is served with the templates'
+pose only. The zip members are stored uncompressed, so the masked rows can be memory-mapped straight
 from the file (``load_bank(..., mmap=True)``): a process then holds in its own memory only the pre-stages, and
 reads the rows of the templates a query scores exactly from the page cache.
 
@@ -96,7 +96,7 @@ class CompactBank:
         prepared: the masked int8 rows and every pre-stage array (``matching.PreparedBank``).
         grid: (H, W) the descriptor grid. R_m2c, view_index, inplane_deg, boxes, meta: as ``TemplateBank``'s.
         cell_points: (K, 3) float16, the object-frame point of each masked row's cell (``TemplateBank.points``
-            at the masks, in the rows' order); None for a bank built without them (correspondences are off).
+            at the masks, in the rows' order); None for a bank built without them (its answers keep the templates' pose).
     """
 
     prepared: PreparedBank
@@ -201,6 +201,16 @@ def _mapped_member(path: Path, archive: zipfile.ZipFile, name: str) -> np.ndarra
     return mapped
 
 
+def _mapped_or_read(path: Path, name: str) -> np.ndarray:
+    """Member ``name`` of the bank file memory-mapped (``_mapped_member``), or read where it cannot be mapped."""
+    with zipfile.ZipFile(path) as archive:
+        mapped = _mapped_member(path, archive, name)
+    if mapped is not None:
+        return mapped
+    with np.load(path, allow_pickle=False) as data:
+        return data[name]
+
+
 def load_bank(path: str | Path, expected_model_hash: str | None = None, mmap: bool = False) -> CompactBank:
     """Read a bank (format 3 or 2, or a format 1 one converted) with its pre-stages prepared; with
     ``expected_model_hash`` refuse one embedded by another model. ``mmap`` maps the masked rows (and
@@ -226,15 +236,8 @@ def load_bank(path: str | Path, expected_model_hash: str | None = None, mmap: bo
             has_points = "cell_points" in data.files  # optional member (format 3)
             cell_points = data["cell_points"] if has_points and not mmap else None
         if mmap:
-            with zipfile.ZipFile(path) as archive:
-                mapped = _mapped_member(path, archive, "codes")
-                mapped_points = _mapped_member(path, archive, "cell_points") if has_points else None
-            if mapped is None or (has_points and mapped_points is None):
-                with np.load(path, allow_pickle=False) as data:
-                    mapped = data["codes"] if mapped is None else mapped
-                    mapped_points = data["cell_points"] if has_points and mapped_points is None else mapped_points
-            arrays["codes"] = mapped
-            cell_points = mapped_points
+            arrays["codes"] = _mapped_or_read(path, "codes")
+            cell_points = _mapped_or_read(path, "cell_points") if has_points else None
     except InvalidInput:
         raise
     except BankMismatch:

@@ -117,15 +117,10 @@ def _subcell(cosine_map: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tupl
 @dataclass(frozen=True)
 class CellPairs:
     """Template cells paired with query positions: ``template_rows`` (K,) indices into the template's masked
-    rows, ``query_cells`` (K, 2) (row, col) positions on the query grid in cells (cell centres at +0.5), and
-    ``cosine`` (K,) the pairs' descriptor cosines."""
+    rows, ``query_cells`` (K, 2) (row, col) positions on the query grid in cells (cell centres at +0.5)."""
 
     template_rows: np.ndarray
     query_cells: np.ndarray
-    cosine: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.template_rows)
 
 
 def cell_correspondences(template_rows: np.ndarray, query: np.ndarray, grid: tuple[int, int],
@@ -148,7 +143,7 @@ def cell_correspondences(template_rows: np.ndarray, query: np.ndarray, grid: tup
     cell_row, cell_col = np.divmod(cells, width)
     d_row, d_col = _subcell(cosine[rows].reshape(-1, height, width), cell_row, cell_col)
     positions = np.stack([cell_row + 0.5 + d_row, cell_col + 0.5 + d_col], axis=1)
-    return CellPairs(rows, positions, cosine[rows, cells])
+    return CellPairs(rows, positions)
 
 
 def grid_to_image(cells: np.ndarray, x0: float, y0: float, side: float, grid: tuple[int, int]) -> np.ndarray:
