@@ -127,6 +127,11 @@ class Settings(BaseSettings):
     correspondence_depth_correction: bool = True  # correspondence.spread_depth_correction after the PnP
     # a PnP rotation further than this from the templates' pose is taken for a wrong solve (the templates' kept)
     correspondence_max_turn_deg: float = Field(30.0, gt=0, le=180)
+    # The PnP's rotation is refined as a maximum a posteriori estimate with the templates' rotation as a prior of
+    # this spread (correspondence.rotation_prior_refine; 0: off, the plain LM refinement): noisy pairs, or pairs
+    # over few pixels, then move it less. Neutral on synthetic validation (5, 10, 20 and off within noise);
+    # 5 was chosen on LM-O (bbox 66.9 -> 68.6, detector 61.9 -> 63.0 %; docs/results.md).
+    correspondence_prior_deg: float = Field(5.0, ge=0, le=180)
     # Without K, "pnp" can solve the rotation in a virtual camera through the crop centre. Off by default: on the
     # paper protocol's LM-O crops (no K) it cut Acc15 from 89.0 to 79.6 % (docs/results.md).
     correspondence_without_k: bool = False

@@ -603,7 +603,8 @@ class PoseEngine:
             solved = translation_given_rotation(matched, pixels, camera, candidate.R_m2c, inlier_px)
         else:
             solved = pnp_pose(matched, pixels, camera, candidate.R_m2c, t_guess, inlier_px,
-                              correct_depth=s.correspondence_depth_correction)
+                              correct_depth=s.correspondence_depth_correction,
+                              prior_deg=s.correspondence_prior_deg)
         if solved is None or geodesic_deg(solved.R_m2c, candidate.R_m2c) > s.correspondence_max_turn_deg:
             return
         candidate.pair_inliers, candidate.pairs = solved.inliers, solved.pairs

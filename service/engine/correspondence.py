@@ -248,10 +248,12 @@ def spread_depth_correction(points: np.ndarray, pixels: np.ndarray, K: np.ndarra
 
 
 def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.ndarray, t_guess: np.ndarray,
-             inlier_px: float, min_pairs: int = MIN_PAIRS, correct_depth: bool = False) -> CorrespondencePose | None:
+             inlier_px: float, min_pairs: int = MIN_PAIRS, correct_depth: bool = False,
+             prior_deg: float = 0.0) -> CorrespondencePose | None:
     """Rotation and translation from the pairs: OpenCV's RANSAC PnP (iterative, started from the guess), then
-    a Levenberg–Marquardt refinement on its inliers (and, with ``correct_depth``, ``spread_depth_correction``
-    on them). None with fewer than ``min_pairs`` pairs or inliers."""
+    a Levenberg–Marquardt refinement on its inliers, or with ``prior_deg`` > 0 ``rotation_prior_refine`` towards
+    ``R_guess`` (and, with ``correct_depth``, ``spread_depth_correction`` on them). None with fewer than
+    ``min_pairs`` pairs or inliers."""
     check_shape(points, ("K", 3), "points")
     check_shape(pixels, (len(points), 2), "pixels")
     if len(points) < max(min_pairs, 4):
@@ -270,8 +272,58 @@ def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.
                                                       np.asarray(K, np.float64), None, rvec_found, tvec_found)
     R, _ = cv2.Rodrigues(rvec_refined)
     t = np.asarray(tvec_refined, np.float64).reshape(3)
+    if prior_deg > 0 and t[2] > 0:
+        R, t = rotation_prior_refine(object_points[chosen], image_points[chosen], np.asarray(K, np.float64), R, t,
+                                     np.asarray(R_guess, np.float64), prior_deg, min_sigma_px=inlier_px / 10)
     if t[2] <= 0:
         return None
     if correct_depth:
         t = spread_depth_correction(object_points[chosen], image_points[chosen], K, np.asarray(R, np.float64), t)
     return CorrespondencePose(np.asarray(R, np.float64), t, len(chosen), len(points))
+
+
+def rotation_prior_refine(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                          R_prior: np.ndarray, prior_deg: float, min_sigma_px: float,
+                          iterations: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """The pose that best explains the pairs *and* stays near ``R_prior``: Gauss–Newton on the pairs'
+    reprojection errors over their own noise plus the rotation's distance to the prior over ``prior_deg``
+    (a maximum a posteriori estimate with an isotropic Gaussian prior on the rotation, none on the translation).
+
+    The pairs' noise is their RMS reprojection error at the start (``R``, ``t``), per coordinate, at least
+    ``min_sigma_px``: noisy pairs, or pairs spread over few pixels (a small or distant object), then constrain
+    the rotation less and the prior more. Started from and returned as (R (3, 3), t (3,)); the rotation update
+    is a left perturbation (camera frame)."""
+    X = np.asarray(points, np.float64)
+    uv = np.asarray(pixels, np.float64)
+    R, t = np.asarray(R, np.float64).copy(), np.asarray(t, np.float64).copy()
+    fx, fy = K[0, 0], K[1, 1]
+    residual = (_project(K, X @ R.T + t) - uv).ravel()
+    sigma_px = max(float(np.sqrt(np.mean(residual ** 2))), min_sigma_px)
+    sigma_prior = np.deg2rad(prior_deg)
+    for _ in range(iterations):
+        rotated = X @ R.T
+        camera = rotated + t
+        z = camera[:, 2]
+        if (z <= 0).any():
+            break
+        residual = (_project(K, camera) - uv) / sigma_px  # (N, 2)
+        # d(pixel)/d(camera point): (N, 2, 3)
+        d_proj = np.zeros((len(X), 2, 3))
+        d_proj[:, 0, 0], d_proj[:, 0, 2] = fx / z, -fx * camera[:, 0] / z ** 2
+        d_proj[:, 1, 1], d_proj[:, 1, 2] = fy / z, -fy * camera[:, 1] / z ** 2
+        skew = np.zeros((len(X), 3, 3))  # -[R X]x: d(camera point)/d(rotation perturbation)
+        skew[:, 0, 1], skew[:, 0, 2] = rotated[:, 2], -rotated[:, 1]
+        skew[:, 1, 0], skew[:, 1, 2] = -rotated[:, 2], rotated[:, 0]
+        skew[:, 2, 0], skew[:, 2, 1] = rotated[:, 1], -rotated[:, 0]
+        J = np.concatenate([d_proj @ skew, d_proj], axis=2).reshape(-1, 6) / sigma_px  # (2N, 6)
+        prior_residual = cv2.Rodrigues(R @ R_prior.T)[0].ravel() / sigma_prior
+        normal = J.T @ J
+        normal[:3, :3] += np.eye(3) / sigma_prior ** 2
+        gradient = J.T @ residual.ravel()
+        gradient[:3] += prior_residual / sigma_prior
+        step = -np.linalg.solve(normal, gradient)
+        R = cv2.Rodrigues(step[:3])[0] @ R
+        t = t + step[3:]
+        if np.abs(step).max() < 1e-7:
+            break
+    return R, t

@@ -11,6 +11,7 @@ from service.engine.correspondence import (
     grid_to_image,
     lift_cells,
     pnp_pose,
+    rotation_prior_refine,
     translation_given_rotation,
 )
 from service.engine.geometry import geodesic_deg, look_at_R_m2c, rot_z_deg
@@ -132,3 +133,47 @@ def test_pnp_pose_recovers_rotation_and_translation_from_a_rough_guess(scene):
     assert np.linalg.norm(solved.t_m2c_mm - t) < 0.02 * t[2]
     assert solved.inliers >= 35
 
+
+
+def _clean_pairs(rng, spread_mm: float, noise_px: float):
+    """40 points within ``spread_mm`` of the origin of an object at 800 mm, their pixels with ``noise_px`` noise."""
+    R = random_rotation(rng)
+    t = np.array([30.0, 20.0, 800.0])
+    points = rng.uniform(-spread_mm, spread_mm, size=(40, 3))
+    return R, t, points, project(points, R, t) + rng.normal(0, noise_px, size=(40, 2))
+
+
+def test_rotation_prior_refine_follows_the_pairs_under_a_weak_prior_and_the_prior_under_a_strong_one():
+    R, t, points, pixels = _clean_pairs(np.random.default_rng(3), 100.0, 0.5)
+    R_prior = rot_z_deg(10.0) @ R
+    weak, _ = rotation_prior_refine(points, pixels, K, R, t, R_prior, prior_deg=180.0, min_sigma_px=0.1)
+    strong, t_strong = rotation_prior_refine(points, pixels, K, R, t, R_prior, prior_deg=0.01, min_sigma_px=0.1)
+    assert geodesic_deg(weak, R) < 0.5
+    assert geodesic_deg(strong, R_prior) < 1.0
+    assert t_strong[2] > 0
+
+
+def test_rotation_prior_refine_leans_on_the_prior_more_where_the_pairs_constrain_the_rotation_less():
+    # The same 10° disagreement between pairs and prior: pairs spread over a large object pin the rotation,
+    # pairs over a small one (or noisy pairs) leave it to the prior.
+    rng = np.random.default_rng(4)
+    pulls = {}
+    for label, spread, noise in (("large", 100.0, 0.5), ("small", 10.0, 0.5), ("noisy", 100.0, 8.0)):
+        R, t, points, pixels = _clean_pairs(rng, spread, noise)
+        R_prior = rot_z_deg(10.0) @ R
+        refined, _ = rotation_prior_refine(points, pixels, K, R, t, R_prior, prior_deg=5.0, min_sigma_px=0.1)
+        pulls[label] = geodesic_deg(refined, R)  # how far the prior pulled it from the pairs' rotation
+    assert pulls["large"] < 1.0
+    assert pulls["small"] > 3 * pulls["large"]
+    assert pulls["noisy"] > 3 * pulls["large"]
+
+
+def test_pnp_pose_with_a_prior_stays_between_the_pairs_and_the_guess(scene):
+    R, t, points, pixels, _ = scene
+    R_guess = rot_z_deg(12.0) @ R
+    free = pnp_pose(points, pixels, K, R_guess, t, inlier_px=4.0)
+    held = pnp_pose(points, pixels, K, R_guess, t, inlier_px=4.0, prior_deg=0.5)
+    assert free is not None and held is not None
+    assert geodesic_deg(free.R_m2c, R) < 2.0
+    assert geodesic_deg(held.R_m2c, R_guess) < geodesic_deg(free.R_m2c, R_guess)
+    assert held.inliers == free.inliers
