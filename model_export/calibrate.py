@@ -193,9 +193,12 @@ def main(argv: list[str] | None = None) -> int:
     spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
                         render_size=settings.render_size, crop_margin=settings.crop_margin)
     groups = object_groups(args.training_groups)
+    provenance = {"queries_per_object": args.queries, "objects": [[s.name for s in group] for group in groups]}
     if args.samples_in:
         with np.load(args.samples_in) as saved:
             samples = Samples(*(saved[name] for name in ("evidence", "right", "group", "kind")))
+            if "provenance" in saved:  # what the samples were collected from, not this command's flags
+                provenance = json.loads(str(saved["provenance"]))
         if samples.evidence.shape[1] != len(EVIDENCE):
             parser.error(f"{args.samples_in} holds {samples.evidence.shape[1]} kinds of evidence, the engine "
                          f"reads {len(EVIDENCE)}: collect them again")
@@ -208,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
             parts.append(collect(engine, queries))
         samples = concatenate(parts)
     if args.samples_out:
-        np.savez(args.samples_out, **samples.__dict__)
+        np.savez(args.samples_out, **samples.__dict__, provenance=np.array(json.dumps(provenance)))
     features = tuple(args.features.split(","))
     held_out = held_out_probabilities(samples, features)
     print(json.dumps({"leave_one_object_out": summary(held_out, samples)}, indent=1))
@@ -218,8 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         write_manifest_block(args.model, calibrator, {
             "data": "model_export.synthetic_eval renders of the split's validation objects and of groups of "
                     f"training objects, protocols {', '.join(CALIBRATION_PROTOCOLS)} and background boxes",
-            "queries_per_object": args.queries, "objects": [[s.name for s in group] for group in groups],
-            "samples": len(samples.right)}, args.block)
+            **provenance, "samples": len(samples.right)}, args.block)
         print(f"wrote the {args.block} block of {args.model / 'manifest.json'}")
     return 0
 

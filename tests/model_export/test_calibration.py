@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import itertools
+import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from model_export import calibrate
 from model_export.calibrate import Samples, fit_calibrator, fit_logistic, held_out_probabilities
 from model_export.evaluate import background_box
 from model_export.metrics import (
@@ -83,3 +87,17 @@ def test_background_box_overlaps_no_object_and_gives_up_when_none_fits():
         for ox, oy, ow, oh in occupied:
             assert x + w <= ox or ox + ow <= x or y + h <= oy or oy + oh <= y
     assert background_box((100, 100), np.array([[0, 0, 100, 100]], float), (10, 10), rng) is None
+
+
+def test_a_fit_from_saved_samples_records_where_they_came_from_not_the_command_flags(tmp_path):
+    model = tmp_path / "model"
+    shutil.copytree(Path(__file__).resolve().parents[2] / "models" / "effnet-lite0-none", model)
+    samples = synthetic_samples(np.random.default_rng(4))
+    provenance = {"queries_per_object": 7, "objects": [["a", "b"], ["c"]]}
+    saved = tmp_path / "samples.npz"
+    np.savez(saved, **samples.__dict__, provenance=np.array(json.dumps(provenance)))
+    assert calibrate.main(["--model", str(model), "--samples-in", str(saved), "--features", "score,pose_gap",
+                           "--queries", "100", "--training-groups", "2", "--write"]) == 0
+    fitted_on = json.loads((model / "manifest.json").read_text())["confidence"]["fitted_on"]
+    assert fitted_on["queries_per_object"] == 7 and fitted_on["objects"] == [["a", "b"], ["c"]]
+    assert fitted_on["samples"] == len(samples.right)
