@@ -300,6 +300,7 @@ def rotation_prior_refine(points: np.ndarray, pixels: np.ndarray, K: np.ndarray,
     residual = (_project(K, X @ R.T + t) - uv).ravel()
     sigma_px = max(float(np.sqrt(np.mean(residual ** 2))), min_sigma_px)
     sigma_prior = np.deg2rad(prior_deg)
+    J = np.empty((len(X), 2, 6))
     for _ in range(iterations):
         rotated = X @ R.T
         camera = rotated + t
@@ -307,23 +308,27 @@ def rotation_prior_refine(points: np.ndarray, pixels: np.ndarray, K: np.ndarray,
         if (z <= 0).any():
             break
         residual = (_project(K, camera) - uv) / sigma_px  # (N, 2)
-        # d(pixel)/d(camera point): (N, 2, 3)
-        d_proj = np.zeros((len(X), 2, 3))
-        d_proj[:, 0, 0], d_proj[:, 0, 2] = fx / z, -fx * camera[:, 0] / z ** 2
-        d_proj[:, 1, 1], d_proj[:, 1, 2] = fy / z, -fy * camera[:, 1] / z ** 2
-        skew = np.zeros((len(X), 3, 3))  # -[R X]x: d(camera point)/d(rotation perturbation)
-        skew[:, 0, 1], skew[:, 0, 2] = rotated[:, 2], -rotated[:, 1]
-        skew[:, 1, 0], skew[:, 1, 2] = -rotated[:, 2], rotated[:, 0]
-        skew[:, 2, 0], skew[:, 2, 1] = rotated[:, 1], -rotated[:, 0]
-        J = np.concatenate([d_proj @ skew, d_proj], axis=2).reshape(-1, 6) / sigma_px  # (2N, 6)
+        # d(pixel)/d(camera point) is [[fx/z, 0, -fx x/z²], [0, fy/z, -fy y/z²]]; d(camera point)/d(rotation
+        # perturbation δ) is -[R X]×, so each row below is that product written out, then d/d(translation).
+        u_x, v_y = camera[:, 0] / z, camera[:, 1] / z
+        a, b, c = rotated[:, 0], rotated[:, 1], rotated[:, 2]
+        J[:, 0, 0] = fx / z * (-u_x * b)
+        J[:, 0, 1] = fx / z * (c + u_x * a)
+        J[:, 0, 2] = fx / z * (-b)
+        J[:, 1, 0] = fy / z * (-c - v_y * b)
+        J[:, 1, 1] = fy / z * (v_y * a)
+        J[:, 1, 2] = fy / z * a
+        J[:, 0, 3], J[:, 0, 4], J[:, 0, 5] = fx / z, 0.0, -fx * u_x / z
+        J[:, 1, 3], J[:, 1, 4], J[:, 1, 5] = 0.0, fy / z, -fy * v_y / z
+        flat = J.reshape(-1, 6) / sigma_px  # (2N, 6)
         prior_residual = cv2.Rodrigues(R @ R_prior.T)[0].ravel() / sigma_prior
-        normal = J.T @ J
+        normal = flat.T @ flat
         normal[:3, :3] += np.eye(3) / sigma_prior ** 2
-        gradient = J.T @ residual.ravel()
+        gradient = flat.T @ residual.ravel()
         gradient[:3] += prior_residual / sigma_prior
         step = -np.linalg.solve(normal, gradient)
         R = cv2.Rodrigues(step[:3])[0] @ R
         t = t + step[3:]
-        if np.abs(step).max() < 1e-7:
+        if np.abs(step[:3]).max() < 1e-5 and np.abs(step[3:]).max() < 1e-2:  # radians, mm: converged
             break
     return R, t
