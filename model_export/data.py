@@ -289,16 +289,17 @@ class QueryCamera:
 
 
 def sample_query_cameras(count: int, diameter_mm: float, size: int, rng: np.random.Generator,
-                         upright: bool = False) -> QueryCamera:
-    """Random rotation, distance (2.5-8 diameters: the object spans ~20-70 % of the image) and image
-    position (origin anywhere that keeps the object inside), for ``count`` queries of one object.
+                         upright: bool = False, distances: tuple[float, float] = (2.5, 8.0)) -> QueryCamera:
+    """Random rotation, distance (uniform in ``distances`` diameters; the default 2.5-8: the object spans
+    ~20-70 % of the image) and image position (origin anywhere that keeps the object inside), for ``count``
+    queries of one object.
 
     ``upright`` keeps the camera above the object's equator (camera centre at object z > 0), as for an object
     standing on its base and seen from above; the rotation stays uniform over that half of SO(3).
     """
     focal = 0.45 * size * 4.0  # at 4 diameters the object spans ~45 % of the image
     K = np.array([[focal, 0.0, size / 2], [0.0, focal, size / 2], [0.0, 0.0, 1.0]])
-    distance = diameter_mm * rng.uniform(2.5, 8.0, count)
+    distance = diameter_mm * rng.uniform(distances[0], distances[1], count)
     span = focal * diameter_mm / distance / size  # object diameter as a fraction of the image side
     room = np.clip((1.0 - span) / 2 * 0.8, 0.0, None)
     offsets = rng.uniform(-1, 1, (count, 2)) * room[:, None] * size

@@ -53,6 +53,10 @@ logger = logging.getLogger(__name__)
 DEFAULT_CACHE = Path("cache/synthetic")
 IMAGE_SIZE = 480
 PROTOCOLS = {"bbox": ("obj", 0.0), "visib": ("visib", 0.0), "detector": ("visib", 0.1)}
+# Camera distance in object diameters: the default spans ~20-70 % of the 480 px image; "far" (8-20 diameters,
+# ~8-25 %, 40-110 px) is nearer the size LM-O's objects have in its 640 × 480 frames.
+DEFAULT_DISTANCES = (2.5, 8.0)
+DISTANCE_RANGES = {"default": DEFAULT_DISTANCES, "far": (8.0, 20.0)}
 
 
 @dataclass
@@ -78,11 +82,13 @@ class SyntheticQueries:
 
 
 def render_queries(mesh, count: int, seed: int, worker, backgrounds: BackgroundSource,
-                   size: int = IMAGE_SIZE, upright: bool = False) -> SyntheticQueries:
+                   size: int = IMAGE_SIZE, upright: bool = False,
+                   distances: tuple[float, float] = DEFAULT_DISTANCES) -> SyntheticQueries:
     """``count`` full query images of ``mesh`` (see the module docstring); deterministic for a seed.
-    ``upright``: cameras above the object's equator only (``sample_query_cameras``)."""
+    ``upright``: cameras above the object's equator only; ``distances``: the camera's distance range in object
+    diameters (``sample_query_cameras``)."""
     rng = np.random.default_rng(seed)
-    cameras = sample_query_cameras(count, mesh.diameter_mm, size, rng, upright=upright)
+    cameras = sample_query_cameras(count, mesh.diameter_mm, size, rng, upright=upright, distances=distances)
     query_mesh = perturbed_appearance(mesh, rng)
     lights = [random_light_rig(rng) for _ in range(count)]
     renders = worker.render_views(query_mesh, cameras.R_m2c, cameras.t_m2c_mm, cameras.K, size, size, lights=lights)
@@ -115,10 +121,10 @@ def split_sources(val_objects: int = 4) -> tuple[list, list]:
 
 def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects: int = 4,
             backend: str = "egl", sources: list | None = None, upright: bool = False,
-            ) -> dict[str, SyntheticQueries]:
+            distances: tuple[float, float] = DEFAULT_DISTANCES) -> dict[str, SyntheticQueries]:
     """Register the objects' banks in ``engine`` and return their queries (both cached); the objects are
     ``sources`` (``model_export.data.ObjectSource``), by default the split's validation objects.
-    ``upright``: queries seen from above the object's equator only."""
+    ``upright``: queries seen from above the object's equator only; ``distances``: see ``render_queries``."""
     if sources is None:
         sources = split_sources(val_objects)[1]
     workers = LazyRenderWorker(backend)  # no GL context when everything is cached
@@ -128,7 +134,8 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
         for source in sources:
             mesh = load_training_mesh(source)
             bank_path = cache_dir / f"bank-{_key(source.name, engine.model.hash, spec.to_dict(), BANK_FORMAT_VERSION)}.npz"
-            query_key = (source.name, count, source.seed, IMAGE_SIZE, 1) + (("upright",) if upright else ())
+            query_key = ((source.name, count, source.seed, IMAGE_SIZE, 1) + (("upright",) if upright else ())
+                         + ((list(distances),) if tuple(distances) != DEFAULT_DISTANCES else ()))
             query_path = cache_dir / f"queries-{_key(*query_key)}.npz"
             if bank_path.is_file():
                 bank = load_bank(bank_path, engine.model.hash)
@@ -140,7 +147,7 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
                 queries[source.name] = SyntheticQueries.load(query_path)
             else:
                 queries[source.name] = render_queries(mesh, count, source.seed + 1, workers(), backgrounds,
-                                                      upright=upright)
+                                                      upright=upright, distances=distances)
                 queries[source.name].save(query_path)
     finally:
         workers.close()
@@ -195,6 +202,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--protocols", default="bbox,visib,detector")
     parser.add_argument("--upright", action="store_true",
                         help="queries seen from above the object's equator only (an object standing on its base)")
+    parser.add_argument("--distances", choices=sorted(DISTANCE_RANGES), default="default",
+                        help="camera distance range: default (2.5-8 object diameters) or far (8-20: objects of "
+                             "40-110 px, nearer LM-O's sizes)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="engine setting override (repeatable, JSON values), e.g. align_passes=0 or search_scales=[1.0]")
     args = parser.parse_args(argv)
@@ -210,8 +220,9 @@ def main(argv: list[str] | None = None) -> int:
     spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
                         render_size=settings.render_size, crop_margin=settings.crop_margin)
     queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend,
-                      upright=args.upright)
-    label = f"{overrides or 'defaults'}{', upright queries' if args.upright else ''}"
+                      upright=args.upright, distances=DISTANCE_RANGES[args.distances])
+    label = (f"{overrides or 'defaults'}{', upright queries' if args.upright else ''}"
+             f"{', far cameras' if args.distances == 'far' else ''}")
     print(f"| protocol | queries | Acc15 % | class % | median deg | t median % d | t < 0.1 d % | depth bias % d | "
           f"engine p50 ms |  ({label})")
     for name in args.protocols.split(","):

@@ -403,3 +403,15 @@ def test_upright_query_cameras_stay_above_the_equator_and_keep_the_rest():
     for R in upright.R_m2c[:20]:
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
         assert np.linalg.det(R) > 0
+
+
+def test_far_query_cameras_keep_their_distance_range_and_the_object_in_the_image():
+    from model_export.data import sample_query_cameras
+
+    far = sample_query_cameras(400, 100.0, 480, np.random.default_rng(5), distances=(8.0, 20.0))
+    distance = np.linalg.norm(far.t_m2c_mm, axis=1)
+    assert distance.min() >= 800.0 - 1e-6 and distance.max() <= 2000.0 + 1e-6
+    assert distance.max() > 1800.0 and distance.min() < 1000.0  # the range is used, not one end of it
+    centre = far.t_m2c_mm[:, :2] / far.t_m2c_mm[:, 2:] * far.K[0, 0] + far.K[:2, 2]
+    radius = far.K[0, 0] * 50.0 / distance  # the object's half diameter in pixels
+    assert (centre - radius[:, None] >= 0).all() and (centre + radius[:, None] <= 480).all()
