@@ -299,6 +299,8 @@ def rotation_prior_refine(points: np.ndarray, pixels: np.ndarray, K: np.ndarray,
     fx, fy = K[0, 0], K[1, 1]
     residual = (_project(K, X @ R.T + t) - uv).ravel()
     sigma_px = max(float(np.sqrt(np.mean(residual ** 2))), min_sigma_px)
+    if not np.isfinite(sigma_px):  # a pair at the camera's depth plane: nothing to refine against
+        return R, t
     sigma_prior = np.deg2rad(prior_deg)
     J = np.empty((len(X), 2, 6))
     for _ in range(iterations):
@@ -326,7 +328,12 @@ def rotation_prior_refine(points: np.ndarray, pixels: np.ndarray, K: np.ndarray,
         normal[:3, :3] += np.eye(3) / sigma_prior ** 2
         gradient = flat.T @ residual.ravel()
         gradient[:3] += prior_residual / sigma_prior
-        step = -np.linalg.solve(normal, gradient)
+        try:
+            step = -np.linalg.solve(normal, gradient)
+        except np.linalg.LinAlgError:  # degenerate pairs (e.g. all on one pixel): keep the pose reached
+            break
+        if not np.isfinite(step).all():
+            break
         R = cv2.Rodrigues(step[:3])[0] @ R
         t = t + step[3:]
         if np.abs(step[:3]).max() < 1e-5 and np.abs(step[3:]).max() < 1e-2:  # radians, mm: converged

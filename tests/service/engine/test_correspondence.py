@@ -177,3 +177,14 @@ def test_pnp_pose_with_a_prior_stays_between_the_pairs_and_the_guess(scene):
     assert geodesic_deg(free.R_m2c, R) < 2.0
     assert geodesic_deg(held.R_m2c, R_guess) < geodesic_deg(free.R_m2c, R_guess)
     assert held.inliers == free.inliers
+
+
+def test_rotation_prior_refine_keeps_the_pose_on_degenerate_pairs():
+    # Every pair the same point on the same pixel (a cell matched in each of the pooled templates): the normal
+    # equations are singular; the refinement must hand back a pose, not raise.
+    R, t = rot_z_deg(5.0), np.array([0.0, 0.0, 500.0])
+    points = np.tile([[10.0, -5.0, 3.0]], (8, 1))
+    pixels = np.tile(project(points[:1], R, t), (8, 1))
+    refined, t_refined = rotation_prior_refine(points, pixels, K, R, t, R, prior_deg=5.0, min_sigma_px=0.1)
+    assert np.isfinite(refined).all() and np.isfinite(t_refined).all()
+    assert geodesic_deg(refined, R) < 1e-6
