@@ -53,8 +53,8 @@ logger = logging.getLogger(__name__)
 DEFAULT_CACHE = Path("cache/synthetic")
 IMAGE_SIZE = 480
 PROTOCOLS = {"bbox": ("obj", 0.0), "visib": ("visib", 0.0), "detector": ("visib", 0.1)}
-# Camera distance in object diameters: the default spans ~20-70 % of the 480 px image; "far" (8-20 diameters,
-# ~8-25 %, 40-110 px) is nearer the size LM-O's objects have in its 640 × 480 frames.
+# Camera distance in object diameters: at the default the object spans 108-346 px of the 480 px image; "far"
+# (8-20 diameters, 43-108 px) is nearer the size LM-O's objects have in its 640 × 480 frames.
 DEFAULT_DISTANCES = (2.5, 8.0)
 DISTANCE_RANGES = {"default": DEFAULT_DISTANCES, "far": (8.0, 20.0)}
 
@@ -204,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="queries seen from above the object's equator only (an object standing on its base)")
     parser.add_argument("--distances", choices=sorted(DISTANCE_RANGES), default="default",
                         help="camera distance range: default (2.5-8 object diameters) or far (8-20: objects of "
-                             "40-110 px, nearer LM-O's sizes)")
+                             "43-108 px, nearer LM-O's sizes)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="engine setting override (repeatable, JSON values), e.g. align_passes=0 or search_scales=[1.0]")
     args = parser.parse_args(argv)
