@@ -130,7 +130,8 @@ class Settings(BaseSettings):
     # The PnP's rotation is refined as a maximum a posteriori estimate with the templates' rotation as a prior of
     # this spread (correspondence.rotation_prior_refine; 0: off, the plain LM refinement): noisy pairs, or pairs
     # over few pixels, then move it less. Neutral on synthetic validation (5, 10, 20 and off within noise);
-    # 5 was chosen on LM-O (bbox 66.9 -> 68.6, detector 61.9 -> 63.0 %; docs/results.md).
+    # 5 was chosen on LM-O (bbox 66.9 -> 68.6, detector 61.9 -> 63.0 %), and synthetic_eval's far cameras,
+    # added since, rank it first too (docs/results.md).
     correspondence_prior_deg: float = Field(5.0, ge=0, le=180)
     # Without K, "pnp" can solve the rotation in a virtual camera through the crop centre. Off by default: on the
     # paper protocol's LM-O crops (no K) it cut Acc15 from 89.0 to 79.6 % (docs/results.md).
