@@ -288,8 +288,11 @@ class QueryCamera:
     t_m2c_mm: np.ndarray
 
 
+QUERY_DISTANCES = (2.5, 8.0)  # camera distance range of query renders, in object diameters
+
+
 def sample_query_cameras(count: int, diameter_mm: float, size: int, rng: np.random.Generator,
-                         upright: bool = False, distances: tuple[float, float] = (2.5, 8.0)) -> QueryCamera:
+                         upright: bool = False, distances: tuple[float, float] = QUERY_DISTANCES) -> QueryCamera:
     """Random rotation, distance (uniform in ``distances`` diameters; the default 2.5-8: the object spans
     ~20-70 % of the image) and image position (origin anywhere that keeps the object inside), for ``count``
     queries of one object.

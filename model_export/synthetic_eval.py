@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from model_export.data import (
+    QUERY_DISTANCES,
     BackgroundSource,
     DataConfig,
     add_occluders,
@@ -55,8 +56,7 @@ IMAGE_SIZE = 480
 PROTOCOLS = {"bbox": ("obj", 0.0), "visib": ("visib", 0.0), "detector": ("visib", 0.1)}
 # Camera distance in object diameters: at the default the object spans 108-346 px of the 480 px image; "far"
 # (8-20 diameters, 43-108 px) is nearer the size LM-O's objects have in its 640 × 480 frames.
-DEFAULT_DISTANCES = (2.5, 8.0)
-DISTANCE_RANGES = {"default": DEFAULT_DISTANCES, "far": (8.0, 20.0)}
+DISTANCE_RANGES = {"default": QUERY_DISTANCES, "far": (8.0, 20.0)}
 
 
 @dataclass
@@ -83,7 +83,7 @@ class SyntheticQueries:
 
 def render_queries(mesh, count: int, seed: int, worker, backgrounds: BackgroundSource,
                    size: int = IMAGE_SIZE, upright: bool = False,
-                   distances: tuple[float, float] = DEFAULT_DISTANCES) -> SyntheticQueries:
+                   distances: tuple[float, float] = QUERY_DISTANCES) -> SyntheticQueries:
     """``count`` full query images of ``mesh`` (see the module docstring); deterministic for a seed.
     ``upright``: cameras above the object's equator only; ``distances``: the camera's distance range in object
     diameters (``sample_query_cameras``)."""
@@ -121,7 +121,7 @@ def split_sources(val_objects: int = 4) -> tuple[list, list]:
 
 def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects: int = 4,
             backend: str = "egl", sources: list | None = None, upright: bool = False,
-            distances: tuple[float, float] = DEFAULT_DISTANCES) -> dict[str, SyntheticQueries]:
+            distances: tuple[float, float] = QUERY_DISTANCES) -> dict[str, SyntheticQueries]:
     """Register the objects' banks in ``engine`` and return their queries (both cached); the objects are
     ``sources`` (``model_export.data.ObjectSource``), by default the split's validation objects.
     ``upright``: queries seen from above the object's equator only; ``distances``: see ``render_queries``."""
@@ -135,7 +135,7 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
             mesh = load_training_mesh(source)
             bank_path = cache_dir / f"bank-{_key(source.name, engine.model.hash, spec.to_dict(), BANK_FORMAT_VERSION)}.npz"
             query_key = ((source.name, count, source.seed, IMAGE_SIZE, 1) + (("upright",) if upright else ())
-                         + ((list(distances),) if tuple(distances) != DEFAULT_DISTANCES else ()))
+                         + ((list(distances),) if tuple(distances) != QUERY_DISTANCES else ()))
             query_path = cache_dir / f"queries-{_key(*query_key)}.npz"
             if bank_path.is_file():
                 bank = load_bank(bank_path, engine.model.hash)

@@ -251,8 +251,8 @@ def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.
              inlier_px: float, min_pairs: int = MIN_PAIRS, correct_depth: bool = False,
              prior_deg: float = 0.0) -> CorrespondencePose | None:
     """Rotation and translation from the pairs: OpenCV's RANSAC PnP (iterative, started from the guess), then
-    a Levenberg–Marquardt refinement on its inliers, or with ``prior_deg`` > 0 ``rotation_prior_refine`` towards
-    ``R_guess`` (and, with ``correct_depth``, ``spread_depth_correction`` on them). None with fewer than
+    a Levenberg–Marquardt refinement on its inliers, then, with ``prior_deg`` > 0, ``rotation_prior_refine``
+    towards ``R_guess`` on them, and, with ``correct_depth``, ``spread_depth_correction``. None with fewer than
     ``min_pairs`` pairs or inliers."""
     check_shape(points, ("K", 3), "points")
     check_shape(pixels, (len(points), 2), "pixels")
@@ -273,6 +273,8 @@ def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.
     R, _ = cv2.Rodrigues(rvec_refined)
     t = np.asarray(tvec_refined, np.float64).reshape(3)
     if prior_deg > 0 and t[2] > 0:
+        # the noise floor: a tenth of the inlier radius, so that pairs fitting almost exactly still leave the
+        # prior a say instead of an infinite weight on themselves
         R, t = rotation_prior_refine(object_points[chosen], image_points[chosen], np.asarray(K, np.float64), R, t,
                                      np.asarray(R_guess, np.float64), prior_deg, min_sigma_px=inlier_px / 10)
     if t[2] <= 0:
@@ -313,16 +315,14 @@ def rotation_prior_refine(points: np.ndarray, pixels: np.ndarray, K: np.ndarray,
         # d(pixel)/d(camera point) is [[fx/z, 0, -fx x/z²], [0, fy/z, -fy y/z²]]; d(camera point)/d(rotation
         # perturbation δ) is -[R X]×, so each row below is that product written out, then d/d(translation).
         u_x, v_y = camera[:, 0] / z, camera[:, 1] / z
+        gx, gy = fx / z, fy / z
         a, b, c = rotated[:, 0], rotated[:, 1], rotated[:, 2]
-        J[:, 0, 0] = fx / z * (-u_x * b)
-        J[:, 0, 1] = fx / z * (c + u_x * a)
-        J[:, 0, 2] = fx / z * (-b)
-        J[:, 1, 0] = fy / z * (-c - v_y * b)
-        J[:, 1, 1] = fy / z * (v_y * a)
-        J[:, 1, 2] = fy / z * a
-        J[:, 0, 3], J[:, 0, 4], J[:, 0, 5] = fx / z, 0.0, -fx * u_x / z
-        J[:, 1, 3], J[:, 1, 4], J[:, 1, 5] = 0.0, fy / z, -fy * v_y / z
+        J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = -gx * u_x * b, gx * (c + u_x * a), -gx * b
+        J[:, 1, 0], J[:, 1, 1], J[:, 1, 2] = -gy * (c + v_y * b), gy * v_y * a, gy * a
+        J[:, 0, 3], J[:, 0, 4], J[:, 0, 5] = gx, 0.0, -gx * u_x
+        J[:, 1, 3], J[:, 1, 4], J[:, 1, 5] = 0.0, gy, -gy * v_y
         flat = J.reshape(-1, 6) / sigma_px  # (2N, 6)
+        # the prior's residual is the rotation vector from the prior; to first order its derivative is the identity
         prior_residual = cv2.Rodrigues(R @ R_prior.T)[0].ravel() / sigma_prior
         normal = flat.T @ flat
         normal[:3, :3] += np.eye(3) / sigma_prior ** 2
