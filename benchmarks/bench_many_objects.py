@@ -13,7 +13,7 @@ For each object count the process loads the banks as ``posebank serve`` does at 
 (the first stage off) and the cascade behind the first stage, each as p50 / p90 time, and the share of
 queries whose answer is the exhaustive best template (every template scored exactly) and the share whose
 object is. Memory is the process's resident set split in anonymous memory (what the engine holds) and
-file-backed pages (the page cache of the mapped rows, which the kernel may drop), plus the graph's bytes.
+file-backed pages (the page cache of the mapped rows, which the kernel may drop), plus the first stage's index (vectors, keys, list centres).
 
 Usage: python benchmarks/bench_many_objects.py [--counts 10 100 1000] [--queries 100] [--banks NPZ ...]
     [--work-dir /tmp/posebank-many-objects] [--exhaustive-queries N]
@@ -113,6 +113,35 @@ def real_queries(model: FeatureModel, settings: Settings, obj_ids: list[int], li
     return model.embed(np.stack(crops)), [str(i.obj_id) for i in instances]
 
 
+def exhaustive_best_rows(index, queries: np.ndarray, threshold: float) -> np.ndarray:
+    """Each query's exhaustive best index row: every template of every object scored exactly (the paper's
+    score), one object at a time with its masked rows read once for all queries (grouped by grid location,
+    so each group is one matrix product)."""
+    count, height, width, dim = queries.shape
+    flat = queries.reshape(count, height * width, dim).astype(np.float32)
+    best_score = np.full(count, -np.inf, np.float32)
+    best_row = np.zeros(count, np.int64)
+    for slot, entry in enumerate(index.objects):
+        masked = index.masked[slot]
+        rows = np.asarray(masked.codes).astype(np.float32) * masked.scales[:, None]
+        locations = np.asarray(masked.locations).astype(np.int64)
+        order = np.argsort(locations, kind="stable")
+        edges = np.searchsorted(locations[order], np.arange(height * width + 1))
+        cosines = np.empty((len(locations), count), np.float32)
+        for location in range(height * width):
+            group = order[edges[location]:edges[location + 1]]
+            cosines[group] = rows[group] @ flat[:, location, :].T
+        kept = np.where(cosines > threshold, cosines, 0.0)
+        offsets = np.asarray(masked.offsets)
+        scores = np.add.reduceat(kept, offsets[:-1], axis=0) / np.maximum(np.diff(offsets), 1)[:, None]
+        scores[np.diff(offsets) == 0] = 0.0  # reduceat gives an empty template the next row's value
+        top = scores.argmax(axis=0)
+        better = scores[top, np.arange(count)] > best_score
+        best_score[better] = scores[top, np.arange(count)][better]
+        best_row[better] = entry.start + top[better]
+    return best_row
+
+
 def timed_matches(engine: PoseEngine, queries: np.ndarray, routed: bool) -> tuple[list[int], np.ndarray]:
     """Best index row per query and the seconds each took (route + cascade, as ``PoseEngine`` does)."""
     s, index = engine.settings, engine.index
@@ -134,6 +163,9 @@ def main() -> None:
     parser.add_argument("--queries", type=int, default=100)
     parser.add_argument("--exhaustive-queries", type=int, default=None,
                         help="queries scored exhaustively for recall (default all; fewer at 1,000 objects)")
+    parser.add_argument("--cascade-queries", type=int, default=None,
+                        help="queries the cascade over every object answers (default all; it reads every object's "
+                             "exact rows at 1,000 objects, seconds per query)")
     parser.add_argument("--banks", type=Path, nargs="+", help="real default-set banks (format 1 or 2)")
     parser.add_argument("--obj-ids", type=int, nargs="+", default=[1, 5, 6, 8], help="the real banks' LM-O ids")
     parser.add_argument("--work-dir", type=Path, default=Path("/tmp/posebank-many-objects"))
@@ -151,7 +183,7 @@ def main() -> None:
           f"shortlist {settings.shortlist}, exact_per_object {settings.exact_per_object}, exact_objects "
           f"{settings.exact_objects}, bank_mmap {settings.bank_mmap}; one thread per query")
     print("| objects | templates | start-up s | RSS anon MB | RSS file MB | anon per object MB | bank file MB "
-          "(mean) | graph MB | cascade p50 / p90 ms | best found | routed p50 / p90 ms | best found | "
+          "(mean) | first stage MB | cascade p50 / p90 ms | best found | routed p50 / p90 ms | best found | "
           "object found |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for count in args.counts:
@@ -173,18 +205,18 @@ def main() -> None:
         startup_s = time.perf_counter() - started
         loaded = memory_mb()
         index = engine.index
-        graph_mb = engine.router._index.memory_usage / 1e6 if engine.router.fitted else 0.0
+        graph_mb = engine.router.nbytes / 1e6
         exhaustive_n = min(args.exhaustive_queries or len(queries), len(queries))
-        every_row = np.arange(len(index))
-        best = [int(np.argmax(index.exact_scores(q.reshape(-1, q.shape[-1]), every_row, settings.match_threshold)))
-                for q in queries[:exhaustive_n]]
-        cascade_rows, cascade_s = timed_matches(engine, queries, routed=False)
+        best = exhaustive_best_rows(index, queries[:exhaustive_n], settings.match_threshold)
+        cascade_n = min(args.cascade_queries or len(queries), len(queries))
+        cascade_rows, cascade_s = timed_matches(engine, queries[:cascade_n], routed=False)
         routed_rows, routed_s = timed_matches(engine, queries, routed=True)
         after = memory_mb()
         owner = index.template_object
 
         def found(rows: list[int]) -> str:
-            return f"{np.mean(np.asarray(rows[:exhaustive_n]) == best) * 100:.1f} %"
+            n = min(len(rows), exhaustive_n)
+            return f"{np.mean(np.asarray(rows[:n]) == best[:n]) * 100:.1f} % ({n})"
 
         object_found = np.mean([owner[r] == owner[b] for r, b in zip(routed_rows, best)]) * 100
         file_mb = np.mean([p.stat().st_size for p in paths]) / 1e6
@@ -193,9 +225,8 @@ def main() -> None:
               f"{np.percentile(cascade_s, 50) * 1e3:.1f} / {np.percentile(cascade_s, 90) * 1e3:.1f} | "
               f"{found(cascade_rows)} | {np.percentile(routed_s, 50) * 1e3:.1f} / "
               f"{np.percentile(routed_s, 90) * 1e3:.1f} | {found(routed_rows)} | {object_found:.1f} % |", flush=True)
-        if exhaustive_n < len(queries):
-            print(f"  (recall over the first {exhaustive_n} queries: exhaustive scoring of {len(index)} templates "
-                  f"per query)")
+        print(f"  exhaustive scoring of {len(index)} templates for {exhaustive_n} queries; the cascade over every "
+              f"object answered {cascade_n} (counts in brackets)")
         real_id = {str(obj_id): f"{k:05d}" for k, obj_id in enumerate(args.obj_ids)}
         right = [index.objects[owner[r]].object_id == real_id[t] for r, t in zip(routed_rows, truth)]
         print(f"  class accuracy of the routed answers: {np.mean(right) * 100:.1f} % (a synthetic copy of the right "

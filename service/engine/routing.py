@@ -1,9 +1,9 @@
 """The first stage across objects: which few objects' cascades a query is worth, from one approximate
-nearest-neighbour search over every served template (``usearch``'s HNSW graph).
+nearest-neighbour search over every served template (an inverted-file index, FAISS ``IndexIVFScalarQuantizer``).
 
 The per-object cascade (``matching.py``) costs every served object a coarse pass per query, so its cost
 grows with the number of objects. With many objects served, this stage first picks ``objects`` of them and
-only their cascades run: the search visits a few thousand graph nodes whatever the template count.
+only their cascades run.
 
 Each template gets one *global* vector, the same kind of pooled vector the pre-stages score but in one
 space shared by every object: its masked descriptors projected on ``DESCRIPTOR_DIM`` principal directions
@@ -11,10 +11,14 @@ of the descriptors, summed per cell of a ``CELLS`` × ``CELLS`` grid and divided
 projected on the ``VECTOR_DIM`` principal directions of those vectors. The query's vector is its cell
 means projected the same way, so their inner product approximates the un-thresholded score. The two bases
 are fitted once, on a fixed-seed sample of the objects served when the stage first switches on (it is on
-only with more than 4 × ``objects`` objects served), and kept: objects added later are projected on them.
+only with more than 2 × ``objects`` objects served), and kept: objects added later are projected on them.
 A query's objects are those of its ``candidates`` nearest templates (by inner product), ranked by their best.
-The graph is searched with a wide expansion (1,024 candidates kept while searching): inner product is not a
-metric, and a narrow search missed the query's object noticeably more often (docs/results.md).
+
+The vectors are stored in float16 in ``lists`` inverted lists (k-means cells by inner product, trained on the
+vectors served at switch-on, also kept), and a search scans the ``probes`` lists whose centres score highest:
+the exact inner product on a share ``probes / lists`` of the templates, plus one scan of the centres. An HNSW
+graph over inner products (usearch, before) searched faster but lost the query's object among many close
+objects far more often than the exhaustive ranking of the same vectors did (docs/results.md, 2026-12-20).
 """
 
 from __future__ import annotations
@@ -27,47 +31,59 @@ import numpy as np
 from service.engine.matching import BankIndex, MaskedDescriptors, cell_means, principal_directions, top_directions
 
 CELLS = 7
-DESCRIPTOR_DIM = 32
-VECTOR_DIM = 64
+DESCRIPTOR_DIM = 64
+VECTOR_DIM = 256
 FIT_OBJECTS = 64  # objects whose templates the global bases are fitted on, at most
 FIT_TEMPLATES = 256  # templates per object in that fit
+LISTS = 4096  # inverted lists at most; fewer while fewer than TRAIN_PER_LIST vectors per list are served
+TRAIN_PER_LIST = 39  # FAISS's floor of training vectors per k-means centre
+TRAIN_SAMPLE_PER_LIST = 64  # the k-means runs on at most this many vectors per list (a fixed-seed sample)
+PROBES = 64
 _TEMPLATE_BITS = 24  # a key is (object serial << 24) | template index
 
 
 class ObjectRouter:
     """Picks the objects a query's cascade scores; thread-safe. Off (``route`` returns None) with
-    ``objects`` = 0 or at most 4 × ``objects`` objects served.
+    ``objects`` = 0 or at most 2 × ``objects`` objects served.
 
     Args:
         objects: objects passed on per query (0 = off). candidates: nearest templates searched.
-        grid: (H, W) the descriptor grid.
+        grid: (H, W) the descriptor grid. lists, probes: the inverted file's lists at most, and those a
+            search scans.
     """
 
-    def __init__(self, objects: int, candidates: int, grid: tuple[int, int], connectivity: int = 16,
-                 expansion_add: int = 64, expansion_search: int = 1024):
+    def __init__(self, objects: int, candidates: int, grid: tuple[int, int], lists: int = LISTS,
+                 probes: int = PROBES):
         self.objects = objects
         self.candidates = max(candidates, objects)
         self.grid = grid
-        self._hnsw = (connectivity, expansion_add, expansion_search)
+        self.lists, self.probes = lists, probes
         self._lock = threading.Lock()
         self._descriptor_basis: np.ndarray | None = None
         self._vector_basis: np.ndarray | None = None
-        self._index: Any = None  # usearch.index.Index once fitted (imported then)
-        self._serials: dict[str, int] = {}  # object id → serial of its keys in the graph
+        self._index: Any = None  # faiss.IndexIVFScalarQuantizer once fitted (imported then)
+        self._serials: dict[str, int] = {}  # object id → serial of its keys in the index
         self._object_of_serial: dict[int, str] = {}
         self._counts: dict[str, int] = {}
         self._next_serial = 0
 
     def routes(self, served: int) -> bool:
         """Whether the stage is on with ``served`` objects served."""
-        return self.objects > 0 and served > 4 * self.objects
+        return self.objects > 0 and served > 2 * self.objects
 
     @property
     def fitted(self) -> bool:
         return self._index is not None
 
     def __len__(self) -> int:
-        return 0 if self._index is None else len(self._index)
+        return 0 if self._index is None else int(self._index.ntotal)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the index holds: float16 vectors and int64 keys per template, float32 list centres."""
+        if self._index is None:
+            return 0
+        return len(self) * (2 * VECTOR_DIM + 8) + int(self._index.nlist) * VECTOR_DIM * 4
 
     def template_vectors(self, masked: MaskedDescriptors) -> np.ndarray:
         """(N, VECTOR_DIM) float32 global vectors of one object's templates (the stage must be fitted)."""
@@ -96,28 +112,41 @@ class ObjectRouter:
             templates = np.sort(rng.choice(len(masked), min(len(masked), FIT_TEMPLATES), replace=False))
             pooled.append(_subset(masked, templates).pooled(self._descriptor_basis, CELLS, *self.grid))
         self._vector_basis = top_directions(np.concatenate(pooled), VECTOR_DIM)
-        from usearch.index import Index
 
-        connectivity, expansion_add, expansion_search = self._hnsw
-        self._index = Index(ndim=self._vector_basis.shape[1], metric="ip", dtype="f16", connectivity=connectivity,
-                            expansion_add=expansion_add, expansion_search=expansion_search)
+    def _train(self, vectors: np.ndarray) -> None:
+        """Create the inverted file, its list centres trained on (a fixed-seed sample of) ``vectors``."""
+        import faiss
+
+        dim = vectors.shape[1]
+        lists = max(1, min(self.lists, len(vectors) // TRAIN_PER_LIST))
+        sample = min(len(vectors), lists * TRAIN_SAMPLE_PER_LIST)
+        rows = np.sort(np.random.default_rng(0).choice(len(vectors), sample, replace=False))
+        index = faiss.IndexIVFScalarQuantizer(faiss.IndexFlatIP(dim), dim, lists, faiss.ScalarQuantizer.QT_fp16,
+                                              faiss.METRIC_INNER_PRODUCT)
+        index.cp.seed = 0
+        index.train(np.ascontiguousarray(vectors[rows]))
+        index.nprobe = min(self.probes, lists)
+        self._index = index
 
     def add(self, objects: list[tuple[str, MaskedDescriptors]], index: BankIndex) -> None:
         """Add these objects' templates (``index`` is the engine's index with them in it: the first time the
-        stage switches on, every object of ``index`` is added and the bases are fitted on them)."""
+        stage switches on, every object of ``index`` is added, and the bases and the lists are fitted on them)."""
         with self._lock:
+            vectors = None
             if self._index is None:
                 if not self.routes(len(index.objects)):
                     return
                 objects = [(entry.object_id, index.masked[slot]) for slot, entry in enumerate(index.objects)]
                 self._fit([masked for _, masked in objects])
-            for object_id, masked in objects:
+                vectors = [self.template_vectors(masked) for _, masked in objects]
+                self._train(np.concatenate(vectors))
+            for k, (object_id, masked) in enumerate(objects):
                 self._remove(object_id)
                 serial = self._next_serial
                 self._next_serial += 1
-                keys = (np.uint64(serial) << np.uint64(_TEMPLATE_BITS)) + np.arange(len(masked), dtype=np.uint64)
+                keys = (serial << _TEMPLATE_BITS) + np.arange(len(masked), dtype=np.int64)
                 assert self._index is not None
-                self._index.add(keys, self.template_vectors(masked), threads=0)  # 0: every core (start-up)
+                self._index.add_with_ids(vectors[k] if vectors else self.template_vectors(masked), keys)
                 self._serials[object_id], self._object_of_serial[serial] = serial, object_id
                 self._counts[object_id] = len(masked)
 
@@ -131,7 +160,7 @@ class ObjectRouter:
             return
         del self._object_of_serial[serial]
         count = self._counts.pop(object_id)
-        self._index.remove((np.uint64(serial) << np.uint64(_TEMPLATE_BITS)) + np.arange(count, dtype=np.uint64))
+        self._index.remove_ids((serial << _TEMPLATE_BITS) + np.arange(count, dtype=np.int64))
 
     def route(self, query: np.ndarray, index: BankIndex) -> list[str] | None:
         """The ids of the ``objects`` served objects whose templates lie nearest (H, W, D) ``query``, best
@@ -140,9 +169,9 @@ class ObjectRouter:
             return None
         vector = self.query_vector(query.astype(np.float32, copy=False))
         with self._lock:
-            found = self._index.search(vector, self.candidates, threads=1)
-            keys = np.asarray(found.keys, np.uint64)
-            owners = [self._object_of_serial.get(int(serial)) for serial in (keys >> np.uint64(_TEMPLATE_BITS))]
+            _, found = self._index.search(vector[None], self.candidates)
+            keys = found[0][found[0] >= 0]  # -1: fewer templates in the lists scanned than asked for
+            owners = [self._object_of_serial.get(int(serial)) for serial in (keys >> _TEMPLATE_BITS)]
         picked: list[str] = []
         for owner in owners:  # nearest first, so each object's first key is its best
             if owner is not None and owner in index.slot_of and owner not in picked:

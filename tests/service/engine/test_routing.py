@@ -1,4 +1,4 @@
-"""routing: the cross-object first stage switches on past 4 x objects, finds the query's object among many,
+"""routing: the cross-object first stage switches on past 2 x objects, finds the query's object among many,
 follows additions and removals, and hands the cascade objects whose best template is the exhaustive best."""
 
 from __future__ import annotations
@@ -40,15 +40,15 @@ def query_near(rng, desc: np.ndarray, template: int) -> np.ndarray:
     return l2_normalise(desc[template] + 0.3 * rng.normal(size=(H, W, D))).astype(np.float32)
 
 
-def test_off_until_more_than_four_times_its_objects_are_served():
+def test_off_until_more_than_twice_its_objects_are_served():
     rng = np.random.default_rng(0)
     index, raw = build(rng, 12, n=20)
-    router = ObjectRouter(objects=3, candidates=64, grid=(H, W))
+    router = ObjectRouter(objects=6, candidates=64, grid=(H, W))
     router.add([(o.object_id, index.masked[slot]) for slot, o in enumerate(index.objects)], index)
     assert not router.routes(12) and router.routes(13) and not router.fitted
     assert router.route(query_near(rng, raw["o000"][0], 0), index) is None
     assert not ObjectRouter(objects=0, candidates=64, grid=(H, W)).routes(10_000)
-    assert Settings().route_objects > 0  # on by default, past 4 x route_objects objects
+    assert Settings().route_objects > 0  # on by default, past 2 x route_objects objects
 
 
 def test_routes_each_query_to_its_object_and_the_cascade_then_finds_the_exhaustive_best(served):
@@ -119,3 +119,24 @@ def test_route_returns_at_most_its_objects(served, objects):
     router.add([], index)
     routed = router.route(query_near(rng, raw["o000"][0], 0), index)
     assert routed is not None and len(routed) == objects
+
+
+def test_scanning_every_list_routes_as_the_exhaustive_ranking_of_the_same_vectors(served):
+    """With every inverted list scanned the index is exact (up to its float16 storage): the objects routed
+    are those of the ``candidates`` templates whose global vectors score highest, in that order; with fewer
+    lists scanned the query's own object is still found."""
+    rng = np.random.default_rng(5)
+    index, raw = served
+    exact = ObjectRouter(objects=3, candidates=64, grid=(H, W), lists=8, probes=8)
+    exact.add([], index)
+    vectors = np.concatenate([exact.template_vectors(index.masked[slot]) for slot in range(len(index.objects))])
+    vectors = vectors.astype(np.float16).astype(np.float32)
+    owner = np.repeat([o.object_id for o in index.objects], [o.count for o in index.objects])
+    approximate = ObjectRouter(objects=3, candidates=64, grid=(H, W), lists=8, probes=2)
+    approximate.add([], index)
+    for trial in range(10):
+        object_id = f"o{rng.integers(20):03d}"
+        query = query_near(rng, raw[object_id][0], int(rng.integers(60)))
+        ranked = np.argsort(-(vectors @ exact.query_vector(query)), kind="stable")[:64]
+        assert exact.route(query, index) == list(dict.fromkeys(owner[ranked]))[:3]
+        assert approximate.route(query, index)[0] == object_id
