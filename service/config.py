@@ -79,8 +79,8 @@ class Settings(BaseSettings):
     # served, only the ``route_objects`` objects owning the nearest of ``route_candidates`` templates (one
     # approximate nearest-neighbour search) get their cascade run; 0 = off, every object's cascade runs.
     # Measured in benchmarks/bench_many_objects.py and benchmarks/bench_routing_recall.py.
-    route_objects: int = Field(32, ge=0)
-    route_candidates: int = Field(2048, ge=1, le=10_000)
+    route_objects: int = Field(16, ge=0)
+    route_candidates: int = Field(256, ge=1, le=10_000)
     # Exact-stage rows memory-mapped from the bank files rather than read into memory (service/engine/bank.py):
     # the process then holds only the pre-stages, and the page cache the rows queries read.
     bank_mmap: bool = True
