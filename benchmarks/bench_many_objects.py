@@ -142,10 +142,12 @@ def exhaustive_best_rows(index, queries: np.ndarray, threshold: float) -> np.nda
     return best_row
 
 
-def timed_matches(engine: PoseEngine, queries: np.ndarray, routed: bool) -> tuple[list[int], np.ndarray]:
-    """Best index row per query and the seconds each took (route + cascade, as ``PoseEngine`` does)."""
+def timed_matches(engine: PoseEngine, queries: np.ndarray, routed: bool,
+                  ) -> tuple[list[int], np.ndarray, list[list[str] | None]]:
+    """Best index row per query, the seconds each took (route + cascade, as ``PoseEngine`` does), and the
+    objects each was routed to (None: every object)."""
     s, index = engine.settings, engine.index
-    rows, seconds = [], []
+    rows, seconds, routes = [], [], []
     for query in queries:
         started = time.perf_counter()
         object_ids = engine.router.route(query, index) if routed else None
@@ -154,7 +156,8 @@ def timed_matches(engine: PoseEngine, queries: np.ndarray, routed: bool) -> tupl
         best = top_matches(index, scored, 1)[0]
         seconds.append(time.perf_counter() - started)
         rows.append(best.row)
-    return rows, np.asarray(seconds)
+        routes.append(object_ids)
+    return rows, np.asarray(seconds), routes
 
 
 def main() -> None:
@@ -209,8 +212,8 @@ def main() -> None:
         exhaustive_n = min(args.exhaustive_queries or len(queries), len(queries))
         best = exhaustive_best_rows(index, queries[:exhaustive_n], settings.match_threshold)
         cascade_n = min(args.cascade_queries or len(queries), len(queries))
-        cascade_rows, cascade_s = timed_matches(engine, queries[:cascade_n], routed=False)
-        routed_rows, routed_s = timed_matches(engine, queries, routed=True)
+        cascade_rows, cascade_s, _ = timed_matches(engine, queries[:cascade_n], routed=False)
+        routed_rows, routed_s, routes = timed_matches(engine, queries, routed=True)
         after = memory_mb()
         owner = index.template_object
 
@@ -227,6 +230,10 @@ def main() -> None:
               f"{np.percentile(routed_s, 90) * 1e3:.1f} | {found(routed_rows)} | {object_found:.1f} % |", flush=True)
         print(f"  exhaustive scoring of {len(index)} templates for {exhaustive_n} queries; the cascade over every "
               f"object answered {cascade_n} (counts in brackets)")
+        # the first stage's own loss, apart from the cascade's choice among the objects it was handed
+        handed = [route is None or index.objects[owner[b]].object_id in route for route, b in zip(routes, best)]
+        print(f"  the exhaustive best's object among the routed objects: {np.mean(handed) * 100:.1f} % "
+              f"({len(handed)})", flush=True)
         real_id = {str(obj_id): f"{k:05d}" for k, obj_id in enumerate(args.obj_ids)}
         right = [index.objects[owner[r]].object_id == real_id[t] for r, t in zip(routed_rows, truth)]
         print(f"  class accuracy of the routed answers: {np.mean(right) * 100:.1f} % (a synthetic copy of the right "
