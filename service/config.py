@@ -78,7 +78,7 @@ class Settings(BaseSettings):
     # The first stage across objects (service/engine/routing.py): with more than 2 x ``route_objects`` objects
     # served, only the ``route_objects`` objects owning the nearest of ``route_candidates`` templates (one
     # approximate nearest-neighbour search) get their cascade run; 0 = off, every object's cascade runs.
-    # Measured in benchmarks/bench_many_objects.py and benchmarks/bench_routing_recall.py.
+    # Measured in benchmarks/bench_many_objects.py (the index and vector shapes compared: docs/results.md, 2026-12-20).
     route_objects: int = Field(16, ge=0)
     route_candidates: int = Field(256, ge=1, le=10_000)
     # Exact-stage rows memory-mapped from the bank files rather than read into memory (service/engine/bank.py):
