@@ -19,14 +19,21 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from model_export.evaluate import background_box, jitter_box
 from model_export.metrics import auroc, expected_calibration_error, kept_at_threshold
-from model_export.synthetic_eval import DEFAULT_CACHE, PROTOCOLS, SyntheticQueries, prepare, split_sources
+from model_export.synthetic_eval import (
+    DEFAULT_CACHE,
+    DISTANCE_RANGES,
+    PROTOCOLS,
+    SyntheticQueries,
+    prepare,
+    split_sources,
+)
 from service.config import Settings
 from service.engine.confidence import EVIDENCE, Calibrator
 from service.engine.geometry import geodesic_deg
@@ -35,6 +42,7 @@ from service.engine.templates import TemplateSpec
 logger = logging.getLogger(__name__)
 
 CALIBRATION_PROTOCOLS = ("bbox", "detector")
+SAMPLE_FIELDS = ("evidence", "right", "group", "kind", "distance")
 DEFAULT_FEATURES = EVIDENCE
 RIGHT_DEG = 15.0
 L2 = 1e-2  # ridge on the standardised weights: keeps the fit stable where two kinds of evidence move together
@@ -47,20 +55,28 @@ SYMMETRIC_TRAINING_OBJECTS = {"soccerball", "cone", "torus_textured", "jenga", "
 @dataclass
 class Samples:
     """Evidence (N, len(EVIDENCE)), whether each answer was right (N,), the object its query showed
-    (N,; the background's image object too) and its kind (protocol name or "background")."""
+    (N,; the background's image object too), its kind (protocol name or "background") and the camera
+    distance range its query image was rendered at (a ``synthetic_eval.DISTANCE_RANGES`` name; "default"
+    where not given, as in samples saved before the field existed)."""
 
     evidence: np.ndarray
     right: np.ndarray
     group: np.ndarray
     kind: np.ndarray
+    distance: np.ndarray = field(default_factory=lambda: np.empty(0, "<U7"))
+
+    def __post_init__(self) -> None:
+        if len(self.distance) != len(self.right):  # not given: every sample at the default range
+            self.distance = np.full(len(self.right), "default")
 
     def subset(self, keep: np.ndarray) -> "Samples":
-        return Samples(self.evidence[keep], self.right[keep], self.group[keep], self.kind[keep])
+        return Samples(self.evidence[keep], self.right[keep], self.group[keep], self.kind[keep], self.distance[keep])
 
 
 def collect(engine, queries: dict[str, SyntheticQueries], protocols=CALIBRATION_PROTOCOLS,
-            background_per_image: float = 0.5, seed: int = 0) -> Samples:
-    """Every query's top answer under each protocol, plus background boxes on a share of the images."""
+            background_per_image: float = 0.5, seed: int = 0, distance: str = "default") -> Samples:
+    """Every query's top answer under each protocol, plus background boxes on a share of the images
+    (``distance``: the name of the range the images were rendered at, recorded with each sample)."""
     rng = np.random.default_rng(seed)
     evidence, right, group, kind = [], [], [], []
     for protocol in protocols:
@@ -86,7 +102,8 @@ def collect(engine, queries: dict[str, SyntheticQueries], protocols=CALIBRATION_
             right.append(False)
             group.append(name)
             kind.append("background")
-    return Samples(np.array(evidence), np.array(right), np.array(group), np.array(kind))
+    return Samples(np.array(evidence), np.array(right), np.array(group), np.array(kind),
+                   np.full(len(right), distance))
 
 
 def object_groups(training_groups: int, seed: int = 0) -> list[list]:
@@ -99,8 +116,7 @@ def object_groups(training_groups: int, seed: int = 0) -> list[list]:
 
 
 def concatenate(parts: list[Samples]) -> Samples:
-    return Samples(*(np.concatenate([getattr(p, name) for p in parts]) for name in ("evidence", "right", "group",
-                                                                                      "kind")))
+    return Samples(*(np.concatenate([getattr(p, name) for p in parts]) for name in SAMPLE_FIELDS))
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = L2, iterations: int = 50) -> tuple[np.ndarray, float]:
@@ -139,7 +155,9 @@ def held_out_probabilities(samples: Samples, features: tuple[str, ...] = DEFAULT
 
 
 def summary(probabilities: np.ndarray, samples: Samples, thresholds=(0.5, 0.7, 0.8)) -> dict:
-    """AUROC, ECE and kept coverage/accuracy per protocol; background acceptance per threshold."""
+    """AUROC, ECE, mean confidence against accuracy and kept coverage/accuracy per protocol; background
+    acceptance per threshold. With samples from more than one distance range, each range is also summarised
+    on its own (``by_distance``): a calibration that holds on near objects can be off on small ones."""
     out: dict = {}
     for kind in CALIBRATION_PROTOCOLS:
         inside = samples.kind == kind
@@ -147,6 +165,7 @@ def summary(probabilities: np.ndarray, samples: Samples, thresholds=(0.5, 0.7, 0
             continue
         p, y = probabilities[inside], samples.right[inside]
         out[kind] = {"answers": int(inside.sum()), "acc15": round(100 * float(y.mean()), 1),
+                     "mean_confidence": round(100 * float(p.mean()), 1),
                      "auroc": round(auroc(p, y), 3), "ece": round(expected_calibration_error(p, y), 3),
                      "auroc_score": round(auroc(samples.evidence[inside, 0], y), 3),
                      "kept": [kept_at_threshold(p, y, t) for t in thresholds]}
@@ -155,6 +174,11 @@ def summary(probabilities: np.ndarray, samples: Samples, thresholds=(0.5, 0.7, 0
         out["background"] = {"boxes": int(background.sum()),
                              "accepted_pct": {str(t): round(100 * float((probabilities[background] >= t).mean()), 1)
                                               for t in thresholds}}
+    ranges = np.unique(samples.distance)
+    if len(ranges) > 1:
+        out["by_distance"] = {str(name): summary(probabilities[samples.distance == name],
+                                                 samples.subset(samples.distance == name), thresholds)
+                              for name in ranges}
     return out
 
 
@@ -180,9 +204,21 @@ def main(argv: list[str] | None = None) -> int:
                         help="the manifest block written: confidence_without_pairs is the engine's calibration for "
                              "banks without cell points (format 2), fitted without the pair evidence")
     parser.add_argument("--samples-out", type=Path, default=None, help="save the collected samples (.npz)")
-    parser.add_argument("--samples-in", type=Path, default=None,
-                        help="fit on samples saved by --samples-out instead of collecting them again")
+    parser.add_argument("--samples-in", type=Path, nargs="+", default=None,
+                        help="fit on samples saved by --samples-out (one file or several, pooled) instead of "
+                             "collecting them again")
+    parser.add_argument("--distances", default="default",
+                        help="camera distance ranges the queries are rendered at, comma-separated names of "
+                             f"synthetic_eval.DISTANCE_RANGES ({', '.join(sorted(DISTANCE_RANGES))}): each range "
+                             "gives every object its own set of queries")
+    parser.add_argument("--current", action="store_true",
+                        help="also summarise the model's stored calibration (the --block read from the manifest) "
+                             "on these samples")
     args = parser.parse_args(argv)
+    distances = args.distances.split(",")
+    unknown = sorted(set(distances) - set(DISTANCE_RANGES))
+    if unknown:
+        parser.error(f"unknown distance range(s) {unknown}; known: {sorted(DISTANCE_RANGES)}")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from service.inference.onnx_model import FeatureModel
     from service.pipeline import PoseEngine
@@ -193,26 +229,38 @@ def main(argv: list[str] | None = None) -> int:
     spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
                         render_size=settings.render_size, crop_margin=settings.crop_margin)
     groups = object_groups(args.training_groups)
-    provenance = {"queries_per_object": args.queries, "objects": [[s.name for s in group] for group in groups]}
+    provenance: dict = {"queries_per_object": args.queries, "distances": distances,
+                        "objects": [[s.name for s in group] for group in groups]}
     if args.samples_in:
-        with np.load(args.samples_in) as saved:
-            samples = Samples(*(saved[name] for name in ("evidence", "right", "group", "kind")))
-            if "provenance" in saved:  # what the samples were collected from, not this command's flags
-                provenance = json.loads(str(saved["provenance"]))
-        if samples.evidence.shape[1] != len(EVIDENCE):
-            parser.error(f"{args.samples_in} holds {samples.evidence.shape[1]} kinds of evidence, the engine "
-                         f"reads {len(EVIDENCE)}: collect them again")
+        parts, provenances = [], []
+        for path in args.samples_in:
+            with np.load(path) as saved:
+                parts.append(Samples(*(saved[name] for name in SAMPLE_FIELDS if name in saved)))
+                if "provenance" in saved:  # what the samples were collected from, not this command's flags
+                    provenances.append(json.loads(str(saved["provenance"])))
+            if parts[-1].evidence.shape[1] != len(EVIDENCE):
+                parser.error(f"{path} holds {parts[-1].evidence.shape[1]} kinds of evidence, the engine "
+                             f"reads {len(EVIDENCE)}: collect them again")
+        samples = concatenate(parts)
+        if provenances:
+            provenance = provenances[0] if len(provenances) == 1 else {"pooled": provenances}
     else:
         parts = []
-        for group in groups:
-            engine = PoseEngine(model, settings)
-            queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend,
-                              sources=group)
-            parts.append(collect(engine, queries))
+        for distance in distances:
+            for group in groups:
+                engine = PoseEngine(model, settings)
+                queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend,
+                                  sources=group, distances=DISTANCE_RANGES[distance])
+                parts.append(collect(engine, queries, distance=distance))
         samples = concatenate(parts)
     if args.samples_out:
         np.savez(args.samples_out, **samples.__dict__, provenance=np.array(json.dumps(provenance)))
     features = tuple(args.features.split(","))
+    if args.current:
+        stored = Calibrator.from_manifest(json.loads((args.model / "manifest.json").read_text()).get(args.block))
+        if stored is None:
+            parser.error(f"{args.model} has no {args.block} block to summarise")
+        print(json.dumps({f"stored_{args.block}": summary(stored.probability(samples.evidence), samples)}, indent=1))
     held_out = held_out_probabilities(samples, features)
     print(json.dumps({"leave_one_object_out": summary(held_out, samples)}, indent=1))
     if args.write:
@@ -220,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"in_sample": summary(calibrator.probability(samples.evidence), samples)}, indent=1))
         write_manifest_block(args.model, calibrator, {
             "data": "model_export.synthetic_eval renders of the split's validation objects and of groups of "
-                    f"training objects, protocols {', '.join(CALIBRATION_PROTOCOLS)} and background boxes",
+                    f"training objects, protocols {', '.join(CALIBRATION_PROTOCOLS)} and background boxes, camera "
+                    f"distance ranges {', '.join(str(d) for d in np.unique(samples.distance))}",
             **provenance, "samples": len(samples.right)}, args.block)
         print(f"wrote the {args.block} block of {args.model / 'manifest.json'}")
     return 0

@@ -73,6 +73,11 @@ class Settings(BaseSettings):
     shortlist: int = Field(128, ge=0)
     exact_per_object: int = Field(32, ge=1)
     exact_objects: int = Field(2, ge=1)
+    # With more than ``exact_objects`` objects in a query's cascade, the objects that get every exact candidate
+    # scored are those whose best ``exact_probe`` fine candidates score highest exactly. 8 rather than 2: at 1,000
+    # objects it keeps the exhaustive best's object for 4 more queries of 100 (benchmarks/bench_many_objects.py
+    # --variants; docs/results.md, 2026-12-20); with the 4 synthetic validation objects it changes nothing.
+    exact_probe: int = Field(8, ge=1)
     # Coarse stage on 8-bit weights through ONNX Runtime (service/engine/quantised_gemv.py); False = float32 numpy.
     coarse_int8: bool = True
     # The first stage across objects (service/engine/routing.py): with more than 2 x ``route_objects`` objects

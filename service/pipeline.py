@@ -527,7 +527,7 @@ class PoseEngine:
         if object_ids is None:
             object_ids = self.router.route(query, index)  # None: every object
         scored = score_templates(query, index, object_ids, s.match_threshold, s.shortlist, s.exact_per_object,
-                                 s.exact_objects)
+                                 s.exact_objects, s.exact_probe)
         return scored, top_matches(index, scored, max(top_k, s.refine_candidates))
 
     def _object_pool(self, m: Match, matches: list[Match]) -> list[Match]:

@@ -20,7 +20,7 @@ descriptors projected on the object's first 32 principal directions, summed over
 2. *fine*: the full pooled score for those, from pooled vectors stored as int8 with one scale per row;
    keeps ``exact_per_object`` per object;
 3. the exact paper score on what is left (with more than ``exact_objects`` objects, only on the objects
-   whose best few fine candidates score highest exactly), from each template's descriptors at its mask's
+   whose best ``probe`` fine candidates score highest exactly), from each template's descriptors at its mask's
    locations only, as int8 unit rows with one scale each (``MaskedDescriptors``: what a bank file stores, so
    they may be a memory map of it); the best template overall gives the class.
 
@@ -60,7 +60,7 @@ class StageShape:
 
 FINE_STAGE = StageShape(cells=7, dim=32)  # the pooled vectors both pre-stages score
 COARSE_RANK = 96  # principal directions of an object's pooled template vectors that the coarse stage keeps
-PROBE = 2  # fine-stage best templates per object scored exactly to pick the objects worth scoring fully
+PROBE = 2  # default fine-stage best templates per object scored exactly to pick the objects worth scoring fully
 BASIS_SAMPLE = 20_000  # masked patch descriptors used to fit an object's principal directions
 
 
@@ -616,13 +616,14 @@ def score_templates(
     shortlist: int = 128,
     exact_per_object: int = 32,
     exact_objects: int = 2,
+    probe: int = PROBE,
 ) -> ScoredTemplates:
     """The templates worth scoring for one query, scored exactly (arguments as ``match``'s)."""
     if len(index) == 0:
         raise NoObjects("no object is registered and ready; register one with POST /objects")
-    if shortlist < 0 or exact_per_object < 1 or exact_objects < 1:
-        raise InvalidInput(f"shortlist must be >= 0, exact_per_object and exact_objects >= 1, got "
-                           f"{shortlist}, {exact_per_object}, {exact_objects}")
+    if shortlist < 0 or exact_per_object < 1 or exact_objects < 1 or probe < 1:
+        raise InvalidInput(f"shortlist must be >= 0, exact_per_object, exact_objects and probe >= 1, got "
+                           f"{shortlist}, {exact_per_object}, {exact_objects}, {probe}")
     height, width, dim = query.shape
     if index.grid != (height * width, dim):
         raise InvalidInput(f"query grid {query.shape} does not match the bank grid {index.grid}")
@@ -638,15 +639,16 @@ def score_templates(
             candidates = np.concatenate(per_object)
             scores = _exact(query, index, candidates, threshold)
         else:
-            probe_rows = [rows[:PROBE] for rows in per_object]
+            probe_rows = [rows[:probe] for rows in per_object]
             probe_flat = np.concatenate(probe_rows)
-            probe = _exact(query, index, probe_flat, threshold)
+            probe_scores = _exact(query, index, probe_flat, threshold)
             starts = np.cumsum([0] + [len(r) for r in probe_rows[:-1]])
-            chosen = _best(np.maximum.reduceat(probe, starts), exact_objects)
+            chosen = _best(np.maximum.reduceat(probe_scores, starts), exact_objects)
             probed = np.concatenate([np.arange(starts[i], starts[i] + len(probe_rows[i])) for i in chosen])
-            rest = np.concatenate([per_object[i][PROBE:] for i in chosen])  # the probed rows are scored already
+            rest = np.concatenate([per_object[i][probe:] for i in chosen])  # the probed rows are scored already
             candidates = np.concatenate([probe_flat[probed], rest])
-            scores = np.concatenate([probe[probed], _exact(query, index, rest, threshold) if len(rest) else probe[:0]])
+            scores = np.concatenate([probe_scores[probed],
+                                     _exact(query, index, rest, threshold) if len(rest) else probe_scores[:0]])
     return ScoredTemplates(np.asarray(candidates), np.asarray(scores, np.float32))
 
 
@@ -674,6 +676,7 @@ def match(
     shortlist: int = 128,
     exact_per_object: int = 32,
     exact_objects: int = 2,
+    probe: int = PROBE,
 ) -> list[Match]:
     """Best ``top_k`` templates for one query, best first.
 
@@ -683,11 +686,13 @@ def match(
         object_ids: restrict the search to these objects (None: all).
         shortlist: templates per object kept by the coarse stage; 0 scores every template exactly.
         exact_per_object: templates per object kept by the fine stage and scored exactly.
-        exact_objects: with more objects than this, only the ``exact_objects`` whose best ``PROBE`` fine
+        exact_objects: with more objects than this, only the ``exact_objects`` whose best ``probe`` fine
             candidates score highest exactly get all their candidates scored, so the exact stage's cost
             stops growing with the number of objects.
+        probe: fine candidates per object scored exactly to choose those objects.
     """
     if top_k < 1:
         raise InvalidInput(f"top_k must be >= 1, got {top_k}")
-    scored = score_templates(query, index, object_ids, threshold, shortlist, exact_per_object, exact_objects)
+    scored = score_templates(query, index, object_ids, threshold, shortlist, exact_per_object, exact_objects,
+                             probe)
     return top_matches(index, scored, top_k)

@@ -101,3 +101,44 @@ def test_a_fit_from_saved_samples_records_where_they_came_from_not_the_command_f
     fitted_on = json.loads((model / "manifest.json").read_text())["confidence"]["fitted_on"]
     assert fitted_on["queries_per_object"] == 7 and fitted_on["objects"] == [["a", "b"], ["c"]]
     assert fitted_on["samples"] == len(samples.right)
+
+
+def test_samples_from_several_files_pool_and_are_summarised_per_distance_range(tmp_path, capsys):
+    model = tmp_path / "model"
+    shutil.copytree(Path(__file__).resolve().parents[2] / "models" / "effnet-lite0-none", model)
+    near = synthetic_samples(np.random.default_rng(5))
+    old_file = tmp_path / "near.npz"  # saved before samples recorded their distance range
+    np.savez(old_file, **{k: v for k, v in near.__dict__.items() if k != "distance"})
+    far = synthetic_samples(np.random.default_rng(6))
+    far = calibrate.Samples(far.evidence, far.right, far.group, far.kind, np.full(len(far.right), "far"))
+    far_file = tmp_path / "far.npz"
+    np.savez(far_file, **far.__dict__)
+    assert calibrate.main(["--model", str(model), "--samples-in", str(old_file), str(far_file),
+                           "--features", "score,pose_gap", "--write"]) == 0
+    fitted_on = json.loads((model / "manifest.json").read_text())["confidence"]["fitted_on"]
+    assert fitted_on["samples"] == len(near.right) + len(far.right)
+    assert "camera distance ranges default, far" in fitted_on["data"]
+    capsys.readouterr()
+    assert calibrate.main(["--model", str(model), "--samples-in", str(far_file), "--current",
+                           "--features", "score,pose_gap"]) == 0
+    printed = capsys.readouterr().out
+    assert '"stored_confidence"' in printed and '"leave_one_object_out"' in printed
+
+
+def test_the_summary_splits_by_distance_range_only_when_there_are_several():
+    samples = synthetic_samples(np.random.default_rng(7))
+    probabilities = held_out_probabilities(samples, ("score", "pose_gap"))
+    assert "by_distance" not in calibrate.summary(probabilities, samples)
+    ranges = np.where(np.arange(len(samples.right)) % 2 == 0, "default", "far")
+    split = calibrate.Samples(samples.evidence, samples.right, samples.group, samples.kind, ranges)
+    by_distance = calibrate.summary(probabilities, split)["by_distance"]
+    assert set(by_distance) == {"default", "far"}
+    far = ranges == "far"
+    assert by_distance["far"]["bbox"]["answers"] == int(far.sum())
+    assert by_distance["far"]["bbox"]["ece"] == round(expected_calibration_error(probabilities[far],
+                                                                                 samples.right[far]), 3)
+
+
+def test_an_unknown_distance_range_is_refused():
+    with pytest.raises(SystemExit):
+        calibrate.main(["--distances", "default,nearby"])

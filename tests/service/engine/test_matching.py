@@ -617,6 +617,8 @@ def test_bad_shortlist_settings_are_refused():
         match(query, index, exact_per_object=0)
     with pytest.raises(InvalidInput):
         match(query, index, exact_objects=0)
+    with pytest.raises(InvalidInput):
+        match(query, index, probe=0)
 
 
 def test_exact_stage_limited_to_the_best_objects_still_finds_the_planted_one():
@@ -631,6 +633,25 @@ def test_exact_stage_limited_to_the_best_objects_still_finds_the_planted_one():
     # with top_k above what the limited exact stage scores, fewer candidates come back, never an error
     out = match(query, index, top_k=100, shortlist=32, exact_per_object=8, exact_objects=2)
     assert len(out) == 16
+
+
+def test_a_probe_as_deep_as_the_candidates_keeps_the_best_object_as_scoring_every_object_does():
+    rng = np.random.default_rng(22)
+    sizes = tuple((f"o{i}", 60) for i in range(10))
+    index, raw = make_index(rng, sizes=sizes, d=16)
+    shallow_missed = 0
+    for k in range(20):
+        # a very noisy mix of two objects' templates: the fine stage's order is unreliable, so which objects
+        # the probe keeps decides the answer
+        a, b = raw[f"o{k % 10}"][0][k % 60], raw[f"o{(k + 3) % 10}"][0][(k + 7) % 60]
+        query = l2_normalise(a + b + 3.0 * rng.normal(size=a.shape)).astype(np.float32)
+        everything = match(query, index, top_k=1, shortlist=32, exact_per_object=8, exact_objects=10)[0]
+        deep = match(query, index, top_k=1, shortlist=32, exact_per_object=8, exact_objects=1, probe=8)[0]
+        assert (deep.row, deep.score) == (everything.row, pytest.approx(everything.score))
+        shallow = match(query, index, top_k=1, shortlist=32, exact_per_object=8, exact_objects=1, probe=1)[0]
+        assert shallow.score <= everything.score + 1e-6  # it may keep another object, never a better score
+        shallow_missed += shallow.row != everything.row
+    assert shallow_missed > 0  # the depth matters here, so the equality above is not a given
 
 
 def test_index_falls_back_to_float32_when_the_8bit_stage_cannot_be_built(monkeypatch):
