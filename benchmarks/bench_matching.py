@@ -46,7 +46,7 @@ def time_match(index: BankIndex, settings: Settings, repeats: int, rng, exhausti
     dim = index.grid[1]
     queries = [l2_normalise(rng.standard_normal((14, 14, dim)).astype(np.float32)) for _ in range(repeats)]
     stages = dict(shortlist=0 if exhaustive else settings.shortlist, exact_per_object=settings.exact_per_object,
-                  exact_objects=settings.exact_objects)
+                  exact_objects=settings.exact_objects, probe=settings.exact_probe)
     match(queries[0], index, 5, **stages)
     times = []
     for q in queries:

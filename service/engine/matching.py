@@ -60,7 +60,7 @@ class StageShape:
 
 FINE_STAGE = StageShape(cells=7, dim=32)  # the pooled vectors both pre-stages score
 COARSE_RANK = 96  # principal directions of an object's pooled template vectors that the coarse stage keeps
-PROBE = 2  # default fine-stage best templates per object scored exactly to pick the objects worth scoring fully
+PROBE = 8  # fine-stage best templates per object scored exactly to pick the objects worth scoring fully (Settings.exact_probe)
 BASIS_SAMPLE = 20_000  # masked patch descriptors used to fit an object's principal directions
 
 
