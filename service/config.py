@@ -76,7 +76,8 @@ class Settings(BaseSettings):
     # With more than ``exact_objects`` objects in a query's cascade, the objects that get every exact candidate
     # scored are those whose best ``exact_probe`` fine candidates score highest exactly. 8 rather than 2: at 1,000
     # objects it keeps the exhaustive best's object for 4 more queries of 100 (benchmarks/bench_many_objects.py
-    # --variants; docs/results.md, 2026-12-20); with the 4 synthetic validation objects it changes nothing.
+    # --variants; docs/results.md, 2026-12-20); with the 4 synthetic validation objects it changes nothing. It reads 4x
+    # the probe rows: at 1,000 objects, whose banks exceed RAM, 2 keeps the first-read p50 under 50 ms.
     exact_probe: int = Field(8, ge=1)
     # Coarse stage on 8-bit weights through ONNX Runtime (service/engine/quantised_gemv.py); False = float32 numpy.
     coarse_int8: bool = True
