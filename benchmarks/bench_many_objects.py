@@ -165,6 +165,13 @@ def timed_matches(engine: PoseEngine, queries: np.ndarray, routed: bool, probe: 
     return rows, np.asarray(seconds), routes
 
 
+def routed_share(index, routes: list[list[str] | None], best: np.ndarray) -> float:
+    """Percent of the queries whose exhaustive best row's object was among those routed (None: every object)."""
+    owner = index.template_object
+    return float(np.mean([route is None or index.objects[owner[b]].object_id in route
+                          for route, b in zip(routes, best)]) * 100)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--counts", type=int, nargs="+", default=[10, 100, 1000])
@@ -240,9 +247,8 @@ def main() -> None:
         print(f"  exhaustive scoring of {len(index)} templates for {exhaustive_n} queries; the cascade over every "
               f"object answered {cascade_n} (counts in brackets)")
         # the first stage's own loss, apart from the cascade's choice among the objects it was handed
-        handed = [route is None or index.objects[owner[b]].object_id in route for route, b in zip(routes, best)]
-        print(f"  the exhaustive best's object among the routed objects: {np.mean(handed) * 100:.1f} % "
-              f"({len(handed)})", flush=True)
+        print(f"  the exhaustive best's object among the routed objects: {routed_share(index, routes, best):.1f} % "
+              f"({len(routes)})", flush=True)
         real_id = {str(obj_id): f"{k:05d}" for k, obj_id in enumerate(args.obj_ids)}
         right = [index.objects[owner[r]].object_id == real_id[t] for r, t in zip(routed_rows, truth)]
         print(f"  class accuracy of the routed answers: {np.mean(right) * 100:.1f} % (a synthetic copy of the right "
@@ -256,8 +262,7 @@ def main() -> None:
             engine.router.objects, engine.router.candidates = objects, max(candidates, objects)
             rows, first_s, routes = timed_matches(engine, queries, routed=True, probe=probe)
             _, second_s, _ = timed_matches(engine, queries, routed=True, probe=probe)
-            handed = [index.objects[owner[b]].object_id in route for route, b in zip(routes, best)]
-            print(f"  | {objects} of {candidates} | {probe} | {np.mean(handed) * 100:.1f} % | {found(rows)} | "
+            print(f"  | {objects} of {candidates} | {probe} | {routed_share(index, routes, best):.1f} % | {found(rows)} | "
                   f"{np.percentile(first_s, 50) * 1e3:.1f} / {np.percentile(first_s, 90) * 1e3:.1f} | "
                   f"{np.percentile(second_s, 50) * 1e3:.1f} / {np.percentile(second_s, 90) * 1e3:.1f} |", flush=True)
         del engine, index
