@@ -130,7 +130,9 @@ class Settings(BaseSettings):
     correspondence_min_cosine: float = Field(0.3, ge=-1.0, lt=1.0)
     correspondence_inlier_cells: float = Field(1.0, gt=0, le=7)
     correspondence_templates: int = Field(3, ge=1, le=10)
-    correspondence_depth_correction: bool = True  # correspondence.spread_depth_correction after the PnP
+    # correspondence.spread_depth_correction after the PnP: the depth that gives the inliers' query cell centres'
+    # spread (their sub-cell positions lean inwards at the outline, so theirs is biased small)
+    correspondence_depth_correction: bool = True
     # a PnP rotation further than this from the templates' pose is taken for a wrong solve (the templates' kept)
     correspondence_max_turn_deg: float = Field(30.0, gt=0, le=180)
     # The PnP's rotation is refined as a maximum a posteriori estimate with the templates' rotation as a prior of

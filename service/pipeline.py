@@ -588,7 +588,7 @@ class PoseEngine:
             camera = np.array([[focal, 0.0, crop_box.centre[0]], [0.0, focal, crop_box.centre[1]], [0.0, 0.0, 1.0]])
             t_guess = np.array([0.0, 0.0, float(templates.meta["distance_mm"])])
         flat_query = query.reshape(-1, query.shape[-1])
-        matched_points, matched_pixels = [], []
+        matched_points, matched_pixels, matched_centres = [], [], []
         for m in pool:
             points = templates.points_of(m.template_index)
             assert points is not None  # the bank has cell points
@@ -597,6 +597,7 @@ class PoseEngine:
             pairs = cell_correspondences(rows[known], flat_query, grid, s.correspondence_min_cosine)
             matched_points.append(points[known][pairs.template_rows])
             matched_pixels.append(grid_to_image(pairs.query_cells, crop_box.x0, crop_box.y0, crop_box.side, grid))
+            matched_centres.append(grid_to_image(pairs.query_centres, crop_box.x0, crop_box.y0, crop_box.side, grid))
         matched, pixels = np.concatenate(matched_points), np.concatenate(matched_pixels)
         inlier_px = s.correspondence_inlier_cells * crop_box.side / grid[1]
         if s.pose_from == "translation":
@@ -604,7 +605,8 @@ class PoseEngine:
         else:
             solved = pnp_pose(matched, pixels, camera, candidate.R_m2c, t_guess, inlier_px,
                               correct_depth=s.correspondence_depth_correction,
-                              prior_deg=s.correspondence_prior_deg)
+                              prior_deg=s.correspondence_prior_deg,
+                              spread_pixels=np.concatenate(matched_centres))
         if solved is None or geodesic_deg(solved.R_m2c, candidate.R_m2c) > s.correspondence_max_turn_deg:
             return
         candidate.pair_inliers, candidate.pairs = solved.inliers, solved.pairs

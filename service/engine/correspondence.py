@@ -117,10 +117,16 @@ def _subcell(cosine_map: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tupl
 @dataclass(frozen=True)
 class CellPairs:
     """Template cells paired with query positions: ``template_rows`` (K,) indices into the template's masked
-    rows, ``query_cells`` (K, 2) (row, col) positions on the query grid in cells (cell centres at +0.5)."""
+    rows, ``query_cells`` (K, 2) (row, col) positions on the query grid in cells (cell centres at +0.5), with
+    their sub-cell offsets, and ``query_centres`` (K, 2) the centres of the same cells, without them.
+
+    The offsets sharpen each position, but they lean inwards at the object's outline: there the cosine with the
+    query's object side is higher than with its background side, whatever the true position. So the pairs'
+    spread is biased small by them, and the centres' is not (``pnp_pose``'s ``spread_pixels``)."""
 
     template_rows: np.ndarray
     query_cells: np.ndarray
+    query_centres: np.ndarray
 
 
 def cell_correspondences(template_rows: np.ndarray, query: np.ndarray, grid: tuple[int, int],
@@ -142,8 +148,8 @@ def cell_correspondences(template_rows: np.ndarray, query: np.ndarray, grid: tup
     rows, cells = rows[keep], best_query[keep]
     cell_row, cell_col = np.divmod(cells, width)
     d_row, d_col = _subcell(cosine[rows].reshape(-1, height, width), cell_row, cell_col)
-    positions = np.stack([cell_row + 0.5 + d_row, cell_col + 0.5 + d_col], axis=1)
-    return CellPairs(rows, positions)
+    centres = np.stack([cell_row + 0.5, cell_col + 0.5], axis=1)
+    return CellPairs(rows, centres + np.stack([d_row, d_col], axis=1), centres)
 
 
 def grid_to_image(cells: np.ndarray, x0: float, y0: float, side: float, grid: tuple[int, int]) -> np.ndarray:
@@ -249,13 +255,16 @@ def spread_depth_correction(points: np.ndarray, pixels: np.ndarray, K: np.ndarra
 
 def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.ndarray, t_guess: np.ndarray,
              inlier_px: float, min_pairs: int = MIN_PAIRS, correct_depth: bool = False,
-             prior_deg: float = 0.0) -> CorrespondencePose | None:
+             prior_deg: float = 0.0, spread_pixels: np.ndarray | None = None) -> CorrespondencePose | None:
     """Rotation and translation from the pairs: OpenCV's RANSAC PnP (iterative, started from the guess), then
     a Levenberg–Marquardt refinement on its inliers, then, with ``prior_deg`` > 0, ``rotation_prior_refine``
-    towards ``R_guess`` on them, and, with ``correct_depth``, ``spread_depth_correction``. None with fewer than
-    ``min_pairs`` pairs or inliers."""
+    towards ``R_guess`` on them, and, with ``correct_depth``, ``spread_depth_correction`` to the inliers'
+    ``spread_pixels`` (K, 2) (default: ``pixels``; ``CellPairs.query_centres`` for cell pairs, whose sub-cell
+    positions are biased inwards). None with fewer than ``min_pairs`` pairs or inliers."""
     check_shape(points, ("K", 3), "points")
     check_shape(pixels, (len(points), 2), "pixels")
+    spread_at = np.asarray(pixels if spread_pixels is None else spread_pixels, np.float64)
+    check_shape(spread_at, (len(points), 2), "spread_pixels")
     if len(points) < max(min_pairs, 4):
         return None
     object_points = np.ascontiguousarray(points, np.float64)
@@ -280,7 +289,7 @@ def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.
     if t[2] <= 0:
         return None
     if correct_depth:
-        t = spread_depth_correction(object_points[chosen], image_points[chosen], K, np.asarray(R, np.float64), t)
+        t = spread_depth_correction(object_points[chosen], spread_at[chosen], K, np.asarray(R, np.float64), t)
     return CorrespondencePose(np.asarray(R, np.float64), t, len(chosen), len(points))
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from service.engine.checks import ShapeError
 from service.engine.correspondence import (
     cell_correspondences,
     cell_depths,
@@ -80,6 +81,48 @@ def test_mutual_pairs_follow_a_shifted_query_with_subcell_positions():
     assert np.abs(pairs.query_cells - expected).max() <= 0.5
     pixels = grid_to_image(pairs.query_cells, 10.0, 20.0, 60.0, grid)
     assert np.allclose(pixels, np.stack([10 + pairs.query_cells[:, 1] * 10, 20 + pairs.query_cells[:, 0] * 10], 1))
+
+
+def test_subcell_positions_lean_into_the_object_at_its_outline_and_the_centres_do_not():
+    """A query grid showing the template exactly: every masked cell pairs with its own cell, so the centres are
+    exact. Descriptors vary smoothly over the object (neighbours alike, as a backbone's are) and the background
+    is unlike them, so an outline cell's cosine map is higher on its object side: the parabola moves its
+    position inwards although the query is not shifted at all."""
+    rng = np.random.default_rng(5)
+    grid, dim = (8, 8), 64
+    base, along_rows, along_cols = (rng.standard_normal(dim) for _ in range(3))
+    descriptors = rng.standard_normal((64, dim)) * 0.05  # background: unlike the object and each other
+    descriptors += rng.standard_normal((64, dim))
+    object_cells = [(r, c) for r in range(2, 6) for c in range(2, 6)]
+    for r, c in object_cells:
+        descriptors[r * 8 + c] = base + 0.3 * (r * along_rows + c * along_cols)
+    descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+    locations = np.array([r * 8 + c for r, c in object_cells])
+    pairs = cell_correspondences(descriptors[locations].astype(np.float32), descriptors.astype(np.float32), grid,
+                                 min_cosine=0.5)
+    assert len(pairs.template_rows) == len(object_cells)
+    own = np.stack(np.divmod(locations[pairs.template_rows], 8), axis=1) + 0.5
+    assert np.array_equal(pairs.query_centres, own)
+    inwards = (4.0 - own) * (pairs.query_cells - pairs.query_centres)  # the object's centre is at (4, 4)
+    outline = (np.abs(own - 4.0) > 1.5)  # per axis: the cell is on the outline along that axis
+    assert (inwards[outline] > 0.01).all(), inwards[outline]
+    assert np.abs(pairs.query_cells - own).max() <= 0.5
+
+
+def test_pnp_depth_correction_matches_the_spread_of_the_spread_pixels():
+    """Pixels pulled 6 % towards their centroid (as sub-cell positions at an outline are) make the object look
+    smaller: the PnP and a correction to their own spread place it too far; the correction to the spread of
+    unbiased pixels (the cell centres, in the engine) restores the depth, and the rotation is unchanged."""
+    R, t, points, exact = _clean_pairs(np.random.default_rng(6), 100.0, 0.0)
+    shrunk = exact.mean(axis=0) + 0.94 * (exact - exact.mean(axis=0))
+    own = pnp_pose(points, shrunk, K, R, t, inlier_px=8.0, correct_depth=True)
+    unbiased = pnp_pose(points, shrunk, K, R, t, inlier_px=8.0, correct_depth=True, spread_pixels=exact)
+    assert own is not None and unbiased is not None
+    assert own.t_m2c_mm[2] > 1.04 * t[2]
+    assert abs(unbiased.t_m2c_mm[2] - t[2]) < 0.01 * t[2]
+    assert np.allclose(unbiased.R_m2c, own.R_m2c)
+    with pytest.raises(ShapeError):
+        pnp_pose(points, shrunk, K, R, t, inlier_px=8.0, correct_depth=True, spread_pixels=exact[:-1])
 
 
 @pytest.fixture
