@@ -380,13 +380,13 @@ def test_anchor_distance_and_anchored_pair_loss():
     index = np.arange(batch)
     plain, _ = pair_loss(aggregator, split, index, 0.1)
     at_start, _ = pair_loss(aggregator, split, index, 0.1, reference, anchor_weight=5.0)
-    assert float(at_start) == pytest.approx(float(plain), abs=1e-5)  # nothing has moved yet
+    assert at_start.item() == pytest.approx(plain.item(), abs=1e-5)  # nothing has moved yet
     with torch.no_grad():
         for parameter in aggregator.parameters():
             parameter.add_(0.5 * torch.randn_like(parameter))
     moved_plain, _ = pair_loss(aggregator, split, index, 0.1)
     moved_anchored, _ = pair_loss(aggregator, split, index, 0.1, reference, anchor_weight=5.0)
-    assert float(moved_anchored) > float(moved_plain) + 1e-3
+    assert moved_anchored.item() > moved_plain.item() + 1e-3
 
 
 def test_upright_query_cameras_stay_above_the_equator_and_keep_the_rest():
