@@ -29,6 +29,7 @@ from service.engine.correspondence import (
     grid_to_image,
     lift_cells,
     pnp_pose,
+    template_lean,
     translation_given_rotation,
 )
 from service.engine.crop import CropBox, mask_to_grid, scaled_box, square_box, square_crop, validate_box
@@ -592,9 +593,10 @@ class PoseEngine:
         for m in pool:
             points = templates.points_of(m.template_index)
             assert points is not None  # the bank has cell points
-            rows = index.template_rows(m.row)[0]
+            rows, locations = index.template_rows(m.row)
             known = np.isfinite(points).all(axis=1)
-            pairs = cell_correspondences(rows[known], flat_query, grid, s.correspondence_min_cosine)
+            lean = template_lean(rows, locations, grid)[known]
+            pairs = cell_correspondences(rows[known], flat_query, grid, s.correspondence_min_cosine, lean)
             matched_points.append(points[known][pairs.template_rows])
             matched_pixels.append(grid_to_image(pairs.query_cells, crop_box.x0, crop_box.y0, crop_box.side, grid))
             matched_centres.append(grid_to_image(pairs.query_centres, crop_box.x0, crop_box.y0, crop_box.side, grid))

@@ -7,7 +7,8 @@ render had, matched to the query's patches by descriptor, and the pose is solved
 - at registration, ``cell_depths`` reads each template crop's grid cells' depth from the render, and
   ``lift_cells`` turns each cell centre into the object-frame point it shows (``TemplateBank.points``);
 - at query time, ``cell_correspondences`` pairs each masked template cell with the query cell whose descriptor
-  is its mutual nearest neighbour (sub-cell position from the cosines next to it), and
+  is its mutual nearest neighbour (sub-cell position from the cosines next to it, less the lean the template's
+  own cosines give it: ``template_lean``), and
 - ``translation_given_rotation`` solves the translation with the rotation the templates gave (linear: two
   equations per pair; the best of every pair-of-pairs hypothesis by inlier count, then least squares on its
   inliers), or ``pnp_pose`` solves rotation and translation together (OpenCV's RANSAC PnP started from the
@@ -98,20 +99,51 @@ def _subcell(cosine_map: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tupl
     k, height, width = cosine_map.shape
     index = np.arange(k)
 
-    def offset(before: np.ndarray, peak: np.ndarray, after: np.ndarray) -> np.ndarray:
-        curvature = before - 2 * peak + after
-        with np.errstate(invalid="ignore", divide="ignore"):
-            step = np.where(curvature < 0, 0.5 * (before - after) / curvature, 0.0)
-        return np.clip(np.nan_to_num(step), -0.5, 0.5)
-
     peak = cosine_map[index, rows, cols]
     up = cosine_map[index, np.maximum(rows - 1, 0), cols]
     down = cosine_map[index, np.minimum(rows + 1, height - 1), cols]
     left = cosine_map[index, rows, np.maximum(cols - 1, 0)]
     right = cosine_map[index, rows, np.minimum(cols + 1, width - 1)]
-    d_row = np.where((rows > 0) & (rows < height - 1), offset(up, peak, down), 0.0)
-    d_col = np.where((cols > 0) & (cols < width - 1), offset(left, peak, right), 0.0)
+    d_row = np.where((rows > 0) & (rows < height - 1), _parabola_peak(up, peak, down), 0.0)
+    d_col = np.where((cols > 0) & (cols < width - 1), _parabola_peak(left, peak, right), 0.0)
     return d_row, d_col
+
+
+def _parabola_peak(before: np.ndarray, peak: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Offset (−0.5…0.5, towards ``after`` positive) of the vertex of the parabola through three samples one
+    step apart; 0 where they do not curve downwards."""
+    curvature = before - 2 * peak + after
+    with np.errstate(invalid="ignore", divide="ignore"):
+        step = np.where(curvature < 0, 0.5 * (before - after) / curvature, 0.0)
+    return np.clip(np.nan_to_num(step), -0.5, 0.5)
+
+
+def template_lean(rows: np.ndarray, locations: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
+    """The sub-cell offset each masked template cell would get matched against the template itself: (M, 2)
+    (row, col) offsets in cells.
+
+    A cell's cosine map against an exact copy of its template peaks at 1 on itself, with its cosines with its
+    masked 4-neighbours beside it and about 0 outside the mask (the background is unlike the object). At the
+    outline the map is so higher on the object's side, and the parabola puts the peak inwards although nothing
+    moved; ``cell_correspondences`` subtracts this lean from a query's offsets, so that what is left is how
+    far the query's content moved.
+
+    Args:
+        rows: (M, D) unit descriptors of the template's masked cells. locations: (M,) their flat grid indices.
+        grid: (rows, cols).
+    """
+    height, width = grid
+    # slots on the grid padded by one cell, so that every cell has 4 neighbours to look up (-1: not masked)
+    slot = np.full((height + 2) * (width + 2), -1, np.int64)
+    cell_row, cell_col = np.divmod(np.asarray(locations, np.int64), width)
+    padded = (cell_row + 1) * (width + 2) + cell_col + 1
+    slot[padded] = np.arange(len(locations))
+    neighbour = slot[padded[:, None] + np.array([-(width + 2), width + 2, -1, 1])]  # up, down, left, right
+    gram = np.asarray(rows, np.float32) @ np.asarray(rows, np.float32).T
+    cosine = np.where(neighbour >= 0, gram[np.arange(len(locations))[:, None], np.maximum(neighbour, 0)], 0.0)
+    peak = np.ones(len(locations))
+    return np.stack([_parabola_peak(cosine[:, 0], peak, cosine[:, 1]),
+                     _parabola_peak(cosine[:, 2], peak, cosine[:, 3])], axis=1)
 
 
 @dataclass(frozen=True)
@@ -121,8 +153,9 @@ class CellPairs:
     their sub-cell offsets, and ``query_centres`` (K, 2) the centres of the same cells, without them.
 
     The offsets sharpen each position, but they lean inwards at the object's outline: there the cosine with the
-    query's object side is higher than with its background side, whatever the true position. So the pairs'
-    spread is biased small by them, and the centres' is not (``pnp_pose``'s ``spread_pixels``)."""
+    query's object side is higher than with its background side, whatever the true position
+    (``template_lean``, subtracted where given, removes most of it). So the pairs' spread is biased small by
+    them, and the centres' is not (``pnp_pose``'s ``spread_pixels``)."""
 
     template_rows: np.ndarray
     query_cells: np.ndarray
@@ -130,13 +163,15 @@ class CellPairs:
 
 
 def cell_correspondences(template_rows: np.ndarray, query: np.ndarray, grid: tuple[int, int],
-                         min_cosine: float) -> CellPairs:
+                         min_cosine: float, lean: np.ndarray | None = None) -> CellPairs:
     """Mutual nearest neighbours between a template's masked descriptors and every query location.
 
     Args:
         template_rows: (M, D) unit descriptors of the template's masked cells.
         query: (H·W, D) unit query descriptors. grid: (H, W).
         min_cosine: pairs below this cosine are dropped.
+        lean: optional (M, 2) sub-cell offsets the template cells give against the template itself
+            (``template_lean``): subtracted from the query's, within the matched cell.
     """
     height, width = grid
     check_shape(query, (height * width, template_rows.shape[1]), "query")
@@ -148,6 +183,11 @@ def cell_correspondences(template_rows: np.ndarray, query: np.ndarray, grid: tup
     rows, cells = rows[keep], best_query[keep]
     cell_row, cell_col = np.divmod(cells, width)
     d_row, d_col = _subcell(cosine[rows].reshape(-1, height, width), cell_row, cell_col)
+    if lean is not None:
+        check_shape(lean, (len(template_rows), 2), "lean")
+        # only where the query's own offset is defined (_subcell leaves the grid's edge cells at 0)
+        d_row = np.where((cell_row > 0) & (cell_row < height - 1), np.clip(d_row - lean[rows, 0], -0.5, 0.5), 0.0)
+        d_col = np.where((cell_col > 0) & (cell_col < width - 1), np.clip(d_col - lean[rows, 1], -0.5, 0.5), 0.0)
     centres = np.stack([cell_row + 0.5, cell_col + 0.5], axis=1)
     return CellPairs(rows, centres + np.stack([d_row, d_col], axis=1), centres)
 

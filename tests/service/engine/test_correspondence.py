@@ -13,6 +13,7 @@ from service.engine.correspondence import (
     lift_cells,
     pnp_pose,
     rotation_prior_refine,
+    template_lean,
     translation_given_rotation,
 )
 from service.engine.geometry import geodesic_deg, look_at_R_m2c, rot_z_deg
@@ -104,9 +105,40 @@ def test_subcell_positions_lean_into_the_object_at_its_outline_and_the_centres_d
     own = np.stack(np.divmod(locations[pairs.template_rows], 8), axis=1) + 0.5
     assert np.array_equal(pairs.query_centres, own)
     inwards = (4.0 - own) * (pairs.query_cells - pairs.query_centres)  # the object's centre is at (4, 4)
-    outline = (np.abs(own - 4.0) > 1.5)  # per axis: the cell is on the outline along that axis
+    outline = np.abs(own - 4.0) > 1.0  # per axis: the cell is on the outline along that axis (centre ± 1.5)
+    assert outline.sum(axis=0).tolist() == [8, 8]  # 2 outline rows and 2 outline columns of 4 cells
     assert (inwards[outline] > 0.01).all(), inwards[outline]
     assert np.abs(pairs.query_cells - own).max() <= 0.5
+    # The template's own lean is most of it: subtracted, the positions come back near the centres.
+    lean = template_lean(descriptors[locations], locations, grid)
+    debiased = cell_correspondences(descriptors[locations].astype(np.float32), descriptors.astype(np.float32),
+                                    grid, min_cosine=0.5, lean=lean)
+    assert np.array_equal(debiased.query_centres, pairs.query_centres)
+    left = np.abs(debiased.query_cells - debiased.query_centres)
+    assert left.max() < 0.5 * np.abs(pairs.query_cells - pairs.query_centres)[outline].min(), left.max()
+
+
+def test_template_lean_points_inwards_at_the_outline_and_is_zero_inside():
+    """Three cells in a row, alike: the middle one's cosine map is symmetric (no lean); the end ones lean
+    towards the middle along the row, by the parabola through (0, 1, cosine with the middle); across the row
+    both neighbours are outside the mask, so no lean there."""
+    rng = np.random.default_rng(7)
+    base = rng.standard_normal(32)
+    rows = np.stack([base + 0.3 * rng.standard_normal(32) for _ in range(3)])
+    rows /= np.linalg.norm(rows, axis=1, keepdims=True)
+    middle_row = rows[0] + rows[2]  # make the middle equally like both ends, so its own map is symmetric
+    rows[1] = middle_row / np.linalg.norm(middle_row)
+    grid = (5, 5)
+    locations = np.array([2 * 5 + 1, 2 * 5 + 2, 2 * 5 + 3])  # row 2, columns 1-3
+    lean = template_lean(rows, locations, grid)
+    assert np.allclose(lean[:, 0], 0.0)  # across the row
+    assert abs(lean[1, 1]) < 1e-6
+    cosine = float(rows[0] @ rows[1])
+    expected = 0.5 * cosine / (2.0 - cosine)  # vertex of the parabola through (0, 1, cosine)
+    assert lean[0, 1] == pytest.approx(expected) and lean[2, 1] == pytest.approx(-expected)
+    assert lean[0, 1] > 0.1
+    with pytest.raises(ShapeError):
+        cell_correspondences(rows.astype(np.float32), np.zeros((25, 32), np.float32), grid, 0.5, lean=lean[:2])
 
 
 def test_pnp_depth_correction_matches_the_spread_of_the_spread_pixels():
