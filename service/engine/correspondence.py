@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from service.engine.checks import check_shape
+from service.engine.kernels import outline_lean
 
 MIN_PAIRS = 6  # fewer mutual pairs than this: no correspondence estimate (the caller keeps the box's)
 MAX_HYPOTHESES = 2048  # pair-of-pairs hypotheses tried; all of them when there are fewer
@@ -132,18 +133,10 @@ def template_lean(rows: np.ndarray, locations: np.ndarray, grid: tuple[int, int]
         rows: (M, D) unit descriptors of the template's masked cells. locations: (M,) their flat grid indices.
         grid: (rows, cols).
     """
-    height, width = grid
-    # slots on the grid padded by one cell, so that every cell has 4 neighbours to look up (-1: not masked)
-    slot = np.full((height + 2) * (width + 2), -1, np.int64)
-    cell_row, cell_col = np.divmod(np.asarray(locations, np.int64), width)
-    padded = (cell_row + 1) * (width + 2) + cell_col + 1
-    slot[padded] = np.arange(len(locations))
-    neighbour = slot[padded[:, None] + np.array([-(width + 2), width + 2, -1, 1])]  # up, down, left, right
-    gram = np.asarray(rows, np.float32) @ np.asarray(rows, np.float32).T
-    cosine = np.where(neighbour >= 0, gram[np.arange(len(locations))[:, None], np.maximum(neighbour, 0)], 0.0)
-    peak = np.ones(len(locations))
-    return np.stack([_parabola_peak(cosine[:, 0], peak, cosine[:, 1]),
-                     _parabola_peak(cosine[:, 2], peak, cosine[:, 3])], axis=1)
+    out = np.empty((len(locations), 2), np.float64)
+    outline_lean(np.ascontiguousarray(rows, np.float32), np.ascontiguousarray(locations, np.int64), int(grid[0]),
+                 int(grid[1]), out)
+    return out
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,6 @@
 """Compiled loops for the two matching stages that read scattered rows: the fine pooled score and the exact
-masked score (``matching.py`` holds what they compute and why).
+masked score (``matching.py`` holds what they compute and why), and for a template's sub-cell lean
+(``correspondence.template_lean``), which a PnP reads for each of its templates.
 
 numpy has no segment-wise dot product, so in numpy these stages gather every row they read into a new array
 first (the exact stage also a copy of the query row each masked row meets), then multiply and reduce in
@@ -84,3 +85,43 @@ def scaled_int8_dots(codes, scales, rows, query_of_row, queries, out):
         for j in range(width):
             total += np.float32(codes[row, j]) * queries[query, j]
         out[i] = total * scales[row]
+
+
+@_compiled("void(float32[:, ::1], int64[::1], int64, int64, float64[:, ::1])")
+def outline_lean(rows, locations, height, width, out):
+    """out[m] = the (row, col) vertex offsets of the parabolas through (cosine of masked cell m with its masked
+    neighbour before, 1, cosine with the one after) along each grid axis, a neighbour outside the mask counting
+    0, each within ±0.5 and 0 where the samples do not curve downwards (``correspondence.template_lean``).
+
+    Args:
+        rows: (M, D) unit descriptors of one template's masked cells. locations: (M,) their flat grid indices
+            on a ``height`` × ``width`` grid.
+    """
+    count = locations.shape[0]
+    dim = rows.shape[1]
+    slot = np.full(height * width, -1, np.int64)
+    for m in range(count):
+        slot[locations[m]] = m
+    for m in range(count):
+        row = locations[m] // width
+        col = locations[m] % width
+        for axis in range(2):
+            step_row = 1 if axis == 0 else 0
+            step_col = 1 - step_row
+            sides = np.zeros(2)
+            for side in range(2):
+                sign = -1 if side == 0 else 1
+                r = row + sign * step_row
+                c = col + sign * step_col
+                if 0 <= r < height and 0 <= c < width:
+                    k = slot[r * width + c]
+                    if k >= 0:
+                        dot = np.float32(0.0)
+                        for d in range(dim):
+                            dot += rows[m, d] * rows[k, d]
+                        sides[side] = dot
+            curvature = sides[0] - 2.0 + sides[1]
+            step = 0.0
+            if curvature < 0:
+                step = min(max(0.5 * (sides[0] - sides[1]) / curvature, -0.5), 0.5)
+            out[m, axis] = step

@@ -118,6 +118,36 @@ def test_subcell_positions_lean_into_the_object_at_its_outline_and_the_centres_d
     assert left.max() < 0.5 * np.abs(pairs.query_cells - pairs.query_centres)[outline].min(), left.max()
 
 
+def _reference_lean(rows: np.ndarray, locations: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
+    """template_lean in plain numpy, looked up cell by cell."""
+    height, width = grid
+    where = {int(location): m for m, location in enumerate(locations)}
+    out = np.zeros((len(locations), 2))
+    for m, location in enumerate(locations):
+        row, col = divmod(int(location), width)
+        for axis, (d_row, d_col) in enumerate(((1, 0), (0, 1))):
+            sides = []
+            for sign in (-1, 1):
+                r, c = row + sign * d_row, col + sign * d_col
+                k = where.get(r * width + c) if 0 <= r < height and 0 <= c < width else None
+                sides.append(float(rows[m] @ rows[k]) if k is not None else 0.0)
+            curvature = sides[0] - 2.0 + sides[1]
+            out[m, axis] = np.clip(0.5 * (sides[0] - sides[1]) / curvature, -0.5, 0.5) if curvature < 0 else 0.0
+    return out
+
+
+def test_template_lean_matches_a_cell_by_cell_reference_on_random_masks():
+    rng = np.random.default_rng(8)
+    for grid in ((14, 14), (6, 9)):
+        for share in (0.2, 0.5, 0.9):
+            locations = np.flatnonzero(rng.random(grid[0] * grid[1]) < share)
+            rows = rng.standard_normal((len(locations), 24)).astype(np.float32) + 1.0  # alike: positive cosines
+            rows /= np.linalg.norm(rows, axis=1, keepdims=True)
+            assert np.allclose(template_lean(rows, locations, grid), _reference_lean(rows, locations, grid),
+                               atol=1e-5)
+    assert template_lean(np.zeros((0, 24), np.float32), np.zeros(0, np.int64), (14, 14)).shape == (0, 2)
+
+
 def test_template_lean_points_inwards_at_the_outline_and_is_zero_inside():
     """Three cells in a row, alike: the middle one's cosine map is symmetric (no lean); the end ones lean
     towards the middle along the row, by the parabola through (0, 1, cosine with the middle); across the row
