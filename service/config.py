@@ -131,7 +131,7 @@ class Settings(BaseSettings):
     correspondence_inlier_cells: float = Field(1.0, gt=0, le=7)
     correspondence_templates: int = Field(3, ge=1, le=10)
     # correspondence.spread_depth_correction after the PnP: the depth that gives the inliers' query cell centres'
-    # spread (their sub-cell positions lean inwards at the outline, so theirs is biased small)
+    # spread (what is left of their sub-cell positions' lean into the object at its outline biases theirs small)
     correspondence_depth_correction: bool = True
     # a PnP rotation further than this from the templates' pose is taken for a wrong solve (the templates' kept)
     correspondence_max_turn_deg: float = Field(30.0, gt=0, le=180)
