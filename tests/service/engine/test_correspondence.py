@@ -92,8 +92,7 @@ def test_subcell_positions_lean_into_the_object_at_its_outline_and_the_centres_d
     rng = np.random.default_rng(5)
     grid, dim = (8, 8), 64
     base, along_rows, along_cols = (rng.standard_normal(dim) for _ in range(3))
-    descriptors = rng.standard_normal((64, dim)) * 0.05  # background: unlike the object and each other
-    descriptors += rng.standard_normal((64, dim))
+    descriptors = rng.standard_normal((64, dim))  # background: unlike the object and each other
     object_cells = [(r, c) for r in range(2, 6) for c in range(2, 6)]
     for r, c in object_cells:
         descriptors[r * 8 + c] = base + 0.3 * (r * along_rows + c * along_cols)
