@@ -403,6 +403,44 @@ def test_bank_cell_points_are_the_surface_each_template_cell_shows(engine, drill
         assert np.median(distance) < 0.25 * cell_mm and np.percentile(distance, 90) < cell_mm, distance
 
 
+def test_the_pnp_reads_lean_corrected_positions_and_the_centres_spread(engine, worker, driller, monkeypatch):
+    """The engine's wiring of the two outline corrections: every pool template's lean comes from its own masked
+    rows, and the PnP gets the sub-cell positions less that lean as its pixels and the matched cells' centres as
+    the spread its depth correction matches."""
+    import service.pipeline as pipeline_module
+    from service.engine import correspondence
+
+    leans, pairings, solves = [], [], []
+
+    def recording_lean(rows, locations, grid):
+        leans.append(correspondence.template_lean(rows, locations, grid))
+        return leans[-1]
+
+    def recording_pairs(template_rows, query, grid, min_cosine, lean=None):
+        pairings.append((len(template_rows), lean, leans[-1] if leans else None))
+        return correspondence.cell_correspondences(template_rows, query, grid, min_cosine, lean)
+
+    def recording_pnp(points, pixels, *args, spread_pixels=None, **kwargs):
+        solves.append((np.asarray(pixels).copy(), None if spread_pixels is None else np.asarray(spread_pixels)))
+        return correspondence.pnp_pose(points, pixels, *args, spread_pixels=spread_pixels, **kwargs)
+
+    monkeypatch.setattr(pipeline_module, "template_lean", recording_lean)
+    monkeypatch.setattr(pipeline_module, "pnp_pose", recording_pnp)
+    monkeypatch.setattr(pipeline_module, "cell_correspondences", recording_pairs)
+    _, _, rgb, mask = next(template_queries(worker, driller, engine.built_bank, np.random.default_rng(10), count=1))
+    engine.estimate(rgb, bbox=np.array(mask_bbox(mask), np.float64), K=K_LM)
+    assert solves and pairings
+    for rows, lean, computed in pairings:  # each template's pairs are made with its own lean, of its known cells
+        assert lean is not None and lean.shape == (rows, 2)
+        assert computed is not None and set(map(tuple, lean)) <= set(map(tuple, computed))
+    for pixels, centres in solves:
+        assert centres is not None and centres.shape == pixels.shape
+        side = np.abs(pixels - centres)  # within half a cell of its centre (a cell is > 1 px here)
+        assert side.max() > 0  # the positions carry sub-cell offsets, the centres do not
+        cell_px = np.diff(np.unique(centres[:, 0])).min()
+        assert side.max() <= 0.5 * cell_px + 1e-6
+
+
 def test_translation_from_correspondences_does_not_read_the_box_size(engine, worker, driller):
     """A box 20 % too large and shifted (a loose detector box): the box-based depth follows the box's size,
     the depth solved from the template's cell correspondences does not; the rotation is the same either way
