@@ -94,9 +94,11 @@ def lift_cells(depths: np.ndarray, crop_squares: np.ndarray, K: np.ndarray, R_m2
     return np.einsum("nhwi,nij->nhwj", camera, R_m2c).astype(np.float32)
 
 
-def _subcell(cosine_map: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _subcell(cosine_map: np.ndarray, rows: np.ndarray, cols: np.ndarray, lean: np.ndarray,
+             ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-cell offsets (−0.5…0.5) of the peaks at (rows, cols) of (K, H, W) cosine maps: a parabola through
-    each peak and its two neighbours along each axis (none at the grid edge)."""
+    each peak and its two neighbours along each axis, less each peak's (K, 2) ``lean`` (none at the grid
+    edge)."""
     k, height, width = cosine_map.shape
     index = np.arange(k)
 
@@ -105,8 +107,10 @@ def _subcell(cosine_map: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tupl
     down = cosine_map[index, np.minimum(rows + 1, height - 1), cols]
     left = cosine_map[index, rows, np.maximum(cols - 1, 0)]
     right = cosine_map[index, rows, np.minimum(cols + 1, width - 1)]
-    d_row = np.where((rows > 0) & (rows < height - 1), _parabola_peak(up, peak, down), 0.0)
-    d_col = np.where((cols > 0) & (cols < width - 1), _parabola_peak(left, peak, right), 0.0)
+    d_row = np.where((rows > 0) & (rows < height - 1),
+                     np.clip(_parabola_peak(up, peak, down) - lean[:, 0], -0.5, 0.5), 0.0)
+    d_col = np.where((cols > 0) & (cols < width - 1),
+                     np.clip(_parabola_peak(left, peak, right) - lean[:, 1], -0.5, 0.5), 0.0)
     return d_row, d_col
 
 
@@ -168,6 +172,9 @@ def cell_correspondences(template_rows: np.ndarray, query: np.ndarray, grid: tup
     """
     height, width = grid
     check_shape(query, (height * width, template_rows.shape[1]), "query")
+    if lean is None:
+        lean = np.zeros((len(template_rows), 2))
+    check_shape(lean, (len(template_rows), 2), "lean")
     cosine = np.asarray(template_rows, np.float32) @ np.asarray(query, np.float32).T  # (M, H·W)
     best_query = cosine.argmax(axis=1)
     best_template = cosine.argmax(axis=0)
@@ -175,12 +182,7 @@ def cell_correspondences(template_rows: np.ndarray, query: np.ndarray, grid: tup
     keep = (best_template[best_query] == rows) & (cosine[rows, best_query] >= min_cosine)
     rows, cells = rows[keep], best_query[keep]
     cell_row, cell_col = np.divmod(cells, width)
-    d_row, d_col = _subcell(cosine[rows].reshape(-1, height, width), cell_row, cell_col)
-    if lean is not None:
-        check_shape(lean, (len(template_rows), 2), "lean")
-        # only where the query's own offset is defined (_subcell leaves the grid's edge cells at 0)
-        d_row = np.where((cell_row > 0) & (cell_row < height - 1), np.clip(d_row - lean[rows, 0], -0.5, 0.5), 0.0)
-        d_col = np.where((cell_col > 0) & (cell_col < width - 1), np.clip(d_col - lean[rows, 1], -0.5, 0.5), 0.0)
+    d_row, d_col = _subcell(cosine[rows].reshape(-1, height, width), cell_row, cell_col, lean[rows])
     centres = np.stack([cell_row + 0.5, cell_col + 0.5], axis=1)
     return CellPairs(rows, centres + np.stack([d_row, d_col], axis=1), centres)
 
