@@ -29,6 +29,7 @@ from service.engine.correspondence import (
     grid_to_image,
     lift_cells,
     pnp_pose,
+    pnp_refine,
     template_lean,
     translation_given_rotation,
 )
@@ -514,6 +515,34 @@ class PoseEngine:
             if calibrator is not None:
                 candidate.confidence = float(calibrator.probability(candidate.evidence))
 
+    def _solve_pairs(self, templates: ServedTemplates, template_indices: list[int], start: int, index: BankIndex,
+                     query: np.ndarray, crop_box: CropBox, camera: np.ndarray, R_guess: np.ndarray,
+                     t_guess: np.ndarray, known_pose: bool = False):
+        """The pose solved from the cell pairs of these templates (of one object, its rows from ``start`` in
+        ``index``) with ``query``: ``pose_from``'s solve, started from (R_guess, t_guess); with ``known_pose``
+        the PnP's refinements alone, from that pose (``pnp_refine``: no RANSAC)."""
+        s, grid = self.settings, self.model.grid
+        flat_query = query.reshape(-1, query.shape[-1])
+        matched_points, matched_pixels, matched_centres = [], [], []
+        for template in template_indices:
+            points = templates.points_of(template)
+            assert points is not None  # the bank has cell points
+            rows, locations = index.template_rows(start + template)
+            known = np.isfinite(points).all(axis=1)
+            lean = template_lean(rows, locations, grid)[known]
+            pairs = cell_correspondences(rows[known], flat_query, grid, s.correspondence_min_cosine, lean)
+            matched_points.append(points[known][pairs.template_rows])
+            matched_pixels.append(grid_to_image(pairs.query_cells, crop_box.x0, crop_box.y0, crop_box.side, grid))
+            matched_centres.append(grid_to_image(pairs.query_centres, crop_box.x0, crop_box.y0, crop_box.side, grid))
+        matched, pixels = np.concatenate(matched_points), np.concatenate(matched_pixels)
+        inlier_px = s.correspondence_inlier_cells * crop_box.side / grid[1]
+        if s.pose_from == "translation":
+            return translation_given_rotation(matched, pixels, camera, R_guess, inlier_px)
+        solve = pnp_refine if known_pose else pnp_pose
+        return solve(matched, pixels, camera, R_guess, t_guess, inlier_px,
+                     correct_depth=s.correspondence_depth_correction, prior_deg=s.correspondence_prior_deg,
+                     spread_pixels=np.concatenate(matched_centres))
+
     def _best_warp(self, query: np.ndarray, index: BankIndex, matches: list) -> Warp:
         """The warp that best aligns the best ``align_templates`` matches' masked descriptors with ``query``."""
         templates = []
@@ -572,13 +601,15 @@ class PoseEngine:
         The solve's inliers always become the candidate's ``pair_inliers`` / ``pairs`` (confidence evidence:
         the calibration reads them whatever the pose is taken from). The pose itself is replaced (the
         translation for ``pose_from`` "translation", the whole pose for "pnp") with K, where enough pairs agree
-        and the PnP turns no further than ``correspondence_max_turn_deg`` from the templates' pose.
+        and the PnP turns no further than ``correspondence_max_turn_deg`` from the templates' pose. With K and
+        "pnp", each of ``correspondence_rematch`` passes solves again on the pairs of the templates nearest the
+        pose solved (refined from it, no RANSAC), keeping that pose where no fewer pairs are inliers.
 
         Without K the solve runs in the crop's frame: a virtual camera looking through the crop centre, its
         focal length the template render's scaled by the ratio of crop to template square sides (the object then
         appears at the templates' distance); its rotation replaces the templates' only with
         ``correspondence_without_k``, and there is no translation."""
-        s, grid = self.settings, self.model.grid
+        s = self.settings
         if templates.cell_points is None:
             return
         with_k = K is not None and candidate.translation_mm is not None
@@ -588,29 +619,26 @@ class PoseEngine:
             focal = float(templates.meta["focal_px"]) * crop_box.side / templates.square_side(candidate.template_index)
             camera = np.array([[focal, 0.0, crop_box.centre[0]], [0.0, focal, crop_box.centre[1]], [0.0, 0.0, 1.0]])
             t_guess = np.array([0.0, 0.0, float(templates.meta["distance_mm"])])
-        flat_query = query.reshape(-1, query.shape[-1])
-        matched_points, matched_pixels, matched_centres = [], [], []
-        for m in pool:
-            points = templates.points_of(m.template_index)
-            assert points is not None  # the bank has cell points
-            rows, locations = index.template_rows(m.row)
-            known = np.isfinite(points).all(axis=1)
-            lean = template_lean(rows, locations, grid)[known]
-            pairs = cell_correspondences(rows[known], flat_query, grid, s.correspondence_min_cosine, lean)
-            matched_points.append(points[known][pairs.template_rows])
-            matched_pixels.append(grid_to_image(pairs.query_cells, crop_box.x0, crop_box.y0, crop_box.side, grid))
-            matched_centres.append(grid_to_image(pairs.query_centres, crop_box.x0, crop_box.y0, crop_box.side, grid))
-        matched, pixels = np.concatenate(matched_points), np.concatenate(matched_pixels)
-        inlier_px = s.correspondence_inlier_cells * crop_box.side / grid[1]
-        if s.pose_from == "translation":
-            solved = translation_given_rotation(matched, pixels, camera, candidate.R_m2c, inlier_px)
-        else:
-            solved = pnp_pose(matched, pixels, camera, candidate.R_m2c, t_guess, inlier_px,
-                              correct_depth=s.correspondence_depth_correction,
-                              prior_deg=s.correspondence_prior_deg,
-                              spread_pixels=np.concatenate(matched_centres))
+        start = index.objects[pool[0].object_slot].start
+        solved = self._solve_pairs(templates, [m.template_index for m in pool], start, index, query, crop_box,
+                                   camera, candidate.R_m2c, t_guess)
         if solved is None or geodesic_deg(solved.R_m2c, candidate.R_m2c) > s.correspondence_max_turn_deg:
             return
+        used = {m.template_index for m in pool}
+        for _ in range(s.correspondence_rematch if with_k and s.pose_from == "pnp" else 0):
+            # The templates nearest the solved pose show the object most like the query: their pairs again.
+            R_crop = ray_alignment_rotation(camera, crop_box.centre) @ solved.R_m2c
+            closeness = np.einsum("nij,ij->n", templates.R_m2c, R_crop)
+            nearest = [int(t) for t in np.argsort(-closeness, kind="stable")[:len(pool)]]
+            if set(nearest) == used:
+                break
+            used = set(nearest)
+            again = self._solve_pairs(templates, nearest, start, index, query, crop_box, camera,
+                                      solved.R_m2c, solved.t_m2c_mm, known_pose=True)
+            if (again is None or again.inliers < solved.inliers
+                    or geodesic_deg(again.R_m2c, candidate.R_m2c) > s.correspondence_max_turn_deg):
+                break
+            solved = again
         candidate.pair_inliers, candidate.pairs = solved.inliers, solved.pairs
         if s.pose_from == "box" or not (with_k or (s.pose_from == "pnp" and s.correspondence_without_k)):
             return

@@ -311,21 +311,53 @@ def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.
         iterationsCount=100, reprojectionError=float(inlier_px), confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE)
     if not ok or inliers is None or len(inliers) < min_pairs:
         return None
-    chosen = inliers[:, 0]
+    return _refined_on(inliers[:, 0], object_points, image_points, spread_at, K, rvec_found, tvec_found, R_guess,
+                       inlier_px, correct_depth, prior_deg)
+
+
+def pnp_refine(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_start: np.ndarray, t_start: np.ndarray,
+               inlier_px: float, min_pairs: int = MIN_PAIRS, correct_depth: bool = False, prior_deg: float = 0.0,
+               spread_pixels: np.ndarray | None = None) -> CorrespondencePose | None:
+    """``pnp_pose`` without its RANSAC, for pairs whose pose is nearly known already: the inliers are the pairs
+    that (R_start, t_start) reprojects within ``inlier_px``, then the same refinements (the prior towards
+    ``R_start``). None with fewer than ``min_pairs`` pairs or inliers."""
+    check_shape(points, ("K", 3), "points")
+    check_shape(pixels, (len(points), 2), "pixels")
+    spread_at = np.asarray(pixels if spread_pixels is None else spread_pixels, np.float64)
+    check_shape(spread_at, (len(points), 2), "spread_pixels")
+    if len(points) < max(min_pairs, 4):
+        return None
+    object_points = np.ascontiguousarray(points, np.float64)
+    image_points = np.ascontiguousarray(pixels, np.float64)
+    errors = np.linalg.norm(_project(K, object_points @ np.asarray(R_start, np.float64).T + t_start) - image_points,
+                            axis=1)
+    chosen = np.flatnonzero(errors < inlier_px)
+    if len(chosen) < min_pairs:
+        return None
+    rvec, _ = cv2.Rodrigues(np.asarray(R_start, np.float64))
+    tvec = np.asarray(t_start, np.float64).reshape(3, 1).copy()
+    return _refined_on(chosen, object_points, image_points, spread_at, K, rvec, tvec, R_start, inlier_px,
+                       correct_depth, prior_deg)
+
+
+def _refined_on(chosen: np.ndarray, object_points: np.ndarray, image_points: np.ndarray, spread_at: np.ndarray,
+                K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, R_prior: np.ndarray, inlier_px: float,
+                correct_depth: bool, prior_deg: float) -> CorrespondencePose | None:
+    """The refinements ``pnp_pose`` and ``pnp_refine`` share, on the ``chosen`` inliers from (rvec, tvec)."""
     rvec_refined, tvec_refined = cv2.solvePnPRefineLM(object_points[chosen], image_points[chosen],
-                                                      np.asarray(K, np.float64), None, rvec_found, tvec_found)
+                                                      np.asarray(K, np.float64), None, rvec, tvec)
     R, _ = cv2.Rodrigues(rvec_refined)
     t = np.asarray(tvec_refined, np.float64).reshape(3)
     if prior_deg > 0 and t[2] > 0:
         # the noise floor: a tenth of the inlier radius, so that pairs fitting almost exactly still leave the
         # prior a say instead of an infinite weight on themselves
         R, t = rotation_prior_refine(object_points[chosen], image_points[chosen], np.asarray(K, np.float64), R, t,
-                                     np.asarray(R_guess, np.float64), prior_deg, min_sigma_px=inlier_px / 10)
+                                     np.asarray(R_prior, np.float64), prior_deg, min_sigma_px=inlier_px / 10)
     if t[2] <= 0:
         return None
     if correct_depth:
         t = spread_depth_correction(object_points[chosen], spread_at[chosen], K, np.asarray(R, np.float64), t)
-    return CorrespondencePose(np.asarray(R, np.float64), t, len(chosen), len(points))
+    return CorrespondencePose(np.asarray(R, np.float64), t, len(chosen), len(object_points))
 
 
 def rotation_prior_refine(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,

@@ -441,6 +441,52 @@ def test_the_pnp_reads_lean_corrected_positions_and_the_centres_spread(engine, w
         assert side.max() <= 0.5 * cell_px + 1e-6
 
 
+def test_the_rematch_solves_again_from_the_templates_nearest_the_first_pose(engine, worker, driller, monkeypatch):
+    """``correspondence_rematch``: after the PnP on the best templates' pairs, the pairs of the templates nearest
+    its pose (in the crop's frame) are solved again from that pose without RANSAC, and the answer is the second
+    solve wherever it keeps as many inliers; off (0), the engine solves once."""
+    default = engine.settings
+    calls: list[dict] = []
+    solve = engine._solve_pairs
+
+    def recording(templates, template_indices, start, index, query, crop_box, camera, R_guess, t_guess,
+                  known_pose=False):
+        solved = solve(templates, template_indices, start, index, query, crop_box, camera, R_guess, t_guess,
+                       known_pose=known_pose)
+        calls.append({"templates": list(template_indices), "known_pose": known_pose, "R_guess": R_guess.copy(),
+                      "centre": crop_box.centre.copy(), "solved": solved, "R_m2c": templates.R_m2c})
+        return solved
+
+    monkeypatch.setattr(engine, "_solve_pairs", recording)
+    queries = list(template_queries(worker, driller, engine.built_bank, np.random.default_rng(12), count=4))
+    try:
+        engine.settings = default.model_copy(update={"correspondence_rematch": 0, "search_scales": [1.0]})
+        for _, _, rgb, mask in queries:
+            engine.estimate(rgb, bbox=np.array(mask_bbox(mask), np.float64), K=K_LM)
+        assert calls and not any(call["known_pose"] for call in calls)
+        calls.clear()
+        engine.settings = default.model_copy(update={"correspondence_rematch": 1, "search_scales": [1.0]})
+        answers = []
+        for _, _, rgb, mask in queries:
+            answers.append(engine.estimate(rgb, bbox=np.array(mask_bbox(mask), np.float64), K=K_LM).best)
+    finally:
+        engine.settings = default
+    again = [k for k, call in enumerate(calls) if call["known_pose"]]
+    assert again, "no query was solved a second time"
+    for k in again:
+        first, second = calls[k - 1], calls[k]
+        assert not first["known_pose"] and first["solved"] is not None
+        assert np.array_equal(second["R_guess"], first["solved"].R_m2c)  # started from the first solve
+        R_crop = ray_alignment_rotation(K_LM, first["centre"]) @ first["solved"].R_m2c
+        angles = [geodesic_deg(R, R_crop) for R in first["R_m2c"]]
+        nearest = np.sort(angles)[len(second["templates"]) - 1]
+        assert all(angles[t] <= nearest + 1e-9 for t in second["templates"])
+        assert set(second["templates"]) != set(first["templates"])
+    rematched = [call["solved"] for call in calls if call["known_pose"] and call["solved"] is not None]
+    answered = [best.R_m2c for best in answers if best.pose_source == "correspondences"]
+    assert any(any(np.array_equal(R, solved.R_m2c) for R in answered) for solved in rematched)
+
+
 def test_translation_from_correspondences_does_not_read_the_box_size(engine, worker, driller):
     """A box 20 % too large and shifted (a loose detector box): the box-based depth follows the box's size,
     the depth solved from the template's cell correspondences does not; the rotation is the same either way

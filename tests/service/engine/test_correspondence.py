@@ -12,6 +12,7 @@ from service.engine.correspondence import (
     grid_to_image,
     lift_cells,
     pnp_pose,
+    pnp_refine,
     rotation_prior_refine,
     template_lean,
     translation_given_rotation,
@@ -237,6 +238,19 @@ def test_pnp_pose_recovers_rotation_and_translation_from_a_rough_guess(scene):
     assert np.linalg.norm(solved.t_m2c_mm - t) < 0.02 * t[2]
     assert solved.inliers >= 35
 
+
+def test_pnp_refine_from_a_near_pose_keeps_the_pairs_it_reprojects_close_and_fits_them(scene):
+    """Started 2° and a few mm off, the RANSAC-free solve finds the outliers by their reprojection alone and
+    lands as close as the RANSAC PnP; started far off, too few pairs reproject within the radius: None."""
+    R, t, points, pixels, _ = scene
+    near = pnp_refine(points, pixels, K, rot_z_deg(2.0) @ R, t + np.array([3.0, -2.0, 8.0]), inlier_px=8.0)
+    assert near is not None
+    assert geodesic_deg(near.R_m2c, R) < 1.0
+    assert np.linalg.norm(near.t_m2c_mm - t) < 0.01 * t[2]
+    assert near.inliers == 39 and near.pairs == 60  # the 39 pairs not moved off
+    assert pnp_refine(points, pixels, K, rot_z_deg(40.0) @ R, t, inlier_px=8.0) is None
+    with pytest.raises(ShapeError):
+        pnp_refine(points, pixels[:-1], K, R, t, inlier_px=8.0)
 
 
 def _clean_pairs(rng, spread_mm: float, noise_px: float):
