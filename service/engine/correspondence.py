@@ -288,6 +288,18 @@ def spread_depth_correction(points: np.ndarray, pixels: np.ndarray, K: np.ndarra
     return t * (projected_spread / observed_spread)
 
 
+def _checked_pairs(points: np.ndarray, pixels: np.ndarray, spread_pixels: np.ndarray | None, min_pairs: int,
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The PnPs' pairs as float64 (points, pixels, spread pixels) after their shape checks; None with too few."""
+    check_shape(points, ("K", 3), "points")
+    check_shape(pixels, (len(points), 2), "pixels")
+    spread_at = np.asarray(pixels if spread_pixels is None else spread_pixels, np.float64)
+    check_shape(spread_at, (len(points), 2), "spread_pixels")
+    if len(points) < max(min_pairs, 4):
+        return None
+    return np.ascontiguousarray(points, np.float64), np.ascontiguousarray(pixels, np.float64), spread_at
+
+
 def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.ndarray, t_guess: np.ndarray,
              inlier_px: float, min_pairs: int = MIN_PAIRS, correct_depth: bool = False,
              prior_deg: float = 0.0, spread_pixels: np.ndarray | None = None) -> CorrespondencePose | None:
@@ -296,14 +308,10 @@ def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.
     towards ``R_guess`` on them, and, with ``correct_depth``, ``spread_depth_correction`` to the inliers'
     ``spread_pixels`` (K, 2) (default: ``pixels``; ``CellPairs.query_centres`` for cell pairs, whose sub-cell
     positions are biased inwards). None with fewer than ``min_pairs`` pairs or inliers."""
-    check_shape(points, ("K", 3), "points")
-    check_shape(pixels, (len(points), 2), "pixels")
-    spread_at = np.asarray(pixels if spread_pixels is None else spread_pixels, np.float64)
-    check_shape(spread_at, (len(points), 2), "spread_pixels")
-    if len(points) < max(min_pairs, 4):
+    checked = _checked_pairs(points, pixels, spread_pixels, min_pairs)
+    if checked is None:
         return None
-    object_points = np.ascontiguousarray(points, np.float64)
-    image_points = np.ascontiguousarray(pixels, np.float64)
+    object_points, image_points, spread_at = checked
     rvec, _ = cv2.Rodrigues(np.asarray(R_guess, np.float64))
     tvec = np.asarray(t_guess, np.float64).reshape(3, 1).copy()
     ok, rvec_found, tvec_found, inliers = cv2.solvePnPRansac(
@@ -321,14 +329,10 @@ def pnp_refine(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_start: n
     """``pnp_pose`` without its RANSAC, for pairs whose pose is nearly known already: the inliers are the pairs
     that (R_start, t_start) reprojects within ``inlier_px``, then the same refinements (the prior towards
     ``R_start``). None with fewer than ``min_pairs`` pairs or inliers."""
-    check_shape(points, ("K", 3), "points")
-    check_shape(pixels, (len(points), 2), "pixels")
-    spread_at = np.asarray(pixels if spread_pixels is None else spread_pixels, np.float64)
-    check_shape(spread_at, (len(points), 2), "spread_pixels")
-    if len(points) < max(min_pairs, 4):
+    checked = _checked_pairs(points, pixels, spread_pixels, min_pairs)
+    if checked is None:
         return None
-    object_points = np.ascontiguousarray(points, np.float64)
-    image_points = np.ascontiguousarray(pixels, np.float64)
+    object_points, image_points, spread_at = checked
     errors = np.linalg.norm(_project(K, object_points @ np.asarray(R_start, np.float64).T + t_start) - image_points,
                             axis=1)
     chosen = np.flatnonzero(errors < inlier_px)
