@@ -107,7 +107,7 @@ def engine_settings_record(settings: Settings) -> dict:
         "align_max_shift_cells", "align_max_scale", "align_templates", "search_scales", "search_below_confidence",
         "min_confidence", "pose_from", "correspondence_min_cosine", "correspondence_inlier_cells", "correspondence_templates",
         "correspondence_depth_correction", "correspondence_max_turn_deg", "correspondence_prior_deg",
-        "correspondence_rematch")}
+        "correspondence_rematch", "correspondence_rematch_templates")}
 
 
 def file_sha256(path: Path) -> str:

@@ -144,11 +144,13 @@ class Settings(BaseSettings):
     # Without K, "pnp" can solve the rotation in a virtual camera through the crop centre. Off by default: on the
     # paper protocol's LM-O crops (no K) it cut Acc15 from 89.0 to 79.6 % (docs/results.md).
     correspondence_without_k: bool = False
-    # Passes of a second solve: the pairs of the ``correspondence_templates`` templates nearest the PnP's pose (which
-    # show the object most like the query) refined from that pose without RANSAC (correspondence.pnp_refine),
-    # kept where as many pairs stay inliers. With K and "pnp" only. Chosen on synthetic validation: the median
-    # rotation error fell in all four protocols, a second pass added nothing (docs/results.md).
+    # Passes of a second solve: the pairs of the ``correspondence_rematch_templates`` templates nearest the PnP's
+    # pose (which show the object most like the query) refined from that pose without RANSAC
+    # (correspondence.pnp_refine), kept where as many pairs stay inliers. With K and "pnp" only. Chosen on
+    # synthetic validation: the median rotation error fell in all four protocols, a second pass added nothing
+    # (docs/results.md).
     correspondence_rematch: int = Field(1, ge=0, le=5)
+    correspondence_rematch_templates: int = Field(5, ge=1, le=20)
     # Confidence (service/engine/confidence.py): /pose answers "no match" (null answer fields) when the best
     # candidate's calibrated confidence is below this; a request's min_confidence overrides it. Only models whose
     # manifest carries a calibration reject; 0 = always answer. Chosen on synthetic validation renders

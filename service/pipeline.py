@@ -602,8 +602,9 @@ class PoseEngine:
         the calibration reads them whatever the pose is taken from). The pose itself is replaced (the
         translation for ``pose_from`` "translation", the whole pose for "pnp") with K, where enough pairs agree
         and the PnP turns no further than ``correspondence_max_turn_deg`` from the templates' pose. With K and
-        "pnp", each of ``correspondence_rematch`` passes solves again on the pairs of the templates nearest the
-        pose solved (refined from it, no RANSAC), keeping that pose where no fewer pairs are inliers.
+        "pnp", each of ``correspondence_rematch`` passes solves again on the pairs of the
+        ``correspondence_rematch_templates`` templates nearest the pose solved (refined from it, no RANSAC),
+        keeping that pose where no fewer pairs are inliers.
 
         Without K the solve runs in the crop's frame: a virtual camera looking through the crop centre, its
         focal length the template render's scaled by the ratio of crop to template square sides (the object then
@@ -629,7 +630,7 @@ class PoseEngine:
             # The templates nearest the solved pose show the object most like the query: their pairs again.
             R_crop = ray_alignment_rotation(camera, crop_box.centre) @ solved.R_m2c
             closeness = np.einsum("nij,ij->n", templates.R_m2c, R_crop)
-            nearest = [int(t) for t in np.argsort(-closeness, kind="stable")[:len(pool)]]
+            nearest = [int(t) for t in np.argsort(-closeness, kind="stable")[:s.correspondence_rematch_templates]]
             if set(nearest) == used:
                 break
             used = set(nearest)

@@ -442,9 +442,10 @@ def test_the_pnp_reads_lean_corrected_positions_and_the_centres_spread(engine, w
 
 
 def test_the_rematch_solves_again_from_the_templates_nearest_the_first_pose(engine, worker, driller, monkeypatch):
-    """``correspondence_rematch``: after the PnP on the best templates' pairs, the pairs of the templates nearest
-    its pose (in the crop's frame) are solved again from that pose without RANSAC, and the answer is the second
-    solve wherever it keeps as many inliers; off (0), the engine solves once."""
+    """``correspondence_rematch``: after the PnP on the best templates' pairs, the pairs of the
+    ``correspondence_rematch_templates`` templates nearest its pose (in the crop's frame) are solved again from
+    that pose without RANSAC, and the answer is the second solve wherever it keeps as many inliers; off (0), the
+    engine solves once."""
     default = engine.settings
     calls: list[dict] = []
     solve = engine._solve_pairs
@@ -481,6 +482,7 @@ def test_the_rematch_solves_again_from_the_templates_nearest_the_first_pose(engi
         angles = [geodesic_deg(R, R_crop) for R in first["R_m2c"]]
         nearest = np.sort(angles)[len(second["templates"]) - 1]
         assert all(angles[t] <= nearest + 1e-9 for t in second["templates"])
+        assert len(second["templates"]) == default.correspondence_rematch_templates
         assert set(second["templates"]) != set(first["templates"])
     rematched = [call["solved"] for call in calls if call["known_pose"] and call["solved"] is not None]
     answered = [best.R_m2c for best in answers if best.pose_source == "correspondences"]
