@@ -25,6 +25,7 @@ from service.engine.alignment import Warp, aligned_square, best_warp, warp_grid
 from service.engine.bank import CompactBank, TemplateBank, compact_bank
 from service.engine.confidence import Calibrator, match_evidence
 from service.engine.correspondence import (
+    CorrespondencePose,
     cell_correspondences,
     grid_to_image,
     lift_cells,
@@ -517,7 +518,7 @@ class PoseEngine:
 
     def _solve_pairs(self, templates: ServedTemplates, template_indices: list[int], start: int, index: BankIndex,
                      query: np.ndarray, crop_box: CropBox, camera: np.ndarray, R_guess: np.ndarray,
-                     t_guess: np.ndarray, known_pose: bool = False):
+                     t_guess: np.ndarray, known_pose: bool = False) -> CorrespondencePose | None:
         """The pose solved from the cell pairs of these templates (of one object, its rows from ``start`` in
         ``index``) with ``query``: ``pose_from``'s solve, started from (R_guess, t_guess); with ``known_pose``
         the PnP's refinements alone, from that pose (``pnp_refine``: no RANSAC)."""

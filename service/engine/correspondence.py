@@ -333,9 +333,9 @@ def pnp_refine(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_start: n
     if checked is None:
         return None
     object_points, image_points, spread_at = checked
-    errors = np.linalg.norm(_project(K, object_points @ np.asarray(R_start, np.float64).T + t_start) - image_points,
-                            axis=1)
-    chosen = np.flatnonzero(errors < inlier_px)
+    in_camera = object_points @ np.asarray(R_start, np.float64).T + np.asarray(t_start, np.float64)
+    errors = np.linalg.norm(_project(K, in_camera) - image_points, axis=1)
+    chosen = np.flatnonzero((errors < inlier_px) & (in_camera[:, 2] > 0))  # a point behind the camera fits nothing
     if len(chosen) < min_pairs:
         return None
     rvec, _ = cv2.Rodrigues(np.asarray(R_start, np.float64))

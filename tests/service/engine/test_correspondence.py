@@ -240,14 +240,18 @@ def test_pnp_pose_recovers_rotation_and_translation_from_a_rough_guess(scene):
 
 
 def test_pnp_refine_from_a_near_pose_keeps_the_pairs_it_reprojects_close_and_fits_them(scene):
-    """Started 2° and a few mm off, the RANSAC-free solve finds the outliers by their reprojection alone and
-    lands as close as the RANSAC PnP; started far off, too few pairs reproject within the radius: None."""
+    """Started 2° and a few mm off, the RANSAC-free solve finds the outliers by their reprojection alone (and
+    never takes a point behind the camera for an inlier) and lands as close as the RANSAC PnP; started far off,
+    too few pairs reproject within the radius: None."""
     R, t, points, pixels, _ = scene
+    # one more pair whose point lies behind the camera, where the pinhole would still project it onto its pixel
+    behind = R.T @ (-(R @ points[0] + t) - t)
+    points, pixels = np.vstack([points, behind]), np.vstack([pixels, project(points[:1], R, t)])
     near = pnp_refine(points, pixels, K, rot_z_deg(2.0) @ R, t + np.array([3.0, -2.0, 8.0]), inlier_px=8.0)
     assert near is not None
     assert geodesic_deg(near.R_m2c, R) < 1.0
     assert np.linalg.norm(near.t_m2c_mm - t) < 0.01 * t[2]
-    assert near.inliers == 39 and near.pairs == 60  # the 39 pairs not moved off
+    assert near.inliers == 39 and near.pairs == 61  # the 39 pairs not moved off, not the one behind the camera
     assert pnp_refine(points, pixels, K, rot_z_deg(40.0) @ R, t, inlier_px=8.0) is None
     with pytest.raises(ShapeError):
         pnp_refine(points, pixels[:-1], K, R, t, inlier_px=8.0)
