@@ -518,31 +518,36 @@ class PoseEngine:
 
     def _solve_pairs(self, templates: ServedTemplates, template_indices: list[int], start: int, index: BankIndex,
                      query: np.ndarray, crop_box: CropBox, camera: np.ndarray, R_guess: np.ndarray,
-                     t_guess: np.ndarray, known_pose: bool = False) -> CorrespondencePose | None:
+                     t_guess: np.ndarray, pairs_made: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+                     known_pose: bool = False) -> CorrespondencePose | None:
         """The pose solved from the cell pairs of these templates (of one object, its rows from ``start`` in
         ``index``) with ``query``: ``pose_from``'s solve, started from (R_guess, t_guess); with ``known_pose``
-        the PnP's refinements alone, from that pose (``pnp_refine``: no RANSAC)."""
+        the PnP's refinements alone, from that pose (``pnp_refine``: no RANSAC). ``pairs_made`` holds each
+        template's (points, pixels, centres) pairs with this query once made, so a second solve on some of the
+        same templates does not make them again."""
         s, grid = self.settings, self.model.grid
         flat_query = query.reshape(-1, query.shape[-1])
-        matched_points, matched_pixels, matched_centres = [], [], []
         for template in template_indices:
+            if template in pairs_made:
+                continue
             points = templates.points_of(template)
             assert points is not None  # the bank has cell points
             rows, locations = index.template_rows(start + template)
             known = np.isfinite(points).all(axis=1)
             lean = template_lean(rows, locations, grid)[known]
             pairs = cell_correspondences(rows[known], flat_query, grid, s.correspondence_min_cosine, lean)
-            matched_points.append(points[known][pairs.template_rows])
-            matched_pixels.append(grid_to_image(pairs.query_cells, crop_box.x0, crop_box.y0, crop_box.side, grid))
-            matched_centres.append(grid_to_image(pairs.query_centres, crop_box.x0, crop_box.y0, crop_box.side, grid))
-        matched, pixels = np.concatenate(matched_points), np.concatenate(matched_pixels)
+            pairs_made[template] = (
+                points[known][pairs.template_rows],
+                grid_to_image(pairs.query_cells, crop_box.x0, crop_box.y0, crop_box.side, grid),
+                grid_to_image(pairs.query_centres, crop_box.x0, crop_box.y0, crop_box.side, grid))
+        matched, pixels, centres = (np.concatenate(part) for part in zip(*(pairs_made[t] for t in template_indices)))
         inlier_px = s.correspondence_inlier_cells * crop_box.side / grid[1]
         if s.pose_from == "translation":
             return translation_given_rotation(matched, pixels, camera, R_guess, inlier_px)
         solve = pnp_refine if known_pose else pnp_pose
         return solve(matched, pixels, camera, R_guess, t_guess, inlier_px,
                      correct_depth=s.correspondence_depth_correction, prior_deg=s.correspondence_prior_deg,
-                     spread_pixels=np.concatenate(matched_centres))
+                     spread_pixels=centres)
 
     def _best_warp(self, query: np.ndarray, index: BankIndex, matches: list) -> Warp:
         """The warp that best aligns the best ``align_templates`` matches' masked descriptors with ``query``."""
@@ -622,21 +627,24 @@ class PoseEngine:
             camera = np.array([[focal, 0.0, crop_box.centre[0]], [0.0, focal, crop_box.centre[1]], [0.0, 0.0, 1.0]])
             t_guess = np.array([0.0, 0.0, float(templates.meta["distance_mm"])])
         start = index.objects[pool[0].object_slot].start
+        pairs_made: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         solved = self._solve_pairs(templates, [m.template_index for m in pool], start, index, query, crop_box,
-                                   camera, candidate.R_m2c, t_guess)
+                                   camera, candidate.R_m2c, t_guess, pairs_made)
         if solved is None or geodesic_deg(solved.R_m2c, candidate.R_m2c) > s.correspondence_max_turn_deg:
             return
         used = {m.template_index for m in pool}
-        for _ in range(s.correspondence_rematch if with_k and s.pose_from == "pnp" else 0):
+        passes = s.correspondence_rematch if with_k and s.pose_from == "pnp" else 0
+        R_align = ray_alignment_rotation(camera, crop_box.centre) if passes else np.eye(3)
+        for _ in range(passes):
             # The templates nearest the solved pose show the object most like the query: their pairs again.
-            R_crop = ray_alignment_rotation(camera, crop_box.centre) @ solved.R_m2c
+            R_crop = R_align @ solved.R_m2c
             closeness = np.einsum("nij,ij->n", templates.R_m2c, R_crop)
             nearest = [int(t) for t in np.argsort(-closeness, kind="stable")[:s.correspondence_rematch_templates]]
             if set(nearest) == used:
                 break
             used = set(nearest)
             again = self._solve_pairs(templates, nearest, start, index, query, crop_box, camera,
-                                      solved.R_m2c, solved.t_m2c_mm, known_pose=True)
+                                      solved.R_m2c, solved.t_m2c_mm, pairs_made, known_pose=True)
             if (again is None or again.inliers < solved.inliers
                     or geodesic_deg(again.R_m2c, candidate.R_m2c) > s.correspondence_max_turn_deg):
                 break

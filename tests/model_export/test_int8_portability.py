@@ -124,7 +124,8 @@ def test_an_avx2_only_cpu_computes_the_same_features(tmp_path, default_inputs, q
     """The default under qemu's Haswell CPU model (AVX2, FMA; no AVX-512, no VNNI), emulated instruction by
     instruction: about a minute. scripts/setup.sh installs qemu-user on x86-64 machines."""
     if platform.machine() not in ("x86_64", "AMD64"):
-        pytest.skip("qemu's x86 CPU models emulate x86-64 only on x86-64 hosts in this suite")
+        # the test runs this very interpreter under qemu-x86_64, which needs an x86-64 build of it
+        pytest.skip(f"needs an x86-64 Python to run under qemu-x86_64; this host is {platform.machine()}")
     qemu = shutil.which("qemu-x86_64")
     assert qemu, "qemu-x86_64 is missing: scripts/setup.sh installs Debian's qemu-user"
     np.save(tmp_path / "inputs.npy", default_inputs[:2])

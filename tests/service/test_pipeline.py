@@ -451,9 +451,9 @@ def test_the_rematch_solves_again_from_the_templates_nearest_the_first_pose(engi
     solve = engine._solve_pairs
 
     def recording(templates, template_indices, start, index, query, crop_box, camera, R_guess, t_guess,
-                  known_pose=False):
+                  pairs_made, known_pose=False):
         solved = solve(templates, template_indices, start, index, query, crop_box, camera, R_guess, t_guess,
-                       known_pose=known_pose)
+                       pairs_made, known_pose=known_pose)
         calls.append({"templates": list(template_indices), "known_pose": known_pose, "R_guess": R_guess.copy(),
                       "centre": crop_box.centre.copy(), "solved": solved, "R_m2c": templates.R_m2c})
         return solved
