@@ -29,6 +29,7 @@ from model_export.metrics import auroc, expected_calibration_error, kept_at_thre
 from model_export.synthetic_eval import (
     DEFAULT_CACHE,
     DISTANCE_RANGES,
+    OCCLUSION_LEVELS,
     PROTOCOLS,
     SyntheticQueries,
     prepare,
@@ -211,6 +212,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="camera distance ranges the queries are rendered at, comma-separated names of "
                              f"synthetic_eval.DISTANCE_RANGES ({', '.join(sorted(DISTANCE_RANGES))}): each range "
                              "gives every object its own set of queries")
+    parser.add_argument("--occlusion", choices=sorted(OCCLUSION_LEVELS), default="default",
+                        help="how the query images are occluded (synthetic_eval.OCCLUSION_LEVELS); to fit on "
+                             "several levels, save each one's samples and pool them with --samples-in")
     parser.add_argument("--current", action="store_true",
                         help="also summarise the model's stored calibration (the --block read from the manifest) "
                              "on these samples")
@@ -229,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
                         render_size=settings.render_size, crop_margin=settings.crop_margin)
     groups = object_groups(args.training_groups)
-    provenance: dict = {"queries_per_object": args.queries, "distances": distances,
+    provenance: dict = {"queries_per_object": args.queries, "distances": distances, "occlusion": args.occlusion,
                         "objects": [[s.name for s in group] for group in groups]}
     if args.samples_in:
         parts, provenances = [], []
@@ -250,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
             for group in groups:
                 engine = PoseEngine(model, settings)
                 queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend,
-                                  sources=group, distances=DISTANCE_RANGES[distance])
+                                  sources=group, distances=DISTANCE_RANGES[distance],
+                                  occlusion=OCCLUSION_LEVELS[args.occlusion])
                 parts.append(collect(engine, queries, distance=distance))
         samples = concatenate(parts)
     if args.samples_out:
@@ -265,11 +270,15 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({"leave_one_object_out": summary(held_out, samples)}, indent=1))
     if args.write:
         calibrator = fit_calibrator(samples, features)
+        # samples saved before --occlusion existed were rendered at the default level
+        parts_provenance = provenance.get("pooled", [provenance])
+        occlusion = sorted({part.get("occlusion", "default") for part in parts_provenance})
         print(json.dumps({"in_sample": summary(calibrator.probability(samples.evidence), samples)}, indent=1))
         write_manifest_block(args.model, calibrator, {
             "data": "model_export.synthetic_eval renders of the split's validation objects and of groups of "
                     f"training objects, protocols {', '.join(CALIBRATION_PROTOCOLS)} and background boxes, camera "
-                    f"distance ranges {', '.join(str(d) for d in np.unique(samples.distance))}",
+                    f"distance ranges {', '.join(str(d) for d in np.unique(samples.distance))}, occlusion "
+                    f"{', '.join(occlusion)}",
             **provenance, "samples": len(samples.right)}, args.block)
         print(f"wrote the {args.block} block of {args.model / 'manifest.json'}")
     return 0

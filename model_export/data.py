@@ -452,16 +452,16 @@ def relight(rgb: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.n
 
 
 def add_occluders(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator, fills: BackgroundSource,
-                  max_fraction: float = MAX_OCCLUDED_FRACTION) -> float:
-    """Paste 1-2 random polygons over the object (in place) covering at most ``max_fraction`` of its
-    silhouette; returns the fraction covered."""
+                  max_fraction: float = MAX_OCCLUDED_FRACTION, polygons: tuple[int, int] = (1, 2)) -> float:
+    """Paste ``polygons[0]``-``polygons[1]`` random polygons over the object (in place) covering at most
+    ``max_fraction`` of its silhouette; returns the fraction covered."""
     ys, xs = np.nonzero(mask)
     if xs.size == 0:
         return 0.0
     size = image.shape[0]
     area = xs.size
     covered = np.zeros(mask.shape, bool)
-    for _ in range(int(rng.integers(1, 3))):
+    for _ in range(int(rng.integers(polygons[0], polygons[1] + 1))):
         for _attempt in range(6):
             pick = int(rng.integers(xs.size))
             radius = math.sqrt(area) * rng.uniform(0.2, 0.6)

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from model_export.data import (
+    MAX_OCCLUDED_FRACTION,
     QUERY_DISTANCES,
     BackgroundSource,
     DataConfig,
@@ -59,6 +60,23 @@ PROTOCOLS = {"bbox": ("obj", 0.0), "visib": ("visib", 0.0), "detector": ("visib"
 DISTANCE_RANGES = {"default": QUERY_DISTANCES, "far": (8.0, 20.0)}
 
 
+@dataclass(frozen=True)
+class Occlusion:
+    """How query images are occluded: the share of images given occluders, the most of the silhouette they
+    may cover, and how many polygons (fewest, most) each such image gets (``data.add_occluders``)."""
+
+    share: float
+    max_fraction: float
+    polygons: tuple[int, int]
+
+
+# "default" is the training recipe's: 60 % of the images, 1-2 polygons, at most 30 % of the silhouette. "heavy"
+# covers objects that stay at least half visible, as ``posebank eval``'s default ``--min-visib 0.5`` admits:
+# 80 % of the images, 2-4 polygons, up to 50 %. On an elliptic silhouette (300 draws) the occluded images had
+# 8 % (default) and 21 % (heavy) of it covered at the median, and none / 24 % over 30 %.
+OCCLUSION_LEVELS = {"default": Occlusion(0.6, MAX_OCCLUDED_FRACTION, (1, 2)), "heavy": Occlusion(0.8, 0.5, (2, 4))}
+
+
 @dataclass
 class SyntheticQueries:
     """One object's rendered queries: images (N, S, S, 3) uint8, K (3, 3), GT R (N, 3, 3) and t (N, 3) mm,
@@ -83,10 +101,11 @@ class SyntheticQueries:
 
 def render_queries(mesh, count: int, seed: int, worker, backgrounds: BackgroundSource,
                    size: int = IMAGE_SIZE, upright: bool = False,
-                   distances: tuple[float, float] = QUERY_DISTANCES) -> SyntheticQueries:
+                   distances: tuple[float, float] = QUERY_DISTANCES,
+                   occlusion: Occlusion = OCCLUSION_LEVELS["default"]) -> SyntheticQueries:
     """``count`` full query images of ``mesh`` (see the module docstring); deterministic for a seed.
     ``upright``: cameras above the object's equator only; ``distances``: the camera's distance range in object
-    diameters (``sample_query_cameras``)."""
+    diameters (``sample_query_cameras``); ``occlusion``: how the images are occluded."""
     rng = np.random.default_rng(seed)
     cameras = sample_query_cameras(count, mesh.diameter_mm, size, rng, upright=upright, distances=distances)
     query_mesh = perturbed_appearance(mesh, rng)
@@ -99,8 +118,8 @@ def render_queries(mesh, count: int, seed: int, worker, backgrounds: BackgroundS
         background = backgrounds.sample(size, rng).astype(np.float32)
         image = np.where(mask[..., None], lit, background).astype(np.uint8)
         before = image.copy()
-        if rng.random() < 0.6:
-            add_occluders(image, mask, rng, backgrounds)
+        if rng.random() < occlusion.share:
+            add_occluders(image, mask, rng, backgrounds, occlusion.max_fraction, occlusion.polygons)
         visible = mask & np.all(image == before, axis=-1)
         images.append(photometric_jitter(image, rng))
         boxes_obj.append(mask_bbox(mask))
@@ -121,10 +140,12 @@ def split_sources(val_objects: int = 4) -> tuple[list, list]:
 
 def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects: int = 4,
             backend: str = "egl", sources: list | None = None, upright: bool = False,
-            distances: tuple[float, float] = QUERY_DISTANCES) -> dict[str, SyntheticQueries]:
+            distances: tuple[float, float] = QUERY_DISTANCES,
+            occlusion: Occlusion = OCCLUSION_LEVELS["default"]) -> dict[str, SyntheticQueries]:
     """Register the objects' banks in ``engine`` and return their queries (both cached); the objects are
     ``sources`` (``model_export.data.ObjectSource``), by default the split's validation objects.
-    ``upright``: queries seen from above the object's equator only; ``distances``: see ``render_queries``."""
+    ``upright``: queries seen from above the object's equator only; ``distances``, ``occlusion``: see
+    ``render_queries``."""
     if sources is None:
         sources = split_sources(val_objects)[1]
     workers = LazyRenderWorker(backend)  # no GL context when everything is cached
@@ -135,7 +156,8 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
             mesh = load_training_mesh(source)
             bank_path = cache_dir / f"bank-{_key(source.name, engine.model.hash, spec.to_dict(), BANK_FORMAT_VERSION)}.npz"
             query_key = ((source.name, count, source.seed, IMAGE_SIZE, 1) + (("upright",) if upright else ())
-                         + ((list(distances),) if tuple(distances) != QUERY_DISTANCES else ()))
+                         + ((list(distances),) if tuple(distances) != QUERY_DISTANCES else ())
+                         + ((occlusion.__dict__,) if occlusion != OCCLUSION_LEVELS["default"] else ()))
             query_path = cache_dir / f"queries-{_key(*query_key)}.npz"
             if bank_path.is_file():
                 bank = load_bank(bank_path, engine.model.hash)
@@ -147,7 +169,7 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
                 queries[source.name] = SyntheticQueries.load(query_path)
             else:
                 queries[source.name] = render_queries(mesh, count, source.seed + 1, workers(), backgrounds,
-                                                      upright=upright, distances=distances)
+                                                      upright=upright, distances=distances, occlusion=occlusion)
                 queries[source.name].save(query_path)
     finally:
         workers.close()
@@ -205,6 +227,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--distances", choices=sorted(DISTANCE_RANGES), default="default",
                         help="camera distance range: default (2.5-8 object diameters) or far (8-20: objects of "
                              "43-108 px, nearer LM-O's sizes)")
+    parser.add_argument("--occlusion", choices=sorted(OCCLUSION_LEVELS), default="default",
+                        help="how the query images are occluded: default (the training recipe's) or heavy (objects "
+                             "at least half visible, up to 50 %% covered)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="engine setting override (repeatable, JSON values), e.g. align_passes=0 or search_scales=[1.0]")
     args = parser.parse_args(argv)
@@ -220,9 +245,11 @@ def main(argv: list[str] | None = None) -> int:
     spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
                         render_size=settings.render_size, crop_margin=settings.crop_margin)
     queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend,
-                      upright=args.upright, distances=DISTANCE_RANGES[args.distances])
+                      upright=args.upright, distances=DISTANCE_RANGES[args.distances],
+                      occlusion=OCCLUSION_LEVELS[args.occlusion])
     label = (f"{overrides or 'defaults'}{', upright queries' if args.upright else ''}"
-             f"{', far cameras' if args.distances == 'far' else ''}")
+             f"{', far cameras' if args.distances == 'far' else ''}"
+             f"{', heavy occlusion' if args.occlusion == 'heavy' else ''}")
     print(f"| protocol | queries | Acc15 % | class % | median deg | t median % d | t < 0.1 d % | depth bias % d | "
           f"engine p50 ms |  ({label})")
     for name in args.protocols.split(","):

@@ -93,7 +93,7 @@ def test_a_fit_from_saved_samples_records_where_they_came_from_not_the_command_f
     model = tmp_path / "model"
     shutil.copytree(Path(__file__).resolve().parents[2] / "models" / "effnet-lite0-none", model)
     samples = synthetic_samples(np.random.default_rng(4))
-    provenance = {"queries_per_object": 7, "objects": [["a", "b"], ["c"]]}
+    provenance = {"queries_per_object": 7, "objects": [["a", "b"], ["c"]], "occlusion": "heavy"}
     saved = tmp_path / "samples.npz"
     np.savez(saved, **samples.__dict__, provenance=np.array(json.dumps(provenance)))
     assert calibrate.main(["--model", str(model), "--samples-in", str(saved), "--features", "score,pose_gap",
@@ -101,6 +101,7 @@ def test_a_fit_from_saved_samples_records_where_they_came_from_not_the_command_f
     fitted_on = json.loads((model / "manifest.json").read_text())["confidence"]["fitted_on"]
     assert fitted_on["queries_per_object"] == 7 and fitted_on["objects"] == [["a", "b"], ["c"]]
     assert fitted_on["samples"] == len(samples.right)
+    assert fitted_on["data"].endswith("occlusion heavy")
 
 
 def test_samples_from_several_files_pool_and_are_summarised_per_distance_range(tmp_path, capsys):
@@ -117,7 +118,7 @@ def test_samples_from_several_files_pool_and_are_summarised_per_distance_range(t
                            "--features", "score,pose_gap", "--write"]) == 0
     fitted_on = json.loads((model / "manifest.json").read_text())["confidence"]["fitted_on"]
     assert fitted_on["samples"] == len(near.right) + len(far.right)
-    assert "camera distance ranges default, far" in fitted_on["data"]
+    assert "camera distance ranges default, far, occlusion default" in fitted_on["data"]
     capsys.readouterr()
     assert calibrate.main(["--model", str(model), "--samples-in", str(far_file), "--current",
                            "--features", "score,pose_gap"]) == 0

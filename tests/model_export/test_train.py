@@ -211,6 +211,24 @@ def test_query_augmentation_gives_valid_crops():
         assert add_occluders(image, mask, rng, backgrounds) <= 0.3 + 1e-9
 
 
+def test_the_heavy_occlusion_level_covers_more_within_its_cap():
+    from model_export.synthetic_eval import OCCLUSION_LEVELS
+
+    size = 160
+    yy, xx = np.mgrid[0:size, 0:size]
+    mask = (xx - 80) ** 2 + ((yy - 80) / 1.5) ** 2 < 35**2
+    backgrounds = BackgroundSource()
+    covered = {}
+    for name, level in OCCLUSION_LEVELS.items():
+        rng = np.random.default_rng(5)
+        covered[name] = np.array([add_occluders(np.zeros((size, size, 3), np.uint8), mask, rng, backgrounds,
+                                                level.max_fraction, level.polygons) for _ in range(60)])
+        assert covered[name].max() <= level.max_fraction + 1e-9
+    assert covered["default"].max() <= 0.3 + 1e-9
+    assert np.median(covered["heavy"]) > 1.5 * np.median(covered["default"])
+    assert (covered["heavy"] > 0.3).any()
+
+
 def test_random_light_rigs_and_the_dataset_key():
     rng = np.random.default_rng(3)
     rigs = [random_light_rig(rng) for _ in range(200)]
