@@ -11,7 +11,9 @@ It reports leave-one-object-out AUROC, expected calibration error and the covera
 thresholds, then (with ``--write``) fits on everything and writes the ``confidence`` block of
 ``manifest.json``. The graph hash does not cover the manifest's other keys, so banks stay valid. Usage::
 
-    python -m model_export.calibrate --model models/default [--queries 100] [--write]
+    python -m model_export.calibrate --model models/default [--queries 100] [--occlusion heavy] [--write]
+
+``models/default`` is fitted on ``--occlusion heavy`` renders (``scripts/build_default_model.sh``).
 """
 
 from __future__ import annotations

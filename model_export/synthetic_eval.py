@@ -23,7 +23,7 @@ import hashlib
 import json
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -157,7 +157,7 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
             bank_path = cache_dir / f"bank-{_key(source.name, engine.model.hash, spec.to_dict(), BANK_FORMAT_VERSION)}.npz"
             query_key = ((source.name, count, source.seed, IMAGE_SIZE, 1) + (("upright",) if upright else ())
                          + ((list(distances),) if tuple(distances) != QUERY_DISTANCES else ())
-                         + ((occlusion.__dict__,) if occlusion != OCCLUSION_LEVELS["default"] else ()))
+                         + ((asdict(occlusion),) if occlusion != OCCLUSION_LEVELS["default"] else ()))
             query_path = cache_dir / f"queries-{_key(*query_key)}.npz"
             if bank_path.is_file():
                 bank = load_bank(bank_path, engine.model.hash)
