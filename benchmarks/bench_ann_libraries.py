@@ -97,7 +97,7 @@ def main() -> None:
     model = FeatureModel.load(settings.model)
     banks = [load_bank(path, model.hash, mmap=True) for path in args.banks]
     index = BankIndex.build([(str(k), str(k), bank.prepared) for k, bank in enumerate(banks)])
-    router = ObjectRouter(objects=1, candidates=1, grid=banks[0].grid)
+    router = ObjectRouter(objects=1, candidates_per_object=1, grid=banks[0].grid)
     router.add([], index)  # fits the global bases (and fills usearch's graph, unused here)
     vectors = np.concatenate([router.template_vectors(m) for m in index.masked])
     embedded, _ = real_queries(model, settings, args.obj_ids, args.queries)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import math
 import time
 from pathlib import Path
 
@@ -187,9 +188,10 @@ def main() -> None:
     parser.add_argument("--spread", type=float, nargs=2, default=(0.1, 0.5),
                         help="range of the share of descriptor axes a copy moves (drawn per copy)")
     parser.add_argument("--variants", nargs="+", default=[], metavar="OBJECTS:CANDIDATES:PROBE",
-                        help="first-stage and probe settings (route_objects:route_candidates:exact_probe) also "
-                             "timed behind the first stage, twice each (the first pass reads the rows the variant "
-                             "adds from disk, the second finds them cached)")
+                        help="first-stage and probe settings (objects passed on : nearest templates searched : "
+                             "exact_probe, fixed whatever the number served) also timed behind the first stage, "
+                             "twice each (the first pass reads the rows the variant adds from disk, the second finds "
+                             "them cached)")
     args = parser.parse_args()
     settings = Settings()
     model = FeatureModel.load(settings.model)
@@ -198,7 +200,9 @@ def main() -> None:
     queries, truth = real_queries(model, settings, args.obj_ids, args.queries)
     print(f"model {model.name}; {len(queries)} LM-O queries of objects {args.obj_ids}; real banks: "
           + ", ".join(p.name for p in sources))
-    print(f"settings: route_objects {settings.route_objects}, route_candidates {settings.route_candidates}, "
+    print(f"settings: route_objects {settings.route_objects} (up to {settings.route_objects_max}, "
+          f"{settings.route_share:g} of those served), route_candidates_per_object "
+          f"{settings.route_candidates_per_object}, "
           f"shortlist {settings.shortlist}, exact_per_object {settings.exact_per_object}, exact_objects "
           f"{settings.exact_objects}, exact_probe {settings.exact_probe}, bank_mmap {settings.bank_mmap}; one thread per query")
     print("| objects | templates | start-up s | RSS anon MB | RSS file MB | anon per object MB | bank file MB "
@@ -259,7 +263,10 @@ def main() -> None:
             print("  |---|---|---|---|---|---|")
         for variant in args.variants if engine.router.fitted else []:
             objects, candidates, probe = (int(v) for v in variant.split(":"))
-            engine.router.objects, engine.router.candidates = objects, max(candidates, objects)
+            # a fixed number of objects, whatever the number served
+            router = engine.router
+            router.objects = router.objects_max = objects
+            router.candidates_per_object = math.ceil(max(candidates, objects) / objects)
             rows, first_s, routes = timed_matches(engine, queries, routed=True, probe=probe)
             _, second_s, _ = timed_matches(engine, queries, routed=True, probe=probe)
             print(f"  | {objects} of {candidates} | {probe} | {routed_share(index, routes, best):.1f} % | {found(rows)} | "

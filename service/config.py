@@ -82,11 +82,15 @@ class Settings(BaseSettings):
     # Coarse stage on 8-bit weights through ONNX Runtime (service/engine/quantised_gemv.py); False = float32 numpy.
     coarse_int8: bool = True
     # The first stage across objects (service/engine/routing.py): with more than 2 x ``route_objects`` objects
-    # served, only the ``route_objects`` objects owning the nearest of ``route_candidates`` templates (one
-    # approximate nearest-neighbour search) get their cascade run; 0 = off, every object's cascade runs.
-    # Measured in benchmarks/bench_many_objects.py (the index and vector shapes compared: docs/results.md, 2026-12-20).
+    # served, only the objects owning the nearest templates (one approximate nearest-neighbour search,
+    # ``route_candidates_per_object`` templates per object passed on) get their cascade run: ``route_share`` of
+    # the objects served, at least ``route_objects`` and at most ``route_objects_max``. 0 = off, every object's
+    # cascade runs. Measured in benchmarks/bench_many_objects.py: at 1,000 close objects 16 found the exhaustive
+    # best for 92 % of the queries, 64 (6.4 % of them) for 98 % (docs/results.md, 2026-12-21).
     route_objects: int = Field(16, ge=0)
-    route_candidates: int = Field(256, ge=1, le=10_000)
+    route_objects_max: int = Field(64, ge=0)
+    route_share: float = Field(0.064, ge=0, le=1)
+    route_candidates_per_object: int = Field(64, ge=1, le=1_000)
     # Exact-stage rows memory-mapped from the bank files rather than read into memory (service/engine/bank.py):
     # the process then holds only the pre-stages, and the page cache the rows queries read.
     bank_mmap: bool = True

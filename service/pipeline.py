@@ -220,8 +220,9 @@ class PoseEngine:
         self._served: dict[str, _Served] = {}
         self._order: list[str] = []
         self._index = BankIndex.build([])
-        self.router = ObjectRouter(self.settings.route_objects, self.settings.route_candidates,
-                                   self.model.grid)
+        self.router = ObjectRouter(self.settings.route_objects, self.settings.route_candidates_per_object,
+                                   self.model.grid, objects_max=self.settings.route_objects_max,
+                                   share=self.settings.route_share)
         self.calibrator = Calibrator.from_manifest(model.manifest.get("confidence"))
         # banks without cell points (format 2) have no pair evidence: their answers use this one where the
         # manifest has it (fitted on the same answers without the pair evidence), else the main one

@@ -12,7 +12,10 @@ projected on the ``VECTOR_DIM`` principal directions of those vectors. The query
 means projected the same way, so their inner product approximates the un-thresholded score. The two bases
 are fitted once, on a fixed-seed sample of the objects served when the stage first switches on (it is on
 only with more than 2 × ``objects`` objects served), and kept: objects added later are projected on them.
-A query's objects are those of its ``candidates`` nearest templates (by inner product), ranked by their best.
+A query's objects are those of its nearest templates (by inner product), ranked by their best: as many as
+``routed_objects`` gives for the objects served (a share of them, between a floor and a cap: among more close
+objects the query's own ranks lower, so more must be passed on to find it), from ``candidates_per_object``
+nearest templates per object passed on.
 
 The vectors are stored in float16 in ``lists`` inverted lists (k-means cells by inner product, trained on the
 vectors served at switch-on, also kept), and a search scans the ``probes`` lists whose centres score highest:
@@ -23,6 +26,7 @@ objects far more often than the exhaustive ranking of the same vectors did (docs
 
 from __future__ import annotations
 
+import math
 import threading
 from typing import Any
 
@@ -47,15 +51,19 @@ class ObjectRouter:
     ``objects`` = 0 or at most 2 × ``objects`` objects served.
 
     Args:
-        objects: objects passed on per query (0 = off). candidates: nearest templates searched.
+        objects: the fewest objects passed on per query (0 = off). objects_max, share: with more objects
+            served, ``share`` of them are passed on, up to ``objects_max`` (``routed_objects``).
+        candidates_per_object: nearest templates searched per object passed on.
         grid: (H, W) the descriptor grid. lists, probes: the inverted file's lists at most, and those a
             search scans.
     """
 
-    def __init__(self, objects: int, candidates: int, grid: tuple[int, int], lists: int = LISTS,
-                 probes: int = PROBES):
+    def __init__(self, objects: int, candidates_per_object: int, grid: tuple[int, int], lists: int = LISTS,
+                 probes: int = PROBES, objects_max: int = 0, share: float = 0.0):
         self.objects = objects
-        self.candidates = max(candidates, objects)
+        self.objects_max = max(objects_max, objects)
+        self.share = share
+        self.candidates_per_object = max(candidates_per_object, 1)
         self.grid = grid
         self.lists, self.probes = lists, probes
         self._lock = threading.Lock()
@@ -70,6 +78,11 @@ class ObjectRouter:
     def routes(self, served: int) -> bool:
         """Whether the stage is on with ``served`` objects served."""
         return self.objects > 0 and served > 2 * self.objects
+
+    def routed_objects(self, served: int) -> int:
+        """How many objects a query is passed on to with ``served`` objects served: ``share`` of them, at least
+        ``objects`` and at most ``objects_max``."""
+        return min(self.objects_max, max(self.objects, math.ceil(self.share * served - 1e-9)))
 
     @property
     def fitted(self) -> bool:
@@ -163,20 +176,21 @@ class ObjectRouter:
         self._index.remove_ids((serial << _TEMPLATE_BITS) + np.arange(count, dtype=np.int64))
 
     def route(self, query: np.ndarray, index: BankIndex) -> list[str] | None:
-        """The ids of the ``objects`` served objects whose templates lie nearest (H, W, D) ``query``, best
-        first; None (every object) while the stage is off for ``index``."""
+        """The ids of the ``routed_objects`` served objects whose templates lie nearest (H, W, D) ``query``,
+        best first; None (every object) while the stage is off for ``index``."""
         if not self.routes(len(index.objects)) or self._index is None:
             return None
+        wanted = self.routed_objects(len(index.objects))
         vector = self.query_vector(query.astype(np.float32, copy=False))
         with self._lock:
-            _, found = self._index.search(vector[None], self.candidates)
+            _, found = self._index.search(vector[None], wanted * self.candidates_per_object)
             keys = found[0][found[0] >= 0]  # -1: fewer templates in the lists scanned than asked for
             owners = [self._object_of_serial.get(int(serial)) for serial in (keys >> _TEMPLATE_BITS)]
         picked: list[str] = []
         for owner in owners:  # nearest first, so each object's first key is its best
             if owner is not None and owner in index.slot_of and owner not in picked:
                 picked.append(owner)
-                if len(picked) == self.objects:
+                if len(picked) == wanted:
                     break
         return picked or None
 

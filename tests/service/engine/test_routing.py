@@ -43,18 +43,18 @@ def query_near(rng, desc: np.ndarray, template: int) -> np.ndarray:
 def test_off_until_more_than_twice_its_objects_are_served():
     rng = np.random.default_rng(0)
     index, raw = build(rng, 12, n=20)
-    router = ObjectRouter(objects=6, candidates=64, grid=(H, W))
+    router = ObjectRouter(objects=6, candidates_per_object=11, grid=(H, W))
     router.add([(o.object_id, index.masked[slot]) for slot, o in enumerate(index.objects)], index)
     assert not router.routes(12) and router.routes(13) and not router.fitted
     assert router.route(query_near(rng, raw["o000"][0], 0), index) is None
-    assert not ObjectRouter(objects=0, candidates=64, grid=(H, W)).routes(10_000)
+    assert not ObjectRouter(objects=0, candidates_per_object=64, grid=(H, W)).routes(10_000)
     assert Settings().route_objects > 0  # on by default, past 2 x route_objects objects
 
 
 def test_routes_each_query_to_its_object_and_the_cascade_then_finds_the_exhaustive_best(served):
     rng = np.random.default_rng(1)
     index, raw = served
-    router = ObjectRouter(objects=4, candidates=64, grid=(H, W))
+    router = ObjectRouter(objects=4, candidates_per_object=16, grid=(H, W))
     router.add([], index)  # switching on adds every object of the index
     assert router.fitted and len(router) == len(index)
     found = 0
@@ -74,7 +74,7 @@ def test_routes_each_query_to_its_object_and_the_cascade_then_finds_the_exhausti
 def test_follows_additions_and_removals(served):
     rng = np.random.default_rng(2)
     index, raw = served
-    router = ObjectRouter(objects=2, candidates=32, grid=(H, W))
+    router = ObjectRouter(objects=2, candidates_per_object=16, grid=(H, W))
     router.add([], index)
     desc, _ = raw["o005"]
     query = query_near(rng, desc, 3)
@@ -98,7 +98,7 @@ def test_query_vector_matches_template_vector_for_the_same_descriptors(served):
     """A query whose descriptors equal a template's on its mask and are zero elsewhere scores that template's
     global vector against itself up to the mask's share: the two projections are the same map."""
     index, raw = served
-    router = ObjectRouter(objects=2, candidates=32, grid=(H, W))
+    router = ObjectRouter(objects=2, candidates_per_object=16, grid=(H, W))
     router.add([], index)
     desc, masks = raw["o001"]
     vectors = router.template_vectors(index.masked[1])
@@ -115,10 +115,27 @@ def test_query_vector_matches_template_vector_for_the_same_descriptors(served):
 def test_route_returns_at_most_its_objects(served, objects):
     rng = np.random.default_rng(4)
     index, raw = served
-    router = ObjectRouter(objects=objects, candidates=200, grid=(H, W))
+    router = ObjectRouter(objects=objects, candidates_per_object=200 // objects, grid=(H, W))
     router.add([], index)
     routed = router.route(query_near(rng, raw["o000"][0], 0), index)
     assert routed is not None and len(routed) == objects
+
+
+def test_more_objects_served_pass_more_on_up_to_the_cap(served):
+    """``share`` of the objects served are passed on, at least ``objects`` and at most ``objects_max``; the
+    defaults pass on 16 objects up to 250 served, 64 from 1,000 (where 64 found the best 98 % of the time)."""
+    router = ObjectRouter(objects=16, candidates_per_object=64, grid=(H, W), objects_max=64, share=0.064)
+    assert [router.routed_objects(n) for n in (33, 250, 251, 500, 1_000, 5_000)] == [16, 16, 17, 32, 64, 64]
+    settings = Settings()
+    default = ObjectRouter(settings.route_objects, settings.route_candidates_per_object, (H, W),
+                           objects_max=settings.route_objects_max, share=settings.route_share)
+    assert default.routed_objects(100) == 16 and default.routed_objects(1_000) == 64
+    rng = np.random.default_rng(6)
+    index, raw = served  # 20 objects: 0.2 of them are 4, within [2, 5]
+    router = ObjectRouter(objects=2, candidates_per_object=50, grid=(H, W), objects_max=5, share=0.2)
+    router.add([], index)
+    routed = router.route(query_near(rng, raw["o003"][0], 0), index)
+    assert routed is not None and len(routed) == 4 and routed[0] == "o003"
 
 
 def test_scanning_every_list_routes_as_the_exhaustive_ranking_of_the_same_vectors(served):
@@ -127,12 +144,12 @@ def test_scanning_every_list_routes_as_the_exhaustive_ranking_of_the_same_vector
     lists scanned the query's own object is still found."""
     rng = np.random.default_rng(5)
     index, raw = served
-    exact = ObjectRouter(objects=3, candidates=64, grid=(H, W), lists=8, probes=8)
+    exact = ObjectRouter(objects=3, candidates_per_object=21, grid=(H, W), lists=8, probes=8)
     exact.add([], index)
     vectors = np.concatenate([exact.template_vectors(index.masked[slot]) for slot in range(len(index.objects))])
     vectors = vectors.astype(np.float16).astype(np.float32)
     owner = np.repeat([o.object_id for o in index.objects], [o.count for o in index.objects])
-    approximate = ObjectRouter(objects=3, candidates=64, grid=(H, W), lists=8, probes=2)
+    approximate = ObjectRouter(objects=3, candidates_per_object=21, grid=(H, W), lists=8, probes=2)
     approximate.add([], index)
     for trial in range(10):
         object_id = f"o{rng.integers(20):03d}"
