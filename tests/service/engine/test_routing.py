@@ -123,7 +123,7 @@ def test_route_returns_at_most_its_objects(served, objects):
 
 def test_more_objects_served_pass_more_on_up_to_the_cap(served):
     """``share`` of the objects served are passed on, at least ``objects`` and at most ``objects_max``; the
-    defaults pass on 16 objects up to 250 served, 64 from 1,000 (where 64 found the best 98 % of the time)."""
+    defaults pass on 16 objects up to 250 served, 64 from 1,000."""
     router = ObjectRouter(objects=16, candidates_per_object=64, grid=(H, W), objects_max=64, share=0.064)
     assert [router.routed_objects(n) for n in (33, 250, 251, 500, 1_000, 5_000)] == [16, 16, 17, 32, 64, 64]
     settings = Settings()
