@@ -185,10 +185,13 @@ class ObjectRouter:
         with self._lock:
             _, found = self._index.search(vector[None], wanted * self.candidates_per_object)
             keys = found[0][found[0] >= 0]  # -1: fewer templates in the lists scanned than asked for
-            owners = [self._object_of_serial.get(int(serial)) for serial in (keys >> _TEMPLATE_BITS)]
+            # each object once, in the order of its nearest key (its best): up to 4,096 keys, far fewer objects
+            serials = keys >> _TEMPLATE_BITS
+            _, first = np.unique(serials, return_index=True)
+            owners = [self._object_of_serial.get(int(serial)) for serial in serials[np.sort(first)]]
         picked: list[str] = []
-        for owner in owners:  # nearest first, so each object's first key is its best
-            if owner is not None and owner in index.slot_of and owner not in picked:
+        for owner in owners:
+            if owner is not None and owner in index.slot_of:
                 picked.append(owner)
                 if len(picked) == wanted:
                     break
