@@ -15,12 +15,12 @@ queries whose answer is the exhaustive best template (every template scored exac
 object is. Memory is the process's resident set split in anonymous memory (what the engine holds) and
 file-backed pages (the page cache of the mapped rows, which the kernel may drop), plus the first stage's index (vectors, keys, list centres).
 
-With ``--variants``, each first-stage / probe setting is also timed behind the first stage, in two passes over
+With ``--variants``, each first-stage / probe setting (and, optionally, the objects the probe keeps) is also timed behind the first stage, in two passes over
 the queries: the first reads from disk the rows that no earlier pass read (the banks do not fit in RAM at 1,000
 objects), the second finds them in the page cache.
 
 Usage: python benchmarks/bench_many_objects.py [--counts 10 100 1000] [--queries 100] [--banks NPZ ...]
-    [--work-dir /tmp/posebank-many-objects] [--exhaustive-queries N] [--variants 16:256:8 32:2048:8 ...]
+    [--work-dir /tmp/posebank-many-objects] [--exhaustive-queries N] [--variants 16:256:8 64:4096:8:3 ...]
 """
 
 from __future__ import annotations
@@ -148,17 +148,17 @@ def exhaustive_best_rows(index, queries: np.ndarray, threshold: float) -> np.nda
 
 
 def timed_matches(engine: PoseEngine, queries: np.ndarray, routed: bool, probe: int | None = None,
-                  ) -> tuple[list[int], np.ndarray, list[list[str] | None]]:
+                  keep: int | None = None) -> tuple[list[int], np.ndarray, list[list[str] | None]]:
     """Best index row per query, the seconds each took (route + cascade, as ``PoseEngine`` does), and the
-    objects each was routed to (None: every object); ``probe``: the cascade's probe depth (default: the
-    settings' ``exact_probe``)."""
+    objects each was routed to (None: every object); ``probe`` / ``keep``: the cascade's probe depth and the
+    objects it keeps (default: the settings' ``exact_probe`` / ``exact_objects``)."""
     s, index = engine.settings, engine.index
     rows, seconds, routes = [], [], []
     for query in queries:
         started = time.perf_counter()
         object_ids = engine.router.route(query, index) if routed else None
         scored = score_templates(query, index, object_ids, s.match_threshold, s.shortlist, s.exact_per_object,
-                                 s.exact_objects, probe or s.exact_probe)
+                                 keep or s.exact_objects, probe or s.exact_probe)
         best = top_matches(index, scored, 1)[0]
         seconds.append(time.perf_counter() - started)
         rows.append(best.row)
@@ -187,9 +187,10 @@ def main() -> None:
     parser.add_argument("--work-dir", type=Path, default=Path("/tmp/posebank-many-objects"))
     parser.add_argument("--spread", type=float, nargs=2, default=(0.1, 0.5),
                         help="range of the share of descriptor axes a copy moves (drawn per copy)")
-    parser.add_argument("--variants", nargs="+", default=[], metavar="OBJECTS:CANDIDATES:PROBE",
+    parser.add_argument("--variants", nargs="+", default=[], metavar="OBJECTS:CANDIDATES:PROBE[:KEEP]",
                         help="first-stage and probe settings (objects passed on : nearest templates searched : "
-                             "exact_probe, fixed whatever the number served) also timed behind the first stage, "
+                             "exact_probe [: exact_objects], fixed whatever the number served) also timed behind "
+                             "the first stage, "
                              "twice each (the first pass reads the rows the variant adds from disk, the second finds "
                              "them cached)")
     args = parser.parse_args()
@@ -258,18 +259,19 @@ def main() -> None:
         print(f"  class accuracy of the routed answers: {np.mean(right) * 100:.1f} % (a synthetic copy of the right "
               f"object counts as wrong)", flush=True)
         if args.variants and engine.router.fitted:
-            print("  | route objects of candidates | probe | best's object routed | best found | first pass p50 / p90 ms "
+            print("  | route objects of candidates | probe | objects kept | best's object routed | best found | first pass p50 / p90 ms "
                   "| second pass p50 / p90 ms |")
-            print("  |---|---|---|---|---|---|")
+            print("  |---|---|---|---|---|---|---|")
         for variant in args.variants if engine.router.fitted else []:
-            objects, candidates, probe = (int(v) for v in variant.split(":"))
+            objects, candidates, probe, *rest = (int(v) for v in variant.split(":"))
+            keep = rest[0] if rest else settings.exact_objects
             # a fixed number of objects, whatever the number served
             router = engine.router
             router.objects = router.objects_max = objects
             router.candidates_per_object = math.ceil(max(candidates, objects) / objects)
-            rows, first_s, routes = timed_matches(engine, queries, routed=True, probe=probe)
-            _, second_s, _ = timed_matches(engine, queries, routed=True, probe=probe)
-            print(f"  | {objects} of {candidates} | {probe} | {routed_share(index, routes, best):.1f} % | {found(rows)} | "
+            rows, first_s, routes = timed_matches(engine, queries, routed=True, probe=probe, keep=keep)
+            _, second_s, _ = timed_matches(engine, queries, routed=True, probe=probe, keep=keep)
+            print(f"  | {objects} of {candidates} | {probe} | {keep} | {routed_share(index, routes, best):.1f} % | {found(rows)} | "
                   f"{np.percentile(first_s, 50) * 1e3:.1f} / {np.percentile(first_s, 90) * 1e3:.1f} | "
                   f"{np.percentile(second_s, 50) * 1e3:.1f} / {np.percentile(second_s, 90) * 1e3:.1f} |", flush=True)
         del engine, index

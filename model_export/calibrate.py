@@ -1,7 +1,8 @@
 """Fit the confidence calibration of a model on synthetic renders and store it in the model's manifest.
 
 The engine gives every answer an evidence vector (``service.engine.confidence.EVIDENCE``); this module
-learns P(right object and rotation error < 15°) from it with a logistic model, on the synthetic
+learns P(right object and rotation error < 15°) from it with a logistic model (through a small hidden layer
+by default, ``--hidden-units 0`` for a linear one), on the synthetic
 validation harness of ``model_export.synthetic_eval`` (held-out objects of the training split, never LM-O):
 
 - answers to the rendered queries under the ``bbox`` and ``detector`` protocols (the engine's defaults);
@@ -49,6 +50,14 @@ SAMPLE_FIELDS = ("evidence", "right", "group", "kind", "distance")
 DEFAULT_FEATURES = EVIDENCE
 RIGHT_DEG = 15.0
 L2 = 1e-2  # ridge on the standardised weights: keeps the fit stable where two kinds of evidence move together
+# The hidden layer's default, chosen by leave-one-object-out log loss on heavily occluded renders
+# (docs/experiments.md, 2026-12-21): HIDDEN_UNITS tanh units a net, HIDDEN_SEEDS nets fitted from different starts and
+# averaged (as one layer of HIDDEN_UNITS × HIDDEN_SEEDS units), each by full-batch Adam with weight decay.
+HIDDEN_UNITS = 4
+HIDDEN_SEEDS = 5
+WEIGHT_DECAY = 1e-3
+ADAM_STEPS = 3000
+ADAM_RATE = 1e-2
 GROUP_SIZE = 4  # objects registered together, as many as the LM-O dev set
 # Training objects whose look repeats under rotation: without symmetry annotations their right answers would
 # be counted wrong, and the calibration would learn that a confident symmetric match is a wrong one.
@@ -139,21 +148,65 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = L2, iterations: int =
     return theta[:d], float(theta[d])
 
 
-def fit_calibrator(samples: Samples, features: tuple[str, ...] = DEFAULT_FEATURES, l2: float = L2) -> Calibrator:
+def fit_hidden_layer(x: np.ndarray, y: np.ndarray, units: int = HIDDEN_UNITS, seeds: int = HIDDEN_SEEDS,
+                     weight_decay: float = WEIGHT_DECAY, steps: int = ADAM_STEPS,
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """``seeds`` logistic models through ``units`` tanh units each, fitted to standardised ``x`` by full-batch
+    Adam on the mean log loss plus ``weight_decay`` × the squared weights (not the biases), from seeded starts.
+
+    Returns the average of their logits as one layer: (hidden weights (d, units × seeds), hidden bias, output
+    weights, output bias)."""
+    n, d = x.shape
+    rngs = [np.random.default_rng(seed) for seed in range(seeds)]
+    starts = [(rng.normal(0.0, 1.0 / np.sqrt(d), (d, units)), rng.normal(0.0, 1.0 / np.sqrt(units), units))
+              for rng in rngs]
+    # the nets are independent: fitted side by side, a leading axis each (Adam's steps are per parameter)
+    params = [np.stack([w for w, _ in starts]), np.zeros((seeds, units)), np.stack([w for _, w in starts]),
+              np.zeros(seeds)]
+    first = [np.zeros_like(p) for p in params]
+    second = [np.zeros_like(p) for p in params]
+    for step in range(1, steps + 1):
+        hidden_w, hidden_b, out_w, out_b = params
+        hidden = np.tanh(x @ hidden_w + hidden_b[:, None, :])  # (seeds, n, units)
+        p = 1.0 / (1.0 + np.exp(-((hidden @ out_w[:, :, None])[..., 0] + out_b[:, None])))
+        error = (p - y) / n  # d(mean log loss) / d(logit), per net
+        back = error[:, :, None] * out_w[:, None, :] * (1.0 - hidden ** 2)
+        grads = [x.T @ back + weight_decay * hidden_w, back.sum(axis=1),
+                 (error[:, None, :] @ hidden)[:, 0] + weight_decay * out_w, error.sum(axis=1)]
+        for k, grad in enumerate(grads):
+            first[k] = 0.9 * first[k] + 0.1 * grad
+            second[k] = 0.999 * second[k] + 0.001 * grad ** 2
+            params[k] = params[k] - ADAM_RATE * (first[k] / (1 - 0.9 ** step)) / (
+                np.sqrt(second[k] / (1 - 0.999 ** step)) + 1e-8)
+    hidden_w, hidden_b, out_w, out_b = params
+    return (np.concatenate(list(hidden_w), axis=1), hidden_b.reshape(-1), out_w.reshape(-1) / seeds,
+            float(out_b.mean()))
+
+
+def fit_calibrator(samples: Samples, features: tuple[str, ...] = DEFAULT_FEATURES, l2: float = L2,
+                   hidden_units: int = 0) -> Calibrator:
+    """A calibrator of ``features`` fitted on ``samples``: logistic (ridge ``l2``) with ``hidden_units`` 0,
+    otherwise through a hidden layer of that many units a net (``fit_hidden_layer``)."""
     columns = [EVIDENCE.index(f) for f in features]
     x = samples.evidence[:, columns]
     mean, scale = x.mean(axis=0), x.std(axis=0)
     scale = np.where(scale > 1e-9, scale, 1.0)
-    weights, bias = fit_logistic((x - mean) / scale, samples.right.astype(np.float64), l2)
+    y = samples.right.astype(np.float64)
+    if hidden_units:
+        hidden_w, hidden_b, weights, bias = fit_hidden_layer((x - mean) / scale, y, hidden_units)
+        return Calibrator(tuple(features), mean, scale, weights, bias, hidden_w, hidden_b)
+    weights, bias = fit_logistic((x - mean) / scale, y, l2)
     return Calibrator(tuple(features), mean, scale, weights, bias)
 
 
-def held_out_probabilities(samples: Samples, features: tuple[str, ...] = DEFAULT_FEATURES) -> np.ndarray:
+def held_out_probabilities(samples: Samples, features: tuple[str, ...] = DEFAULT_FEATURES,
+                           hidden_units: int = 0) -> np.ndarray:
     """Each sample's probability from a calibrator fitted without its object (leave-one-object-out)."""
     out = np.empty(len(samples.right))
     for name in np.unique(samples.group):
         held = samples.group == name
-        out[held] = fit_calibrator(samples.subset(~held), features).probability(samples.evidence[held])
+        out[held] = fit_calibrator(samples.subset(~held), features, hidden_units=hidden_units).probability(
+            samples.evidence[held])
     return out
 
 
@@ -202,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--training-groups", type=int, default=2,
                         help=f"groups of {GROUP_SIZE} training-split objects added to the validation objects")
     parser.add_argument("--features", default=",".join(DEFAULT_FEATURES))
+    parser.add_argument("--hidden-units", type=int, default=HIDDEN_UNITS,
+                        help=f"tanh units of each of the {HIDDEN_SEEDS} averaged nets; 0: a linear logistic model")
     parser.add_argument("--write", action="store_true", help="fit on every sample and write the manifest block")
     parser.add_argument("--block", default="confidence", choices=("confidence", "confidence_without_pairs"),
                         help="the manifest block written: confidence_without_pairs is the engine's calibration for "
@@ -268,10 +323,10 @@ def main(argv: list[str] | None = None) -> int:
         if stored is None:
             parser.error(f"{args.model} has no {args.block} block to summarise")
         print(json.dumps({f"stored_{args.block}": summary(stored.probability(samples.evidence), samples)}, indent=1))
-    held_out = held_out_probabilities(samples, features)
+    held_out = held_out_probabilities(samples, features, args.hidden_units)
     print(json.dumps({"leave_one_object_out": summary(held_out, samples)}, indent=1))
     if args.write:
-        calibrator = fit_calibrator(samples, features)
+        calibrator = fit_calibrator(samples, features, hidden_units=args.hidden_units)
         # samples saved before --occlusion existed were rendered at the default level
         parts_provenance = provenance.get("pooled", [provenance])
         occlusion = sorted({part.get("occlusion", "default") for part in parts_provenance})
@@ -281,7 +336,9 @@ def main(argv: list[str] | None = None) -> int:
                     f"training objects, protocols {', '.join(CALIBRATION_PROTOCOLS)} and background boxes, camera "
                     f"distance ranges {', '.join(str(d) for d in np.unique(samples.distance))}, occlusion "
                     f"{', '.join(occlusion)}",
-            **provenance, "samples": len(samples.right)}, args.block)
+            **provenance, "samples": len(samples.right),
+            "model": (f"{args.hidden_units} tanh units × {HIDDEN_SEEDS} nets averaged, weight decay {WEIGHT_DECAY:g}"
+                      if args.hidden_units else f"linear, ridge {L2:g}")}, args.block)
         print(f"wrote the {args.block} block of {args.model / 'manifest.json'}")
     return 0
 

@@ -5,8 +5,8 @@ template of *another object* and of the same object at *another pose*, whether t
 agree with its pose, how much of the crop the template covers, how far the alignment pass had to move
 the crop, and how many of its patch pairs the pose from correspondences kept. ``match_evidence`` reads these
 from the exact-scored templates and the pose's solve (pure numpy, no I/O); a logistic model over them
-(``Calibrator``), fitted on synthetic renders by ``model_export.calibrate`` and stored in the model's manifest,
-turns them into a probability. A model without a calibration answers ``confidence`` None.
+(``Calibrator``, linear or through one small hidden layer), fitted on synthetic renders by
+``model_export.calibrate`` and stored in the model's manifest, turns them into a probability. A model without a calibration answers ``confidence`` None.
 """
 
 from __future__ import annotations
@@ -69,7 +69,12 @@ _COS_AGREE = float(np.cos(np.deg2rad(AGREE_DEG)))
 
 @dataclass(frozen=True)
 class Calibrator:
-    """Logistic model over standardised evidence: P = sigmoid(w · (x − mean) / scale + bias).
+    """Logistic model over standardised evidence, optionally through one hidden tanh layer:
+
+    - without one: P = sigmoid(w · z + bias), z = (x − mean) / scale;
+    - with ``hidden_weights`` (n, H) and ``hidden_bias`` (H,): P = sigmoid(w · tanh(z @ hidden_weights +
+      hidden_bias) + bias), ``weights`` then one per hidden unit. The hidden layer lets the evidence combine
+      (a large pose gap means more with many pair inliers than with few), which a linear model cannot.
 
     ``features`` names the evidence used, in order (a subset of ``EVIDENCE``)."""
 
@@ -78,6 +83,8 @@ class Calibrator:
     scale: np.ndarray
     weights: np.ndarray
     bias: float
+    hidden_weights: np.ndarray | None = None
+    hidden_bias: np.ndarray | None = None
     _columns: np.ndarray = field(init=False, repr=False, compare=False)  # EVIDENCE positions of ``features``
 
     def __post_init__(self) -> None:
@@ -85,8 +92,18 @@ class Calibrator:
         if unknown:
             raise ValueError(f"unknown evidence {sorted(unknown)}; known: {EVIDENCE}")
         n = len(self.features)
-        if not (self.mean.shape == self.scale.shape == self.weights.shape == (n,)) or not np.all(self.scale > 0):
-            raise ValueError("calibration mean, scale and weights must be one positive-scale value per feature")
+        if not (self.mean.shape == self.scale.shape == (n,)) or not np.all(self.scale > 0):
+            raise ValueError("calibration mean and scale must be one value per feature, the scale positive")
+        if (self.hidden_weights is None) != (self.hidden_bias is None):
+            raise ValueError("a hidden layer needs both its weights and its bias")
+        if self.hidden_weights is None:
+            if self.weights.shape != (n,):
+                raise ValueError("a linear calibration has one weight per feature")
+        else:
+            units = self.hidden_bias.shape if self.hidden_bias is not None else ()
+            if self.hidden_weights.shape != (n, *units) or len(units) != 1 or self.weights.shape != units:
+                raise ValueError("a hidden layer's weights are (features, units), its bias and the output weights "
+                                 "one per unit")
         # found once, not at every answer
         object.__setattr__(self, "_columns", np.array([EVIDENCE.index(name) for name in self.features], np.intp))
 
@@ -95,15 +112,23 @@ class Calibrator:
         """The manifest's ``confidence`` block, or None when the model has none."""
         if not block:
             return None
+        hidden = block.get("hidden")
         return cls(tuple(block["features"]), np.asarray(block["mean"], np.float64),
                    np.asarray(block["scale"], np.float64), np.asarray(block["weights"], np.float64),
-                   float(block["bias"]))
+                   float(block["bias"]),
+                   None if hidden is None else np.asarray(hidden["weights"], np.float64),
+                   None if hidden is None else np.asarray(hidden["bias"], np.float64))
 
     def to_manifest(self) -> dict:
-        return {"features": list(self.features), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
-                "weights": self.weights.tolist(), "bias": self.bias}
+        block = {"features": list(self.features), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
+                 "weights": self.weights.tolist(), "bias": self.bias}
+        if self.hidden_weights is not None and self.hidden_bias is not None:
+            block["hidden"] = {"weights": self.hidden_weights.tolist(), "bias": self.hidden_bias.tolist()}
+        return block
 
     def probability(self, evidence: np.ndarray) -> np.ndarray:
         """P(right) for (..., len(EVIDENCE)) evidence vectors."""
         x = (np.asarray(evidence, np.float64)[..., self._columns] - self.mean) / self.scale
+        if self.hidden_weights is not None:
+            x = np.tanh(x @ self.hidden_weights + self.hidden_bias)
         return 1.0 / (1.0 + np.exp(-(x @ self.weights + self.bias)))

@@ -97,7 +97,7 @@ def test_a_fit_from_saved_samples_records_where_they_came_from_not_the_command_f
     saved = tmp_path / "samples.npz"
     np.savez(saved, **samples.__dict__, provenance=np.array(json.dumps(provenance)))
     assert calibrate.main(["--model", str(model), "--samples-in", str(saved), "--features", "score,pose_gap",
-                           "--queries", "100", "--training-groups", "2", "--write"]) == 0
+                           "--queries", "100", "--training-groups", "2", "--hidden-units", "0", "--write"]) == 0
     fitted_on = json.loads((model / "manifest.json").read_text())["confidence"]["fitted_on"]
     assert fitted_on["queries_per_object"] == 7 and fitted_on["objects"] == [["a", "b"], ["c"]]
     assert fitted_on["samples"] == len(samples.right)
@@ -115,13 +115,13 @@ def test_samples_from_several_files_pool_and_are_summarised_per_distance_range(t
     far_file = tmp_path / "far.npz"
     np.savez(far_file, **far.__dict__)
     assert calibrate.main(["--model", str(model), "--samples-in", str(old_file), str(far_file),
-                           "--features", "score,pose_gap", "--write"]) == 0
+                           "--features", "score,pose_gap", "--hidden-units", "0", "--write"]) == 0
     fitted_on = json.loads((model / "manifest.json").read_text())["confidence"]["fitted_on"]
     assert fitted_on["samples"] == len(near.right) + len(far.right)
     assert "camera distance ranges default, far, occlusion default" in fitted_on["data"]
     capsys.readouterr()
     assert calibrate.main(["--model", str(model), "--samples-in", str(far_file), "--current",
-                           "--features", "score,pose_gap"]) == 0
+                           "--features", "score,pose_gap", "--hidden-units", "0"]) == 0
     printed = capsys.readouterr().out
     assert '"stored_confidence"' in printed and '"leave_one_object_out"' in printed
 
@@ -143,3 +143,41 @@ def test_the_summary_splits_by_distance_range_only_when_there_are_several():
 def test_an_unknown_distance_range_is_refused():
     with pytest.raises(SystemExit):
         calibrate.main(["--distances", "default,nearby"])
+
+
+def test_the_hidden_layer_learns_evidence_that_counts_only_together_where_a_linear_model_cannot():
+    rng = np.random.default_rng(8)
+    samples = synthetic_samples(rng)
+    # right when the pose gap and the pair share are both high or both low: no single weight can say so
+    evidence = samples.evidence
+    gap = (evidence[:, EVIDENCE.index("pose_gap")] - 0.3) / 0.1
+    share = (evidence[:, EVIDENCE.index("pair_inlier_share")] - 0.3) / 0.1
+    right = rng.random(len(gap)) < 1 / (1 + np.exp(-3 * gap * share))
+    samples = Samples(evidence, right, samples.group, samples.kind)
+    features = ("score", "pose_gap", "pair_inlier_share")
+    linear = held_out_probabilities(samples, features)
+    hidden = held_out_probabilities(samples, features, hidden_units=2)
+    assert auroc(linear, right) < 0.6
+    assert auroc(hidden, right) > 0.8
+    calibrator = fit_calibrator(samples, features, hidden_units=2)
+    assert calibrator.hidden_weights is not None
+    assert calibrator.hidden_weights.shape == (3, 2 * calibrate.HIDDEN_SEEDS)
+    # the averaged nets are one layer: its probability is the mean of their logits through the sigmoid
+    again = fit_calibrator(samples, features, hidden_units=2)
+    assert np.array_equal(again.hidden_weights, calibrator.hidden_weights)  # seeded: the same fit twice
+
+
+def test_a_linear_fit_is_still_written_on_request(tmp_path):
+    model = tmp_path / "model"
+    shutil.copytree(Path(__file__).resolve().parents[2] / "models" / "effnet-lite0-none", model)
+    saved = tmp_path / "samples.npz"
+    np.savez(saved, **synthetic_samples(np.random.default_rng(9)).__dict__)
+    assert calibrate.main(["--model", str(model), "--samples-in", str(saved), "--features", "score,pose_gap",
+                           "--hidden-units", "0", "--write"]) == 0
+    block = json.loads((model / "manifest.json").read_text())["confidence"]
+    assert "hidden" not in block and len(block["weights"]) == 2 and block["fitted_on"]["model"].startswith("linear")
+    assert calibrate.main(["--model", str(model), "--samples-in", str(saved), "--features", "score,pose_gap",
+                           "--write"]) == 0
+    block = json.loads((model / "manifest.json").read_text())["confidence"]
+    assert len(block["hidden"]["bias"]) == calibrate.HIDDEN_UNITS * calibrate.HIDDEN_SEEDS
+    assert "tanh units" in block["fitted_on"]["model"]

@@ -66,6 +66,23 @@ def test_calibrator_is_a_logistic_model_of_the_named_evidence():
     assert Calibrator.from_manifest(None) is None
 
 
+def test_a_calibrator_with_a_hidden_layer_reads_the_evidence_through_it():
+    hidden_w, hidden_b = np.array([[1.0, -2.0], [0.5, 1.0]]), np.array([0.1, -0.2])
+    calibrator = Calibrator(("score", "pose_gap"), np.array([0.5, 0.1]), np.array([0.1, 0.05]),
+                            np.array([2.0, -1.0]), 0.3, hidden_w, hidden_b)
+    evidence = np.zeros(len(EVIDENCE))
+    evidence[EVIDENCE.index("score")], evidence[EVIDENCE.index("pose_gap")] = 0.6, 0.2
+    hidden = np.tanh(np.array([1.0, 2.0]) @ hidden_w + hidden_b)
+    expected = 1 / (1 + np.exp(-(hidden @ np.array([2.0, -1.0]) + 0.3)))
+    assert calibrator.probability(evidence) == pytest.approx(expected)
+    assert calibrator.probability(np.stack([evidence] * 3)).shape == (3,)
+    block = calibrator.to_manifest()
+    assert block["hidden"] == {"weights": hidden_w.tolist(), "bias": hidden_b.tolist()}
+    again = Calibrator.from_manifest(block)
+    assert again is not None and again.probability(evidence) == pytest.approx(expected)
+    assert "hidden" not in Calibrator(("score",), np.zeros(1), np.ones(1), np.ones(1), 0.0).to_manifest()
+
+
 def test_calibrator_refuses_unknown_evidence_and_bad_shapes():
     with pytest.raises(ValueError, match="unknown evidence"):
         Calibrator(("luck",), np.zeros(1), np.ones(1), np.ones(1), 0.0)
@@ -73,3 +90,9 @@ def test_calibrator_refuses_unknown_evidence_and_bad_shapes():
         Calibrator(("score",), np.zeros(2), np.ones(2), np.ones(2), 0.0)
     with pytest.raises(ValueError):
         Calibrator(("score",), np.zeros(1), np.zeros(1), np.ones(1), 0.0)
+    with pytest.raises(ValueError, match="both"):
+        Calibrator(("score",), np.zeros(1), np.ones(1), np.ones(3), 0.0, np.ones((1, 3)))
+    with pytest.raises(ValueError, match="units"):
+        Calibrator(("score",), np.zeros(1), np.ones(1), np.ones(3), 0.0, np.ones((2, 3)), np.zeros(3))
+    with pytest.raises(ValueError, match="units"):
+        Calibrator(("score",), np.zeros(1), np.ones(1), np.ones(1), 0.0, np.ones((1, 3)), np.zeros(3))
