@@ -5,7 +5,8 @@ learns P(right object and rotation error < 15°) from it with a logistic model (
 by default, ``--hidden-units 0`` for a linear one), on the synthetic
 validation harness of ``model_export.synthetic_eval`` (held-out objects of the training split, never LM-O):
 
-- answers to the rendered queries under the ``bbox`` and ``detector`` protocols (the engine's defaults);
+- answers to the rendered queries under the ``bbox`` and ``detector`` protocols (the engine's defaults), and to
+  the ``bbox`` boxes without K (``crop``: the engine's crop-frame path, for clients without intrinsics);
 - answers to *background* boxes cut from the same images where they overlap no object (never right).
 
 It reports leave-one-object-out AUROC, expected calibration error and the coverage / accuracy kept at a few
@@ -40,12 +41,16 @@ from model_export.synthetic_eval import (
 )
 from service.config import Settings
 from service.engine.confidence import EVIDENCE, Calibrator
-from service.engine.geometry import geodesic_deg
+from service.engine.geometry import geodesic_deg, ray_alignment_rotation
 from service.engine.templates import TemplateSpec
 
 logger = logging.getLogger(__name__)
 
-CALIBRATION_PROTOCOLS = ("bbox", "detector")
+# "crop": the bbox protocol's boxes without K, as from a client that posts a crop or has no intrinsics: the engine
+# then answers in the crop's frame, from another path (no translation, the solve in a virtual camera), whose
+# evidence a calibration fitted only with K misreads.
+CALIBRATION_PROTOCOLS = ("bbox", "detector", "crop")
+WITHOUT_K = {"crop": "bbox"}  # a protocol answered without K: the synthetic_eval protocol whose boxes it uses
 SAMPLE_FIELDS = ("evidence", "right", "group", "kind", "distance")
 DEFAULT_FEATURES = EVIDENCE
 RIGHT_DEG = 15.0
@@ -92,13 +97,18 @@ def collect(engine, queries: dict[str, SyntheticQueries], protocols=CALIBRATION_
     rng = np.random.default_rng(seed)
     evidence, right, group, kind = [], [], [], []
     for protocol in protocols:
-        box_kind, jitter = PROTOCOLS[protocol]
+        with_k = protocol not in WITHOUT_K
+        box_kind, jitter = PROTOCOLS[WITHOUT_K.get(protocol, protocol)]
         for name, q in queries.items():
             boxes = q.boxes_obj if box_kind == "obj" else q.boxes_visib
             for i in range(len(q.images)):
-                best = engine.estimate(q.images[i], bbox=jitter_box(boxes[i], jitter, rng), K=q.K).best
+                estimate = engine.estimate(q.images[i], bbox=jitter_box(boxes[i], jitter, rng),
+                                           K=q.K if with_k else None)
+                best = estimate.best
+                # without K the answer is in the crop's frame: the truth seen from the crop's virtual camera
+                truth = q.R_m2c[i] if with_k else ray_alignment_rotation(q.K, estimate.crop_centre) @ q.R_m2c[i]
                 evidence.append(best.evidence)
-                right.append(best.object_id == name and float(geodesic_deg(best.R_m2c, q.R_m2c[i])) < RIGHT_DEG)
+                right.append(best.object_id == name and float(geodesic_deg(best.R_m2c, truth)) < RIGHT_DEG)
                 group.append(name)
                 kind.append(protocol)
     for name, q in queries.items():
@@ -330,10 +340,11 @@ def main(argv: list[str] | None = None) -> int:
         # samples saved before --occlusion existed were rendered at the default level
         parts_provenance = provenance.get("pooled", [provenance])
         occlusion = sorted({part.get("occlusion", "default") for part in parts_provenance})
+        answered = [kind for kind in CALIBRATION_PROTOCOLS if kind in samples.kind]
         print(json.dumps({"in_sample": summary(calibrator.probability(samples.evidence), samples)}, indent=1))
         write_manifest_block(args.model, calibrator, {
             "data": "model_export.synthetic_eval renders of the split's validation objects and of groups of "
-                    f"training objects, protocols {', '.join(CALIBRATION_PROTOCOLS)} and background boxes, camera "
+                    f"training objects, protocols {', '.join(answered)} and background boxes, camera "
                     f"distance ranges {', '.join(str(d) for d in np.unique(samples.distance))}, occlusion "
                     f"{', '.join(occlusion)}",
             **provenance, "samples": len(samples.right),

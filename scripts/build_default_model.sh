@@ -19,9 +19,10 @@ $py -m model_export.pca_init --data "$data" --dim 120 --layers 0,1,2 --out "$run
 .venv/bin/posebank quantize "$models/effnet-lite2-va" --out "$models/default" --name effnet-lite2-va-int8
 # The confidence calibration (manifest "confidence"): fitted on heavily occluded synthetic renders of the split's
 # validation objects and 3 groups of 4 training objects (~35 min here, most of it building their banks once; cached
-# under cache/synthetic), then "confidence_without_pairs" (banks without cell points) from the same answers.
+# under cache/synthetic), then "confidence_without_pairs" (banks without cell points) from the same answers; both
+# through calibrate's default hidden layer (--hidden-units 4).
 $py -m model_export.calibrate --model "$models/default" --queries 60 --training-groups 3 --occlusion heavy \
     --samples-out "$runs/calibration-samples.npz" --write
 $py -m model_export.calibrate --model "$models/default" --samples-in "$runs/calibration-samples.npz" \
-    --features score,object_gap,pose_gap,agreement,coverage,shift_cells,log_scale,median_gap,align_gain,log_object_gap,log_pose_gap \
+    --features score,object_gap,pose_gap,agreement,coverage,shift_cells,log_scale,median_gap,align_gain,log_object_gap,log_pose_gap,without_k \
     --block confidence_without_pairs --write

@@ -487,13 +487,14 @@ class PoseEngine:
                 rows.append(m.row)
         with timer("confidence"):
             align_gain = (matches[0].score - first_best) if matches else 0.0
-            self._add_confidence(candidates, rows, scored, index, shift_cells, scale, align_gain)
+            self._add_confidence(candidates, rows, scored, index, shift_cells, scale, align_gain, K is None)
         return _Answer(candidates, crop_box.centre, matches[0].score if matches else -np.inf)
 
     def _add_confidence(self, candidates: list[Candidate], rows: list[int], scored: ScoredTemplates,
-                        index: BankIndex, shift_cells: float, scale: float, align_gain: float) -> None:
+                        index: BankIndex, shift_cells: float, scale: float, align_gain: float,
+                        without_k: bool) -> None:
         """Fill each candidate's evidence (from every exact-scored template) and calibrated confidence;
-        ``rows`` are the candidates' index rows."""
+        ``rows`` are the candidates' index rows, ``without_k`` whether the query came without intrinsics."""
         if not candidates:
             return
         objects = index.template_object[scored.rows]
@@ -509,7 +510,8 @@ class PoseEngine:
         for candidate, row in zip(candidates, rows):
             position = int(np.flatnonzero(scored.rows == row)[0])
             candidate.evidence = match_evidence(position, scored.scores, objects, rotations, coverage, shift_cells,
-                                                scale, align_gain, candidate.pair_inliers, candidate.pairs)
+                                                scale, align_gain, candidate.pair_inliers, candidate.pairs,
+                                                without_k)
             served = self._served.get(candidate.object_id)
             calibrator = self.calibrator
             if served is not None and served.templates.cell_points is None and self.calibrator_without_pairs:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 EVIDENCE = ("score", "object_gap", "pose_gap", "agreement", "coverage", "shift_cells", "log_scale", "median_gap",
-            "align_gain", "log_object_gap", "log_pose_gap", "log_pair_inliers", "pair_inlier_share")
+            "align_gain", "log_object_gap", "log_pose_gap", "log_pair_inliers", "pair_inlier_share", "without_k")
 GAP_FLOOR = 1e-3  # the log gaps read a gap below this (a tie, or a worse candidate) as this
 OTHER_POSE_DEG = 30.0  # a template this far from the candidate's pose is "another pose"
 AGREE_DEG = 20.0  # the good templates within this angle of the candidate's pose agree with it
@@ -25,7 +25,8 @@ AGREE_POOL = 10  # how many of the object's best templates vote on agreement
 
 def match_evidence(candidate: int, scores: np.ndarray, objects: np.ndarray, rotations: np.ndarray,
                    coverage: np.ndarray, shift_cells: float = 0.0, scale: float = 1.0,
-                   align_gain: float = 0.0, pair_inliers: int = 0, pairs: int = 0) -> np.ndarray:
+                   align_gain: float = 0.0, pair_inliers: int = 0, pairs: int = 0,
+                   without_k: bool = False) -> np.ndarray:
     """The evidence vector (``EVIDENCE`` order) for scored template ``candidate``.
 
     Args:
@@ -38,6 +39,8 @@ def match_evidence(candidate: int, scores: np.ndarray, objects: np.ndarray, rota
         align_gain: how much the alignment raised the best score (0 without a re-crop).
         pair_inliers, pairs: the pose from correspondences' inliers among its cell pairs (0 and 0 where it was
             not solved): geometric agreement, which no score measures.
+        without_k: the query came without intrinsics, so the engine answered in the crop's frame and solved the
+            pairs in a virtual camera: the same evidence then means a different chance of being right.
 
     ``median_gap`` is the candidate's lead over the median template of its object the cascade scored: the
     object's own score level for this query, which differs from object to object. The log gaps let a
@@ -60,7 +63,7 @@ def match_evidence(candidate: int, scores: np.ndarray, objects: np.ndarray, rota
     return np.array([score, object_gap, pose_gap, agreement, float(coverage[candidate]), float(shift_cells),
                      abs(float(np.log(scale))), median_gap, float(align_gain), np.log(max(object_gap, GAP_FLOOR)),
                      np.log(max(pose_gap, GAP_FLOOR)), float(np.log1p(pair_inliers)),
-                     pair_inliers / pairs if pairs else 0.0], np.float64)
+                     pair_inliers / pairs if pairs else 0.0, float(without_k)], np.float64)
 
 
 _COS_OTHER_POSE = float(np.cos(np.deg2rad(OTHER_POSE_DEG)))

@@ -181,3 +181,50 @@ def test_a_linear_fit_is_still_written_on_request(tmp_path):
     block = json.loads((model / "manifest.json").read_text())["confidence"]
     assert len(block["hidden"]["bias"]) == calibrate.HIDDEN_UNITS * calibrate.HIDDEN_SEEDS
     assert "tanh units" in block["fitted_on"]["model"]
+
+
+class _Answer:
+    def __init__(self, R_m2c):
+        self.object_id, self.R_m2c, self.evidence = "thing", R_m2c, np.zeros(len(EVIDENCE))
+
+
+class _Estimate:
+    def __init__(self, best, crop_centre):
+        self.best, self.crop_centre = best, crop_centre
+
+
+class _TruthfulEngine:
+    """Answers the query's true rotation: in the camera's frame with K, in the crop's frame without (as the
+    engine does), or, with ``frame_blind``, the camera-frame rotation whatever it is given."""
+
+    def __init__(self, queries, frame_blind=False):
+        self.queries, self.frame_blind = queries, frame_blind
+
+    def estimate(self, image, bbox, K):
+        from service.engine.geometry import ray_alignment_rotation
+
+        q = self.queries
+        i = int(image[0, 0, 0])  # the query's index, written into its image
+        centre = np.array([bbox[0] + bbox[2] / 2, bbox[1] + bbox[3] / 2])
+        R = q.R_m2c[i] if K is not None or self.frame_blind else ray_alignment_rotation(q.K, centre) @ q.R_m2c[i]
+        return _Estimate(_Answer(R), centre)
+
+
+def test_answers_without_k_are_judged_in_the_crops_frame():
+    from model_export.synthetic_eval import SyntheticQueries
+
+    n = 6
+    images = np.zeros((n, 256, 256, 3), np.uint8)
+    images[:, 0, 0, 0] = np.arange(n)
+    # off-centre boxes: the first crop looks 21 degrees off the optical axis, so its frame differs from the camera's
+    boxes = np.array([[10 + 30 * i, 20 + 25 * i, 60, 60] for i in range(n)], float)
+    turns = [np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+             for a in np.deg2rad(20 * np.arange(n))]
+    queries = SyntheticQueries(images, np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]]), np.stack(turns),
+                               np.tile([0, 0, 500.0], (n, 1)), boxes, boxes)
+    truthful = calibrate.collect(_TruthfulEngine(queries), {"thing": queries}, background_per_image=0.0)
+    assert list(np.unique(truthful.kind)) == ["bbox", "crop", "detector"] and truthful.right.all()
+    blind = calibrate.collect(_TruthfulEngine(queries, frame_blind=True), {"thing": queries},
+                              background_per_image=0.0)
+    crop = blind.kind == "crop"
+    assert blind.right[~crop].all() and not blind.right[crop][0]

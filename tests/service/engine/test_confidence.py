@@ -43,6 +43,9 @@ def test_a_lone_object_and_a_lone_pose_count_their_gap_from_zero():
                                    np.array([0.3, 0.3])))
     assert e["object_gap"] == pytest.approx(0.49) and e["pose_gap"] == pytest.approx(0.49)
     assert e["agreement"] == 1.0 and e["shift_cells"] == 0.0 and e["log_scale"] == 0.0 and e["align_gain"] == 0.0
+    assert e["without_k"] == 0.0
+    assert evidence_of(match_evidence(1, scores, np.array([0, 0]), np.stack([rotation_z(0), rotation_z(5)]),
+                                      np.array([0.3, 0.3]), without_k=True))["without_k"] == 1.0
 
 
 def test_a_worse_candidate_has_a_negative_gap():
