@@ -151,14 +151,16 @@ def timed_matches(engine: PoseEngine, queries: np.ndarray, routed: bool, probe: 
                   keep: int | None = None) -> tuple[list[int], np.ndarray, list[list[str] | None]]:
     """Best index row per query, the seconds each took (route + cascade, as ``PoseEngine`` does), and the
     objects each was routed to (None: every object); ``probe`` / ``keep``: the cascade's probe depth and the
-    objects it keeps (default: the settings' ``exact_probe`` / ``exact_objects``)."""
+    objects it keeps (default: the settings' ``exact_probe``, ``routed_exact_probe`` for a routed query, and
+    ``exact_objects``)."""
     s, index = engine.settings, engine.index
     rows, seconds, routes = [], [], []
     for query in queries:
         started = time.perf_counter()
         object_ids = engine.router.route(query, index) if routed else None
+        default_probe = s.exact_probe if object_ids is None else s.routed_exact_probe  # as PoseEngine chooses
         scored = score_templates(query, index, object_ids, s.match_threshold, s.shortlist, s.exact_per_object,
-                                 keep or s.exact_objects, probe or s.exact_probe)
+                                 keep or s.exact_objects, probe or default_probe)
         best = top_matches(index, scored, 1)[0]
         seconds.append(time.perf_counter() - started)
         rows.append(best.row)
@@ -205,7 +207,7 @@ def main() -> None:
           f"{settings.route_share:g} of those served), route_candidates_per_object "
           f"{settings.route_candidates_per_object}, "
           f"shortlist {settings.shortlist}, exact_per_object {settings.exact_per_object}, exact_objects "
-          f"{settings.exact_objects}, exact_probe {settings.exact_probe}, bank_mmap {settings.bank_mmap}; one thread per query")
+          f"{settings.exact_objects}, exact_probe {settings.exact_probe} (routed {settings.routed_exact_probe}), bank_mmap {settings.bank_mmap}; one thread per query")
     print("| objects | templates | start-up s | RSS anon MB | RSS file MB | anon per object MB | bank file MB "
           "(mean) | first stage MB | cascade p50 / p90 ms | best found | routed p50 / p90 ms | best found | "
           "object found |")

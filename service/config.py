@@ -79,6 +79,11 @@ class Settings(BaseSettings):
     # --variants; docs/results.md, 2026-12-20); with the 4 synthetic validation objects it changes nothing. It reads 4x
     # the probe rows: at 1,000 objects, whose banks exceed RAM, 2 keeps the first-read p50 under 50 ms.
     exact_probe: int = Field(8, ge=1)
+    # The probe's depth for a query the first stage routed (many objects served, see route_objects below): among
+    # 64 close objects 8 fine candidates often miss the best template of the query's object, so the probe kept the
+    # wrong 2. At 1,000 objects 16 found the exhaustive best for 98.0 % of 200 queries against 96.5 % with 8 (keeping
+    # 3 or 4 objects instead: 96.5 %); docs/results.md, 2026-12-21. Fewer objects served keep ``exact_probe``.
+    routed_exact_probe: int = Field(16, ge=1)
     # Coarse stage on 8-bit weights through ONNX Runtime (service/engine/quantised_gemv.py); False = float32 numpy.
     coarse_int8: bool = True
     # The first stage across objects (service/engine/routing.py): with more than 2 x ``route_objects`` objects

@@ -563,10 +563,13 @@ class PoseEngine:
     def _match(self, query: np.ndarray, index: BankIndex, top_k: int, object_ids: list[str] | None,
                ) -> tuple[ScoredTemplates, list[Match]]:
         s = self.settings
+        probe = s.exact_probe
         if object_ids is None:
             object_ids = self.router.route(query, index)  # None: every object
+            if object_ids is not None:  # routed among many objects: a deeper probe (Settings.routed_exact_probe)
+                probe = s.routed_exact_probe
         scored = score_templates(query, index, object_ids, s.match_threshold, s.shortlist, s.exact_per_object,
-                                 s.exact_objects, s.exact_probe)
+                                 s.exact_objects, probe)
         return scored, top_matches(index, scored, max(top_k, s.refine_candidates))
 
     def _object_pool(self, m: Match, matches: list[Match]) -> list[Match]:

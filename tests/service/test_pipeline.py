@@ -9,6 +9,7 @@ import pytest
 
 from service.config import Settings
 from service.engine.bank import load_bank, save_bank
+from service.engine.confidence import EVIDENCE
 from service.engine.crop import mask_bbox
 from service.engine.geometry import geodesic_deg, look_at_R_m2c, quat_to_rotmat, ray_alignment_rotation, rot_z_deg
 from service.engine.mesh import load_mesh
@@ -149,6 +150,7 @@ def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine
             for R, rgb, mask in queries:
                 estimate = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM)
                 best = estimate.best
+                assert best.evidence[EVIDENCE.index("without_k")] == 0.0
                 R_align = ray_alignment_rotation(K_LM, estimate.crop_centre)  # the crop it answered from
                 R_template = R_align.T @ bank.R_m2c[best.template_index]
                 off_grid = float(geodesic_deg(best.R_m2c, R_template))
@@ -223,6 +225,7 @@ def test_pose_from_correspondences_without_K_solves_the_rotation_in_the_crop_fra
                 assert best.frame == "crop" and best.translation_mm is None
                 assert best.pose_source == ("templates" if pose_from == "box" else "correspondences")
                 assert best.pairs > 0  # the correspondence evidence is read either way
+                assert best.evidence[EVIDENCE.index("without_k")] == 1.0  # the calibration knows the path
                 errors[pose_from].append(float(geodesic_deg(best.R_m2c, R)))
             engine.settings = default
             assert engine.estimate(crop).best.pose_source == "templates"
@@ -543,3 +546,29 @@ def test_banks_without_cell_points_use_the_calibration_without_pair_evidence(eng
     other.remove("old")
     best = other.estimate(rgb, bbox=mask_bbox(mask), K=K_LM, box_search=False).best
     assert best.pairs > 0 and best.pose_source == "correspondences" and best.confidence == pytest.approx(0.9)
+
+
+def test_a_query_the_first_stage_routed_gets_the_deeper_probe(engine, monkeypatch):
+    """With many objects served the router hands the cascade a list of objects; the cascade's probe then reads
+    ``routed_exact_probe`` fine candidates per object, and ``exact_probe`` when every object's cascade runs."""
+    import service.pipeline as pipeline
+
+    probes: list[int] = []
+    real = pipeline.score_templates
+
+    def spy(*args):
+        probes.append(args[-1])
+        return real(*args)
+
+    monkeypatch.setattr(pipeline, "score_templates", spy)
+    image = np.full((96, 96, 3), 128, np.uint8)
+    served_ids = [entry.object_id for entry in engine.index.objects]
+    for routed in (None, served_ids):
+        monkeypatch.setattr(engine.router, "route", lambda query, index, routed=routed: routed)
+        engine.estimate(image, box_search=False)
+    settings = engine.settings
+    assert settings.routed_exact_probe != settings.exact_probe
+    assert probes[0] == settings.exact_probe and probes[-1] == settings.routed_exact_probe
+    probes.clear()
+    engine.estimate(image, object_ids=served_ids, box_search=False)  # the client's own choice: not routed
+    assert set(probes) == {settings.exact_probe}
