@@ -15,9 +15,9 @@ queries whose answer is the exhaustive best template (every template scored exac
 object is. Memory is the process's resident set split in anonymous memory (what the engine holds) and
 file-backed pages (the page cache of the mapped rows, which the kernel may drop), plus the first stage's index (vectors, keys, list centres).
 
-With ``--variants``, each first-stage / probe setting (and, optionally, the objects the probe keeps) is also timed behind the first stage, in two passes over
-the queries: the first reads from disk the rows that no earlier pass read (the banks do not fit in RAM at 1,000
-objects), the second finds them in the page cache.
+With ``--variants``, each first-stage / probe setting (and, optionally, the objects the probe keeps) is also timed
+behind the first stage, in two passes over the queries: the first reads from disk the rows that no earlier pass
+read (the banks do not fit in RAM at 1,000 objects), the second finds them in the page cache.
 
 Usage: python benchmarks/bench_many_objects.py [--counts 10 100 1000] [--queries 100] [--banks NPZ ...]
     [--work-dir /tmp/posebank-many-objects] [--exhaustive-queries N] [--variants 16:256:8 64:4096:8:3 ...]
@@ -207,7 +207,8 @@ def main() -> None:
           f"{settings.route_share:g} of those served), route_candidates_per_object "
           f"{settings.route_candidates_per_object}, "
           f"shortlist {settings.shortlist}, exact_per_object {settings.exact_per_object}, exact_objects "
-          f"{settings.exact_objects}, exact_probe {settings.exact_probe} (routed {settings.routed_exact_probe}), bank_mmap {settings.bank_mmap}; one thread per query")
+          f"{settings.exact_objects}, exact_probe {settings.exact_probe} (routed {settings.routed_exact_probe}), "
+          f"bank_mmap {settings.bank_mmap}; one thread per query")
     print("| objects | templates | start-up s | RSS anon MB | RSS file MB | anon per object MB | bank file MB "
           "(mean) | first stage MB | cascade p50 / p90 ms | best found | routed p50 / p90 ms | best found | "
           "object found |")

@@ -3,10 +3,12 @@
 The engine knows more at answer time than the best score: how far the best template is ahead of the best
 template of *another object* and of the same object at *another pose*, whether the other good templates
 agree with its pose, how much of the crop the template covers, how far the alignment pass had to move
-the crop, and how many of its patch pairs the pose from correspondences kept. ``match_evidence`` reads these
+the crop, how many of its patch pairs the pose from correspondences kept, and whether the query came with K
+(without, the engine answers from another path). ``match_evidence`` reads these
 from the exact-scored templates and the pose's solve (pure numpy, no I/O); a logistic model over them
 (``Calibrator``, linear or through one small hidden layer), fitted on synthetic renders by
-``model_export.calibrate`` and stored in the model's manifest, turns them into a probability. A model without a calibration answers ``confidence`` None.
+``model_export.calibrate`` and stored in the model's manifest, turns them into a probability. A model without a
+calibration answers ``confidence`` None.
 """
 
 from __future__ import annotations
