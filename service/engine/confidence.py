@@ -99,16 +99,15 @@ class Calibrator:
         n = len(self.features)
         if not (self.mean.shape == self.scale.shape == (n,)) or not np.all(self.scale > 0):
             raise ValueError("calibration mean and scale must be one value per feature, the scale positive")
-        if (self.hidden_weights is None) != (self.hidden_bias is None):
-            raise ValueError("a hidden layer needs both its weights and its bias")
-        if self.hidden_weights is None:
+        if self.hidden_weights is None and self.hidden_bias is None:
             if self.weights.shape != (n,):
                 raise ValueError("a linear calibration has one weight per feature")
-        else:
-            units = self.hidden_bias.shape if self.hidden_bias is not None else ()
-            if self.hidden_weights.shape != (n, *units) or len(units) != 1 or self.weights.shape != units:
-                raise ValueError("a hidden layer's weights are (features, units), its bias and the output weights "
-                                 "one per unit")
+        elif self.hidden_weights is None or self.hidden_bias is None:
+            raise ValueError("a hidden layer needs both its weights and its bias")
+        elif not (self.hidden_weights.ndim == 2 and self.hidden_weights.shape[0] == n
+                  and self.hidden_bias.shape == self.weights.shape == self.hidden_weights.shape[1:]):
+            raise ValueError("a hidden layer's weights are (features, units), its bias and the output weights "
+                             "one per unit")
         # found once, not at every answer
         object.__setattr__(self, "_columns", np.array([EVIDENCE.index(name) for name in self.features], np.intp))
 
