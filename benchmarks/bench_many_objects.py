@@ -157,8 +157,7 @@ def timed_matches(engine: PoseEngine, queries: np.ndarray, routed: bool, probe: 
     rows, seconds, routes = [], [], []
     for query in queries:
         started = time.perf_counter()
-        object_ids = engine.router.route(query, index) if routed else None
-        default_probe = s.exact_probe if object_ids is None else s.routed_exact_probe  # as PoseEngine chooses
+        object_ids, default_probe = engine.route(query, index) if routed else (None, s.exact_probe)
         scored = score_templates(query, index, object_ids, s.match_threshold, s.shortlist, s.exact_per_object,
                                  keep or s.exact_objects, probe or default_probe)
         best = top_matches(index, scored, 1)[0]
@@ -192,9 +191,8 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=[], metavar="OBJECTS:CANDIDATES:PROBE[:KEEP]",
                         help="first-stage and probe settings (objects passed on : nearest templates searched : "
                              "exact_probe [: exact_objects], fixed whatever the number served) also timed behind "
-                             "the first stage, "
-                             "twice each (the first pass reads the rows the variant adds from disk, the second finds "
-                             "them cached)")
+                             "the first stage, twice each (the first pass reads the rows the variant adds from disk, "
+                             "the second finds them cached)")
     args = parser.parse_args()
     settings = Settings()
     model = FeatureModel.load(settings.model)

@@ -91,7 +91,8 @@ class Settings(BaseSettings):
     # ``route_candidates_per_object`` templates per object passed on) get their cascade run: ``route_share`` of
     # the objects served, at least ``route_objects`` and at most ``route_objects_max``. 0 = off, every object's
     # cascade runs. Measured in benchmarks/bench_many_objects.py: at 1,000 close objects 16 found the exhaustive
-    # best for 92 % of 100 queries, 64 (6.4 % of them) for 98 % of 100 and 96.5 % of 200 (docs/results.md, 2026-12-21).
+    # best for 92 % of 100 queries, 64 (6.4 % of them) for 96.5 % of 200, 98.0 % with ``routed_exact_probe`` 16
+    # (docs/results.md, 2026-12-21).
     route_objects: int = Field(16, ge=0)
     route_objects_max: int = Field(64, ge=0)
     route_share: float = Field(0.064, ge=0, le=1)

@@ -560,14 +560,20 @@ class PoseEngine:
         grid = warp_grid(self.settings.align_max_shift_cells, self.settings.align_max_scale)
         return best_warp(query, templates, grid, self.settings.match_threshold)[1]
 
+    def route(self, query: np.ndarray, index: BankIndex) -> tuple[list[str] | None, int]:
+        """The objects the first stage passes (H, W, D) ``query`` on to (None: every object) and the cascade's
+        probe depth for them: ``routed_exact_probe`` among the many objects of a routed query, else
+        ``exact_probe``."""
+        object_ids = self.router.route(query, index)
+        s = self.settings
+        return object_ids, s.exact_probe if object_ids is None else s.routed_exact_probe
+
     def _match(self, query: np.ndarray, index: BankIndex, top_k: int, object_ids: list[str] | None,
                ) -> tuple[ScoredTemplates, list[Match]]:
         s = self.settings
         probe = s.exact_probe
         if object_ids is None:
-            object_ids = self.router.route(query, index)  # None: every object
-            if object_ids is not None:  # routed among many objects: a deeper probe (Settings.routed_exact_probe)
-                probe = s.routed_exact_probe
+            object_ids, probe = self.route(query, index)
         scored = score_templates(query, index, object_ids, s.match_threshold, s.shortlist, s.exact_per_object,
                                  s.exact_objects, probe)
         return scored, top_matches(index, scored, max(top_k, s.refine_candidates))
