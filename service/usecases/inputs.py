@@ -10,6 +10,7 @@ import re
 import warnings
 from collections.abc import Iterable
 
+import imagecodecs
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
@@ -82,9 +83,26 @@ def _load(image: Image.Image, what: str, error: type[InvalidInput] = InvalidImag
     return image
 
 
+def _is_8bit_colour_png(data: bytes) -> bool:
+    """The PNG's header (IHDR, the first chunk) says 8 bits per sample, RGB or RGBA: colour type 2 or 6."""
+    return data[12:16] == b"IHDR" and data[24] == 8 and data[25] in (2, 6)
+
+
 def decode_image(data: bytes, *, max_pixels: int) -> np.ndarray:
-    """PNG/JPEG bytes → (H, W, 3) RGB uint8. Size is checked from the header before any pixel is decoded."""
-    image = _load(_open_header(data, "image", max_pixels), "image")
+    """PNG/JPEG bytes → (H, W, 3) RGB uint8. Size is checked from the header before any pixel is decoded.
+
+    An 8-bit RGB(A) PNG, what cameras and clients send, is decoded by libspng (imagecodecs), in about half PIL's
+    time; alpha is dropped as PIL's convert("RGB") drops it. Other PNGs, JPEGs and whatever libspng refuses
+    (it checks every checksum) go through PIL, whose errors name the fault."""
+    header = _open_header(data, "image", max_pixels)
+    if header.format == "PNG" and _is_8bit_colour_png(data):
+        try:
+            pixels = imagecodecs.spng_decode(data)
+        except imagecodecs.SpngError:  # corrupt or truncated: PIL below says what is wrong
+            pass
+        else:
+            return pixels if pixels.shape[2] == 3 else np.ascontiguousarray(pixels[..., :3])
+    image = _load(header, "image")
     if image.mode != "RGB":
         image = image.convert("RGBA").convert("RGB") if image.mode in ("P", "LA", "PA") else image.convert("RGB")
     return np.asarray(image, dtype=np.uint8)

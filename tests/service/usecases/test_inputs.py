@@ -43,6 +43,53 @@ def test_truncated_png():
         inputs.decode_image(data[: len(data) // 2], max_pixels=10**8)
 
 
+def _png(array: np.ndarray, **save) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(array).save(buffer, format="PNG", **save)
+    return buffer.getvalue()
+
+
+def _pil_rgb(data: bytes) -> np.ndarray:
+    image = Image.open(io.BytesIO(data))
+    if image.mode in ("P", "LA", "PA"):
+        image = image.convert("RGBA")
+    return np.asarray(image.convert("RGB"))
+
+
+def test_8bit_colour_pngs_decode_through_libspng_to_the_pixels_pil_gives(monkeypatch):
+    rng = np.random.default_rng(1)
+    rgba = rng.integers(0, 256, (37, 53, 4), dtype=np.uint8)
+    calls = []
+    real_decode = inputs.imagecodecs.spng_decode
+    monkeypatch.setattr(inputs.imagecodecs, "spng_decode", lambda *a, **k: calls.append(1) or real_decode(*a, **k))
+    for data in (_png(rgba[..., :3]), _png(rgba), _png(rgba[..., :3], optimize=True)):
+        decoded = inputs.decode_image(data, max_pixels=10**8)
+        assert decoded.dtype == np.uint8 and np.array_equal(decoded, _pil_rgb(data))
+    assert len(calls) == 3
+
+
+def test_other_pngs_decode_through_pil_as_before(monkeypatch):
+    monkeypatch.setattr(inputs.imagecodecs, "spng_decode", lambda *a, **k: pytest.fail("libspng for a PNG it should not"))
+    rng = np.random.default_rng(2)
+    grey = rng.integers(0, 256, (20, 30), dtype=np.uint8)
+    palette = Image.fromarray(rng.integers(0, 256, (20, 30, 3), dtype=np.uint8)).quantize(16)
+    buffer = io.BytesIO()
+    palette.save(buffer, format="PNG")
+    grey16 = rng.integers(0, 65536, (20, 30), dtype=np.uint16)
+    for data in (_png(grey), buffer.getvalue(), _png(grey16)):
+        decoded = inputs.decode_image(data, max_pixels=10**8)
+        assert decoded.shape == (20, 30, 3) and np.array_equal(decoded, _pil_rgb(data))
+
+
+@pytest.mark.parametrize("start", [60, 5000, 12300])
+def test_corrupt_8bit_png_is_a_4xx(start):
+    # Zeroed bytes inside the image data (random pixels: zlib stores them, so only the checksums can tell).
+    data = bytearray(_png(np.random.default_rng(3).integers(0, 256, (64, 64, 3), dtype=np.uint8)))
+    data[start:start + 100] = bytes(100)
+    with pytest.raises(InvalidImage):
+        inputs.decode_image(bytes(data), max_pixels=10**8)
+
+
 @pytest.mark.parametrize("value, expected", [
     ("10,20,30,40", [10, 20, 30, 40]), ("10 20 30.5 40", [10, 20, 30.5, 40]),
     ("[10, 20, 30, 40]", [10, 20, 30, 40]), ([-5, -5, 20, 20], [-5, -5, 20, 20]),
