@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from service.engine.checks import check_shape
-from service.engine.kernels import outline_lean
+from service.engine.kernels import mutual_cell_pairs, outline_lean, reprojection_normal_equations
 
 MIN_PAIRS = 6  # fewer mutual pairs than this: no correspondence estimate (the caller keeps the box's)
 MAX_HYPOTHESES = 2048  # pair-of-pairs hypotheses tried; all of them when there are fewer
@@ -94,35 +94,6 @@ def lift_cells(depths: np.ndarray, crop_squares: np.ndarray, K: np.ndarray, R_m2
     return np.einsum("nhwi,nij->nhwj", camera, R_m2c).astype(np.float32)
 
 
-def _subcell(cosine_map: np.ndarray, rows: np.ndarray, cols: np.ndarray, lean: np.ndarray,
-             ) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-cell offsets (−0.5…0.5) of the peaks at (rows, cols) of (K, H, W) cosine maps: a parabola through
-    each peak and its two neighbours along each axis, less each peak's (K, 2) ``lean`` (none at the grid
-    edge)."""
-    k, height, width = cosine_map.shape
-    index = np.arange(k)
-
-    peak = cosine_map[index, rows, cols]
-    up = cosine_map[index, np.maximum(rows - 1, 0), cols]
-    down = cosine_map[index, np.minimum(rows + 1, height - 1), cols]
-    left = cosine_map[index, rows, np.maximum(cols - 1, 0)]
-    right = cosine_map[index, rows, np.minimum(cols + 1, width - 1)]
-    d_row = np.where((rows > 0) & (rows < height - 1),
-                     np.clip(_parabola_peak(up, peak, down) - lean[:, 0], -0.5, 0.5), 0.0)
-    d_col = np.where((cols > 0) & (cols < width - 1),
-                     np.clip(_parabola_peak(left, peak, right) - lean[:, 1], -0.5, 0.5), 0.0)
-    return d_row, d_col
-
-
-def _parabola_peak(before: np.ndarray, peak: np.ndarray, after: np.ndarray) -> np.ndarray:
-    """Offset (−0.5…0.5, towards ``after`` positive) of the vertex of the parabola through three samples one
-    step apart; 0 where they do not curve downwards."""
-    curvature = before - 2 * peak + after
-    with np.errstate(invalid="ignore", divide="ignore"):
-        step = np.where(curvature < 0, 0.5 * (before - after) / curvature, 0.0)
-    return np.clip(np.nan_to_num(step), -0.5, 0.5)
-
-
 def template_lean(rows: np.ndarray, locations: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     """The sub-cell offset each masked template cell would get matched against the template itself: (M, 2)
     (row, col) offsets in cells.
@@ -176,15 +147,11 @@ def cell_correspondences(template_rows: np.ndarray, query: np.ndarray, grid: tup
         lean = np.zeros((len(template_rows), 2))
     check_shape(lean, (len(template_rows), 2), "lean")
     cosine = np.asarray(template_rows, np.float32) @ np.asarray(query, np.float32).T  # (M, H·W)
-    best_query = cosine.argmax(axis=1)
-    best_template = cosine.argmax(axis=0)
-    rows = np.arange(len(template_rows))
-    keep = (best_template[best_query] == rows) & (cosine[rows, best_query] >= min_cosine)
-    rows, cells = rows[keep], best_query[keep]
-    cell_row, cell_col = np.divmod(cells, width)
-    d_row, d_col = _subcell(cosine[rows].reshape(-1, height, width), cell_row, cell_col, lean[rows])
-    centres = np.stack([cell_row + 0.5, cell_col + 0.5], axis=1)
-    return CellPairs(rows, centres + np.stack([d_row, d_col], axis=1), centres)
+    count = len(template_rows)
+    rows, cells, centres = np.empty(count, np.int64), np.empty((count, 2)), np.empty((count, 2))
+    kept = mutual_cell_pairs(cosine, height, width, np.float32(min_cosine), np.ascontiguousarray(lean, np.float64),
+                             rows, cells, centres)
+    return CellPairs(rows[:kept], cells[:kept], centres[:kept])
 
 
 def grid_to_image(cells: np.ndarray, x0: float, y0: float, side: float, grid: tuple[int, int]) -> np.ndarray:
@@ -384,29 +351,15 @@ def rotation_prior_refine(points: np.ndarray, pixels: np.ndarray, K: np.ndarray,
     if not np.isfinite(sigma_px):  # a pair at the camera's depth plane: nothing to refine against
         return R, t
     sigma_prior = np.deg2rad(prior_deg)
-    J = np.empty((len(X), 2, 6))
+    X, uv = np.ascontiguousarray(X), np.ascontiguousarray(uv)
+    normal, gradient = np.empty((6, 6)), np.empty(6)
     for _ in range(iterations):
-        rotated = X @ R.T
-        camera = rotated + t
-        z = camera[:, 2]
-        if (z <= 0).any():
-            break
-        residual = (_project(K, camera) - uv) / sigma_px  # (N, 2)
-        # d(pixel)/d(camera point) is [[fx/z, 0, -fx x/z²], [0, fy/z, -fy y/z²]]; d(camera point)/d(rotation
-        # perturbation δ) is -[R X]×, so each row below is that product written out, then d/d(translation).
-        u_x, v_y = camera[:, 0] / z, camera[:, 1] / z
-        gx, gy = fx / z, fy / z
-        a, b, c = rotated[:, 0], rotated[:, 1], rotated[:, 2]
-        J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = -gx * u_x * b, gx * (c + u_x * a), -gx * b
-        J[:, 1, 0], J[:, 1, 1], J[:, 1, 2] = -gy * (c + v_y * b), gy * v_y * a, gy * a
-        J[:, 0, 3], J[:, 0, 4], J[:, 0, 5] = gx, 0.0, -gx * u_x
-        J[:, 1, 3], J[:, 1, 4], J[:, 1, 5] = 0.0, gy, -gy * v_y
-        flat = J.reshape(-1, 6) / sigma_px  # (2N, 6)
+        if not reprojection_normal_equations(X, uv, np.ascontiguousarray(R), t, float(fx), float(fy), float(K[0, 2]),
+                                             float(K[1, 2]), sigma_px, normal, gradient):
+            break  # a point not in front of the camera
         # the prior's residual is the rotation vector from the prior; to first order its derivative is the identity
         prior_residual = cv2.Rodrigues(R @ R_prior.T)[0].ravel() / sigma_prior
-        normal = flat.T @ flat
         normal[:3, :3] += np.eye(3) / sigma_prior ** 2
-        gradient = flat.T @ residual.ravel()
         gradient[:3] += prior_residual / sigma_prior
         try:
             step = -np.linalg.solve(normal, gradient)

@@ -1,6 +1,9 @@
 """Compiled loops for the two matching stages that read scattered rows: the fine pooled score and the exact
-masked score (``matching.py`` holds what they compute and why), and for a template's sub-cell lean
-(``correspondence.template_lean``), which a PnP reads for each of its templates.
+masked score (``matching.py`` holds what they compute and why), and for the correspondence stage's small
+per-pair work, which numpy would spend in call overhead: a template's sub-cell lean
+(``correspondence.template_lean``), the mutual pairs of a cosine matrix with their sub-cell positions
+(``correspondence.cell_correspondences``) and the normal equations of the rotation-prior refinement
+(``correspondence.rotation_prior_refine``).
 
 numpy has no segment-wise dot product, so in numpy these stages gather every row they read into a new array
 first (the exact stage also a copy of the query row each masked row meets), then multiply and reduce in
@@ -125,3 +128,99 @@ def outline_lean(rows, locations, height, width, out):
             if curvature < 0:
                 step = min(max(0.5 * (sides[0] - sides[1]) / curvature, -0.5), 0.5)
             out[m, axis] = step
+
+
+@_compiled("int64(float32[:, ::1], int64, int64, float32, float64[:, ::1], int64[::1], float64[:, ::1], "
+           "float64[:, ::1])")
+def mutual_cell_pairs(cosine, height, width, min_cosine, lean, rows_out, cells_out, centres_out):
+    """The mutual nearest neighbours of a (M, H·W) template-cell × query-cell cosine matrix, with sub-cell
+    positions (``correspondence.cell_correspondences`` says what and why); returns how many, K.
+
+    Template cell m pairs with query cell q = argmax_q cosine[m] when m = argmax_m cosine[:, q] (the first
+    maximum on ties, as numpy's argmax) and cosine[m, q] ≥ ``min_cosine``. Writes, for k < K in increasing m:
+    rows_out[k] = m; centres_out[k] = (row + 0.5, col + 0.5) of q; cells_out[k] = that plus the vertex offset
+    of the parabola through q's cosines and its two neighbours along each axis, less ``lean[m]``, within ±0.5,
+    0 at the grid's edge or where the three do not curve downwards.
+
+    Args:
+        lean: (M, 2). rows_out: (M,); cells_out, centres_out: (M, 2), their first K rows written.
+    """
+    count, cells = cosine.shape
+    best_template = np.zeros(cells, np.int64)
+    for q in range(cells):
+        for m in range(1, count):
+            if cosine[m, q] > cosine[best_template[q], q]:
+                best_template[q] = m
+    kept = 0
+    for m in range(count):
+        best = 0
+        for q in range(1, cells):
+            if cosine[m, q] > cosine[m, best]:
+                best = q
+        if best_template[best] != m or not cosine[m, best] >= min_cosine:
+            continue
+        row = best // width
+        col = best % width
+        peak = cosine[m, best]
+        offsets = np.zeros(2)
+        for axis in range(2):
+            position, size, step = (row, height, width) if axis == 0 else (col, width, 1)
+            if 0 < position < size - 1:
+                before = cosine[m, best - step]
+                after = cosine[m, best + step]
+                curvature = before - np.float32(2.0) * peak + after
+                vertex = np.float32(0.0)
+                if curvature < 0:
+                    vertex = min(max(np.float32(0.5) * (before - after) / curvature, np.float32(-0.5)),
+                                 np.float32(0.5))
+                offsets[axis] = min(max(np.float64(vertex) - lean[m, axis], -0.5), 0.5)
+        rows_out[kept] = m
+        centres_out[kept, 0] = row + 0.5
+        centres_out[kept, 1] = col + 0.5
+        cells_out[kept, 0] = row + 0.5 + offsets[0]
+        cells_out[kept, 1] = col + 0.5 + offsets[1]
+        kept += 1
+    return kept
+
+
+@_compiled("boolean(float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1], float64, float64, float64, "
+           "float64, float64, float64[:, ::1], float64[::1])")
+def reprojection_normal_equations(points, pixels, R, t, fx, fy, cx, cy, sigma_px, normal, gradient):
+    """The Gauss–Newton normal equations (JᵀJ (6, 6), Jᵀr (6,)) of the pairs' reprojection errors over
+    ``sigma_px``, in a left rotation perturbation (camera frame) and the translation, at pose (R, t);
+    ``correspondence.rotation_prior_refine`` adds its prior to them. False (nothing written) when a point is
+    not in front of the camera.
+
+    Args:
+        points: (N, 3) object points in mm. pixels: (N, 2) (u, v). R: (3, 3). t: (3,).
+    """
+    n = points.shape[0]
+    rotated = np.empty((n, 3))
+    for i in range(n):
+        for a in range(3):
+            rotated[i, a] = R[a, 0] * points[i, 0] + R[a, 1] * points[i, 1] + R[a, 2] * points[i, 2]
+        if not rotated[i, 2] + t[2] > 0:
+            return False
+    normal[:] = 0.0
+    gradient[:] = 0.0
+    jacobian = np.empty((2, 6))
+    for i in range(n):
+        a, b, c = rotated[i, 0], rotated[i, 1], rotated[i, 2]
+        z = c + t[2]
+        u_x = (a + t[0]) / z
+        v_y = (b + t[1]) / z
+        gx = fx / z / sigma_px
+        gy = fy / z / sigma_px
+        residual_u = (u_x * fx + cx - pixels[i, 0]) / sigma_px
+        residual_v = (v_y * fy + cy - pixels[i, 1]) / sigma_px
+        # d(pixel)/d(camera point) is [[fx/z, 0, -fx x/z²], [0, fy/z, -fy y/z²]]; d(camera point)/d(rotation
+        # perturbation δ) is -[R X]×: each row below is that product written out, then d/d(translation).
+        jacobian[0, 0], jacobian[0, 1], jacobian[0, 2] = -gx * u_x * b, gx * (c + u_x * a), -gx * b
+        jacobian[1, 0], jacobian[1, 1], jacobian[1, 2] = -gy * (c + v_y * b), gy * v_y * a, gy * a
+        jacobian[0, 3], jacobian[0, 4], jacobian[0, 5] = gx, 0.0, -gx * u_x
+        jacobian[1, 3], jacobian[1, 4], jacobian[1, 5] = 0.0, gy, -gy * v_y
+        for j in range(6):
+            gradient[j] += jacobian[0, j] * residual_u + jacobian[1, j] * residual_v
+            for k in range(6):
+                normal[j, k] += jacobian[0, j] * jacobian[0, k] + jacobian[1, j] * jacobian[1, k]
+    return True

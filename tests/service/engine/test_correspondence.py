@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -148,6 +149,49 @@ def test_template_lean_matches_a_cell_by_cell_reference_on_random_masks():
     assert template_lean(np.zeros((0, 24), np.float32), np.zeros(0, np.int64), (14, 14)).shape == (0, 2)
 
 
+def _reference_pairs(template_rows: np.ndarray, query: np.ndarray, grid: tuple[int, int], min_cosine: float,
+                     lean: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """cell_correspondences in plain numpy: mutual argmaxes, then a parabola through each peak and its
+    neighbours along each axis, less the lean, within ±0.5 and none at the grid's edge."""
+    height, width = grid
+    cosine = template_rows @ query.T
+    best_query, best_template = cosine.argmax(axis=1), cosine.argmax(axis=0)
+    rows = np.arange(len(template_rows))
+    rows = rows[(best_template[best_query] == rows) & (cosine[rows, best_query] >= min_cosine)]
+    cell_row, cell_col = np.divmod(best_query[rows], width)
+    maps = cosine[rows].reshape(-1, height, width)
+    offsets = np.zeros((len(rows), 2))
+    for k in range(len(rows)):
+        for axis, (position, size) in enumerate(((cell_row[k], height), (cell_col[k], width))):
+            if not 0 < position < size - 1:
+                continue
+            step = np.eye(2, dtype=int)[axis]
+            before, peak, after = (maps[k, cell_row[k] + sign * step[0], cell_col[k] + sign * step[1]]
+                                   for sign in (-1, 0, 1))
+            curvature = before - 2 * peak + after
+            vertex = np.clip(0.5 * (before - after) / curvature, -0.5, 0.5) if curvature < 0 else 0.0
+            offsets[k, axis] = np.clip(vertex - lean[rows[k], axis], -0.5, 0.5)
+    centres = np.stack([cell_row + 0.5, cell_col + 0.5], axis=1)
+    return rows, centres + offsets, centres
+
+
+def test_mutual_pairs_match_a_numpy_reference_on_random_cosines_edges_and_ties():
+    rng = np.random.default_rng(9)
+    for grid, masked, min_cosine in (((14, 14), 120, 0.2), ((6, 9), 30, -1.0), ((14, 14), 196, 0.5)):
+        query = rng.standard_normal((grid[0] * grid[1], 16)).astype(np.float32)
+        query /= np.linalg.norm(query, axis=1, keepdims=True)
+        template = query[rng.choice(len(query), masked, replace=False)] + 0.4 * rng.standard_normal((masked, 16))
+        template = (template / np.linalg.norm(template, axis=1, keepdims=True)).astype(np.float32)
+        template[1] = template[0]  # a tie: both rows have the same best query cell, the first one wins it
+        lean = rng.uniform(-0.3, 0.3, (masked, 2))
+        pairs = cell_correspondences(template, query, grid, min_cosine, lean)
+        rows, cells, centres = _reference_pairs(template, query, grid, min_cosine, lean)
+        assert len(rows) > 10 and 1 not in rows.tolist()
+        assert np.array_equal(pairs.template_rows, rows)
+        assert np.allclose(pairs.query_cells, cells, atol=1e-6) and np.array_equal(pairs.query_centres, centres)
+        assert (pairs.query_cells != pairs.query_centres).any()
+
+
 def test_template_lean_points_inwards_at_the_outline_and_is_zero_inside():
     """Three cells in a row, alike: the middle one's cosine map is symmetric (no lean); the end ones lean
     towards the middle along the row, by the parabola through (0, 1, cosine with the middle); across the row
@@ -263,6 +307,31 @@ def _clean_pairs(rng, spread_mm: float, noise_px: float):
     t = np.array([30.0, 20.0, 800.0])
     points = rng.uniform(-spread_mm, spread_mm, size=(40, 3))
     return R, t, points, project(points, R, t) + rng.normal(0, noise_px, size=(40, 2))
+
+
+def test_reprojection_normal_equations_equal_the_numpy_products_and_refuse_points_behind():
+    from service.engine.kernels import reprojection_normal_equations
+
+    rng = np.random.default_rng(10)
+    points = rng.uniform(-40, 40, (30, 3))
+    R, t = random_rotation(rng), np.array([10.0, -5.0, 500.0])
+    pixels = project(points, R, t) + rng.normal(0, 2, (30, 2))
+    normal, gradient = np.empty((6, 6)), np.empty(6)
+    assert reprojection_normal_equations(points, pixels, R, t, K[0, 0], K[1, 1], K[0, 2], K[1, 2], 1.5, normal,
+                                         gradient)
+    # numpy: the rotation columns by central differences of a left perturbation, the translation ones exactly
+    residual = ((project(points, R, t) - pixels) / 1.5).ravel()
+    jacobian = np.empty((60, 6))
+    for j in range(6):
+        step = np.zeros(6)
+        step[j] = 1e-6
+        ahead = project(points, cv2.Rodrigues(step[:3])[0] @ R, t + step[3:])
+        behind = project(points, cv2.Rodrigues(-step[:3])[0] @ R, t - step[3:])
+        jacobian[:, j] = ((ahead - behind) / 2e-6 / 1.5).ravel()
+    assert np.allclose(normal, jacobian.T @ jacobian, rtol=1e-5, atol=1e-6)
+    assert np.allclose(gradient, jacobian.T @ residual, rtol=1e-5, atol=1e-6)
+    assert not reprojection_normal_equations(points, pixels, R, np.array([0.0, 0.0, -500.0]), K[0, 0], K[1, 1],
+                                             K[0, 2], K[1, 2], 1.5, normal, gradient)
 
 
 def test_rotation_prior_refine_follows_the_pairs_under_a_weak_prior_and_the_prior_under_a_strong_one():
