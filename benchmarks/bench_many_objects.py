@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench_cold_rows import drop_from_cache  # this folder: on the path when run as a script
 
 import model_export.evaluate as ev
 from model_export import bop
@@ -188,11 +189,14 @@ def main() -> None:
     parser.add_argument("--work-dir", type=Path, default=Path("/tmp/posebank-many-objects"))
     parser.add_argument("--spread", type=float, nargs=2, default=(0.1, 0.5),
                         help="range of the share of descriptor axes a copy moves (drawn per copy)")
-    parser.add_argument("--variants", nargs="+", default=[], metavar="OBJECTS:CANDIDATES:PROBE[:KEEP]",
+    parser.add_argument("--variants", nargs="+", default=[], metavar="OBJECTS:CANDIDATES:PROBE[:KEEP[:READ_AHEAD]]",
                         help="first-stage and probe settings (objects passed on : nearest templates searched : "
-                             "exact_probe [: exact_objects], fixed whatever the number served) also timed behind "
-                             "the first stage, twice each (the first pass reads the rows the variant adds from disk, "
-                             "the second finds them cached)")
+                             "exact_probe [: exact_objects [: read-ahead advice 0 or 1]], fixed whatever the number "
+                             "served) also timed behind the first stage, twice each (the first pass reads the rows "
+                             "the variant adds from disk, the second finds them cached)")
+    parser.add_argument("--evict", action="store_true",
+                        help="drop the bank files from the page cache before the routed pass and each variant's first "
+                             "pass, so that every one starts with its rows on disk")
     args = parser.parse_args()
     settings = Settings()
     model = FeatureModel.load(settings.model)
@@ -206,7 +210,7 @@ def main() -> None:
           f"{settings.route_candidates_per_object}, "
           f"shortlist {settings.shortlist}, exact_per_object {settings.exact_per_object}, exact_objects "
           f"{settings.exact_objects}, exact_probe {settings.exact_probe} (routed {settings.routed_exact_probe}), "
-          f"bank_mmap {settings.bank_mmap}; one thread per query")
+          f"bank_mmap {settings.bank_mmap}, bank_read_ahead {settings.bank_read_ahead}; one thread per query")
     print("| objects | templates | start-up s | RSS anon MB | RSS file MB | anon per object MB | bank file MB "
           "(mean) | first stage MB | cascade p50 / p90 ms | best found | routed p50 / p90 ms | best found | "
           "object found |")
@@ -235,6 +239,8 @@ def main() -> None:
         best = exhaustive_best_rows(index, queries[:exhaustive_n], settings.match_threshold)
         cascade_n = min(args.cascade_queries or len(queries), len(queries))
         cascade_rows, cascade_s, _ = timed_matches(engine, queries[:cascade_n], routed=False)
+        if args.evict:
+            drop_from_cache(paths, index.masked)
         routed_rows, routed_s, routes = timed_matches(engine, queries, routed=True)
         after = memory_mb()
         owner = index.template_object
@@ -251,7 +257,8 @@ def main() -> None:
               f"{found(cascade_rows)} | {np.percentile(routed_s, 50) * 1e3:.1f} / "
               f"{np.percentile(routed_s, 90) * 1e3:.1f} | {found(routed_rows)} | {object_found:.1f} % |", flush=True)
         print(f"  exhaustive scoring of {len(index)} templates for {exhaustive_n} queries; the cascade over every "
-              f"object answered {cascade_n} (counts in brackets)")
+              f"object answered {cascade_n} (counts in brackets); read-ahead {'on' if index.read_ahead else 'off'}"
+              f"{', the bank files dropped from the page cache first' if args.evict else ''}")
         # the first stage's own loss, apart from the cascade's choice among the objects it was handed
         print(f"  the exhaustive best's object among the routed objects: {routed_share(index, routes, best):.1f} % "
               f"({len(routes)})", flush=True)
@@ -260,19 +267,23 @@ def main() -> None:
         print(f"  class accuracy of the routed answers: {np.mean(right) * 100:.1f} % (a synthetic copy of the right "
               f"object counts as wrong)", flush=True)
         if args.variants and engine.router.fitted:
-            print("  | route objects of candidates | probe | objects kept | best's object routed | best found | first pass p50 / p90 ms "
-                  "| second pass p50 / p90 ms |")
-            print("  |---|---|---|---|---|---|---|")
+            print("  | route objects of candidates | probe | objects kept | read-ahead | best's object routed | best found "
+                  "| first pass p50 / p90 ms | second pass p50 / p90 ms |")
+            print("  |---|---|---|---|---|---|---|---|")
         for variant in args.variants if engine.router.fitted else []:
             objects, candidates, probe, *rest = (int(v) for v in variant.split(":"))
             keep = rest[0] if rest else settings.exact_objects
+            index.read_ahead = bool(rest[1]) if len(rest) > 1 else index.read_ahead
             # a fixed number of objects, whatever the number served
             router = engine.router
             router.objects = router.objects_max = objects
             router.candidates_per_object = math.ceil(max(candidates, objects) / objects)
+            if args.evict:
+                drop_from_cache(paths, index.masked)
             rows, first_s, routes = timed_matches(engine, queries, routed=True, probe=probe, keep=keep)
             _, second_s, _ = timed_matches(engine, queries, routed=True, probe=probe, keep=keep)
-            print(f"  | {objects} of {candidates} | {probe} | {keep} | {routed_share(index, routes, best):.1f} % | {found(rows)} | "
+            print(f"  | {objects} of {candidates} | {probe} | {keep} | {'on' if index.read_ahead else 'off'} | "
+                  f"{routed_share(index, routes, best):.1f} % | {found(rows)} | "
                   f"{np.percentile(first_s, 50) * 1e3:.1f} / {np.percentile(first_s, 90) * 1e3:.1f} | "
                   f"{np.percentile(second_s, 50) * 1e3:.1f} / {np.percentile(second_s, 90) * 1e3:.1f} |", flush=True)
         del engine, index

@@ -100,6 +100,12 @@ class Settings(BaseSettings):
     # Exact-stage rows memory-mapped from the bank files rather than read into memory (service/engine/bank.py):
     # the process then holds only the pre-stages, and the page cache the rows queries read.
     bank_mmap: bool = True
+    # Read-ahead advice for the mapped rows (service/engine/mapped.py): before the exact stage scores, every row
+    # range it reads is advised to the kernel, so the ones not in the page cache are read together instead of
+    # one fault after another (one query at 1,000 objects: 2.6 s to 37 ms with none cached). The advice costs
+    # about 8 µs of system call per template when the rows are cached, so "auto" gives it only where the mapped
+    # rows outgrow half the machine's memory and the page cache cannot hold them all.
+    bank_read_ahead: Literal["auto", "on", "off"] = "auto"
     # Pose refinement between template poses (geometry.refine_rotation): the score-weighted mean of the best
     # ``refine_candidates`` exact-scored templates of the answer's object within ``refine_radius_deg`` of it
     # (0 = off, the best template's pose as is). Chosen on synthetic validation renders, not on LM-O

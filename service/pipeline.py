@@ -43,6 +43,7 @@ from service.engine.geometry import (
     rotmat_to_quat,
     translation_from_boxes,
 )
+from service.engine.mapped import physical_memory_bytes
 from service.engine.matching import (
     BankIndex,
     Match,
@@ -290,8 +291,11 @@ class PoseEngine:
         # With the first stage routing, the coarse stage scores only the routed objects, in numpy: an ORT
         # session holding every object's coarse weights would go unused.
         int8_coarse = self.settings.coarse_int8 and not self.router.routes(len(entries))
-        self._index = BankIndex.build(entries, int8_coarse=int8_coarse,
-                                      threads=self.settings.ort_intra_threads)
+        index = BankIndex.build(entries, int8_coarse=int8_coarse, threads=self.settings.ort_intra_threads)
+        index.read_ahead = self.settings.bank_read_ahead == "on" or (
+            self.settings.bank_read_ahead == "auto"
+            and sum(rows.mapped_bytes for rows in index.masked) > physical_memory_bytes() / 2)
+        self._index = index
         # Each object's prepared arrays now point into the new index, so the stacked copy is the only one;
         # the previous index lives on only while a query still reads it.
         for slot, oid in enumerate(self._order):

@@ -30,6 +30,7 @@ import numpy as np
 
 from service.atomic import atomic_write
 from service.engine.checks import check_shape
+from service.engine.mapped import map_region
 from service.engine.matching import FINE_STAGE, MaskedDescriptors, PreparedBank, prepare_bank, prepare_masked
 from service.errors import BankMismatch, InvalidInput
 
@@ -195,7 +196,7 @@ def _mapped_member(path: Path, archive: zipfile.ZipFile, name: str) -> np.ndarra
         return None
     if start + int(np.prod(shape)) * dtype.itemsize > path.stat().st_size:
         raise InvalidInput(f"{path}: member {name} is truncated")
-    mapped = np.asarray(np.memmap(path, dtype=dtype, mode="c", offset=start, shape=shape))
+    mapped = map_region(path, start, dtype, shape)
     if zlib.crc32(mapped.data, zlib.crc32(npy_header)) != info.CRC:
         raise InvalidInput(f"{path}: member {name} is corrupt (CRC mismatch)")
     return mapped

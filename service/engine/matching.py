@@ -42,6 +42,7 @@ import numpy as np
 
 from service.engine.checks import check_shape
 from service.engine.kernels import add_rows_at, masked_cosine_scores, scaled_int8_dots
+from service.engine.mapped import mapping_of, will_need
 from service.engine.quantised_gemv import ZERO_POINT, QuantisedGemv, QuantisedRows, quantise_rows
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
 
@@ -245,6 +246,14 @@ class MaskedDescriptors:
         if len(self.offsets) < 1 or self.offsets[0] != 0 or self.offsets[-1] != len(self.scales) or (
                 np.diff(self.offsets) < 0).any():
             raise InvalidInput("masked descriptor offsets must rise from 0 to the row count")
+        self._mapping = mapping_of(self.codes)  # None: the rows are in the process's memory
+
+    def will_read(self, templates: np.ndarray) -> None:
+        """Where the rows are memory-mapped from a bank file, have the kernel read ahead, together, those of
+        ``templates`` not in the page cache (``mapped.will_need``); nothing for rows in memory."""
+        if self._mapping is not None:
+            row_bytes = self.codes.shape[1] * self.codes.itemsize
+            will_need(self._mapping, self.offsets[templates] * row_bytes, self.offsets[templates + 1] * row_bytes)
 
     @classmethod
     def from_dense(cls, descriptors: np.ndarray, masks: np.ndarray) -> "MaskedDescriptors":
@@ -261,6 +270,11 @@ class MaskedDescriptors:
     @property
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self.codes, self.scales, self.locations, self.offsets))
+
+    @property
+    def mapped_bytes(self) -> int:
+        """Bytes of rows memory-mapped from a bank file (0 for rows in the process's memory)."""
+        return 0 if self._mapping is None else self.codes.nbytes
 
     def mask_sizes(self) -> np.ndarray:
         return np.diff(self.offsets)
@@ -419,6 +433,7 @@ class BankIndex:
     mask_sizes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     grid: tuple[int, int] = (0, 0)
     slot_of: dict[str, int] = field(default_factory=dict)
+    read_ahead: bool = False  # advise the mapped rows the exact stage reads (MaskedDescriptors.will_read) first
 
     def __post_init__(self) -> None:
         self.slot_of = {entry.object_id: slot for slot, entry in enumerate(self.objects)}
@@ -506,8 +521,10 @@ class BankIndex:
         order = np.argsort(slots, kind="stable")
         sorted_slots = slots[order]
         edges = np.flatnonzero(np.diff(sorted_slots)) + 1
-        for group in np.split(order, edges):
-            slot = int(slots[group[0]])
+        groups = [(int(slots[group[0]]), group) for group in np.split(order, edges)]
+        for slot, group in groups if self.read_ahead else ():  # every object's reads queued before any is waited for
+            self.masked[slot].will_read(rows[group] - self.objects[slot].start)
+        for slot, group in groups:
             out[group] = self.masked[slot].scores(query, threshold, rows[group] - self.objects[slot].start)
         return out
 

@@ -572,3 +572,28 @@ def test_a_query_the_first_stage_routed_gets_the_deeper_probe(engine, monkeypatc
     probes.clear()
     engine.estimate(image, object_ids=served_ids, box_search=False)  # the client's own choice: not routed
     assert set(probes) == {settings.exact_probe}
+
+
+def test_read_ahead_of_mapped_rows_where_they_outgrow_half_the_memory_and_the_same_answers(engine, worker, driller,
+                                                                                          tmp_path, monkeypatch):
+    import service.pipeline as pipeline_module
+
+    save_bank(tmp_path / "driller.npz", engine.built_bank)
+    mapped = load_bank(tmp_path / "driller.npz", mmap=True)
+    rows_bytes = mapped.prepared.masked.mapped_bytes
+    assert rows_bytes == mapped.prepared.masked.codes.nbytes > 0
+    assert load_bank(tmp_path / "driller.npz").prepared.masked.mapped_bytes == 0
+    rng = np.random.default_rng(5)
+    R_true, t, rgb, mask = next(template_queries(worker, driller, engine.built_bank, rng, count=1))
+    box = mask_bbox(mask)
+    answers = {}
+    for setting, memory, expected in (("auto", 2 * rows_bytes + 2, False), ("auto", 2 * rows_bytes - 2, True),
+                                      ("on", 10**15, True), ("off", 1, False)):
+        monkeypatch.setattr(pipeline_module, "physical_memory_bytes", lambda: memory)
+        served = PoseEngine(engine.model, Settings(shortlist=256, bank_read_ahead=setting))
+        served.add_bank("driller", "driller", load_bank(tmp_path / "driller.npz", mmap=True))
+        assert served.index.read_ahead == expected, (setting, memory)
+        answers[setting, expected] = served.estimate(rgb, bbox=box, K=K_LM).best
+    first = answers["off", False]
+    for best in answers.values():
+        assert best.template_index == first.template_index and np.allclose(best.R_m2c, first.R_m2c)

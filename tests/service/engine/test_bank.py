@@ -19,6 +19,7 @@ from service.engine.bank import (
     save_bank,
 )
 from service.engine.checks import ShapeError
+from service.engine.mapped import mapping_of
 from service.engine.matching import l2_normalise
 from service.errors import BankMismatch, InvalidInput
 
@@ -82,7 +83,7 @@ def test_round_trip(tmp_path: Path, mmap: bool):
     assert_same_served_bank(loaded, compact_bank(bank))
     masked = loaded.prepared.masked
     assert masked.codes.dtype == np.int8
-    assert isinstance(masked.codes.base, np.memmap) == mmap
+    assert (mapping_of(masked.codes) is not None) == mmap
     # the int8 rows stand for the bank's descriptors at its masks' locations
     restored = masked.codes.astype(np.float32) * masked.scales[:, None]
     np.testing.assert_allclose(restored, bank.descriptors[bank.masks], atol=0.02)
@@ -109,7 +110,7 @@ def test_cell_points_round_trip_and_format_2_banks_load_without_them(tmp_path: P
         loaded = load_bank(tmp_path / "v3.npz", expected_model_hash=MODEL_HASH, mmap=mmap)
         assert loaded.meta["format_version"] == BANK_FORMAT_VERSION == 3
         assert loaded.cell_points is not None and loaded.cell_points.dtype == np.float16
-        assert isinstance(loaded.cell_points.base, np.memmap) == mmap  # mapped with the rows: no process memory
+        assert (mapping_of(loaded.cell_points) is not None) == mmap  # mapped with the rows: no process memory
         np.testing.assert_array_equal(loaded.cell_points, bank.points[bank.masks])
     with pytest.raises(ShapeError):
         CompactBank(loaded.prepared, loaded.grid, loaded.R_m2c, loaded.view_index, loaded.inplane_deg,
