@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TypeVar, cast
 
 import numpy as np
@@ -43,7 +43,7 @@ from service.engine.geometry import (
     rotmat_to_quat,
     translation_from_boxes,
 )
-from service.engine.mapped import physical_memory_bytes
+from service.engine.mapped import mapping_of, physical_memory_bytes, will_need
 from service.engine.matching import (
     BankIndex,
     Match,
@@ -170,6 +170,11 @@ class ServedTemplates:
     cell_points: np.ndarray | None = None
     row_offsets: np.ndarray | None = None
 
+    _points_mapping: tuple | None = field(default=None, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:  # frozen: set once, as the dataclass's own __init__ would
+        object.__setattr__(self, "_points_mapping", None if self.cell_points is None else mapping_of(self.cell_points))
+
     @classmethod
     def of(cls, bank: CompactBank) -> "ServedTemplates":
         return cls(bank.R_m2c, bank.view_index, bank.inplane_deg, bank.boxes, bank.meta, bank.cell_points,
@@ -186,6 +191,15 @@ class ServedTemplates:
         if spec.get("metric_crop_mm") is not None:
             return float(self.meta["focal_px"]) * float(spec["metric_crop_mm"]) / float(self.meta["distance_mm"])
         return float(square_box(self.boxes[template], float(spec["crop_margin"])).side)
+
+    def will_read_points(self, templates: list[int]) -> None:
+        """Where the cell points are memory-mapped, have the kernel read those of ``templates`` ahead, together
+        (``mapped.will_need``)."""
+        points, offsets = self.cell_points, self.row_offsets
+        if self._points_mapping is not None and points is not None and offsets is not None and templates:
+            row_bytes = points.shape[1] * points.itemsize
+            chosen = np.asarray(templates, np.int64)
+            will_need(self._points_mapping, offsets[chosen] * row_bytes, offsets[chosen + 1] * row_bytes)
 
     def points_of(self, template: int) -> np.ndarray | None:
         """(M, 3) float32 object-frame points of template ``template``'s masked cells (NaN where no depth)."""
@@ -534,6 +548,8 @@ class PoseEngine:
         same templates does not make them again."""
         s, grid = self.settings, self.model.grid
         flat_query = query.reshape(-1, query.shape[-1])
+        if index.read_ahead:
+            templates.will_read_points([t for t in template_indices if t not in pairs_made])
         for template in template_indices:
             if template in pairs_made:
                 continue

@@ -587,13 +587,21 @@ def test_read_ahead_of_mapped_rows_where_they_outgrow_half_the_memory_and_the_sa
     R_true, t, rgb, mask = next(template_queries(worker, driller, engine.built_bank, rng, count=1))
     box = mask_bbox(mask)
     answers = {}
+    advised_points: list[list[int]] = []
+    real_will_read_points = pipeline_module.ServedTemplates.will_read_points
+    monkeypatch.setattr(pipeline_module.ServedTemplates, "will_read_points",
+                        lambda self, templates: advised_points.append(templates) or
+                        real_will_read_points(self, templates))
     for setting, memory, expected in (("auto", 2 * rows_bytes + 2, False), ("auto", 2 * rows_bytes - 2, True),
                                       ("on", 10**15, True), ("off", 1, False)):
         monkeypatch.setattr(pipeline_module, "physical_memory_bytes", lambda: memory)
         served = PoseEngine(engine.model, Settings(shortlist=256, bank_read_ahead=setting))
         served.add_bank("driller", "driller", load_bank(tmp_path / "driller.npz", mmap=True))
         assert served.index.read_ahead == expected, (setting, memory)
+        advised_points.clear()
         answers[setting, expected] = served.estimate(rgb, bbox=box, K=K_LM).best
+        # the correspondence stage asks for its templates' cell points ahead only with the advice on
+        assert bool(advised_points) == expected and all(templates for templates in advised_points)
     first = answers["off", False]
     for best in answers.values():
         assert best.template_index == first.template_index and np.allclose(best.R_m2c, first.R_m2c)
