@@ -102,9 +102,10 @@ class Settings(BaseSettings):
     bank_mmap: bool = True
     # Read-ahead advice for the mapped rows (service/engine/mapped.py): before the exact stage scores, every row
     # range it reads is advised to the kernel, so the ones not in the page cache are read together instead of
-    # one fault after another (one query at 1,000 objects: 2.6 s to 37 ms with none cached). The advice costs
-    # about 8 µs of system call per template when the rows are cached, so "auto" gives it only where the mapped
-    # rows outgrow half the machine's memory and the page cache cannot hold them all.
+    # one fault after another (the probe rows of a query routed to 64 objects, none cached: 2.3-2.6 s to 36 ms,
+    # benchmarks/bench_cold_rows.py). The advice costs a system call per template, 2-7 ms a query at 1,000 objects
+    # when the rows are cached, so "auto" gives it only where the mapped rows outgrow half the memory (the
+    # machine's or the container's) and the page cache cannot hold them all.
     bank_read_ahead: Literal["auto", "on", "off"] = "auto"
     # Pose refinement between template poses (geometry.refine_rotation): the score-weighted mean of the best
     # ``refine_candidates`` exact-scored templates of the answer's object within ``refine_radius_deg`` of it

@@ -43,7 +43,7 @@ from service.engine.geometry import (
     rotmat_to_quat,
     translation_from_boxes,
 )
-from service.engine.mapped import mapping_of, physical_memory_bytes, will_need
+from service.engine.mapped import mapping_of, physical_memory_bytes, will_need_segments
 from service.engine.matching import (
     BankIndex,
     Match,
@@ -194,12 +194,10 @@ class ServedTemplates:
 
     def will_read_points(self, templates: list[int]) -> None:
         """Where the cell points are memory-mapped, have the kernel read those of ``templates`` ahead, together
-        (``mapped.will_need``)."""
+        (``mapped.will_need_segments``)."""
         points, offsets = self.cell_points, self.row_offsets
         if self._points_mapping is not None and points is not None and offsets is not None and templates:
-            row_bytes = points.shape[1] * points.itemsize
-            chosen = np.asarray(templates, np.int64)
-            will_need(self._points_mapping, offsets[chosen] * row_bytes, offsets[chosen + 1] * row_bytes)
+            will_need_segments(self._points_mapping, offsets, np.asarray(templates), points.shape[1] * points.itemsize)
 
     def points_of(self, template: int) -> np.ndarray | None:
         """(M, 3) float32 object-frame points of template ``template``'s masked cells (NaN where no depth)."""

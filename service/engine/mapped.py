@@ -62,6 +62,14 @@ def will_need(mapping: tuple[mmap.mmap, int], starts: np.ndarray, stops: np.ndar
         region.madvise(mmap.MADV_WILLNEED, int(lo) * page, int(hi - lo + 1) * page)
 
 
+def will_need_segments(mapping: tuple[mmap.mmap, int], offsets: np.ndarray, segments: np.ndarray,
+                       row_bytes: int) -> None:
+    """``will_need`` for the rows of the chosen ``segments`` of a mapped (rows, ...) array whose segment n is rows
+    [offsets[n], offsets[n + 1]) of ``row_bytes`` each (a template's masked rows, or its cells' points)."""
+    chosen = np.asarray(segments, np.int64)
+    will_need(mapping, offsets[chosen] * row_bytes, offsets[chosen + 1] * row_bytes)
+
+
 def physical_memory_bytes(cgroup_limit: Path = Path("/sys/fs/cgroup/memory.max")) -> int:
     """The memory the page cache and this process share: the machine's, or the container's cgroup (v2) limit
     where that is lower (a Kubernetes pod's, for instance)."""

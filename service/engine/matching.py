@@ -42,7 +42,7 @@ import numpy as np
 
 from service.engine.checks import check_shape
 from service.engine.kernels import add_rows_at, masked_cosine_scores, scaled_int8_dots
-from service.engine.mapped import mapping_of, will_need
+from service.engine.mapped import mapping_of, will_need_segments
 from service.engine.quantised_gemv import ZERO_POINT, QuantisedGemv, QuantisedRows, quantise_rows
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
 
@@ -250,10 +250,9 @@ class MaskedDescriptors:
 
     def will_read(self, templates: np.ndarray) -> None:
         """Where the rows are memory-mapped from a bank file, have the kernel read ahead, together, those of
-        ``templates`` not in the page cache (``mapped.will_need``); nothing for rows in memory."""
+        ``templates`` not in the page cache (``mapped.will_need_segments``); nothing for rows in memory."""
         if self._mapping is not None:
-            row_bytes = self.codes.shape[1] * self.codes.itemsize
-            will_need(self._mapping, self.offsets[templates] * row_bytes, self.offsets[templates + 1] * row_bytes)
+            will_need_segments(self._mapping, self.offsets, templates, self.codes.shape[1] * self.codes.itemsize)
 
     @classmethod
     def from_dense(cls, descriptors: np.ndarray, masks: np.ndarray) -> "MaskedDescriptors":
@@ -522,8 +521,9 @@ class BankIndex:
         sorted_slots = slots[order]
         edges = np.flatnonzero(np.diff(sorted_slots)) + 1
         groups = [(int(slots[group[0]]), group) for group in np.split(order, edges)]
-        for slot, group in groups if self.read_ahead else ():  # every object's reads queued before any is waited for
-            self.masked[slot].will_read(rows[group] - self.objects[slot].start)
+        if self.read_ahead:  # every object's reads queued before the first is waited for
+            for slot, group in groups:
+                self.masked[slot].will_read(rows[group] - self.objects[slot].start)
         for slot, group in groups:
             out[group] = self.masked[slot].scores(query, threshold, rows[group] - self.objects[slot].start)
         return out
