@@ -35,6 +35,7 @@ from model_export.synthetic_eval import (
     DISTANCE_RANGES,
     OCCLUSION_LEVELS,
     PROTOCOLS,
+    WITHOUT_K,
     SyntheticQueries,
     prepare,
     split_sources,
@@ -46,11 +47,9 @@ from service.engine.templates import TemplateSpec
 
 logger = logging.getLogger(__name__)
 
-# "crop": the bbox protocol's boxes without K, as from a client that posts a crop or has no intrinsics: the engine
-# then answers in the crop's frame, from another path (no translation, the solve in a virtual camera), whose
-# evidence a calibration fitted only with K misreads.
+# "crop" (synthetic_eval.WITHOUT_K): the bbox boxes without K, answered from another path, whose evidence a
+# calibration fitted only with K misreads.
 CALIBRATION_PROTOCOLS = ("bbox", "detector", "crop")
-WITHOUT_K = {"crop": "bbox"}  # a protocol answered without K: the synthetic_eval protocol whose boxes it uses
 SAMPLE_FIELDS = ("evidence", "right", "group", "kind", "distance")
 DEFAULT_FEATURES = EVIDENCE
 RIGHT_DEG = 15.0

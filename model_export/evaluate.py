@@ -88,12 +88,15 @@ def template_spec(protocol: str, settings: Settings, views: str | None = None,
 
 
 def engine_settings(protocol: str, shortlist: int | None = None) -> Settings:
-    """Service settings (``POSEBANK_*`` env honoured); the paper protocol feeds its crop with no extra margin and
-    no box search (its ground-truth-pose crop has the templates' metric size by construction)."""
+    """Service settings (``POSEBANK_*`` env honoured); the paper protocol feeds its crop with no extra margin, no
+    box search and the templates' rotation, not one solved from correspondences (its ground-truth-pose crop has
+    the templates' metric size and alignment by construction: the solve only adds noise, 89.0 -> 84.9 % on LM-O,
+    docs/results.md)."""
     overrides: dict = {}
     if protocol == "paper":
         overrides["crop_margin"] = 1.0
         overrides["search_scales"] = [1.0]
+        overrides["correspondence_without_k"] = False
     if shortlist is not None:
         overrides["shortlist"] = shortlist
     return Settings(**overrides)
@@ -107,6 +110,7 @@ def engine_settings_record(settings: Settings) -> dict:
         "align_max_shift_cells", "align_max_scale", "align_templates", "search_scales", "search_below_confidence",
         "min_confidence", "pose_from", "correspondence_min_cosine", "correspondence_inlier_cells", "correspondence_templates",
         "correspondence_depth_correction", "correspondence_max_turn_deg", "correspondence_prior_deg",
+        "correspondence_without_k",
         "correspondence_rematch", "correspondence_rematch_templates")}
 
 
@@ -185,6 +189,7 @@ def expected_identity(config: EvalConfig) -> dict:
         "limit": config.limit,
         "jitter": config.jitter if config.protocol == "bbox" else None,
         "box": config.box if config.protocol == "bbox" else None,
+        "without_k": config.without_k if config.protocol == "bbox" else None,
         "class_from": str(config.class_from) if config.class_from else None,
         "seed": config.seed,
         "engine_settings": engine_settings_record(settings),
@@ -203,6 +208,7 @@ def report_identity(report: dict) -> dict:
         "limit": report.get("limit"),
         "jitter": report.get("jitter"),
         "box": report.get("box", "obj" if report.get("protocol") == "bbox" else None),
+        "without_k": report.get("without_k", False if report.get("protocol") == "bbox" else None),
         "class_from": report.get("class_from"),
         "seed": report.get("seed"),
         "engine_settings": report.get("engine_settings"),
@@ -261,6 +267,7 @@ class EvalConfig:
     limit: int | None = None
     jitter: float = 0.0
     box: str = "obj"
+    without_k: bool = False  # bbox protocol: the engine is not given K (a client posting a crop or a box without it)
     views: str | None = None
     inplane_step_deg: float | None = None
     seed: int = 0
@@ -358,7 +365,8 @@ def evaluate(config: EvalConfig, worker=None) -> dict:
         if (number + 1) % 100 == 0:
             logger.info("%s/%s: %d/%d queries", model.name, config.protocol, number + 1, len(instances))
     query_s = time.perf_counter() - query_started
-    background = (background_answers(engine, dataset, instances, config.background_per_frame, rng)
+    background = (background_answers(engine, dataset, instances, config.background_per_frame, rng,
+                                     with_k=not config.without_k)
                   if config.protocol == "bbox" and config.background_per_frame > 0 else [])
     report = _report(config, model, spec, settings, objects, banks, records, banks_s, query_s)
     report["confidence"] = _clean(confidence_summary(records, background, settings.min_confidence))
@@ -369,10 +377,10 @@ def evaluate(config: EvalConfig, worker=None) -> dict:
 
 
 def background_answers(engine, dataset: Path, instances: list, per_frame: int,
-                       rng: np.random.Generator) -> list[dict]:
+                       rng: np.random.Generator, with_k: bool = True) -> list[dict]:
     """The engine's answers to ``per_frame`` boxes per query frame that overlap no annotated object (of any
     object, registered or not), each the size of one of the frame's query boxes: what a detector's false
-    positive would get. Records the confidence and score of each answer."""
+    positive would get (given K, or not, as the queries). Records the confidence and score of each answer."""
     annotated: dict[tuple[int, int], list[np.ndarray]] = {}
     for inst in bop.load_instances(dataset, None, 0.0):
         annotated.setdefault((inst.scene_id, inst.frame_id), []).append(inst.bbox_obj)
@@ -388,7 +396,7 @@ def background_answers(engine, dataset: Path, instances: list, per_frame: int,
             box = background_box((width, height), np.array(annotated[key]), tuple(like.bbox_obj[2:]), rng)
             if box is None:
                 continue
-            best = engine.estimate(image, bbox=box, K=like.K).best
+            best = engine.estimate(image, bbox=box, K=like.K if with_k else None).best
             out.append({"frame": list(key), "box": np.round(box, 1).tolist(), "pred_obj": int(best.object_id),
                         "score": round(best.score, 5),
                         "confidence": None if best.confidence is None else round(best.confidence, 4)})
@@ -457,17 +465,20 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
     if config.protocol == "bbox":
         box = jitter_box(inst.bbox_obj if config.box == "obj" else inst.bbox_visib, config.jitter, rng)
         t1 = time.perf_counter()
-        estimate = engine.estimate(image, bbox=box, K=inst.K, object_ids=restrict)
+        estimate = engine.estimate(image, bbox=box, K=None if config.without_k else inst.K, object_ids=restrict)
         t2 = time.perf_counter()
         best = estimate.best
+        R_align = ray_alignment_rotation(inst.K, estimate.crop_centre)  # the crop the engine answered from
+        # without K the answer is in the crop's frame (a camera looking through the crop's centre): judged in the
+        # camera's, as a client knowing K would turn it, which leaves its angle to the truth as it is
+        R_answer = R_align.T @ best.R_m2c if config.without_k else best.R_m2c
         record["boxes_tried"] = estimate.boxes_tried
         record["pose_source"] = best.pose_source
         record["stage_ms"] = estimate.timing_ms
-        record["error_deg"] = rotation_error_deg(best.R_m2c, inst.R_m2c, sym)
+        record["error_deg"] = rotation_error_deg(R_answer, inst.R_m2c, sym)
         # Secondary: viewpoint only (in-plane ignored), both poses seen along the GT line of sight.
-        record["viewpoint_error_deg"] = viewpoint_error_deg(pose_view_direction(best.R_m2c, inst.t_m2c_mm),
+        record["viewpoint_error_deg"] = viewpoint_error_deg(pose_view_direction(R_answer, inst.t_m2c_mm),
                                                             pose_view_direction(inst.R_m2c, inst.t_m2c_mm), sym)
-        R_align = ray_alignment_rotation(inst.K, estimate.crop_centre)  # the crop the engine answered from
         record["oracle_error_deg"] = oracle_rotation_error_deg(R_align.T @ gt_object_R, inst.R_m2c, sym)
         if int(best.object_id) == inst.obj_id:  # the answer's template pose before refinement
             record["template_error_deg"] = rotation_error_deg(R_align.T @ gt_object_R[best.template_index],
@@ -635,6 +646,7 @@ def _report(config: EvalConfig, model, spec: TemplateSpec, settings: Settings, o
         "limit": config.limit,
         "jitter": config.jitter if config.protocol == "bbox" else None,
         "box": config.box if config.protocol == "bbox" else None,
+        "without_k": config.without_k if config.protocol == "bbox" else None,
         "class_from": str(config.class_from) if config.class_from else None,
         "seed": config.seed,
         "spec": spec.to_dict(),
@@ -677,6 +689,8 @@ def markdown_table(report: dict) -> str:
     error_name = "3-DoF error" if report["protocol"] == "bbox" else "viewpoint error"
     if report["protocol"] == "bbox":
         error_name += f", box `{report.get('box') or 'obj'}`, jitter {report.get('jitter') or 0:g}"
+        if report.get("without_k"):
+            error_name += ", without K"
     lines = [
         f"**{report['model']['name']}**, protocol `{report['protocol']}` ({error_name}), "
         f"{report['n_queries']} queries, templates {report['spec']['views']} × in-plane step "
@@ -813,6 +827,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="bbox protocol: the GT box the crop starts from, BOP bbox_obj (the whole silhouette, "
                              "default) or bbox_visib (its visible part, what a detector reports); the detector "
                              "protocol is --box visib --jitter 0.1")
+    parser.add_argument("--without-k", action="store_true",
+                        help="bbox protocol: the engine is not given K, as from a client that posts a crop or has no "
+                             "intrinsics; the answer (in the crop's frame) is judged turned into the camera's")
     parser.add_argument("--views", default=None, help="template views, upper-L | full-L (default: the protocol's)")
     parser.add_argument("--inplane-step", type=float, default=None,
                         help="in-plane copies every this many degrees (default: the protocol's; 360 = none)")
@@ -835,7 +852,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
     return EvalConfig(dataset=args.dataset, model_dir=args.model, protocol=args.protocol, objects=args.objects,
-                      min_visib=args.min_visib, limit=args.limit, jitter=args.jitter, box=args.box, views=args.views,
+                      min_visib=args.min_visib, limit=args.limit, jitter=args.jitter, box=args.box,
+                      without_k=args.without_k, views=args.views,
                       inplane_step_deg=args.inplane_step, seed=args.seed,
                       cache_dir=None if args.no_cache else args.cache_dir, rebuild_banks=args.rebuild_banks,
                       shortlist=args.shortlist, keep_queries=not args.no_queries, class_from=args.class_from,

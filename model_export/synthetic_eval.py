@@ -47,7 +47,7 @@ from model_export.evaluate import LazyRenderWorker, jitter_box
 from service.config import Settings
 from service.engine.bank import BANK_FORMAT_VERSION, load_bank, save_bank
 from service.engine.crop import mask_bbox
-from service.engine.geometry import geodesic_deg
+from service.engine.geometry import geodesic_deg, ray_alignment_rotation
 from service.engine.templates import TemplateSpec
 
 logger = logging.getLogger(__name__)
@@ -55,6 +55,10 @@ logger = logging.getLogger(__name__)
 DEFAULT_CACHE = Path("cache/synthetic")
 IMAGE_SIZE = 480
 PROTOCOLS = {"bbox": ("obj", 0.0), "visib": ("visib", 0.0), "detector": ("visib", 0.1)}
+# "crop": the bbox protocol's boxes without K, as from a client that posts a crop or has no intrinsics: the engine
+# then answers in the crop's frame (no translation, the solve in a virtual camera). Each protocol answered without
+# K names the protocol whose boxes it uses.
+WITHOUT_K = {"crop": "bbox"}
 # Camera distance in object diameters: at the default the object spans 108-346 px of the 480 px image; "far"
 # (8-20 diameters, 43-108 px) is nearer the size LM-O's objects have in its 640 × 480 frames.
 DISTANCE_RANGES = {"default": QUERY_DISTANCES, "far": (8.0, 20.0)}
@@ -177,10 +181,11 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
 
 
 def run_protocol(engine, queries: dict[str, SyntheticQueries], box_kind: str, jitter: float,
-                 seed: int = 0) -> dict:
+                 seed: int = 0, with_k: bool = True) -> dict:
     """Class-and-pose Acc15, class accuracy, median rotation error, translation error (right-class answers:
     median in % of the object's diameter, the share of all queries within 10 % of it, and the median signed
-    depth error, + too far) and engine time of one protocol."""
+    depth error, + too far) and engine time of one protocol. Without K, the answer (in the crop's frame) is
+    judged turned into the camera's, and there is no translation."""
     rng = np.random.default_rng(seed)
     errors, right_class, times, t_errors, t_close, depth_errors = [], [], [], [], [], []
     for name, q in queries.items():
@@ -189,10 +194,14 @@ def run_protocol(engine, queries: dict[str, SyntheticQueries], box_kind: str, ji
         for i in range(len(q.images)):
             box = jitter_box(boxes[i], jitter, rng)
             started = time.perf_counter()
-            best = engine.estimate(q.images[i], bbox=box, K=q.K).best
+            estimate = engine.estimate(q.images[i], bbox=box, K=q.K if with_k else None)
             times.append(time.perf_counter() - started)
+            best = estimate.best
             right_class.append(best.object_id == name)
-            errors.append(float(geodesic_deg(best.R_m2c, q.R_m2c[i])))
+            R_answer = best.R_m2c if with_k else ray_alignment_rotation(q.K, estimate.crop_centre).T @ best.R_m2c
+            errors.append(float(geodesic_deg(R_answer, q.R_m2c[i])))
+            if best.translation_mm is None:
+                continue
             t_error = 100 * float(np.linalg.norm(best.translation_mm - q.t_m2c_mm[i])) / diameter
             if best.object_id == name:
                 t_errors.append(t_error)
@@ -203,7 +212,7 @@ def run_protocol(engine, queries: dict[str, SyntheticQueries], box_kind: str, ji
             "class": round(100 * float(right.mean()), 1),
             "median_deg": round(float(np.median(errors_arr[right])) if right.any() else float("nan"), 1),
             "t_median_pct_diameter": round(float(np.median(t_errors)) if t_errors else float("nan"), 1),
-            "t_within_10pct": round(100 * float(np.mean(t_close)), 1),
+            "t_within_10pct": round(100 * float(np.mean(t_close)), 1) if t_close else float("nan"),
             "depth_bias_pct_diameter": round(float(np.median(depth_errors)) if depth_errors else float("nan"), 1),
             "engine_ms_p50": round(1e3 * float(np.median(times)), 1)}
 
@@ -221,7 +230,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, default=Settings().model)
     parser.add_argument("--queries", type=int, default=60, help="queries per validation object")
     parser.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE)
-    parser.add_argument("--protocols", default="bbox,visib,detector")
+    parser.add_argument("--protocols", default="bbox,visib,detector",
+                        help=f"comma-separated, of {', '.join([*PROTOCOLS, *WITHOUT_K])} ({', '.join(WITHOUT_K)}: "
+                             "without K)")
     parser.add_argument("--upright", action="store_true",
                         help="queries seen from above the object's equator only (an object standing on its base)")
     parser.add_argument("--distances", choices=sorted(DISTANCE_RANGES), default="default",
@@ -253,8 +264,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| protocol | queries | Acc15 % | class % | median deg | t median % d | t < 0.1 d % | depth bias % d | "
           f"engine p50 ms |  ({label})")
     for name in args.protocols.split(","):
-        box_kind, jitter = PROTOCOLS[name]
-        r = run_protocol(engine, queries, box_kind, jitter)
+        box_kind, jitter = PROTOCOLS[WITHOUT_K.get(name, name)]
+        r = run_protocol(engine, queries, box_kind, jitter, with_k=name not in WITHOUT_K)
         print(f"| {name} | {r['queries']} | {r['acc15']} | {r['class']} | {r['median_deg']} | "
               f"{r['t_median_pct_diameter']} | {r['t_within_10pct']} | {r['depth_bias_pct_diameter']} | "
               f"{r['engine_ms_p50']} |", flush=True)

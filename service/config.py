@@ -158,9 +158,12 @@ class Settings(BaseSettings):
     # 5 was chosen on LM-O (bbox 66.9 -> 68.6, detector 61.9 -> 63.0 %), and synthetic_eval's far cameras,
     # added since, rank it first too (docs/results.md).
     correspondence_prior_deg: float = Field(5.0, ge=0, le=180)
-    # Without K, "pnp" can solve the rotation in a virtual camera through the crop centre. Off by default: on the
-    # paper protocol's LM-O crops (no K) it cut Acc15 from 89.0 to 79.6 % (docs/results.md).
-    correspondence_without_k: bool = False
+    # Without K, "pnp" solves the rotation in a virtual camera through the crop centre (no translation). On box
+    # crops it beats the templates' rotation: synthetic validation (bbox boxes without K) 85.0 -> 90.4 % Acc15,
+    # heavily occluded 79.6 -> 82.1 %; LM-O bbox without K 66.6 -> 70.0 %. The paper protocol's ground-truth-pose
+    # crops are aligned by construction and keep the templates' rotation (84.9 against 89.0 % with it;
+    # model_export.evaluate.engine_settings); docs/results.md.
+    correspondence_without_k: bool = True
     # Passes of a second solve: the pairs of the ``correspondence_rematch_templates`` templates nearest the PnP's
     # pose (which show the object most like the query) refined from that pose without RANSAC
     # (correspondence.pnp_refine), kept where as many pairs stay inliers. With K and "pnp" only. Chosen on

@@ -86,6 +86,9 @@ def test_protocol_specs_and_settings():
     assert engine_settings("bbox").crop_margin == settings.crop_margin
     assert engine_settings("paper").search_scales == [1.0]  # its crop has the templates' metric size: no search
     assert engine_settings("bbox").search_scales == settings.search_scales
+    # aligned by construction too: the templates' rotation, not one solved in the crop's virtual camera
+    assert not engine_settings("paper").correspondence_without_k
+    assert engine_settings("bbox").correspondence_without_k == settings.correspondence_without_k
     with pytest.raises(InvalidInput):
         template_spec("nope", settings)
 
@@ -211,6 +214,16 @@ def test_bbox_protocol_small_real_evaluation_meets_the_measured_floor_and_reruns
     assert [q["error_deg"] for q in detector["queries"]] != [q["error_deg"] for q in report["queries"]]
     assert "box `visib`, jitter 0.1" in capsys.readouterr().out
 
+    # without K (a client posting a box or a crop without intrinsics): no translation, the answer judged after
+    # turning it from the crop's frame into the camera's; on these clean boxes about as often right as with K
+    crops = _run_eval(tmp_path, "without-k", "--protocol", "bbox", "--views", "full-0", "--inplane-step", "45",
+                      "--without-k")
+    assert crops["without_k"] is True and report["without_k"] is False
+    assert [q["key"] for q in crops["queries"]] == [q["key"] for q in report["queries"]]
+    assert not any("translation_error_mm" in q for q in crops["queries"])
+    assert abs(crops["acc15"] - report["acc15"]) <= 25, (crops["acc15"], report["acc15"])
+    assert "without K" in capsys.readouterr().out
+
     # --class-from: each query's class comes from another report, and only that object's templates are searched.
     # Relabel every query as object 8: every answer must then be object 8, and queries of 8 that were already
     # classified 8 keep their best template (the cascade ranks each object's templates on their own; the
@@ -292,8 +305,10 @@ def test_box_option_reaches_the_config_and_the_identity():
     args = parser.parse_args(["--dataset", str(LMO), "--model", str(BASELINE_MODEL), "--out", "x.json",
                               "--box", "visib", "--jitter", "0.1"])
     config = config_from_args(args)
-    assert (config.box, config.jitter) == ("visib", 0.1)
+    assert (config.box, config.jitter, config.without_k) == ("visib", 0.1, False)
     assert expected_identity(config)["box"] == "visib"
+    assert config_from_args(parser.parse_args(["--dataset", str(LMO), "--model", str(BASELINE_MODEL), "--out", "x",
+                                               "--without-k"])).without_k
     with pytest.raises(SystemExit):
         parser.parse_args(["--dataset", "d", "--model", "m", "--out", "x", "--box", "amodal"])
 

@@ -206,9 +206,9 @@ def test_crop_without_K_is_in_crop_frame(engine, worker, driller):
 
 
 def test_pose_from_correspondences_without_K_solves_the_rotation_in_the_crop_frame(engine, worker, driller):
-    """A crop with no K (``correspondence_without_k`` on; off by default): the PnP runs in a virtual camera
-    through the crop centre and answers a rotation (no translation) closer to the truth than the templates' pose,
-    over held-out renders seen off the template grid; off, the answer is the templates' pose."""
+    """A crop with no K (``correspondence_without_k``, on by default): the PnP runs in a virtual camera through
+    the crop centre and answers a rotation (no translation) closer to the truth than the templates' pose, over
+    held-out renders seen off the template grid; off, the answer is the templates' pose."""
     rng = np.random.default_rng(21)
     default = engine.settings
     errors: dict[str, list] = {"box": [], "pnp": []}
@@ -227,7 +227,7 @@ def test_pose_from_correspondences_without_K_solves_the_rotation_in_the_crop_fra
                 assert best.pairs > 0  # the correspondence evidence is read either way
                 assert best.evidence[EVIDENCE.index("without_k")] == 1.0  # the calibration knows the path
                 errors[pose_from].append(float(geodesic_deg(best.R_m2c, R)))
-            engine.settings = default
+            engine.settings = default.model_copy(update={"correspondence_without_k": False})
             assert engine.estimate(crop).best.pose_source == "templates"
     finally:
         engine.settings = default

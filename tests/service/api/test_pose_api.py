@@ -30,7 +30,8 @@ def test_multipart_crop(served):
     assert body["object_id"] == info["id"] and body["object_name"] == "box"
     assert_rotation(body["rotation"])
     assert body["rotation"]["frame"] == "crop" and body["translation_mm"] is None
-    assert body["pose_source"] == "templates"  # no K: the templates' pose (correspondence_without_k is off)
+    # no K: the rotation solved in the crop's virtual camera where enough pairs agree, else the templates'
+    assert body["pose_source"] in ("correspondences", "templates")
     assert 0 <= body["template_index"] < info["template_count"]
     assert len(body["candidates"]) == 1 and body["candidates"][0]["template_index"] == body["template_index"]
     assert body["model"]["name"] and len(body["model"]["hash"]) == 64
