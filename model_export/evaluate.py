@@ -90,7 +90,7 @@ def template_spec(protocol: str, settings: Settings, views: str | None = None,
 def engine_settings(protocol: str, shortlist: int | None = None) -> Settings:
     """Service settings (``POSEBANK_*`` env honoured); the paper protocol feeds its crop with no extra margin, no
     box search and the templates' rotation, not one solved from correspondences (its ground-truth-pose crop has
-    the templates' metric size and alignment by construction: the solve only adds noise, 89.0 -> 84.9 % on LM-O,
+    the templates' metric size and alignment by construction: the solve only adds noise, 89.0 -> 85.1 % on LM-O,
     docs/results.md)."""
     overrides: dict = {}
     if protocol == "paper":

@@ -160,8 +160,8 @@ class Settings(BaseSettings):
     correspondence_prior_deg: float = Field(5.0, ge=0, le=180)
     # Without K, "pnp" solves the rotation in a virtual camera through the crop centre (no translation). On box
     # crops it beats the templates' rotation: synthetic validation (bbox boxes without K) 85.0 -> 90.4 % Acc15,
-    # heavily occluded 79.6 -> 82.1 %; LM-O bbox without K 66.6 -> 70.0 %. The paper protocol's ground-truth-pose
-    # crops are aligned by construction and keep the templates' rotation (84.9 against 89.0 % with it;
+    # heavily occluded 79.6 -> 81.2 %; LM-O bbox without K 66.6 -> 70.3 %. The paper protocol's ground-truth-pose
+    # crops are aligned by construction and keep the templates' rotation (85.1 against 89.0 % with it;
     # model_export.evaluate.engine_settings); docs/results.md.
     correspondence_without_k: bool = True
     # Passes of a second solve: the pairs of the ``correspondence_rematch_templates`` templates nearest the PnP's
