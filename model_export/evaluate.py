@@ -469,8 +469,8 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
         t2 = time.perf_counter()
         best = estimate.best
         R_align = ray_alignment_rotation(inst.K, estimate.crop_centre)  # the crop the engine answered from
-        # without K the answer is in the crop's frame (a camera looking through the crop's centre): judged in the
-        # camera's, as a client knowing K would turn it, which leaves its angle to the truth as it is
+        # without K the answer is in the crop's frame (a camera looking through the crop's centre): turned into the
+        # camera's, as a client knowing K would turn it (the same angle as against the truth turned into the crop's)
         R_answer = R_align.T @ best.R_m2c if config.without_k else best.R_m2c
         record["boxes_tried"] = estimate.boxes_tried
         record["pose_source"] = best.pose_source

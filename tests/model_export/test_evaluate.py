@@ -14,6 +14,8 @@ import pytest
 
 from model_export import bop
 from model_export.evaluate import (
+    EvalConfig,
+    _score_query,
     bank_cache_path,
     confidence_summary,
     engine_settings,
@@ -295,6 +297,47 @@ def test_add_and_add_s_of_a_pose_error():
     summary = translation_summary(records, [1], {1: plain})
     assert summary["median_mm"] == pytest.approx(17.5) and summary["median_pct_diameter"] == pytest.approx(17.5)
     assert summary["add_recall_01d"] == pytest.approx(100 / 3)  # 5 mm < 0.1 · 100 mm; 30 mm is not
+
+
+class _Answer:
+    def __init__(self, R_m2c):
+        self.R_m2c, self.object_id, self.template_index, self.score = R_m2c, 1, 0, 0.5
+        self.pose_source, self.confidence, self.evidence, self.translation_mm = "correspondences", None, np.zeros(3), None
+
+
+class _TruthfulEngine:
+    """Answers the instance's true rotation: in the camera's frame with K, in the crop's frame without (as the
+    engine does), or, with ``frame_blind``, the camera-frame rotation whatever it is given."""
+
+    def __init__(self, inst, frame_blind=False):
+        self.inst, self.frame_blind = inst, frame_blind
+
+    def estimate(self, image, bbox, K, object_ids=None):
+        from service.engine.geometry import ray_alignment_rotation
+
+        centre = np.array([bbox[0] + bbox[2] / 2, bbox[1] + bbox[3] / 2])
+        R = self.inst.R_m2c
+        if K is None and not self.frame_blind:
+            R = ray_alignment_rotation(self.inst.K, centre) @ R
+        return argparse.Namespace(best=_Answer(R), crop_centre=centre, boxes_tried=1, timing_ms={})
+
+
+def test_answers_without_k_are_judged_turned_from_the_crops_frame_into_the_cameras():
+    # the ape in an LM-O frame, its box well off the optical axis (so the crop's frame differs from the camera's)
+    inst = max(bop.load_instances(LMO, [1], 0.5)[:40], key=lambda i: abs(i.bbox_obj[0] + i.bbox_obj[2] / 2 - i.K[0, 2]))
+    off_axis = abs(inst.bbox_obj[0] + inst.bbox_obj[2] / 2 - inst.K[0, 2]) / inst.K[0, 0]
+    assert np.degrees(np.arctan(off_axis)) > 8
+    image = np.zeros((480, 640, 3), np.uint8)
+
+    def error(engine, without_k):
+        config = EvalConfig(dataset=LMO, model_dir=BASELINE_MODEL, protocol="bbox", without_k=without_k)
+        return _score_query(engine, inst, image, config, {1: np.eye(3)[None]}, np.random.default_rng(0),
+                            np.eye(3)[None])["error_deg"]
+
+    assert error(_TruthfulEngine(inst), without_k=False) < 1e-3
+    assert error(_TruthfulEngine(inst), without_k=True) < 1e-3
+    # an answer left in the camera's frame though no K was given is judged off by the crop's turn
+    assert error(_TruthfulEngine(inst, frame_blind=True), without_k=True) > 5
 
 
 def test_box_option_reaches_the_config_and_the_identity():
