@@ -166,9 +166,10 @@ class Settings(BaseSettings):
     correspondence_without_k: bool = True
     # Passes of a second solve: the pairs of the ``correspondence_rematch_templates`` templates nearest the PnP's
     # pose (which show the object most like the query) refined from that pose without RANSAC
-    # (correspondence.pnp_refine), kept where as many pairs stay inliers. With K and "pnp" only. Chosen on
-    # synthetic validation: the median rotation error fell in all four protocols, a second pass added nothing
-    # (docs/results.md).
+    # (correspondence.pnp_refine), kept where as many pairs stay inliers. With "pnp" (without K, with
+    # correspondence_without_k). Chosen on synthetic validation: the median rotation error fell in all four
+    # protocols, a second pass added nothing; without K, on the crop protocol, 90.4 -> 91.2 % Acc15, heavily
+    # occluded 81.2 -> 84.2 % (docs/results.md).
     correspondence_rematch: int = Field(1, ge=0, le=5)
     correspondence_rematch_templates: int = Field(5, ge=1, le=20)
     # Confidence (service/engine/confidence.py): /pose answers "no match" (null answer fields) when the best

@@ -637,10 +637,10 @@ class PoseEngine:
         The solve's inliers always become the candidate's ``pair_inliers`` / ``pairs`` (confidence evidence:
         the calibration reads them whatever the pose is taken from). The pose itself is replaced (the
         translation for ``pose_from`` "translation", the whole pose for "pnp") with K, where enough pairs agree
-        and the PnP turns no further than ``correspondence_max_turn_deg`` from the templates' pose. With K and
-        "pnp", each of ``correspondence_rematch`` passes solves again on the pairs of the
-        ``correspondence_rematch_templates`` templates nearest the pose solved (refined from it, no RANSAC),
-        keeping that pose where no fewer pairs are inliers.
+        and the PnP turns no further than ``correspondence_max_turn_deg`` from the templates' pose. With "pnp"
+        (and, without K, ``correspondence_without_k``), each of ``correspondence_rematch`` passes solves again on
+        the pairs of the ``correspondence_rematch_templates`` templates nearest the pose solved (refined from it,
+        no RANSAC), keeping that pose where no fewer pairs are inliers.
 
         Without K the solve runs in the crop's frame: a virtual camera looking through the crop centre, its
         focal length the template render's scaled by the ratio of crop to template square sides (the object then
@@ -663,7 +663,8 @@ class PoseEngine:
         if solved is None or geodesic_deg(solved.R_m2c, candidate.R_m2c) > s.correspondence_max_turn_deg:
             return
         used = {m.template_index for m in pool}
-        passes = s.correspondence_rematch if with_k and s.pose_from == "pnp" else 0
+        # without K only where the rotation solved will be the answer (correspondence_without_k)
+        passes = s.correspondence_rematch if s.pose_from == "pnp" and (with_k or s.correspondence_without_k) else 0
         R_align = ray_alignment_rotation(camera, crop_box.centre) if passes else np.eye(3)
         for _ in range(passes):
             # The templates nearest the solved pose show the object most like the query: their pairs again.

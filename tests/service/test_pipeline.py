@@ -492,6 +492,51 @@ def test_the_rematch_solves_again_from_the_templates_nearest_the_first_pose(engi
     assert any(any(np.array_equal(R, solved.R_m2c) for R in answered) for solved in rematched)
 
 
+def test_without_K_the_rematch_runs_where_the_solved_rotation_is_the_answer(engine, worker, driller, monkeypatch):
+    """Crops without K: with ``correspondence_without_k`` the second solve runs in the crop's virtual camera from
+    the first solve's pose, on the templates nearest it (the crop's frame is the templates' own), and its pose can
+    be the answer; without that setting the templates' rotation is the answer, and nothing is solved again."""
+    default = engine.settings
+    calls: list[dict] = []
+    solve = engine._solve_pairs
+
+    def recording(templates, template_indices, start, index, query, crop_box, camera, R_guess, t_guess,
+                  pairs_made, known_pose=False):
+        solved = solve(templates, template_indices, start, index, query, crop_box, camera, R_guess, t_guess,
+                       pairs_made, known_pose=known_pose)
+        calls.append({"templates": list(template_indices), "known_pose": known_pose, "R_guess": R_guess.copy(),
+                      "solved": solved, "R_m2c": templates.R_m2c})
+        return solved
+
+    monkeypatch.setattr(engine, "_solve_pairs", recording)
+    crops = []
+    for _, _, rgb, mask in template_queries(worker, driller, engine.built_bank, np.random.default_rng(12), count=4):
+        x, y, w, h = mask_bbox(mask).astype(int)
+        pad = int(0.1 * max(w, h))
+        crops.append(np.ascontiguousarray(rgb[max(y - pad, 0):y + h + pad, max(x - pad, 0):x + w + pad]))
+    try:
+        engine.settings = default.model_copy(update={"correspondence_without_k": False, "search_scales": [1.0]})
+        for crop in crops:
+            assert engine.estimate(crop).best.pose_source == "templates"
+        assert calls and not any(call["known_pose"] for call in calls)
+        calls.clear()
+        engine.settings = default.model_copy(update={"correspondence_without_k": True, "search_scales": [1.0]})
+        answers = [engine.estimate(crop).best for crop in crops]
+    finally:
+        engine.settings = default
+    again = [k for k, call in enumerate(calls) if call["known_pose"]]
+    assert again, "no crop was solved a second time"
+    for k in again:
+        first, second = calls[k - 1], calls[k]
+        assert not first["known_pose"] and np.array_equal(second["R_guess"], first["solved"].R_m2c)
+        angles = [geodesic_deg(R, first["solved"].R_m2c) for R in first["R_m2c"]]
+        nearest = np.sort(angles)[len(second["templates"]) - 1]
+        assert all(angles[t] <= nearest + 1e-9 for t in second["templates"])
+    rematched = [call["solved"] for call in calls if call["known_pose"] and call["solved"] is not None]
+    answered = [best.R_m2c for best in answers if best.pose_source == "correspondences"]
+    assert any(any(np.array_equal(R, solved.R_m2c) for R in answered) for solved in rematched)
+
+
 def test_translation_from_correspondences_does_not_read_the_box_size(engine, worker, driller):
     """A box 20 % too large and shifted (a loose detector box): the box-based depth follows the box's size,
     the depth solved from the template's cell correspondences does not; the rotation is the same either way
