@@ -37,12 +37,12 @@ from model_export.synthetic_eval import (
     PROTOCOLS,
     WITHOUT_K,
     SyntheticQueries,
+    answer_error_deg,
     prepare,
     split_sources,
 )
 from service.config import Settings
 from service.engine.confidence import EVIDENCE, Calibrator
-from service.engine.geometry import geodesic_deg, ray_alignment_rotation
 from service.engine.templates import TemplateSpec
 
 logger = logging.getLogger(__name__)
@@ -104,10 +104,9 @@ def collect(engine, queries: dict[str, SyntheticQueries], protocols=CALIBRATION_
                 estimate = engine.estimate(q.images[i], bbox=jitter_box(boxes[i], jitter, rng),
                                            K=q.K if with_k else None)
                 best = estimate.best
-                # without K the answer is in the crop's frame: the truth seen from the crop's virtual camera
-                truth = q.R_m2c[i] if with_k else ray_alignment_rotation(q.K, estimate.crop_centre) @ q.R_m2c[i]
                 evidence.append(best.evidence)
-                right.append(best.object_id == name and float(geodesic_deg(best.R_m2c, truth)) < RIGHT_DEG)
+                right.append(best.object_id == name and answer_error_deg(
+                    best.R_m2c, q.R_m2c[i], q.K, estimate.crop_centre, with_k) < RIGHT_DEG)
                 group.append(name)
                 kind.append(protocol)
     for name, q in queries.items():

@@ -180,6 +180,15 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
     return queries
 
 
+def answer_error_deg(R_answer: np.ndarray, R_true: np.ndarray, K: np.ndarray, crop_centre: np.ndarray,
+                     with_k: bool) -> float:
+    """Rotation error (degrees) of an answer to a camera-frame truth; an answer given without K is in the crop's
+    frame (a camera looking through ``crop_centre``), so it is turned into the camera's first."""
+    if not with_k:
+        R_answer = ray_alignment_rotation(K, crop_centre).T @ R_answer
+    return float(geodesic_deg(R_answer, R_true))
+
+
 def run_protocol(engine, queries: dict[str, SyntheticQueries], box_kind: str, jitter: float,
                  seed: int = 0, with_k: bool = True) -> dict:
     """Class-and-pose Acc15, class accuracy, median rotation error, translation error (right-class answers:
@@ -198,8 +207,7 @@ def run_protocol(engine, queries: dict[str, SyntheticQueries], box_kind: str, ji
             times.append(time.perf_counter() - started)
             best = estimate.best
             right_class.append(best.object_id == name)
-            R_answer = best.R_m2c if with_k else ray_alignment_rotation(q.K, estimate.crop_centre).T @ best.R_m2c
-            errors.append(float(geodesic_deg(R_answer, q.R_m2c[i])))
+            errors.append(answer_error_deg(best.R_m2c, q.R_m2c[i], q.K, estimate.crop_centre, with_k))
             if best.translation_mm is None:
                 continue
             t_error = 100 * float(np.linalg.norm(best.translation_mm - q.t_m2c_mm[i])) / diameter

@@ -444,12 +444,9 @@ def test_the_pnp_reads_lean_corrected_positions_and_the_centres_spread(engine, w
         assert side.max() <= 0.5 * cell_px + 1e-6
 
 
-def test_the_rematch_solves_again_from_the_templates_nearest_the_first_pose(engine, worker, driller, monkeypatch):
-    """``correspondence_rematch``: after the PnP on the best templates' pairs, the pairs of the
-    ``correspondence_rematch_templates`` templates nearest its pose (in the crop's frame) are solved again from
-    that pose without RANSAC, and the answer is the second solve wherever it keeps as many inliers; off (0), the
-    engine solves once."""
-    default = engine.settings
+def _record_solves(engine, monkeypatch) -> list[dict]:
+    """Wrap ``engine._solve_pairs`` to record each call: its templates, whether it was a second solve
+    (``known_pose``), its starting rotation, crop centre, result and the templates' poses."""
     calls: list[dict] = []
     solve = engine._solve_pairs
 
@@ -462,6 +459,16 @@ def test_the_rematch_solves_again_from_the_templates_nearest_the_first_pose(engi
         return solved
 
     monkeypatch.setattr(engine, "_solve_pairs", recording)
+    return calls
+
+
+def test_the_rematch_solves_again_from_the_templates_nearest_the_first_pose(engine, worker, driller, monkeypatch):
+    """``correspondence_rematch``: after the PnP on the best templates' pairs, the pairs of the
+    ``correspondence_rematch_templates`` templates nearest its pose (in the crop's frame) are solved again from
+    that pose without RANSAC, and the answer is the second solve wherever it keeps as many inliers; off (0), the
+    engine solves once."""
+    default = engine.settings
+    calls = _record_solves(engine, monkeypatch)
     queries = list(template_queries(worker, driller, engine.built_bank, np.random.default_rng(12), count=4))
     try:
         engine.settings = default.model_copy(update={"correspondence_rematch": 0, "search_scales": [1.0]})
@@ -497,18 +504,7 @@ def test_without_K_the_rematch_runs_where_the_solved_rotation_is_the_answer(engi
     the first solve's pose, on the templates nearest it (the crop's frame is the templates' own), and its pose can
     be the answer; without that setting the templates' rotation is the answer, and nothing is solved again."""
     default = engine.settings
-    calls: list[dict] = []
-    solve = engine._solve_pairs
-
-    def recording(templates, template_indices, start, index, query, crop_box, camera, R_guess, t_guess,
-                  pairs_made, known_pose=False):
-        solved = solve(templates, template_indices, start, index, query, crop_box, camera, R_guess, t_guess,
-                       pairs_made, known_pose=known_pose)
-        calls.append({"templates": list(template_indices), "known_pose": known_pose, "R_guess": R_guess.copy(),
-                      "solved": solved, "R_m2c": templates.R_m2c})
-        return solved
-
-    monkeypatch.setattr(engine, "_solve_pairs", recording)
+    calls = _record_solves(engine, monkeypatch)
     crops = []
     for _, _, rgb, mask in template_queries(worker, driller, engine.built_bank, np.random.default_rng(12), count=4):
         x, y, w, h = mask_bbox(mask).astype(int)
