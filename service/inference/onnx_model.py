@@ -127,14 +127,22 @@ class FeatureModel:
         return int(self.manifest["descriptor_dim"])
 
     def preprocess(self, images: np.ndarray) -> np.ndarray:
-        """(N, S, S, 3) uint8 RGB → (N, 3, S, S) float32 normalised."""
+        """(N, S, S, 3) uint8 RGB → (N, 3, S, S) float32 normalised, C-contiguous.
+
+        One strided copy into the NCHW array, then in place: the same values as
+        ``(images / 255 - mean) / std`` in float32, without the temporaries or the copy ONNX Runtime makes of a
+        transposed input."""
         size = self.input_size
         check_shape(images, ("N", size, size, 3), "images")
         norm = self.manifest["normalization"]
         mean = np.asarray(norm["mean"], np.float32).reshape(1, 3, 1, 1)
         std = np.asarray(norm["std"], np.float32).reshape(1, 3, 1, 1)
-        x = images.astype(np.float32).transpose(0, 3, 1, 2) / 255.0
-        return (x - mean) / std
+        x = np.empty((len(images), 3, size, size), np.float32)
+        np.copyto(x, images.transpose(0, 3, 1, 2))
+        x /= np.float32(255.0)
+        x -= mean
+        x /= std
+        return x
 
     def run(self, batch: np.ndarray) -> np.ndarray:
         """Normalised (B, 3, S, S) → raw (B, D, H, W) from the chained graphs."""

@@ -128,6 +128,12 @@ def test_preprocess_normalisation(tiny_model_dir):
     std = np.array([0.229, 0.224, 0.225])
     expected = ((batch / 255.0 - mean) / std).transpose(0, 3, 1, 2)
     np.testing.assert_allclose(x, expected, atol=1e-5)
+    # bit for bit the float32 formula the bank rows of earlier releases were embedded with, laid out as ORT reads it
+    norm = model.manifest["normalization"]
+    mean32 = np.asarray(norm["mean"], np.float32).reshape(1, 3, 1, 1)
+    std32 = np.asarray(norm["std"], np.float32).reshape(1, 3, 1, 1)
+    np.testing.assert_array_equal(x, (batch.astype(np.float32).transpose(0, 3, 1, 2) / 255.0 - mean32) / std32)
+    assert x.flags["C_CONTIGUOUS"]
     # channel order is RGB: a pure red image is high in channel 0 only
     red = np.zeros((1, 32, 32, 3), np.uint8)
     red[..., 0] = 255
