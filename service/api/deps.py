@@ -1,4 +1,7 @@
-"""FastAPI dependencies: the app's Runtime, its two use-case services, and the two auth checks."""
+"""FastAPI dependencies: the app's Runtime, its two use-case services, and the two auth checks.
+
+All are ``async def``: none of them blocks, and FastAPI runs a plain ``def`` dependency in its thread pool, a
+thread hop per dependency on every request."""
 
 from __future__ import annotations
 
@@ -15,20 +18,20 @@ from service.usecases.objects import ObjectService
 from service.usecases.pose import PoseService
 
 
-def get_runtime(request: Request) -> Runtime:
+async def get_runtime(request: Request) -> Runtime:
     return request.app.state.runtime
 
 
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 
 
-def get_objects(runtime: RuntimeDep) -> ObjectService:
+async def get_objects(runtime: RuntimeDep) -> ObjectService:
     if runtime.objects is None:  # only before the lifespan has started the runtime
         raise NotReady("the service is starting")
     return runtime.objects
 
 
-def get_poses(runtime: RuntimeDep) -> PoseService:
+async def get_poses(runtime: RuntimeDep) -> PoseService:
     if runtime.poses is None:
         raise NotReady("the service is starting")
     return runtime.poses
@@ -48,7 +51,7 @@ def _same_secret(given: str, expected: str) -> bool:
     return hmac.compare_digest(given.encode("utf-8"), expected.encode("utf-8"))
 
 
-def require_admin(request: Request, runtime: RuntimeDep,
+async def require_admin(request: Request, runtime: RuntimeDep,
                   credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)] = None) -> None:
     """Bearer token for the admin routes. With no token configured the admin API is switched off (403),
     never open: an unconfigured deployment must not let anyone upload meshes."""
@@ -63,7 +66,7 @@ def require_admin(request: Request, runtime: RuntimeDep,
         raise Forbidden("wrong admin token")
 
 
-def require_api_key(runtime: RuntimeDep, x_api_key: Annotated[str | None, Depends(_api_key)] = None) -> None:
+async def require_api_key(runtime: RuntimeDep, x_api_key: Annotated[str | None, Depends(_api_key)] = None) -> None:
     """Optional key for /pose: enforced only when Settings.api_key is set."""
     key = runtime.settings.api_key
     if key is None or not key.get_secret_value():
