@@ -102,9 +102,10 @@ paths:
                   - 'true'
                   - 'false'
                   description: 'true (default): when the first answer is unsure, also crop from the box
-                    scaled by the server''s search_scales and keep the best-scoring answer (more accurate
-                    with a detector''s boxes, up to three times the time); false: the box as given only
-                    (exact boxes, tight latency). Also accepted: 1/0, yes/no, on/off'
+                    scaled by the server''s search_scales and moved by its search_shifts, and keep the
+                    most confident answer (more accurate with a detector''s boxes, up to seven times the
+                    time); false: the box as given only (exact boxes, tight latency). Also accepted: 1/0,
+                    yes/no, on/off'
                   default: 'true'
               additionalProperties: false
               type: object
@@ -205,9 +206,9 @@ paths:
                   type: boolean
                   title: Box Search
                   description: 'true (default): when the first answer is unsure, also crop from the box
-                    scaled by the server''s search_scales and keep the best-scoring answer (more accurate
-                    with a detector''s boxes, up to three times the time); false: the box as given only
-                    (exact boxes, tight latency)'
+                    scaled by the server''s search_scales and moved by its search_shifts, and keep the
+                    most confident answer (more accurate with a detector''s boxes, up to seven times the
+                    time); false: the box as given only (exact boxes, tight latency)'
                   default: true
               additionalProperties: false
               type: object

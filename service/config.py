@@ -122,17 +122,18 @@ class Settings(BaseSettings):
     align_max_shift_cells: float = Field(2.0, ge=0, le=7)
     align_max_scale: float = Field(1.25, ge=1.0, le=2.0)
     align_templates: int = Field(5, ge=1, le=10)  # the best matches aligned; the best-aligned one decides
-    # Box search: the query is also cropped from the given box scaled by each further factor about its centre
-    # (each crop matched and aligned on its own, the answer whose best template scores highest kept), which
-    # recovers objects a detector's box cuts or misplaces. The first factor is the box as given. Each further
-    # crop is only tried while the best answer so far has a confidence below ``search_below_confidence``
-    # (always for a model without a calibration). Chosen on synthetic validation renders, not on LM-O; each crop
-    # costs one or two more embeddings.
+    # Box search: the query is also cropped from the given box scaled by each further factor about its centre,
+    # then moved by each fraction of ``search_shifts`` of its size left, right, up and down; each crop is
+    # matched and aligned on its own, which recovers objects a detector's box cuts or misplaces. The first crop
+    # is the box as given. Each further crop is only tried while the best answer so far has a confidence below
+    # ``search_below_confidence`` (always for a model without a calibration), and the search keeps the answer
+    # whose best candidate is the most confident (``search_keeps``; "score": the best template's score, as
+    # before 2026-12-22; "inliers": the most correspondence inliers). All chosen on synthetic validation renders,
+    # not on LM-O (docs/results.md); each crop costs one or two more embeddings.
     search_scales: list[float] = Field(default_factory=lambda: [1.0, 1.2, 0.85], min_length=1, max_length=5)
     search_below_confidence: float = Field(0.7, ge=0, le=1)
-    # which crop's answer the search keeps: the best template's score, or (``inliers``) the most correspondence
-    # inliers; on synthetic validation the two were within the noise (docs/results.md), so the score stays.
-    search_keeps: Literal["score", "inliers"] = "score"
+    search_shifts: list[float] = Field(default_factory=lambda: [0.08], max_length=3)
+    search_keeps: Literal["score", "inliers", "confidence"] = "confidence"
     # Where the pose comes from once the templates have matched (service/engine/correspondence.py), with K:
     # "box": the templates' rotation, the translation from the box's size and centre; "translation": the same
     # rotation, the translation solved from the best templates' cell correspondences; "pnp": rotation and
@@ -237,6 +238,13 @@ class Settings(BaseSettings):
         from service.engine.viewpoints import parse_views
 
         parse_views(value)
+        return value
+
+    @field_validator("search_shifts")
+    @classmethod
+    def _search_shifts_small(cls, value: list[float]) -> list[float]:
+        if any(not 0.0 < shift <= 0.5 for shift in value):
+            raise ValueError(f"search_shifts must lie in (0, 0.5], got {value}")
         return value
 
     @field_validator("search_scales")

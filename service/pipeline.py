@@ -4,7 +4,8 @@ Registration: mesh → views → renders (RenderWorker) → in-plane crops → O
 Query: image + box → square crop → ONNX descriptors → masked matching against every served template →
 template pose, refined between the best templates → off-axis correction (with K) → rotation, quaternion and
 translation → calibrated confidence. While that confidence is low, the same path runs again from the box scaled
-by each further ``search_scales`` factor, and the answer whose best template scores highest is kept.
+by each further ``search_scales`` factor, then moved by each ``search_shifts`` fraction, and the most confident
+answer is kept (``search_keeps``).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from service.engine.correspondence import (
     template_lean,
     translation_given_rotation,
 )
-from service.engine.crop import CropBox, mask_to_grid, scaled_box, square_box, square_crop, validate_box
+from service.engine.crop import CropBox, mask_to_grid, search_boxes, square_box, square_crop, validate_box
 from service.engine.geometry import (
     check_intrinsics,
     geodesic_deg,
@@ -416,7 +417,8 @@ class PoseEngine:
             mask: optional (H, W) bool object mask; background pixels are blacked out like templates.
             object_ids: restrict the search to these objects.
             top_k: number of candidates returned.
-            box_search: try the further boxes of ``search_scales`` while unsure; False: the first one only
+            box_search: try the further boxes of ``search_scales`` and ``search_shifts`` while unsure; False: the
+                first one only
                 (the box as given), for boxes known to be exact or a tighter latency budget.
         """
         timer = StageTimer()
@@ -432,11 +434,14 @@ class PoseEngine:
             K = None if K is None else check_intrinsics(K)
         index = self._index
         answer, tried = None, 0
-        scales = self.settings.search_scales if box_search else self.settings.search_scales[:1]
-        for scale in scales:
+        if box_search:
+            crop_sources = search_boxes(box, self.settings.search_scales, self.settings.search_shifts)
+        else:
+            crop_sources = search_boxes(box, self.settings.search_scales[:1], [])
+        for crop_source in crop_sources:
             if answer is not None and not self._worth_searching(answer):
                 break
-            hypothesis = self._answer(image, scaled_box(box, scale), box, K, index, top_k, object_ids, timer)
+            hypothesis = self._answer(image, crop_source, box, K, index, top_k, object_ids, timer)
             tried += 1
             if answer is None or self._search_key(hypothesis) > self._search_key(answer):
                 answer = hypothesis
@@ -449,6 +454,9 @@ class PoseEngine:
         if self.settings.search_keeps == "inliers":
             inliers = answer.candidates[0].pair_inliers if answer.candidates else 0
             return float(inliers), answer.best_score
+        if self.settings.search_keeps == "confidence":
+            confidence = answer.candidates[0].confidence if answer.candidates else None
+            return (-1.0 if confidence is None else float(confidence)), answer.best_score
         return answer.best_score, 0.0
 
     def _worth_searching(self, answer: "_Answer") -> bool:

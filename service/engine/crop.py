@@ -67,6 +67,18 @@ def scaled_box(box: np.ndarray, scale: float) -> np.ndarray:
     return np.array([x + (w - w_new) / 2, y + (h - h_new) / 2, w_new, h_new])
 
 
+def search_boxes(box: np.ndarray, scales: list[float], shifts: list[float]) -> list[np.ndarray]:
+    """The box search's crop sources, in the order they are tried: ``box`` scaled by each factor of ``scales``
+    about its centre, then moved by each fraction of ``shifts`` of its width left and right and of its height
+    up and down (four boxes a fraction)."""
+    box = np.asarray(box, dtype=np.float64)
+    boxes = [scaled_box(box, scale) for scale in scales]
+    for fraction in shifts:
+        for dx, dy in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            boxes.append(box + np.array([dx * fraction * box[2], dy * fraction * box[3], 0.0, 0.0]))
+    return boxes
+
+
 def square_box(box: np.ndarray, margin: float) -> CropBox:
     """The integer square region around ``box`` (side = margin · max(w, h)), output size unset (0)."""
     box = np.asarray(box, dtype=np.float64)

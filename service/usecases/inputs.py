@@ -220,9 +220,9 @@ MIN_CONFIDENCE_DESCRIPTION = ("answer only when the best candidate's confidence 
 
 
 BOX_SEARCH_DESCRIPTION = ("true (default): when the first answer is unsure, also crop from the box scaled by the "
-                          "server's search_scales and keep the best-scoring answer (more accurate with a detector's "
-                          "boxes, up to three times the time); false: the box as given only (exact boxes, tight "
-                          "latency)")
+                          "server's search_scales and moved by its search_shifts, and keep the most confident answer "
+                          "(more accurate with a detector's boxes, up to seven times the time); false: the box as "
+                          "given only (exact boxes, tight latency)")
 
 
 def parse_box_search(value: object) -> bool:

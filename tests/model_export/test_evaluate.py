@@ -87,6 +87,7 @@ def test_protocol_specs_and_settings():
     assert engine_settings("paper").crop_margin == 1.0  # the GT-pose crop is the model input as is
     assert engine_settings("bbox").crop_margin == settings.crop_margin
     assert engine_settings("paper").search_scales == [1.0]  # its crop has the templates' metric size: no search
+    assert engine_settings("paper").search_shifts == []
     assert engine_settings("bbox").search_scales == settings.search_scales
     # aligned by construction too: the templates' rotation, not one solved in the crop's virtual camera
     assert not engine_settings("paper").correspondence_without_k

@@ -304,7 +304,8 @@ def test_alignment_recovers_the_pose_from_a_shifted_box(engine, worker, driller)
             box = np.array([x + 0.1 * w - 0.075 * w, y - 0.1 * h - 0.075 * h, 1.15 * w, 1.15 * h])
             for passes in (0, 1):
                 engine.settings = default.model_copy(update={"align_passes": passes, "align_templates": 3,
-                                                             "search_scales": [1.0], "pose_from": "box"})
+                                                             "search_scales": [1.0], "search_shifts": [],
+                                                             "pose_from": "box"})
                 best = engine.estimate(rgb, bbox=box, K=K_LM).best
                 errors[passes].append((float(geodesic_deg(best.R_m2c, R_true)), ray_angle_deg(best.translation_mm, t)))
     finally:
@@ -329,8 +330,8 @@ def test_box_search_recovers_the_pose_from_a_box_that_cuts_the_object(engine, wo
             x, y, w, h = mask_bbox(mask)
             box = np.array([x + 0.2 * w, y + 0.05 * h, 0.75 * w, 0.75 * h])
             for name, scales in (("given box", [1.0]), ("search", [1.0, 1.2])):
-                engine.settings = default.model_copy(update={"search_scales": scales, "align_passes": 0,
-                                                             "pose_from": "box"})
+                engine.settings = default.model_copy(update={"search_scales": scales, "search_shifts": [],
+                                                             "align_passes": 0, "pose_from": "box"})
                 best = engine.estimate(rgb, bbox=box, K=K_LM).best
                 errors[name].append(float(geodesic_deg(best.R_m2c, R_true)))
     finally:
@@ -386,6 +387,44 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
         answers.update({1.0: (0.30, 0.2), 1.2: (0.50, 0.2), 0.85: (0.40, 0.2)})
         assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.30
         assert tried == [1.0, 1.2, 0.85]
+        tried.clear()
+        # search_keeps confidence: the crop whose best candidate is the most confident (here neither the best
+        # score nor the most inliers); an answer without a confidence ranks below every one that has one
+        engine.settings = default.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_keeps": "confidence"})
+        answers.update({1.0: (0.30, 0.2), 1.2: (0.50, 0.3), 0.85: (0.40, 0.6)})
+        assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.40
+        answers.update({0.85: (0.40, None)})
+        assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.50
+    finally:
+        engine.settings = default
+
+
+def test_box_search_tries_the_shifted_boxes_after_the_scaled_ones(engine, monkeypatch):
+    """With ``search_shifts`` the search goes on to the box moved left, right, up and down, in that order, until
+    an answer is confident enough; the most confident one is kept under ``search_keeps=confidence``."""
+    from service import pipeline
+    from service.engine.crop import search_boxes
+
+    default = engine.settings
+    sources: list[np.ndarray] = []
+    confidences = iter([0.2, 0.3, 0.1, 0.5, 0.9, 0.95])
+
+    def fake_answer(image, crop_source, box, K, index, top_k, object_ids, timer):
+        sources.append(np.asarray(crop_source))
+        confidence = next(confidences)
+        candidate = pipeline.Candidate("o", "o", 0, 0.5 - confidence / 10, np.eye(3), np.array([1.0, 0, 0, 0]), "crop",
+                                       None, np.zeros(0), confidence)
+        return pipeline._Answer([candidate], np.zeros(2), candidate.score)
+
+    monkeypatch.setattr(engine, "_answer", fake_answer)
+    try:
+        engine.settings = default.model_copy(update={"search_scales": [1.0, 1.2], "search_shifts": [0.1],
+                                                     "search_below_confidence": 0.7, "search_keeps": "confidence"})
+        estimate = engine.estimate(np.zeros((100, 100, 3), np.uint8), bbox=[20, 30, 40, 20])
+        expected = search_boxes(np.array([20.0, 30, 40, 20]), [1.0, 1.2], [0.1])
+        assert estimate.boxes_tried == 5 and len(sources) == 5  # the fifth (moved up, 0.9) is confident
+        np.testing.assert_allclose(sources, expected[:5])
+        assert estimate.best.confidence == 0.9
     finally:
         engine.settings = default
 
@@ -471,12 +510,14 @@ def test_the_rematch_solves_again_from_the_templates_nearest_the_first_pose(engi
     calls = _record_solves(engine, monkeypatch)
     queries = list(template_queries(worker, driller, engine.built_bank, np.random.default_rng(12), count=4))
     try:
-        engine.settings = default.model_copy(update={"correspondence_rematch": 0, "search_scales": [1.0]})
+        engine.settings = default.model_copy(update={"correspondence_rematch": 0, "search_scales": [1.0],
+                                                     "search_shifts": []})
         for _, _, rgb, mask in queries:
             engine.estimate(rgb, bbox=np.array(mask_bbox(mask), np.float64), K=K_LM)
         assert calls and not any(call["known_pose"] for call in calls)
         calls.clear()
-        engine.settings = default.model_copy(update={"correspondence_rematch": 1, "search_scales": [1.0]})
+        engine.settings = default.model_copy(update={"correspondence_rematch": 1, "search_scales": [1.0],
+                                                     "search_shifts": []})
         answers = []
         for _, _, rgb, mask in queries:
             answers.append(engine.estimate(rgb, bbox=np.array(mask_bbox(mask), np.float64), K=K_LM).best)

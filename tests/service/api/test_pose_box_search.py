@@ -15,17 +15,18 @@ def pose(client, **data):
 
 
 def test_box_search_false_tries_the_given_box_only(app_factory, tmp_path):
-    # Without a calibration every answer is unsure, so the search tries every factor of search_scales.
-    client = app_factory(model=model_copy(tmp_path, None), search_scales=[1.0, 1.2, 0.85])
+    # Without a calibration every answer is unsure, so the search tries every factor of search_scales, then
+    # the box moved by each search_shifts fraction in four directions.
+    client = app_factory(model=model_copy(tmp_path, None), search_scales=[1.0, 1.2, 0.85], search_shifts=[0.08])
     ready_box(client)
     searched = pose(client)
     assert searched.status_code == 200, searched.text
-    assert searched.json()["boxes_tried"] == 3
+    assert searched.json()["boxes_tried"] == 7
     for value in ("false", "0", "No", " off "):
         answer = pose(client, box_search=value)
         assert answer.status_code == 200, answer.text
         assert answer.json()["boxes_tried"] == 1, value
-    assert pose(client, box_search="true").json()["boxes_tried"] == 3
+    assert pose(client, box_search="true").json()["boxes_tried"] == 7
     image = base64.b64encode(png_bytes(sample_image())).decode()
     as_json = client.post("/pose", json={"image_base64": image, "bbox": BOX, "box_search": False})
     assert as_json.status_code == 200, as_json.text

@@ -11,6 +11,7 @@ from service.engine.crop import (
     mask_bbox,
     mask_to_grid,
     scaled_box,
+    search_boxes,
     square_box,
     square_crop,
     validate_box,
@@ -34,6 +35,14 @@ def test_square_box_centre_and_side():
     np.testing.assert_allclose(region.centre, [70.0, 70.0])
     assert (region.x0, region.y0) == (40, 40)
     assert square_box(np.array([0, 0, 0.2, 0.2]), margin=1.0).side == 1
+
+
+def test_search_boxes_are_the_scaled_boxes_then_the_shifted_ones():
+    box = np.array([50.0, 60.0, 40.0, 20.0])
+    boxes = search_boxes(box, [1.0, 1.5], [0.1])
+    np.testing.assert_allclose(boxes, [box, scaled_box(box, 1.5), [46.0, 60.0, 40.0, 20.0], [54.0, 60.0, 40.0, 20.0],
+                                       [50.0, 58.0, 40.0, 20.0], [50.0, 62.0, 40.0, 20.0]])
+    assert len(search_boxes(box, [1.0], [])) == 1 and len(search_boxes(box, [1.0, 1.2], [0.1, 0.2])) == 10
 
 
 def test_scaled_box_keeps_the_centre():
