@@ -418,8 +418,7 @@ class PoseEngine:
             object_ids: restrict the search to these objects.
             top_k: number of candidates returned.
             box_search: try the further boxes of ``search_scales`` and ``search_shifts`` while unsure; False: the
-                first one only
-                (the box as given), for boxes known to be exact or a tighter latency budget.
+                first one only (the box as given), for boxes known to be exact or a tighter latency budget.
         """
         timer = StageTimer()
         with timer("crop"):
@@ -450,7 +449,8 @@ class PoseEngine:
 
     def _search_key(self, answer: "_Answer") -> tuple[float, float]:
         """What the box search compares between crops (``search_keeps``): the best template's score, or the
-        best candidate's correspondence inliers first and the score only between equal counts."""
+        best candidate's correspondence inliers, or its confidence (none ranks lowest), first and the score only
+        between equal ones."""
         if self.settings.search_keeps == "inliers":
             inliers = answer.candidates[0].pair_inliers if answer.candidates else 0
             return float(inliers), answer.best_score

@@ -52,7 +52,7 @@ def _same_secret(given: str, expected: str) -> bool:
 
 
 async def require_admin(request: Request, runtime: RuntimeDep,
-                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)] = None) -> None:
+                        credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)] = None) -> None:
     """Bearer token for the admin routes. With no token configured the admin API is switched off (403),
     never open: an unconfigured deployment must not let anyone upload meshes."""
     token = runtime.settings.admin_token

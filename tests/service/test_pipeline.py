@@ -347,6 +347,7 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
     from service import pipeline
 
     default = engine.settings
+    scales_only = default.model_copy(update={"search_shifts": []})  # the scaled boxes only (shifts: the next test)
     tried: list[float] = []
     answers = {1.0: (0.30, 0.2), 1.2: (0.50, 0.9), 0.85: (0.40, 0.3)}  # box scale → (best score, confidence)
 
@@ -361,7 +362,7 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
     monkeypatch.setattr(engine, "_answer", fake_answer)
     image = np.zeros((100, 100, 3), np.uint8)
     try:
-        engine.settings = default.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_below_confidence": 0.7})
+        engine.settings = scales_only.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_below_confidence": 0.7})
         estimate = engine.estimate(image, bbox=[10, 10, 50, 50])
         assert estimate.best.score == 0.50 and estimate.boxes_tried == 2
         assert tried == [1.0, 1.2]  # 1.2's confidence 0.9 ends the search
@@ -374,7 +375,7 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
         assert tried == [1.0]  # the request turned the search off
         tried.clear()
         answers[1.0] = (0.30, None)
-        engine.settings = default.model_copy(update={"search_scales": [1.0, 0.85], "search_below_confidence": 0.0})
+        engine.settings = scales_only.model_copy(update={"search_scales": [1.0, 0.85], "search_below_confidence": 0.0})
         assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.40  # no confidence: search on
         assert tried == [1.0, 0.85]
         tried.clear()
@@ -383,14 +384,14 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
         assert tried == [1.0]
         tried.clear()
         # search_keeps inliers: the crop whose answer has the most correspondence inliers (here the lowest score)
-        engine.settings = default.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_keeps": "inliers"})
+        engine.settings = scales_only.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_keeps": "inliers"})
         answers.update({1.0: (0.30, 0.2), 1.2: (0.50, 0.2), 0.85: (0.40, 0.2)})
         assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.30
         assert tried == [1.0, 1.2, 0.85]
         tried.clear()
         # search_keeps confidence: the crop whose best candidate is the most confident (here neither the best
         # score nor the most inliers); an answer without a confidence ranks below every one that has one
-        engine.settings = default.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_keeps": "confidence"})
+        engine.settings = scales_only.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_keeps": "confidence"})
         answers.update({1.0: (0.30, 0.2), 1.2: (0.50, 0.3), 0.85: (0.40, 0.6)})
         assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.40
         answers.update({0.85: (0.40, None)})

@@ -237,7 +237,7 @@ def test_pose_an_lmo_frame_with_a_dragged_box_draws_the_outline_on_the_object(pa
     page.wait_for_function("() => document.querySelector('#pose-message').textContent.startsWith('no match')")
     assert "below min_confidence 0.500" in page.text_content("#pose-message")
     assert page.text_content("#overlay-note") == "no match: nothing to draw"
-    assert "boxes tried3" in page.text_content("#answer")  # unsure at every box: the search tried them all
+    assert "boxes tried7" in page.text_content("#answer")  # unsure at every box: 3 scales and 4 shifts, all tried
     page.uncheck("#box-search")  # the box as given only
     page.click("#pose-submit")
     page.wait_for_function("() => document.querySelector('#answer').textContent.includes('boxes tried1')")
