@@ -109,7 +109,7 @@ def engine_settings_record(settings: Settings) -> dict:
         "crop_margin", "match_threshold", "shortlist", "exact_per_object", "exact_objects", "exact_probe",
         "coarse_int8", "refine_candidates", "refine_temperature", "refine_radius_deg", "align_passes",
         "align_max_shift_cells", "align_max_scale", "align_templates", "search_scales", "search_shifts",
-        "search_keeps", "search_below_confidence",
+        "search_keeps", "search_align_passes", "search_below_confidence",
         "min_confidence", "pose_from", "correspondence_min_cosine", "correspondence_inlier_cells", "correspondence_templates",
         "correspondence_depth_correction", "correspondence_max_turn_deg", "correspondence_prior_deg",
         "correspondence_without_k",

@@ -134,6 +134,9 @@ class Settings(BaseSettings):
     search_below_confidence: float = Field(0.7, ge=0, le=1)
     search_shifts: list[float] = Field(default_factory=lambda: [0.08], max_length=3)
     search_keeps: Literal["score", "inliers", "confidence"] = "confidence"
+    # the alignment passes of the search's further crops (None: ``align_passes``, as the first crop's); 0 saves an
+    # embedding per further crop at some accuracy on LM-O detector boxes (docs/results.md, 2026-12-22)
+    search_align_passes: int | None = Field(None, ge=0, le=3)
     # Where the pose comes from once the templates have matched (service/engine/correspondence.py), with K:
     # "box": the templates' rotation, the translation from the box's size and centre; "translation": the same
     # rotation, the translation solved from the best templates' cell correspondences; "pnp": rotation and

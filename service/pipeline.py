@@ -440,7 +440,9 @@ class PoseEngine:
         for crop_source in crop_sources:
             if answer is not None and not self._worth_searching(answer):
                 break
-            hypothesis = self._answer(image, crop_source, box, K, index, top_k, object_ids, timer)
+            passes = self.settings.align_passes if tried == 0 or self.settings.search_align_passes is None \
+                else self.settings.search_align_passes
+            hypothesis = self._answer(image, crop_source, box, K, index, top_k, object_ids, timer, passes)
             tried += 1
             if answer is None or self._search_key(hypothesis) > self._search_key(answer):
                 answer = hypothesis
@@ -468,7 +470,8 @@ class PoseEngine:
         return confidence is None or confidence < self.settings.search_below_confidence
 
     def _answer(self, image: np.ndarray, crop_source: np.ndarray, box: np.ndarray, K: np.ndarray | None,
-                index: BankIndex, top_k: int, object_ids: list[str] | None, timer: StageTimer) -> "_Answer":
+                index: BankIndex, top_k: int, object_ids: list[str] | None, timer: StageTimer,
+                align_passes: int) -> "_Answer":
         """Crop ``crop_source`` (a box in ``image``) → features → match → alignment passes → candidates.
         ``box`` is the given object box: the translation reads its size."""
         with timer("crop"):
@@ -478,7 +481,7 @@ class PoseEngine:
         with timer("match"):
             scored, matches = self._match(query, index, top_k, object_ids)
         shift_cells, scale, first_best = 0.0, 1.0, matches[0].score if matches else 0.0
-        for _ in range(self.settings.align_passes):
+        for _ in range(align_passes):
             # Re-crop where the best templates say the object is, then embed and match that crop afresh.
             with timer("align"):
                 warp = self._best_warp(query, index, matches)

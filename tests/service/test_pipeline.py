@@ -351,7 +351,7 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
     tried: list[float] = []
     answers = {1.0: (0.30, 0.2), 1.2: (0.50, 0.9), 0.85: (0.40, 0.3)}  # box scale → (best score, confidence)
 
-    def fake_answer(image, crop_source, box, K, index, top_k, object_ids, timer):
+    def fake_answer(image, crop_source, box, K, index, top_k, object_ids, timer, align_passes):
         scale = round(float(crop_source[2] / box[2]), 2)
         tried.append(scale)
         score, confidence = answers[scale]
@@ -408,10 +408,12 @@ def test_box_search_tries_the_shifted_boxes_after_the_scaled_ones(engine, monkey
 
     default = engine.settings
     sources: list[np.ndarray] = []
-    confidences = iter([0.2, 0.3, 0.1, 0.5, 0.9, 0.95])
+    passes: list[int] = []
+    confidences = iter([0.2, 0.3, 0.1, 0.5, 0.9] * 2)
 
-    def fake_answer(image, crop_source, box, K, index, top_k, object_ids, timer):
+    def fake_answer(image, crop_source, box, K, index, top_k, object_ids, timer, align_passes):
         sources.append(np.asarray(crop_source))
+        passes.append(align_passes)
         confidence = next(confidences)
         candidate = pipeline.Candidate("o", "o", 0, 0.5 - confidence / 10, np.eye(3), np.array([1.0, 0, 0, 0]), "crop",
                                        None, np.zeros(0), confidence)
@@ -426,6 +428,11 @@ def test_box_search_tries_the_shifted_boxes_after_the_scaled_ones(engine, monkey
         assert estimate.boxes_tried == 5 and len(sources) == 5  # the fifth (moved up, 0.9) is confident
         np.testing.assert_allclose(sources, expected[:5])
         assert estimate.best.confidence == 0.9
+        assert passes == [default.align_passes] * 5  # search_align_passes None: every crop aligned alike
+        passes.clear()
+        engine.settings = engine.settings.model_copy(update={"align_passes": 1, "search_align_passes": 0})
+        engine.estimate(np.zeros((100, 100, 3), np.uint8), bbox=[20, 30, 40, 20])
+        assert passes == [1, 0, 0, 0, 0]  # the further crops without the alignment pass
     finally:
         engine.settings = default
 
