@@ -433,6 +433,8 @@ class PoseEngine:
             K = None if K is None else check_intrinsics(K)
         index = self._index
         answer, tried = None, 0
+        further_passes = self.settings.align_passes if self.settings.search_align_passes is None \
+            else self.settings.search_align_passes
         if box_search:
             crop_sources = search_boxes(box, self.settings.search_scales, self.settings.search_shifts)
         else:
@@ -440,8 +442,7 @@ class PoseEngine:
         for crop_source in crop_sources:
             if answer is not None and not self._worth_searching(answer):
                 break
-            passes = self.settings.align_passes if tried == 0 or self.settings.search_align_passes is None \
-                else self.settings.search_align_passes
+            passes = self.settings.align_passes if tried == 0 else further_passes
             hypothesis = self._answer(image, crop_source, box, K, index, top_k, object_ids, timer, passes)
             tried += 1
             if answer is None or self._search_key(hypothesis) > self._search_key(answer):

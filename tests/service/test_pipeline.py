@@ -509,6 +509,22 @@ def _record_solves(engine, monkeypatch) -> list[dict]:
     return calls
 
 
+
+def _second_solves_on_nearest(calls: list[dict], frame_of) -> list[int]:
+    """The indices of the recorded second solves, each checked to follow its query's first solve, to start from
+    that solve's rotation and to take the templates nearest ``frame_of(first)`` (the solved pose in the
+    templates' frame)."""
+    again = [k for k, call in enumerate(calls) if call["known_pose"]]
+    assert again, "no query was solved a second time"
+    for k in again:
+        first, second = calls[k - 1], calls[k]
+        assert not first["known_pose"] and first["solved"] is not None
+        assert np.array_equal(second["R_guess"], first["solved"].R_m2c)  # started from the first solve
+        angles = [geodesic_deg(R, frame_of(first)) for R in first["R_m2c"]]
+        nearest = np.sort(angles)[len(second["templates"]) - 1]
+        assert all(angles[t] <= nearest + 1e-9 for t in second["templates"])
+    return again
+
 def test_the_rematch_solves_again_from_the_templates_nearest_the_first_pose(engine, worker, driller, monkeypatch):
     """``correspondence_rematch``: after the PnP on the best templates' pairs, the pairs of the
     ``correspondence_rematch_templates`` templates nearest its pose (in the crop's frame) are solved again from
@@ -531,16 +547,10 @@ def test_the_rematch_solves_again_from_the_templates_nearest_the_first_pose(engi
             answers.append(engine.estimate(rgb, bbox=np.array(mask_bbox(mask), np.float64), K=K_LM).best)
     finally:
         engine.settings = default
-    again = [k for k, call in enumerate(calls) if call["known_pose"]]
-    assert again, "no query was solved a second time"
-    for k in again:
+    # with K the solved pose is in the camera's frame: the templates are nearest it seen from the crop
+    for k in _second_solves_on_nearest(
+            calls, lambda first: ray_alignment_rotation(K_LM, first["centre"]) @ first["solved"].R_m2c):
         first, second = calls[k - 1], calls[k]
-        assert not first["known_pose"] and first["solved"] is not None
-        assert np.array_equal(second["R_guess"], first["solved"].R_m2c)  # started from the first solve
-        R_crop = ray_alignment_rotation(K_LM, first["centre"]) @ first["solved"].R_m2c
-        angles = [geodesic_deg(R, R_crop) for R in first["R_m2c"]]
-        nearest = np.sort(angles)[len(second["templates"]) - 1]
-        assert all(angles[t] <= nearest + 1e-9 for t in second["templates"])
         assert len(second["templates"]) == default.correspondence_rematch_templates
         assert set(second["templates"]) != set(first["templates"])
     rematched = [call["solved"] for call in calls if call["known_pose"] and call["solved"] is not None]
@@ -560,23 +570,18 @@ def test_without_K_the_rematch_runs_where_the_solved_rotation_is_the_answer(engi
         pad = int(0.1 * max(w, h))
         crops.append(np.ascontiguousarray(rgb[max(y - pad, 0):y + h + pad, max(x - pad, 0):x + w + pad]))
     try:
-        engine.settings = default.model_copy(update={"correspondence_without_k": False, "search_scales": [1.0]})
+        engine.settings = default.model_copy(update={"correspondence_without_k": False, "search_scales": [1.0],
+                                                     "search_shifts": []})
         for crop in crops:
             assert engine.estimate(crop).best.pose_source == "templates"
         assert calls and not any(call["known_pose"] for call in calls)
         calls.clear()
-        engine.settings = default.model_copy(update={"correspondence_without_k": True, "search_scales": [1.0]})
+        engine.settings = default.model_copy(update={"correspondence_without_k": True, "search_scales": [1.0],
+                                                     "search_shifts": []})
         answers = [engine.estimate(crop).best for crop in crops]
     finally:
         engine.settings = default
-    again = [k for k, call in enumerate(calls) if call["known_pose"]]
-    assert again, "no crop was solved a second time"
-    for k in again:
-        first, second = calls[k - 1], calls[k]
-        assert not first["known_pose"] and np.array_equal(second["R_guess"], first["solved"].R_m2c)
-        angles = [geodesic_deg(R, first["solved"].R_m2c) for R in first["R_m2c"]]
-        nearest = np.sort(angles)[len(second["templates"]) - 1]
-        assert all(angles[t] <= nearest + 1e-9 for t in second["templates"])
+    _second_solves_on_nearest(calls, lambda first: first["solved"].R_m2c)  # without K: already the crop's frame
     rematched = [call["solved"] for call in calls if call["known_pose"] and call["solved"] is not None]
     answered = [best.R_m2c for best in answers if best.pose_source == "correspondences"]
     assert any(any(np.array_equal(R, solved.R_m2c) for R in answered) for solved in rematched)
