@@ -15,8 +15,8 @@ queries whose answer is the exhaustive best template (every template scored exac
 object is. Memory is the process's resident set split in anonymous memory (what the engine holds) and
 file-backed pages (the page cache of the mapped rows, which the kernel may drop), plus the first stage's index (vectors, keys, list centres).
 
-With ``--variants``, each first-stage / probe setting (and, optionally, the objects the probe keeps) is also timed
-behind the first stage, in two passes over the queries: the first reads from disk the rows that no earlier pass
+With ``--variants``, each first-stage / probe setting (and, optionally, the objects the probe keeps, the read-ahead
+advice, the probe's screen and the few objects' 8-bit coarse stage) is also timed behind the first stage, in two passes over the queries: the first reads from disk the rows that no earlier pass
 read (the banks do not fit in RAM at 1,000 objects), the second finds them in the page cache.
 
 Usage: python benchmarks/bench_many_objects.py [--counts 10 100 1000] [--queries 100] [--banks NPZ ...]
@@ -149,18 +149,21 @@ def exhaustive_best_rows(index, queries: np.ndarray, threshold: float) -> np.nda
 
 
 def timed_matches(engine: PoseEngine, queries: np.ndarray, routed: bool, probe: int | None = None,
-                  keep: int | None = None) -> tuple[list[int], np.ndarray, list[list[str] | None]]:
+                  keep: int | None = None, screen: tuple[int, int] | None | str = "settings",
+                  ) -> tuple[list[int], np.ndarray, list[list[str] | None]]:
     """Best index row per query, the seconds each took (route + cascade, as ``PoseEngine`` does), and the
-    objects each was routed to (None: every object); ``probe`` / ``keep``: the cascade's probe depth and the
-    objects it keeps (default: the settings' ``exact_probe``, ``routed_exact_probe`` for a routed query, and
-    ``exact_objects``)."""
+    objects each was routed to (None: every object); ``probe`` / ``keep`` / ``screen``: the cascade's probe depth,
+    the objects it keeps and its screen (default: the settings' ``exact_probe``, ``routed_exact_probe`` and the
+    ``routed_screen_*`` screen for a routed query, and ``exact_objects``)."""
     s, index = engine.settings, engine.index
     rows, seconds, routes = [], [], []
     for query in queries:
         started = time.perf_counter()
-        object_ids, default_probe = engine.route(query, index) if routed else (None, s.exact_probe)
+        object_ids, default_probe, default_screen = engine.route(query, index) if routed else (
+            None, s.exact_probe, None)
         scored = score_templates(query, index, object_ids, s.match_threshold, s.shortlist, s.exact_per_object,
-                                 keep or s.exact_objects, probe or default_probe)
+                                 keep or s.exact_objects, probe or default_probe,
+                                 default_screen if isinstance(screen, str) else screen)
         best = top_matches(index, scored, 1)[0]
         seconds.append(time.perf_counter() - started)
         rows.append(best.row)
@@ -189,10 +192,11 @@ def main() -> None:
     parser.add_argument("--work-dir", type=Path, default=Path("/tmp/posebank-many-objects"))
     parser.add_argument("--spread", type=float, nargs=2, default=(0.1, 0.5),
                         help="range of the share of descriptor axes a copy moves (drawn per copy)")
-    parser.add_argument("--variants", nargs="+", default=[], metavar="OBJECTS:CANDIDATES:PROBE[:KEEP[:READ_AHEAD]]",
+    parser.add_argument("--variants", nargs="+", default=[], metavar="OBJECTS:CANDIDATES:PROBE[:KEEP[:READ_AHEAD[:SCREEN:SCREEN_KEEP[:COARSE_8BIT]]]]",
                         help="first-stage and probe settings (objects passed on : nearest templates searched : "
-                             "exact_probe [: exact_objects [: read-ahead advice 0 or 1]], fixed whatever the number "
-                             "served) also timed behind the first stage, twice each (the first pass reads the rows "
+                             "exact_probe [: exact_objects [: read-ahead advice 0 or 1 [: the screen's depth (0: no "
+                             "screen) : objects it keeps [: the few objects' coarse stage on 8-bit chains, 0 or 1]]]], "
+                             "fixed whatever the number served; absent: the settings') also timed behind the first stage, twice each (the first pass reads the rows "
                              "the variant adds from disk, the second finds them cached)")
     parser.add_argument("--evict", action="store_true",
                         help="drop the bank files from the page cache before the routed pass and each variant's first "
@@ -209,7 +213,9 @@ def main() -> None:
           f"{settings.route_share:g} of those served), route_candidates_per_object "
           f"{settings.route_candidates_per_object}, "
           f"shortlist {settings.shortlist}, exact_per_object {settings.exact_per_object}, exact_objects "
-          f"{settings.exact_objects}, exact_probe {settings.exact_probe} (routed {settings.routed_exact_probe}), "
+          f"{settings.exact_objects}, exact_probe {settings.exact_probe} (routed {settings.routed_exact_probe}, screen "
+          f"{settings.routed_screen_probe} of each, {settings.routed_screen_objects} kept), coarse_int8 "
+          f"{settings.coarse_int8}, "
           f"bank_mmap {settings.bank_mmap}, bank_read_ahead {settings.bank_read_ahead}; one thread per query")
     print("| objects | templates | start-up s | RSS anon MB | RSS file MB | anon per object MB | bank file MB "
           "(mean) | first stage MB | cascade p50 / p90 ms | best found | routed p50 / p90 ms | best found | "
@@ -267,22 +273,30 @@ def main() -> None:
         print(f"  class accuracy of the routed answers: {np.mean(right) * 100:.1f} % (a synthetic copy of the right "
               f"object counts as wrong)", flush=True)
         if args.variants and engine.router.fitted:
-            print("  | route objects of candidates | probe | objects kept | read-ahead | best's object routed | best found "
-                  "| first pass p50 / p90 ms | second pass p50 / p90 ms |")
-            print("  |---|---|---|---|---|---|---|---|")
+            print("  | route objects of candidates | probe | objects kept | read-ahead | screen | coarse | best's object "
+                  "routed | best found | first pass p50 / p90 ms | second pass p50 / p90 ms |")
+            print("  |---|---|---|---|---|---|---|---|---|---|")
         for variant in args.variants if engine.router.fitted else []:
             objects, candidates, probe, *rest = (int(v) for v in variant.split(":"))
             keep = rest[0] if rest else settings.exact_objects
             index.read_ahead = bool(rest[1]) if len(rest) > 1 else index.read_ahead
+            screen: tuple[int, int] | None | str = "settings"
+            if len(rest) > 3:
+                screen = (rest[2], rest[3]) if rest[2] else None
+            index.few_coarse_8bit = bool(rest[4]) if len(rest) > 4 else settings.coarse_int8
+            shown_screen = (f"{settings.routed_screen_probe} of each, {settings.routed_screen_objects} kept"
+                            if settings.routed_screen_probe else "none") if screen == "settings" else (
+                "none" if screen is None else f"{screen[0]} of each, {screen[1]} kept")
             # a fixed number of objects, whatever the number served
             router = engine.router
             router.objects = router.objects_max = objects
             router.candidates_per_object = math.ceil(max(candidates, objects) / objects)
             if args.evict:
                 drop_from_cache(paths, index.masked)
-            rows, first_s, routes = timed_matches(engine, queries, routed=True, probe=probe, keep=keep)
-            _, second_s, _ = timed_matches(engine, queries, routed=True, probe=probe, keep=keep)
+            rows, first_s, routes = timed_matches(engine, queries, routed=True, probe=probe, keep=keep, screen=screen)
+            _, second_s, _ = timed_matches(engine, queries, routed=True, probe=probe, keep=keep, screen=screen)
             print(f"  | {objects} of {candidates} | {probe} | {keep} | {'on' if index.read_ahead else 'off'} | "
+                  f"{shown_screen} | {'8-bit' if index.few_coarse_8bit else 'float32'} | "
                   f"{routed_share(index, routes, best):.1f} % | {found(rows)} | "
                   f"{np.percentile(first_s, 50) * 1e3:.1f} / {np.percentile(first_s, 90) * 1e3:.1f} | "
                   f"{np.percentile(second_s, 50) * 1e3:.1f} / {np.percentile(second_s, 90) * 1e3:.1f} |", flush=True)

@@ -84,7 +84,15 @@ class Settings(BaseSettings):
     # wrong 2. At 1,000 objects 16 found the exhaustive best for 98.0 % of 200 queries against 96.5 % with 8 (keeping
     # 3 or 4 objects instead: 96.5 %); docs/results.md, 2026-12-21. Fewer objects served keep ``exact_probe``.
     routed_exact_probe: int = Field(16, ge=1)
-    # Coarse stage on 8-bit weights through ONNX Runtime (service/engine/quantised_gemv.py); False = float32 numpy.
+    # Before that probe, a routed query's screen: every routed object's best ``routed_screen_probe`` fine candidates
+    # scored exactly, and only the ``routed_screen_objects`` best objects go on to the probe (0 = no screen). At
+    # 1,000 objects it reads 640 templates' rows a query instead of 1,024, with the same 98.0 % of 200 queries
+    # finding the exhaustive best (docs/results.md, 2026-12-22).
+    routed_screen_probe: int = Field(8, ge=0)
+    routed_screen_objects: int = Field(16, ge=1)
+    # Coarse stage on 8-bit weights (service/engine/quantised_gemv.py): through ONNX Runtime for every object at
+    # once, in a compiled loop for the few objects of a routed (or ``object_ids``-restricted) query; False =
+    # float32 numpy.
     coarse_int8: bool = True
     # The first stage across objects (service/engine/routing.py): with more than 2 x ``route_objects`` objects
     # served, only the objects owning the nearest templates (one approximate nearest-neighbour search,
@@ -233,6 +241,13 @@ class Settings(BaseSettings):
         if self.s3_endpoint_url is not None and self.bank_store_url is None:
             raise ValueError("POSEBANK_S3_ENDPOINT_URL is set but POSEBANK_BANK_STORE_URL is not: set the "
                              "s3://bucket/prefix the banks go to, or unset the endpoint")
+        return self
+
+    @model_validator(mode="after")
+    def _screen_keeps_what_the_probe_chooses_from(self) -> Settings:
+        if self.routed_screen_probe and self.routed_screen_objects < self.exact_objects:
+            raise ValueError(f"routed_screen_objects ({self.routed_screen_objects}) must be at least exact_objects "
+                             f"({self.exact_objects}): the probe after the screen keeps that many")
         return self
 
     @field_validator("views")

@@ -305,6 +305,7 @@ class PoseEngine:
         # session holding every object's coarse weights would go unused.
         int8_coarse = self.settings.coarse_int8 and not self.router.routes(len(entries))
         index = BankIndex.build(entries, int8_coarse=int8_coarse, threads=self.settings.ort_intra_threads)
+        index.few_coarse_8bit = self.settings.coarse_int8
         index.read_ahead = self.settings.bank_read_ahead == "on" or (
             self.settings.bank_read_ahead == "auto"
             and sum(rows.mapped_bytes for rows in index.masked) > physical_memory_bytes() / 2)
@@ -590,22 +591,25 @@ class PoseEngine:
         grid = warp_grid(self.settings.align_max_shift_cells, self.settings.align_max_scale)
         return best_warp(query, templates, grid, self.settings.match_threshold)[1]
 
-    def route(self, query: np.ndarray, index: BankIndex) -> tuple[list[str] | None, int]:
-        """The objects the first stage passes (H, W, D) ``query`` on to (None: every object) and the cascade's
-        probe depth for them: ``routed_exact_probe`` among the many objects of a routed query, else
-        ``exact_probe``."""
+    def route(self, query: np.ndarray, index: BankIndex) -> tuple[list[str] | None, int, tuple[int, int] | None]:
+        """The objects the first stage passes (H, W, D) ``query`` on to (None: every object), and the cascade's
+        probe depth and screen for them: ``routed_exact_probe`` and ``routed_screen_*`` among the many objects
+        of a routed query, else ``exact_probe`` and no screen."""
         object_ids = self.router.route(query, index)
         s = self.settings
-        return object_ids, s.exact_probe if object_ids is None else s.routed_exact_probe
+        if object_ids is None:
+            return None, s.exact_probe, None
+        screen = (s.routed_screen_probe, s.routed_screen_objects) if s.routed_screen_probe else None
+        return object_ids, s.routed_exact_probe, screen
 
     def _match(self, query: np.ndarray, index: BankIndex, top_k: int, object_ids: list[str] | None,
                ) -> tuple[ScoredTemplates, list[Match]]:
         s = self.settings
-        probe = s.exact_probe
+        probe, screen = s.exact_probe, None
         if object_ids is None:
-            object_ids, probe = self.route(query, index)
+            object_ids, probe, screen = self.route(query, index)
         scored = score_templates(query, index, object_ids, s.match_threshold, s.shortlist, s.exact_per_object,
-                                 s.exact_objects, probe)
+                                 s.exact_objects, probe, screen)
         return scored, top_matches(index, scored, max(top_k, s.refine_candidates))
 
     def _object_pool(self, m: Match, matches: list[Match]) -> list[Match]:

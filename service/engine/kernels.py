@@ -90,6 +90,22 @@ def scaled_int8_dots(codes, scales, rows, query_of_row, queries, out):
         out[i] = total * scales[row]
 
 
+@_compiled("void(uint8[:, :, ::1], float32[::1], float32[::1], float32[::1])")
+def blockwise_uint8_gemv(codes, scales, vector, out):
+    """out = W · vector for a ``quantised_gemv.QuantisedRows`` W: codes (rows, blocks, block) uint8 standing for
+    (code − 128) · scales[row · blocks + block], ``vector`` (blocks · block,) float32, zero-padded past W's
+    columns. One object's coarse product on its 8-bit rows: a quarter of the bytes float32 rows read."""
+    rows, blocks, block = codes.shape
+    for r in range(rows):
+        total = np.float32(0.0)
+        for b in range(blocks):
+            partial = np.float32(0.0)
+            for j in range(block):
+                partial += (np.float32(codes[r, b, j]) - np.float32(128.0)) * vector[b * block + j]
+            total += partial * scales[r * blocks + b]
+        out[r] = total
+
+
 @_compiled("void(float32[:, ::1], int64[::1], int64, int64, float64[:, ::1])")
 def outline_lean(rows, locations, height, width, out):
     """out[m] = the (row, col) vertex offsets of the parabolas through (cosine of masked cell m with its masked

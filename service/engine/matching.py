@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.engine.checks import check_shape
-from service.engine.kernels import add_rows_at, masked_cosine_scores, scaled_int8_dots
+from service.engine.kernels import add_rows_at, blockwise_uint8_gemv, masked_cosine_scores, scaled_int8_dots
 from service.engine.mapped import mapping_of, will_need_segments
 from service.engine.quantised_gemv import ZERO_POINT, QuantisedGemv, QuantisedRows, quantise_rows
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
@@ -415,6 +415,9 @@ class BankIndex:
         grid: (P, D) the dense shape of one template.
         slot_of: object id → slot (built once here, not per request).
         coarse_gemv: the coarse stage on 8-bit weights for every object (``QuantisedGemv``), or None = float32.
+        few_coarse_8bit: a query's cascade over a few objects (a first stage's, or a client's ``object_ids``)
+            runs their coarse stage on their 8-bit chains (``coarse_chains``, a compiled loop) instead of the
+            float32 ``coarse``: a quarter of the bytes, and the stage is memory-bound.
     """
 
     masked: list[MaskedDescriptors]
@@ -433,6 +436,7 @@ class BankIndex:
     grid: tuple[int, int] = (0, 0)
     slot_of: dict[str, int] = field(default_factory=dict)
     read_ahead: bool = False  # advise the mapped rows the exact stage reads (MaskedDescriptors.will_read) first
+    few_coarse_8bit: bool = False
 
     def __post_init__(self) -> None:
         self.slot_of = {entry.object_id: slot for slot, entry in enumerate(self.objects)}
@@ -576,7 +580,8 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
     means = cell_means(query, FINE_STAGE.cells).reshape(-1, query.shape[-1])
     pooled: dict[int, np.ndarray] = {}
     coarse_by_slot = None
-    if len(slots) * 4 < len(index.objects):  # a first stage picked these few: project on their bases only
+    few = len(slots) * 4 < len(index.objects)
+    if few:  # a first stage picked these few: project on their bases only
         for slot in slots:
             pooled[slot] = np.ascontiguousarray(means @ index.bases[slot]).ravel()
     else:
@@ -593,6 +598,8 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
             continue
         if coarse_by_slot is not None:
             coarse = coarse_by_slot[slot]
+        elif few and index.few_coarse_8bit:
+            coarse = _chain_product(index.coarse_chains[slot], pooled[slot])
         else:
             coarse_basis = index.coarse_bases[slot]
             coarse = index.coarse[entry.start:entry.start + entry.count, :coarse_basis.shape[1]] @ (
@@ -609,6 +616,18 @@ def shortlist_rows(query: np.ndarray, index: BankIndex, slots: list[int], shortl
         keep = _best(object_fine, min(exact_per_object, len(object_fine)))
         picked.append(object_rows[keep[np.argsort(-object_fine[keep], kind="stable")]])
     return picked
+
+
+def _chain_product(chain: list[QuantisedRows], vector: np.ndarray) -> np.ndarray:
+    """``chain``'s matrices applied to ``vector`` in turn (``QuantisedGemv``'s product, as a compiled loop)."""
+    for rows in chain:
+        padded = vector
+        if len(vector) != rows.blocks * rows.block:  # the codes' last block runs past the columns
+            padded = np.zeros(rows.blocks * rows.block, np.float32)
+            padded[:len(vector)] = vector
+        vector = np.empty(rows.rows, np.float32)
+        blockwise_uint8_gemv(rows.codes, rows.scales, np.ascontiguousarray(padded, np.float32), vector)
+    return vector
 
 
 def _exact(query: np.ndarray, index: BankIndex, rows: np.ndarray, threshold: float) -> np.ndarray:
@@ -634,6 +653,7 @@ def score_templates(
     exact_per_object: int = 32,
     exact_objects: int = 2,
     probe: int = PROBE,
+    screen: tuple[int, int] | None = None,
 ) -> ScoredTemplates:
     """The templates worth scoring for one query, scored exactly (arguments as ``match``'s)."""
     if len(index) == 0:
@@ -641,6 +661,9 @@ def score_templates(
     if shortlist < 0 or exact_per_object < 1 or exact_objects < 1 or probe < 1:
         raise InvalidInput(f"shortlist must be >= 0, exact_per_object, exact_objects and probe >= 1, got "
                            f"{shortlist}, {exact_per_object}, {exact_objects}, {probe}")
+    if screen is not None and (screen[0] < 1 or screen[1] < exact_objects):
+        raise InvalidInput(f"screen must score >= 1 template of each object and keep >= exact_objects "
+                           f"({exact_objects}) objects, got {screen}")
     height, width, dim = query.shape
     if index.grid != (height * width, dim):
         raise InvalidInput(f"query grid {query.shape} does not match the bank grid {index.grid}")
@@ -656,17 +679,42 @@ def score_templates(
             candidates = np.concatenate(per_object)
             scores = _exact(query, index, candidates, threshold)
         else:
-            probe_rows = [rows[:probe] for rows in per_object]
-            probe_flat = np.concatenate(probe_rows)
-            probe_scores = _exact(query, index, probe_flat, threshold)
-            starts = np.cumsum([0] + [len(r) for r in probe_rows[:-1]])
-            chosen = _best(np.maximum.reduceat(probe_scores, starts), exact_objects)
-            probed = np.concatenate([np.arange(starts[i], starts[i] + len(probe_rows[i])) for i in chosen])
-            rest = np.concatenate([per_object[i][probe:] for i in chosen])  # the probed rows are scored already
-            candidates = np.concatenate([probe_flat[probed], rest])
-            scores = np.concatenate([probe_scores[probed],
-                                     _exact(query, index, rest, threshold) if len(rest) else probe_scores[:0]])
+            stages = [(probe, exact_objects)]
+            if screen is not None and screen[1] < len(per_object):
+                stages.insert(0, screen)
+            candidates, scores = _probed(query, index, per_object, stages, threshold)
     return ScoredTemplates(np.asarray(candidates), np.asarray(scores, np.float32))
+
+
+def _probed(query: np.ndarray, index: BankIndex, per_object: list[np.ndarray], stages: list[tuple[int, int]],
+            threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """The exact scores of the objects a probe keeps: at each (depth, keep) stage, every object still in is
+    scored exactly on its best ``depth`` fine candidates (those an earlier stage scored are not scored again)
+    and the ``keep`` whose best exact score is highest stay in; the last stage's objects then get the rest of
+    their candidates scored. Returns the rows and scores of the kept objects only: probe rows first, object
+    by object, then the rest."""
+    alive = np.arange(len(per_object))
+    done = np.zeros(len(per_object), np.int64)  # leading candidates of each object scored so far
+    best = np.full(len(per_object), -np.inf, np.float32)
+    rows_of: list[list[np.ndarray]] = [[] for _ in per_object]
+    scores_of: list[list[np.ndarray]] = [[] for _ in per_object]
+    for depth, keep in stages:
+        parts = [per_object[i][done[i]:depth] for i in alive]
+        flat = np.concatenate(parts)
+        flat_scores = _exact(query, index, flat, threshold)
+        for i, part_rows, part_scores in zip(alive, parts, np.split(flat_scores, np.cumsum([len(p) for p in parts])[:-1])):
+            if len(part_rows):
+                rows_of[i].append(part_rows)
+                scores_of[i].append(part_scores)
+                best[i] = max(best[i], float(part_scores.max()))
+                done[i] += len(part_rows)
+        alive = alive[_best(best[alive], min(keep, len(alive)))]
+    rest = [per_object[i][done[i]:] for i in alive]
+    rest_flat = np.concatenate(rest)
+    candidates = np.concatenate([row for i in alive for row in rows_of[i]] + [rest_flat])
+    scores = np.concatenate([s for i in alive for s in scores_of[i]]
+                            + [_exact(query, index, rest_flat, threshold) if len(rest_flat) else np.zeros(0, np.float32)])
+    return candidates, scores
 
 
 def top_matches(index: BankIndex, scored: ScoredTemplates, top_k: int) -> list[Match]:
@@ -694,6 +742,7 @@ def match(
     exact_per_object: int = 32,
     exact_objects: int = 2,
     probe: int = PROBE,
+    screen: tuple[int, int] | None = None,
 ) -> list[Match]:
     """Best ``top_k`` templates for one query, best first.
 
@@ -707,9 +756,12 @@ def match(
             candidates score highest exactly get all their candidates scored, so the exact stage's cost
             stops growing with the number of objects.
         probe: fine candidates per object scored exactly to choose those objects.
+        screen: (depth, objects): with more than ``objects`` objects, a first, shallower probe: each object's
+            best ``depth`` fine candidates scored exactly, and only the ``objects`` best go on to the probe
+            (whose rows then include those already scored). None: every object goes to the probe.
     """
     if top_k < 1:
         raise InvalidInput(f"top_k must be >= 1, got {top_k}")
     scored = score_templates(query, index, object_ids, threshold, shortlist, exact_per_object, exact_objects,
-                             probe)
+                             probe, screen)
     return top_matches(index, scored, top_k)

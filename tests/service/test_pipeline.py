@@ -643,16 +643,17 @@ def test_banks_without_cell_points_use_the_calibration_without_pair_evidence(eng
     assert best.pairs > 0 and best.pose_source == "correspondences" and best.confidence == pytest.approx(0.9)
 
 
-def test_a_query_the_first_stage_routed_gets_the_deeper_probe(engine, monkeypatch):
+def test_a_query_the_first_stage_routed_gets_the_deeper_probe_behind_a_screen(engine, monkeypatch):
     """With many objects served the router hands the cascade a list of objects; the cascade's probe then reads
-    ``routed_exact_probe`` fine candidates per object, and ``exact_probe`` when every object's cascade runs."""
+    ``routed_exact_probe`` fine candidates per object behind the ``routed_screen_*`` screen, and ``exact_probe``
+    without a screen when every object's cascade runs."""
     import service.pipeline as pipeline
 
-    probes: list[int] = []
+    depths: list[tuple] = []
     real = pipeline.score_templates
 
     def spy(*args):
-        probes.append(args[-1])
+        depths.append(args[-2:])  # probe, screen
         return real(*args)
 
     monkeypatch.setattr(pipeline, "score_templates", spy)
@@ -662,11 +663,27 @@ def test_a_query_the_first_stage_routed_gets_the_deeper_probe(engine, monkeypatc
         monkeypatch.setattr(engine.router, "route", lambda query, index, routed=routed: routed)
         engine.estimate(image, box_search=False)
     settings = engine.settings
-    assert settings.routed_exact_probe != settings.exact_probe
-    assert probes[0] == settings.exact_probe and probes[-1] == settings.routed_exact_probe
-    probes.clear()
+    assert settings.routed_exact_probe != settings.exact_probe and settings.routed_screen_probe > 0
+    assert depths[0] == (settings.exact_probe, None)
+    assert depths[-1] == (settings.routed_exact_probe, (settings.routed_screen_probe, settings.routed_screen_objects))
+    depths.clear()
     engine.estimate(image, object_ids=served_ids, box_search=False)  # the client's own choice: not routed
-    assert set(probes) == {settings.exact_probe}
+    assert set(depths) == {(settings.exact_probe, None)}
+    monkeypatch.setattr(engine.router, "route", lambda query, index: served_ids)
+    monkeypatch.setattr(settings, "routed_screen_probe", 0)  # 0: no screen
+    depths.clear()
+    engine.estimate(image, box_search=False)
+    assert set(depths) == {(settings.routed_exact_probe, None)}
+
+
+def test_a_screen_keeping_fewer_objects_than_the_probe_is_a_settings_error():
+    from pydantic import ValidationError
+
+    from service.config import Settings
+
+    with pytest.raises(ValidationError, match="routed_screen_objects"):
+        Settings(routed_screen_objects=1, exact_objects=2)
+    assert Settings(routed_screen_objects=1, exact_objects=2, routed_screen_probe=0).routed_screen_probe == 0
 
 
 def test_read_ahead_of_mapped_rows_where_they_outgrow_half_the_memory_and_the_same_answers(engine, worker, driller,

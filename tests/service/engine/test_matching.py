@@ -635,16 +635,22 @@ def test_exact_stage_limited_to_the_best_objects_still_finds_the_planted_one():
     assert len(out) == 16
 
 
-def test_a_probe_as_deep_as_the_candidates_keeps_the_best_object_as_scoring_every_object_does():
-    rng = np.random.default_rng(22)
-    sizes = tuple((f"o{i}", 60) for i in range(10))
-    index, raw = make_index(rng, sizes=sizes, d=16)
-    shallow_missed = 0
-    for k in range(20):
-        # a very noisy mix of two objects' templates: the fine stage's order is unreliable, so which objects
-        # the probe keeps decides the answer
+def ten_objects_and_ambiguous_queries(seed: int, count: int = 20):
+    """An index of 10 objects × 60 templates and ``count`` queries that are very noisy mixes of two objects'
+    templates: the fine stage's order is unreliable for them, so which objects the probe keeps decides the answer."""
+    rng = np.random.default_rng(seed)
+    index, raw = make_index(rng, sizes=tuple((f"o{i}", 60) for i in range(10)), d=16)
+    queries = []
+    for k in range(count):
         a, b = raw[f"o{k % 10}"][0][k % 60], raw[f"o{(k + 3) % 10}"][0][(k + 7) % 60]
-        query = l2_normalise(a + b + 3.0 * rng.normal(size=a.shape)).astype(np.float32)
+        queries.append(l2_normalise(a + b + 3.0 * rng.normal(size=a.shape)).astype(np.float32))
+    return index, queries
+
+
+def test_a_probe_as_deep_as_the_candidates_keeps_the_best_object_as_scoring_every_object_does():
+    index, queries = ten_objects_and_ambiguous_queries(22)
+    shallow_missed = 0
+    for query in queries:
         everything = match(query, index, top_k=1, shortlist=32, exact_per_object=8, exact_objects=10)[0]
         deep = match(query, index, top_k=1, shortlist=32, exact_per_object=8, exact_objects=1, probe=8)[0]
         assert (deep.row, deep.score) == (everything.row, pytest.approx(everything.score))
@@ -652,6 +658,53 @@ def test_a_probe_as_deep_as_the_candidates_keeps_the_best_object_as_scoring_ever
         assert shallow.score <= everything.score + 1e-6  # it may keep another object, never a better score
         shallow_missed += shallow.row != everything.row
     assert shallow_missed > 0  # the depth matters here, so the equality above is not a given
+
+
+def test_a_screen_as_deep_as_the_probe_changes_nothing_and_a_shallow_one_never_scores_higher():
+    index, queries = ten_objects_and_ambiguous_queries(23)
+    shallow_differs = 0
+    for query in queries:
+        settings = dict(top_k=3, shortlist=32, exact_per_object=8, exact_objects=2, probe=4)
+        plain = match(query, index, **settings)
+        # the screen keeps 3 of 10 objects on the probe's own depth: the probe would keep 2 of those 3 anyway
+        same = match(query, index, screen=(4, 3), **settings)
+        assert [(m.row, m.score) for m in same] == [(m.row, pytest.approx(m.score)) for m in plain]
+        shallow = match(query, index, screen=(1, 3), **settings)[0]
+        assert shallow.score <= plain[0].score + 1e-6
+        shallow_differs += shallow.row != plain[0].row
+        # keeping every object is no screen at all
+        assert match(query, index, screen=(1, 10), **settings)[0].row == plain[0].row
+    assert shallow_differs > 0  # the screen's depth matters here, so the equalities above are not a given
+
+
+def test_a_screen_that_keeps_fewer_objects_than_the_probe_or_scores_none_is_refused():
+    rng = np.random.default_rng(24)
+    index, _ = make_index(rng)
+    query = random_descriptors(rng, 1)[0]
+    with pytest.raises(InvalidInput, match="screen"):
+        match(query, index, exact_objects=2, screen=(4, 1))
+    with pytest.raises(InvalidInput, match="screen"):
+        match(query, index, screen=(0, 4))
+
+
+def test_a_few_objects_coarse_stage_on_8bit_chains_shortlists_as_float32_does():
+    rng = np.random.default_rng(25)
+    sizes = tuple((f"o{i}", 400) for i in range(8))
+    index, raw = make_index(rng, sizes=sizes, d=32)
+    overlap = []
+    for k in range(8):
+        desc = raw[f"o{k}"][0][37 * k]
+        query = l2_normalise(desc + 0.3 * rng.normal(size=desc.shape)).astype(np.float32)
+        index.few_coarse_8bit = False
+        float_rows = shortlist_rows(query, index, [k], 64, 64)[0]
+        float_best = match(query, index, top_k=1, object_ids=[f"o{k}"], shortlist=64, exact_per_object=8)[0]
+        index.few_coarse_8bit = True
+        int8_rows = shortlist_rows(query, index, [k], 64, 64)[0]
+        int8_best = match(query, index, top_k=1, object_ids=[f"o{k}"], shortlist=64, exact_per_object=8)[0]
+        overlap.append(len(np.intersect1d(float_rows, int8_rows)) / 64)
+        assert float_best.template_index == int8_best.template_index == 37 * k
+    # 8-bit weights move a few templates across the cut, no more
+    assert np.mean(overlap) > 0.9
 
 
 def test_index_falls_back_to_float32_when_the_8bit_stage_cannot_be_built(monkeypatch):

@@ -64,3 +64,17 @@ def test_gemv_refuses_a_wrong_vector_count_and_a_broken_chain():
         gemv([])
     with pytest.raises(ValueError, match="takes 5 values"):
         QuantisedGemv([[quantise_rows(np.ones((4, 8), np.float32)), quantise_rows(np.ones((3, 5), np.float32))]])
+
+
+def test_the_compiled_loop_computes_the_dequantised_product_exactly_up_to_float_sums():
+    from service.engine.kernels import blockwise_uint8_gemv
+
+    rng = np.random.default_rng(3)
+    for rows, cols in ((2_916, 96), (96, 1_568), (5, 3 * BLOCK)):
+        quantised = quantise_rows(rng.normal(size=(rows, cols)).astype(np.float32))
+        vector = rng.normal(size=cols).astype(np.float32)
+        out = np.empty(rows, np.float32)
+        blockwise_uint8_gemv(quantised.codes, quantised.scales, vector, out)
+        # unlike MatMulNBits it keeps the vector in float32: only the order of the float sums differs
+        np.testing.assert_allclose(out, dequantise_rows(quantised).astype(np.float64) @ vector, rtol=1e-4,
+                                   atol=1e-4 * np.abs(dequantise_rows(quantised)).sum(axis=1).max())
