@@ -15,12 +15,14 @@ descriptors projected on the object's first 32 principal directions, summed over
    templates* — the query's pooled vector is projected on them, then one matrix–vector product scores every
    template, both on 8-bit weights through ONNX Runtime when the index is built with ``int8_coarse``
    (``service/engine/quantised_gemv.py``; the stage is memory-bound, and a template costs 108 bytes
-   there — 96 codes and 3 scales — against 6,272 for its float32 pooled vector). Keeps ``shortlist``
-   templates per object;
+   there — 96 codes and 3 scales — against 6,272 for its float32 pooled vector), or, for the few objects of a
+   routed or restricted query, on the same 8-bit weights in a compiled loop (``few_coarse_8bit``). Keeps
+   ``shortlist`` templates per object;
 2. *fine*: the full pooled score for those, from pooled vectors stored as int8 with one scale per row;
    keeps ``exact_per_object`` per object;
 3. the exact paper score on what is left (with more than ``exact_objects`` objects, only on the objects
-   whose best ``probe`` fine candidates score highest exactly), from each template's descriptors at its mask's
+   whose best ``probe`` fine candidates score highest exactly, after an optional shallower ``screen`` of
+   every object), from each template's descriptors at its mask's
    locations only, as int8 unit rows with one scale each (``MaskedDescriptors``: what a bank file stores, so
    they may be a memory map of it); the best template overall gives the class.
 
