@@ -50,7 +50,7 @@ logger = logging.getLogger(__name__)
 # "crop" (synthetic_eval.WITHOUT_K): the bbox boxes without K, answered from another path, whose evidence a
 # calibration fitted only with K misreads.
 CALIBRATION_PROTOCOLS = ("bbox", "detector", "crop")
-SAMPLE_FIELDS = ("evidence", "right", "group", "kind", "distance")
+SAMPLE_FIELDS = ("evidence", "right", "group", "kind", "distance", "boxes_tried")
 DEFAULT_FEATURES = EVIDENCE
 RIGHT_DEG = 15.0
 L2 = 1e-2  # ridge on the standardised weights: keeps the fit stable where two kinds of evidence move together
@@ -73,20 +73,25 @@ class Samples:
     """Evidence (N, len(EVIDENCE)), whether each answer was right (N,), the object its query showed
     (N,; the background's image object too), its kind (protocol name or "background") and the camera
     distance range its query image was rendered at (a ``synthetic_eval.DISTANCE_RANGES`` name; "default"
-    where not given, as in samples saved before the field existed)."""
+    where not given, as in samples saved before the field existed), and how many boxes the engine's box
+    search tried for the answer (0 where not recorded, in samples saved before the field existed)."""
 
     evidence: np.ndarray
     right: np.ndarray
     group: np.ndarray
     kind: np.ndarray
     distance: np.ndarray = field(default_factory=lambda: np.empty(0, "<U7"))
+    boxes_tried: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
 
     def __post_init__(self) -> None:
         if len(self.distance) != len(self.right):  # not given: every sample at the default range
             self.distance = np.full(len(self.right), "default")
+        if len(self.boxes_tried) != len(self.right):
+            self.boxes_tried = np.zeros(len(self.right), np.int64)
 
     def subset(self, keep: np.ndarray) -> "Samples":
-        return Samples(self.evidence[keep], self.right[keep], self.group[keep], self.kind[keep], self.distance[keep])
+        return Samples(self.evidence[keep], self.right[keep], self.group[keep], self.kind[keep], self.distance[keep],
+                       self.boxes_tried[keep])
 
 
 def collect(engine, queries: dict[str, SyntheticQueries], protocols=CALIBRATION_PROTOCOLS,
@@ -94,7 +99,7 @@ def collect(engine, queries: dict[str, SyntheticQueries], protocols=CALIBRATION_
     """Every query's top answer under each protocol, plus background boxes on a share of the images
     (``distance``: the name of the range the images were rendered at, recorded with each sample)."""
     rng = np.random.default_rng(seed)
-    evidence, right, group, kind = [], [], [], []
+    evidence, right, group, kind, tried = [], [], [], [], []
     for protocol in protocols:
         with_k = protocol not in WITHOUT_K
         box_kind, jitter = PROTOCOLS[WITHOUT_K.get(protocol, protocol)]
@@ -109,6 +114,7 @@ def collect(engine, queries: dict[str, SyntheticQueries], protocols=CALIBRATION_
                     best.R_m2c, q.R_m2c[i], q.K, estimate.crop_centre, with_k) < RIGHT_DEG)
                 group.append(name)
                 kind.append(protocol)
+                tried.append(estimate.boxes_tried)
     for name, q in queries.items():
         height, width = q.images.shape[1:3]
         for i in range(len(q.images)):
@@ -117,13 +123,14 @@ def collect(engine, queries: dict[str, SyntheticQueries], protocols=CALIBRATION_
             box = background_box((width, height), q.boxes_obj[i], tuple(q.boxes_obj[i][2:]), rng)
             if box is None:
                 continue
-            best = engine.estimate(q.images[i], bbox=box, K=q.K).best
-            evidence.append(best.evidence)
+            estimate = engine.estimate(q.images[i], bbox=box, K=q.K)
+            evidence.append(estimate.best.evidence)
             right.append(False)
             group.append(name)
             kind.append("background")
+            tried.append(estimate.boxes_tried)
     return Samples(np.array(evidence), np.array(right), np.array(group), np.array(kind),
-                   np.full(len(right), distance))
+                   np.full(len(right), distance), np.array(tried, np.int64))
 
 
 def object_groups(training_groups: int, seed: int = 0) -> list[list]:
@@ -221,7 +228,9 @@ def held_out_probabilities(samples: Samples, features: tuple[str, ...] = DEFAULT
 def summary(probabilities: np.ndarray, samples: Samples, thresholds=(0.5, 0.7, 0.8)) -> dict:
     """AUROC, ECE, mean confidence against accuracy and kept coverage/accuracy per protocol; background
     acceptance per threshold. With samples from more than one distance range, each range is also summarised
-    on its own (``by_distance``): a calibration that holds on near objects can be off on small ones."""
+    on its own (``by_distance``): a calibration that holds on near objects can be off on small ones. Where the
+    samples record the box search, the answers of the first box and those the search picked among more are
+    summarised apart too (``by_search``, background boxes included in each)."""
     out: dict = {}
     for kind in CALIBRATION_PROTOCOLS:
         inside = samples.kind == kind
@@ -243,6 +252,10 @@ def summary(probabilities: np.ndarray, samples: Samples, thresholds=(0.5, 0.7, 0
         out["by_distance"] = {str(name): summary(probabilities[samples.distance == name],
                                                  samples.subset(samples.distance == name), thresholds)
                               for name in ranges}
+    if (samples.boxes_tried > 0).all() and (samples.boxes_tried > 1).any() and (samples.boxes_tried == 1).any():
+        searched = samples.boxes_tried > 1
+        out["by_search"] = {name: summary(probabilities[keep], samples.subset(keep), thresholds)
+                            for name, keep in (("first_box", ~searched), ("searched", searched)) if keep.any()}
     return out
 
 
@@ -304,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
         parts, provenances = [], []
         for path in args.samples_in:
             with np.load(path) as saved:
-                parts.append(Samples(*(saved[name] for name in SAMPLE_FIELDS if name in saved)))
+                parts.append(Samples(**{name: saved[name] for name in SAMPLE_FIELDS if name in saved}))
                 if "provenance" in saved:  # what the samples were collected from, not this command's flags
                     provenances.append(json.loads(str(saved["provenance"])))
             if parts[-1].evidence.shape[1] != len(EVIDENCE):

@@ -192,7 +192,7 @@ class _Answer:
 
 class _Estimate:
     def __init__(self, best, crop_centre):
-        self.best, self.crop_centre = best, crop_centre
+        self.best, self.crop_centre, self.boxes_tried = best, crop_centre, 1
 
 
 class _TruthfulEngine:
@@ -230,3 +230,16 @@ def test_answers_without_k_are_judged_in_the_crops_frame():
                               background_per_image=0.0)
     crop = blind.kind == "crop"
     assert blind.right[~crop].all() and not blind.right[crop][0]
+
+
+def test_the_summary_splits_first_box_and_searched_answers_where_the_samples_record_the_search():
+    samples = synthetic_samples(np.random.default_rng(8))
+    probabilities = held_out_probabilities(samples, ("score", "pose_gap"))
+    assert "by_search" not in calibrate.summary(probabilities, samples)  # not recorded: boxes_tried 0
+    tried = np.where(np.arange(len(samples.right)) % 3 == 0, 7, 1)
+    recorded = calibrate.Samples(samples.evidence, samples.right, samples.group, samples.kind, samples.distance, tried)
+    by_search = calibrate.summary(probabilities, recorded)["by_search"]
+    searched = tried > 1
+    assert by_search["searched"]["bbox"]["answers"] == int(searched.sum())
+    assert by_search["first_box"]["bbox"]["mean_confidence"] == round(100 * float(probabilities[~searched].mean()), 1)
+    assert recorded.subset(searched).boxes_tried.tolist() == [7] * int(searched.sum())
