@@ -1,5 +1,6 @@
 """Compiled loops for the two matching stages that read scattered rows: the fine pooled score and the exact
-masked score (``matching.py`` holds what they compute and why), and for the correspondence stage's small
+masked score (``matching.py`` holds what they compute and why), for the coarse stage of a query's few objects
+on their 8-bit rows (``blockwise_uint8_gemv``), and for the correspondence stage's small
 per-pair work, which numpy would spend in call overhead: a template's sub-cell lean
 (``correspondence.template_lean``), the mutual pairs of a cosine matrix with their sub-cell positions
 (``correspondence.cell_correspondences``) and the normal equations of the rotation-prior refinement
@@ -92,9 +93,10 @@ def scaled_int8_dots(codes, scales, rows, query_of_row, queries, out):
 
 @_compiled("void(uint8[:, :, ::1], float32[::1], float32[::1], float32[::1])")
 def blockwise_uint8_gemv(codes, scales, vector, out):
-    """out = W · vector for a ``quantised_gemv.QuantisedRows`` W: codes (rows, blocks, block) uint8 standing for
-    (code − 128) · scales[row · blocks + block], ``vector`` (blocks · block,) float32, zero-padded past W's
-    columns. One object's coarse product on its 8-bit rows: a quarter of the bytes float32 rows read."""
+    """out = W · vector for a ``quantised_gemv.QuantisedRows`` W: codes (rows, blocks, block) uint8, the code of
+    row r, block b standing for (code − 128) · scales[r · blocks + b]; ``vector`` (blocks · block,) float32,
+    zero-padded past W's columns. One object's coarse product on its 8-bit rows, which are a quarter of the
+    bytes of float32 rows (the stage is memory-bound)."""
     rows, blocks, block = codes.shape
     for r in range(rows):
         total = np.float32(0.0)

@@ -22,9 +22,9 @@ descriptors projected on the object's first 32 principal directions, summed over
    keeps ``exact_per_object`` per object;
 3. the exact paper score on what is left (with more than ``exact_objects`` objects, only on the objects
    whose best ``probe`` fine candidates score highest exactly, after an optional shallower ``screen`` of
-   every object), from each template's descriptors at its mask's
-   locations only, as int8 unit rows with one scale each (``MaskedDescriptors``: what a bank file stores, so
-   they may be a memory map of it); the best template overall gives the class.
+   every object), from each template's descriptors at its mask's locations only, as int8 unit rows with one
+   scale each (``MaskedDescriptors``: what a bank file stores, so they may be a memory map of it); the best
+   template overall gives the class.
 
 The fine and exact stages read rows scattered over the index, so they run as compiled loops
 (``service/engine/kernels.py``) that read each row where it lies instead of gathering copies.
@@ -703,8 +703,8 @@ def _probed(query: np.ndarray, index: BankIndex, per_object: list[np.ndarray], s
     for depth, keep in stages:
         parts = [per_object[i][done[i]:depth] for i in alive]
         flat = np.concatenate(parts)
-        flat_scores = _exact(query, index, flat, threshold)
-        for i, part_rows, part_scores in zip(alive, parts, np.split(flat_scores, np.cumsum([len(p) for p in parts])[:-1])):
+        part_scores_all = np.split(_exact(query, index, flat, threshold), np.cumsum([len(p) for p in parts])[:-1])
+        for i, part_rows, part_scores in zip(alive, parts, part_scores_all):
             if len(part_rows):
                 rows_of[i].append(part_rows)
                 scores_of[i].append(part_scores)
