@@ -115,9 +115,24 @@ def limit_malloc_arenas(arenas: int) -> bool:
     return bool(mallopt(M_ARENA_MAX, int(arenas)))
 
 
+def limit_blas_threads(threads: int) -> bool:
+    """Hold numpy's BLAS to ``threads`` threads for the rest of the process (threadpoolctl); False for 0 (its
+    default left as it is) or where no BLAS library is loaded."""
+    if threads <= 0:
+        return False
+    import numpy  # noqa: F401  (its BLAS must be loaded for threadpoolctl to find it)
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    if not any(library["user_api"] == "blas" for library in threadpool_info()):
+        return False
+    threadpool_limits(limits=threads, user_api="blas")
+    return True
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     limit_malloc_arenas(settings.malloc_arena_max)
+    limit_blas_threads(settings.blas_threads)
     runtime = Runtime(settings)
 
     @asynccontextmanager

@@ -208,6 +208,12 @@ class Settings(BaseSettings):
     # own arena and the RSS creeps up under repeated load (benchmarks/load_test.py --soak measures it;
     # docs/experiments.md has the numbers that chose 2).
     malloc_arena_max: int = Field(2, ge=0)
+    # Threads of numpy's BLAS (OpenBLAS; 0 = its default, one per core). The engine's matrix products are small, and
+    # after each one OpenBLAS's other threads spin a while, taking a core from ONNX Runtime's feature stage in a
+    # request running beside it: at concurrency 4 the load test answered 43.0-47.6 requests a second with 1 thread
+    # against 33.3-33.6 with the default, with the same p50 at concurrency 1; a bank build took 21.4 against 20.4 s
+    # (docs/results.md, 2026-12-22).
+    blas_threads: int = Field(1, ge=0)
 
     @field_validator("bank_store_url", "s3_endpoint_url", mode="before")
     @classmethod

@@ -124,3 +124,19 @@ def test_malloc_arena_limit():
 
     assert limit_malloc_arenas(0) is False  # 0 leaves glibc alone
     assert limit_malloc_arenas(2) is True  # this machine runs glibc
+
+
+def test_the_app_holds_numpys_blas_to_the_threads_its_settings_name():
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from service.app import create_app, limit_blas_threads
+    from service.config import Settings
+
+    def blas_threads() -> set[int]:
+        return {library["num_threads"] for library in threadpool_info() if library["user_api"] == "blas"}
+
+    with threadpool_limits(limits=2, user_api="blas"):  # whatever the test session set, restored after
+        before = blas_threads()
+        assert limit_blas_threads(0) is False and blas_threads() == before  # 0 leaves the library's default
+        create_app(Settings(blas_threads=1))
+        assert blas_threads() == {1}
