@@ -210,9 +210,9 @@ class Settings(BaseSettings):
     malloc_arena_max: int = Field(2, ge=0)
     # Threads of numpy's BLAS (OpenBLAS; 0 = its default, one per core). The engine's matrix products are small, and
     # after each one OpenBLAS's other threads spin a while, taking a core from ONNX Runtime's feature stage in a
-    # request running beside it: at concurrency 4 the load test answered 43.0-47.6 requests a second with 1 thread
-    # against 33.3-33.6 with the default, with the same p50 at concurrency 1; a bank build took 21.4 against 20.4 s
-    # (docs/results.md, 2026-12-22).
+    # request running beside it: at concurrency 4 the load test answered 48.1-55.9 frames a second with 1 thread
+    # against 30.8-34.6 with the default, and p50 26.5 / 28.2 ms at concurrency 1 against 29.4 / 30.2 alternated;
+    # a bank build took 21.4 against 20.4 s (docs/results.md, 2026-12-22).
     blas_threads: int = Field(1, ge=0)
 
     @field_validator("bank_store_url", "s3_endpoint_url", mode="before")
