@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.engine.checks import check_shape
+from service.engine.kernels import warped_template_scores
 
 
 @dataclass(frozen=True)
@@ -60,56 +61,10 @@ def warp_grid(max_shift_cells: float, max_scale: float, scale_steps: int = 5) ->
     return WarpGrid(scales, reach, shifts)
 
 
-def _segment_means(value: np.ndarray, starts: np.ndarray | None, m: int) -> np.ndarray:
-    """Thresholded values (..., M) → their mean per template (K, ...) (or (...) for ``starts`` None)."""
-    if starts is None:
-        return value.mean(axis=-1, dtype=np.float64)
-    counts = np.diff(np.append(starts, m))
-    sums = np.add.reduceat(value, starts, axis=-1, dtype=np.float64)
-    return np.moveaxis(sums / counts, -1, 0)
-
-
-def coarse_scores(cosine: np.ndarray, cells: np.ndarray, grid: WarpGrid, threshold: float,
-                  starts: np.ndarray | None = None) -> np.ndarray:
-    """``warped_scores`` over every warp of ``grid``, computed the fast way whole-cell shifts allow.
-
-    A whole-cell shift leaves each location's bilinear weights as the scale alone sets them, so every shift of
-    one scale reads the same four weights from a window of the cosine map: one gather of (2·reach + 2)²
-    values per location and scale instead of four per warp.
-
-    Returns:
-        (S, T) for one template (``starts`` None), else (K, S, T); T ordered as ``grid.shifts``.
-    """
-    check_shape(cosine, ("M", "H", "W"), "cosine")
-    check_shape(cells, (cosine.shape[0], 2), "cells")
-    m, height, width = cosine.shape
-    side = 2 * grid.reach + 1
-    if m == 0:
-        shape = (len(grid.scales), side * side)
-        return np.zeros(shape if starts is None else (len(starts), *shape))
-    padded = np.zeros((m, height + 2, width + 2), np.float32)  # off-grid reads land on the zero border
-    padded[:, 1:-1, 1:-1] = cosine
-    window = np.arange(-grid.reach, grid.reach + 2)[None, :, None]
-    bases, weights = [], []
-    # (S, window, M) with the locations innermost: numpy loops fast over a long last axis, slowly over short ones
-    for axis, size in ((0, height), (1, width)):
-        index = grid.scales[:, None] * (cells[None, :, axis] + 0.5 - size / 2) + size / 2 - 0.5  # (S, M)
-        base = np.floor(index)
-        weights.append((index - base).astype(np.float32)[:, None, None, :])
-        bases.append(np.clip(base.astype(np.int64)[:, None, :] + window, -1, size) + 1)
-    plane = np.arange(m, dtype=np.int64) * ((height + 2) * (width + 2))
-    read = padded.reshape(-1).take(plane + bases[0][:, :, None, :] * (width + 2) + bases[1][:, None, :, :])
-    w_row, w_col = weights                                                 # read: (S, side + 1, side + 1, M)
-    top = read[:, :-1, :-1] + w_col * (read[:, :-1, 1:] - read[:, :-1, :-1])
-    bottom = read[:, 1:, :-1] + w_col * (read[:, 1:, 1:] - read[:, 1:, :-1])
-    value = top + w_row * (bottom - top)                                   # (S, side, side, M)
-    value = np.where(value > threshold, value, np.float32(0)).reshape(len(grid.scales), side * side, m)
-    return _segment_means(value, starts, m)
-
-
 def warped_scores(cosine: np.ndarray, cells: np.ndarray, scales: np.ndarray, shifts: np.ndarray,
                   threshold: float, starts: np.ndarray | None = None) -> np.ndarray:
-    """The thresholded masked score of templates under every warp.
+    """The thresholded masked score of templates under every warp (a compiled loop,
+    ``kernels.warped_template_scores``).
 
     Args:
         cosine: (M, H, W) cosine of each masked template descriptor with every query location; the templates'
@@ -117,40 +72,23 @@ def warped_scores(cosine: np.ndarray, cells: np.ndarray, scales: np.ndarray, shi
         cells: (M, 2) int (row, col) of each masked descriptor on its template's grid.
         scales: (S,). shifts: (T, 2) (rows, cols) in cells.
         threshold: τ of the score; cosines at or below it count 0, as do locations warped off the grid (so a
-            warp cannot gain by pushing the poorly matching part of the template outside).
-
+            warp cannot gain by pushing the poorly matching part of the template outside). Each cosine is read
+            bilinearly at ``scale · (cell + 0.5 − c) + c − 0.5 + shift``, c the grid centre.
         starts: (K,) first row of each template (None: one template, rows 0..M).
 
     Returns:
-        (S, T) scores for one template (``starts`` None), else (K, S, T): each the mean over its locations.
+        (S, T) scores for one template (``starts`` None), else (K, S, T): each the mean over its locations
+        (0 for a template with no location).
     """
     check_shape(cosine, ("M", "H", "W"), "cosine")
     check_shape(cells, (cosine.shape[0], 2), "cells")
-    m, height, width = cosine.shape
-    if m == 0:
-        return np.zeros((len(scales), len(shifts)) if starts is None else (len(starts), len(scales), len(shifts)))
-    # A border of zero cells around each map: a corner off the grid is clipped into the border and reads 0,
-    # so the gathers need no test of their own (one flat ``take`` per bilinear corner).
-    padded = np.zeros((m, height + 2, width + 2), np.float32)
-    padded[:, 1:-1, 1:-1] = cosine
-    plane = np.arange(m, dtype=np.int32) * np.int32((height + 2) * (width + 2))
-    flat = padded.reshape(-1)
-    scales32 = scales.astype(np.float32)[:, None, None]
-    corners = []
-    # rows and columns apart, each (S, T, M) with M innermost: numpy loops fast over a long last axis
-    for axis, size in ((0, height), (1, width)):
-        offsets = (cells[:, axis] + 0.5 - size / 2).astype(np.float32)
-        index = scales32 * offsets + np.float32(size / 2 - 0.5) + shifts[:, axis].astype(np.float32)[None, :, None]
-        base = np.floor(index)
-        weight = index - base
-        base = base.astype(np.int32)
-        corners.append([(np.clip(base + d, -1, size) + 1, weight if d else 1 - weight) for d in (0, 1)])
-    value = np.zeros((len(scales), len(shifts), m), np.float32)
-    for row, w_row in corners[0]:
-        for col, w_col in corners[1]:
-            value += w_row * w_col * flat.take(plane + row * np.int32(width + 2) + col)
-    value = np.where(value > threshold, value, np.float32(0))
-    return _segment_means(value, starts, m)
+    one = starts is None
+    starts = np.zeros(1, np.int64) if one else np.asarray(starts, np.int64)
+    out = np.empty((len(starts), len(scales), len(shifts)))
+    warped_template_scores(np.ascontiguousarray(cosine, np.float32), np.ascontiguousarray(cells, np.int64),
+                           np.array(scales, np.float64), np.array(shifts, np.float64),  # copies: grids are read-only
+                           np.float32(threshold), np.ascontiguousarray(starts), out)
+    return out[0] if one else out
 
 
 REFINE_ROUNDS = 2  # halvings of the shift step (1 → 0.5 → 0.25 cell) and of the scale step around the best
@@ -181,10 +119,9 @@ def best_warp(query: np.ndarray, templates: list[tuple[np.ndarray, np.ndarray]],
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
     cosine = (values @ flat_query.T).reshape(-1, height, width)
     cells = np.stack([locations // width, locations % width], axis=1)
-    nonempty = sizes > 0
     scales, shifts = grid.scales, grid.shifts
-    scores = np.full((len(templates), len(scales), len(shifts)), -np.inf)
-    scores[nonempty] = coarse_scores(cosine, cells, grid, threshold, starts[nonempty])
+    scores = warped_scores(cosine, cells, scales, shifts, threshold, starts)
+    scores[sizes == 0] = -np.inf
     k, s, t = np.unravel_index(int(np.argmax(scores)), scores.shape)
     rows = slice(starts[k], starts[k] + sizes[k])
     cosine, cells = cosine[rows], cells[rows]

@@ -1,7 +1,8 @@
 """Compiled loops for the two matching stages that read scattered rows: the fine pooled score and the exact
 masked score (``matching.py`` holds what they compute and why), for the coarse stage of a query's few objects
-on their 8-bit rows (``blockwise_uint8_gemv``), and for the correspondence stage's small
-per-pair work, which numpy would spend in call overhead: a template's sub-cell lean
+on their 8-bit rows (``blockwise_uint8_gemv``), for the alignment's warped scores (``warped_template_scores``:
+a few hundred rows under a few hundred warps, whose bilinear reads numpy would make in temporaries), and for the
+correspondence stage's small per-pair work, which numpy would spend in call overhead: a template's sub-cell lean
 (``correspondence.template_lean``), the mutual pairs of a cosine matrix with their sub-cell positions
 (``correspondence.cell_correspondences``) and the normal equations of the rotation-prior refinement
 (``correspondence.rotation_prior_refine``).
@@ -26,7 +27,9 @@ import numpy as np
 _FAST = {"reassoc", "contract"}
 
 
-def _compiled(signatures):
+def compiled(signatures):
+    """``numba.njit`` of ``signatures``, without the GIL, cached where a cache folder is writable (fastmath as
+    ``_FAST`` says, which integer loops do not feel)."""
     def compile_(func):
         try:
             return numba.njit(signatures, nogil=True, cache=True, fastmath=_FAST)(func)
@@ -35,7 +38,7 @@ def _compiled(signatures):
     return compile_
 
 
-@_compiled([
+@compiled([
     "void(int8[:, ::1], float32[::1], int16[::1], int64[::1], float32[:, ::1], int64[::1], float32, float32[::1])",
     "void(int8[:, ::1], float32[::1], int32[::1], int64[::1], float32[:, ::1], int64[::1], float32, float32[::1])",
 ])
@@ -66,7 +69,7 @@ def masked_cosine_scores(codes, scales, locations, offsets, query, templates, th
         out[i] = total / max(stop - start, 1)
 
 
-@_compiled("void(float32[:, ::1], int64[::1], float32[::1], float32[:, ::1])")
+@compiled("void(float32[:, ::1], int64[::1], float32[::1], float32[:, ::1])")
 def add_rows_at(values, keys, weights, out):
     """out[keys[k]] += values[k] · weights[k] for every row k (numpy's ``np.add.at``, without its overhead)."""
     width = values.shape[1]
@@ -77,7 +80,7 @@ def add_rows_at(values, keys, weights, out):
             out[key, j] += values[k, j] * weight
 
 
-@_compiled("void(int8[:, ::1], float32[::1], int64[::1], int64[::1], float32[:, ::1], float32[::1])")
+@compiled("void(int8[:, ::1], float32[::1], int64[::1], int64[::1], float32[:, ::1], float32[::1])")
 def scaled_int8_dots(codes, scales, rows, query_of_row, queries, out):
     """out[i] = scales[r] · (codes[r] · queries[query_of_row[i]]) with r = rows[i]: int8 rows with one scale
     each, each against its own object's query vector, without gathering or widening the rows first."""
@@ -91,7 +94,7 @@ def scaled_int8_dots(codes, scales, rows, query_of_row, queries, out):
         out[i] = total * scales[row]
 
 
-@_compiled("void(uint8[:, :, ::1], float32[::1], float32[::1], float32[::1])")
+@compiled("void(uint8[:, :, ::1], float32[::1], float32[::1], float32[::1])")
 def blockwise_uint8_gemv(codes, scales, vector, out):
     """out = W · vector for a ``quantised_gemv.QuantisedRows`` W: codes (rows, blocks, block) uint8, the code of
     row r, block b standing for (code − 128) · scales[r · blocks + b]; ``vector`` (blocks · block,) float32,
@@ -108,7 +111,56 @@ def blockwise_uint8_gemv(codes, scales, vector, out):
         out[r] = total
 
 
-@_compiled("void(float32[:, ::1], int64[::1], int64, int64, float64[:, ::1])")
+@compiled("void(float32[:, :, ::1], int64[:, ::1], float64[::1], float64[:, ::1], float32, int64[::1], "
+           "float64[:, :, ::1])")
+def warped_template_scores(cosine, cells, scales, shifts, threshold, starts, out):
+    """out[k, s, t] = template k's thresholded masked score under the warp (scales[s], shifts[t]): the mean over
+    its rows i of v · 1[v > threshold], v the bilinear read of ``cosine[i]`` at the warped position of
+    ``cells[i]``, a corner off the (H, W) grid reading 0 (``alignment.warped_scores`` says what and why).
+
+    Args:
+        cosine: (M, H, W) the rows' cosine maps; template k's rows are [starts[k], starts[k + 1]) (the last to M).
+        cells: (M, 2) (row, col) of each row on its template's grid. scales: (S,). shifts: (T, 2) in cells.
+        out: (K, S, T) written; 0 for a template with no row.
+    """
+    m, height, width = cosine.shape
+    centre_row, centre_col = height / 2, width / 2
+    for k in range(starts.shape[0]):
+        first = starts[k]
+        last = starts[k + 1] if k + 1 < starts.shape[0] else m
+        for s in range(scales.shape[0]):
+            scale = scales[s]
+            for t in range(shifts.shape[0]):
+                total = 0.0
+                for i in range(first, last):
+                    row = scale * (cells[i, 0] + 0.5 - centre_row) + centre_row - 0.5 + shifts[t, 0]
+                    col = scale * (cells[i, 1] + 0.5 - centre_col) + centre_col - 0.5 + shifts[t, 1]
+                    row0 = np.floor(row)
+                    col0 = np.floor(col)
+                    w_row = row - row0
+                    w_col = col - col0
+                    r = int(row0)
+                    c = int(col0)
+                    v00 = v01 = v10 = v11 = 0.0
+                    if 0 <= r < height:
+                        if 0 <= c < width:
+                            v00 = cosine[i, r, c]
+                        if 0 <= c + 1 < width:
+                            v01 = cosine[i, r, c + 1]
+                    if 0 <= r + 1 < height:
+                        if 0 <= c < width:
+                            v10 = cosine[i, r + 1, c]
+                        if 0 <= c + 1 < width:
+                            v11 = cosine[i, r + 1, c + 1]
+                    top = v00 + w_col * (v01 - v00)
+                    bottom = v10 + w_col * (v11 - v10)
+                    value = top + w_row * (bottom - top)
+                    if value > threshold:
+                        total += value
+                out[k, s, t] = total / (last - first) if last > first else 0.0
+
+
+@compiled("void(float32[:, ::1], int64[::1], int64, int64, float64[:, ::1])")
 def outline_lean(rows, locations, height, width, out):
     """out[m] = the (row, col) vertex offsets of the parabolas through (cosine of masked cell m with its masked
     neighbour before, 1, cosine with the one after) along each grid axis, a neighbour outside the mask counting
@@ -148,7 +200,7 @@ def outline_lean(rows, locations, height, width, out):
             out[m, axis] = step
 
 
-@_compiled("int64(float32[:, ::1], int64, int64, float32, float64[:, ::1], int64[::1], float64[:, ::1], "
+@compiled("int64(float32[:, ::1], int64, int64, float32, float64[:, ::1], int64[::1], float64[:, ::1], "
            "float64[:, ::1])")
 def mutual_cell_pairs(cosine, height, width, min_cosine, lean, rows_out, cells_out, centres_out):
     """The mutual nearest neighbours of a (M, H·W) template-cell × query-cell cosine matrix, with sub-cell
@@ -201,7 +253,7 @@ def mutual_cell_pairs(cosine, height, width, min_cosine, lean, rows_out, cells_o
     return kept
 
 
-@_compiled("boolean(float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1], float64, float64, float64, "
+@compiled("boolean(float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1], float64, float64, float64, "
            "float64, float64, float64[:, ::1], float64[::1])")
 def reprojection_normal_equations(points, pixels, R, t, fx, fy, cx, cy, sigma_px, normal, gradient):
     """The Gauss–Newton normal equations (JᵀJ (6, 6), Jᵀr (6,)) of the pairs' reprojection errors over

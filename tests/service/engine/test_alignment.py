@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service.engine.alignment import Warp, aligned_square, best_warp, coarse_scores, warp_grid, warped_scores
+from service.engine.alignment import Warp, aligned_square, best_warp, warp_grid, warped_scores
 from service.engine.matching import exact_scores, l2_normalise
 
 H = W = 14
@@ -125,21 +125,55 @@ def test_the_best_matching_template_is_chosen_and_scored_as_alone():
     values, locs = noise[0]
     cosine = (values @ query.reshape(-1, D).T).reshape(-1, H, W)
     cells = np.stack([locs // W, locs % W], axis=1)
-    both = coarse_scores(np.concatenate([cosine, cosine]), np.concatenate([cells, cells]), grid, 0.2,
-                         starts=np.array([0, len(locs)]))
-    assert np.allclose(both[0], coarse_scores(cosine, cells, grid, 0.2)) and np.allclose(both[0], both[1])
+    both = warped_scores(np.concatenate([cosine, cosine]), np.concatenate([cells, cells]), grid.scales,
+                         grid.shifts, 0.2, starts=np.array([0, len(locs)]))
+    alone_scores = warped_scores(cosine, cells, grid.scales, grid.shifts, 0.2)
+    assert np.allclose(both[0], alone_scores) and np.allclose(both[0], both[1])
+
+
+def _reference_warped_scores(cosine: np.ndarray, cells: np.ndarray, scales: np.ndarray, shifts: np.ndarray,
+                             threshold: float, starts: np.ndarray) -> np.ndarray:
+    """``warped_scores`` in numpy, read warp by warp and row by row: each corner off the grid reads 0."""
+    m, height, width = cosine.shape
+    ends = np.append(starts[1:], m)
+    out = np.zeros((len(starts), len(scales), len(shifts)))
+    for s, scale in enumerate(scales):
+        for t, shift in enumerate(shifts):
+            position = scale * (cells + 0.5 - np.array([height, width]) / 2) + np.array([height, width]) / 2 - 0.5
+            position = position + shift
+            base = np.floor(position).astype(int)
+            weight = position - base
+            value = np.zeros(m)
+            for d_row in (0, 1):
+                for d_col in (0, 1):
+                    row, col = base[:, 0] + d_row, base[:, 1] + d_col
+                    inside = (row >= 0) & (row < height) & (col >= 0) & (col < width)
+                    read = np.zeros(m)
+                    read[inside] = cosine[np.flatnonzero(inside), row[inside], col[inside]]
+                    w_row = weight[:, 0] if d_row else 1 - weight[:, 0]
+                    w_col = weight[:, 1] if d_col else 1 - weight[:, 1]
+                    value += w_row * w_col * read
+            value = np.where(value > threshold, value, 0.0)
+            for k, (first, last) in enumerate(zip(starts, ends)):
+                out[k, s, t] = value[first:last].mean() if last > first else 0.0
+    return out
 
 
 @pytest.mark.parametrize("max_scale", [1.0, 1.25, 2.0])
-def test_coarse_scores_equal_the_general_warp(max_scale):
+def test_warped_scores_equal_a_numpy_reference(max_scale):
+    """Three templates (one empty) under the coarse grid and under fractional warps that push cells off every
+    edge: the compiled scores are the reference's."""
     rng = np.random.default_rng(7)
     query = random_query(7)
     locations = rng.choice(H * W, 120, replace=False)
     values = l2_normalise(rng.normal(size=(120, D)) + 2 * query.reshape(-1, D)[locations])
-    cosine = (values @ query.reshape(-1, D).T).reshape(-1, H, W)
+    cosine = (values @ query.reshape(-1, D).T).reshape(-1, H, W).astype(np.float32)
     cells = np.stack([locations // W, locations % W], axis=1)
+    starts = np.array([0, 50, 50])  # the second template has no row
     grid = warp_grid(2.0, max_scale)
-    fast = coarse_scores(cosine, cells, grid, 0.2)
-    general = warped_scores(cosine, cells, grid.scales, grid.shifts, 0.2)
-    assert fast.shape == general.shape == (5, 25)
-    assert np.allclose(fast, general, atol=1e-6)
+    fractional = np.array([[0.25, -0.5], [-1.75, 2.5], [H - 0.5, 0.0], [0.0, -W + 0.25]])
+    for scales, shifts in ((grid.scales, grid.shifts), (np.array([0.7, 1.0, 1.6]), fractional)):
+        got = warped_scores(cosine, cells, scales, shifts, 0.2, starts=starts)
+        assert got.shape == (3, len(scales), len(shifts))
+        assert np.allclose(got, _reference_warped_scores(cosine, cells, scales, shifts, 0.2, starts), atol=1e-6)
+        assert np.all(got[1] == 0)

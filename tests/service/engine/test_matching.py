@@ -244,7 +244,7 @@ def test_kernels_compile_without_a_writable_cache(monkeypatch):
     def twice(x):
         return 2 * x
 
-    assert kernels._compiled("int64(int64)")(twice)(21) == 42
+    assert kernels.compiled("int64(int64)")(twice)(21) == 42
 
 
 def test_exact_score_semantics_by_hand():
