@@ -17,6 +17,7 @@ from PIL import Image, UnidentifiedImageError
 from service.engine.crop import validate_box
 from service.engine.geometry import check_intrinsics
 from service.errors import ImageTooLarge, InvalidBBox, InvalidImage, InvalidInput, InvalidIntrinsics, InvalidMask
+from service.usecases import png
 
 ACCEPTED_IMAGE_FORMATS = ("PNG", "JPEG")
 MAX_TOP_K = 100
@@ -91,10 +92,13 @@ def _is_8bit_colour_png(data: bytes) -> bool:
 def decode_image(data: bytes, *, max_pixels: int) -> np.ndarray:
     """PNG/JPEG bytes → (H, W, 3) RGB uint8. Size is checked from the header before any pixel is decoded.
 
-    An 8-bit RGB(A) PNG, what cameras and clients send, is decoded by libspng (imagecodecs), in about half PIL's
-    time; alpha is dropped as PIL's convert("RGB") drops it. Other PNGs, JPEGs and whatever libspng refuses
-    (it checks every checksum) go through PIL, whose errors name the fault."""
+    An 8-bit RGB PNG, what cameras and clients send most, is decoded by ``png.decode_rgb8``; an 8-bit RGBA one
+    (or an RGB one that decoder leaves) by libspng (imagecodecs), in about half PIL's time; alpha is dropped as
+    PIL's convert("RGB") drops it. Other PNGs, JPEGs and whatever libspng refuses (it checks every checksum)
+    go through PIL, whose errors name the fault."""
     header = _open_header(data, "image", max_pixels)
+    if header.format == "PNG" and (pixels := png.decode_rgb8(data)) is not None:
+        return pixels
     if header.format == "PNG" and _is_8bit_colour_png(data):
         try:
             pixels = imagecodecs.spng_decode(data)

@@ -56,20 +56,26 @@ def _pil_rgb(data: bytes) -> np.ndarray:
     return np.asarray(image.convert("RGB"))
 
 
-def test_8bit_colour_pngs_decode_through_libspng_to_the_pixels_pil_gives(monkeypatch):
+def test_8bit_colour_pngs_decode_through_their_fast_decoders_to_the_pixels_pil_gives(monkeypatch):
+    """RGB through ``png.decode_rgb8``, RGBA through libspng."""
     rng = np.random.default_rng(1)
     rgba = rng.integers(0, 256, (37, 53, 4), dtype=np.uint8)
     calls = []
     real_decode = inputs.imagecodecs.spng_decode
-    monkeypatch.setattr(inputs.imagecodecs, "spng_decode", lambda *a, **k: calls.append(1) or real_decode(*a, **k))
+    monkeypatch.setattr(inputs.imagecodecs, "spng_decode", lambda *a, **k: calls.append("spng") or real_decode(*a, **k))
+    real_rgb8 = inputs.png.decode_rgb8
+    monkeypatch.setattr(inputs.png, "decode_rgb8", lambda *a: (result := real_rgb8(*a)) is not None and
+                        calls.append("rgb8") or result)
     for data in (_png(rgba[..., :3]), _png(rgba), _png(rgba[..., :3], optimize=True)):
         decoded = inputs.decode_image(data, max_pixels=10**8)
         assert decoded.dtype == np.uint8 and np.array_equal(decoded, _pil_rgb(data))
-    assert len(calls) == 3
+    assert calls == ["rgb8", "spng", "rgb8"]
 
 
 def test_other_pngs_decode_through_pil_as_before(monkeypatch):
     monkeypatch.setattr(inputs.imagecodecs, "spng_decode", lambda *a, **k: pytest.fail("libspng for a PNG it should not"))
+    real_rgb8 = inputs.png.decode_rgb8
+    monkeypatch.setattr(inputs.png, "decode_rgb8", lambda *a: None if real_rgb8(*a) is None else pytest.fail("decoded as RGB"))
     rng = np.random.default_rng(2)
     grey = rng.integers(0, 256, (20, 30), dtype=np.uint8)
     palette = Image.fromarray(rng.integers(0, 256, (20, 30, 3), dtype=np.uint8)).quantize(16)
