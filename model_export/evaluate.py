@@ -87,20 +87,20 @@ def template_spec(protocol: str, settings: Settings, views: str | None = None,
     raise InvalidInput(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
 
 
-def engine_settings(protocol: str, shortlist: int | None = None) -> Settings:
-    """Service settings (``POSEBANK_*`` env honoured); the paper protocol feeds its crop with no extra margin, no
-    box search and the templates' rotation, not one solved from correspondences (its ground-truth-pose crop has
-    the templates' metric size and alignment by construction: the solve only adds noise, 89.0 -> 85.1 % on LM-O,
-    docs/results.md)."""
-    overrides: dict = {}
+def engine_settings(protocol: str, shortlist: int | None = None, overrides: dict | None = None) -> Settings:
+    """Service settings (``POSEBANK_*`` env honoured, then ``overrides``); the paper protocol feeds its crop with no
+    extra margin, no box search and the templates' rotation, not one solved from correspondences (its
+    ground-truth-pose crop has the templates' metric size and alignment by construction: the solve only adds
+    noise, 89.0 -> 85.1 % on LM-O, docs/results.md)."""
+    chosen: dict = {}
     if protocol == "paper":
-        overrides["crop_margin"] = 1.0
-        overrides["search_scales"] = [1.0]
-        overrides["search_shifts"] = []
-        overrides["correspondence_without_k"] = False
+        chosen["crop_margin"] = 1.0
+        chosen["search_scales"] = [1.0]
+        chosen["search_shifts"] = []
+        chosen["correspondence_without_k"] = False
     if shortlist is not None:
-        overrides["shortlist"] = shortlist
-    return Settings(**overrides)
+        chosen["shortlist"] = shortlist
+    return Settings(**{**chosen, **(overrides or {})})
 
 
 def engine_settings_record(settings: Settings) -> dict:

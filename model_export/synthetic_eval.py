@@ -10,10 +10,17 @@ box: the amodal silhouette box (``obj``) or the visible one (``visib``, the silh
 optionally jittered like a detector (``evaluate.jitter_box``, seeded). The error is the geodesic angle of
 the full camera-frame rotation (no symmetry handling: the same for every variant compared).
 
+``--paper`` runs ``posebank eval``'s paper protocol instead: each query (seen from above the object's equator)
+is the ground-truth-pose crop (``crop.gt_pose_crop``), a square of ``PAPER_BOX_DIAMETERS`` object diameters,
+matched without box and K against the paper's template set (``evaluate.template_spec("paper")``, its metric crop
+scaled to the object alike) with the paper protocol's engine settings (``evaluate.engine_settings("paper")``, then
+``--set``); the error is the viewpoint angle, as there.
+
 Banks and queries are cached under ``cache/synthetic`` so that variants of the engine's settings are compared
 on identical inputs. Usage (prints one table row per protocol)::
 
     python -m model_export.synthetic_eval --queries 60 [--set align_passes=0]
+    python -m model_export.synthetic_eval --queries 60 --paper [--set correspondence_without_k=true]
 """
 
 from __future__ import annotations
@@ -23,7 +30,8 @@ import hashlib
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -43,10 +51,11 @@ from model_export.data import (
     split_objects,
     training_object_sources,
 )
-from model_export.evaluate import LazyRenderWorker, jitter_box
+from model_export.evaluate import LazyRenderWorker, engine_settings, jitter_box, template_spec
+from model_export.metrics import pose_view_direction, template_view_direction, viewpoint_error_deg
 from service.config import Settings
 from service.engine.bank import BANK_FORMAT_VERSION, load_bank, save_bank
-from service.engine.crop import mask_bbox
+from service.engine.crop import gt_pose_crop, mask_bbox
 from service.engine.geometry import geodesic_deg, ray_alignment_rotation
 from service.engine.templates import TemplateSpec
 
@@ -59,6 +68,9 @@ PROTOCOLS = {"bbox": ("obj", 0.0), "visib": ("visib", 0.0), "detector": ("visib"
 # then answers in the crop's frame (no translation, the solve in a virtual camera). Each protocol answered without
 # K names the protocol whose boxes it uses.
 WITHOUT_K = {"crop": "bbox"}
+# The paper protocol's crop side in object diameters: LM-O's 200 mm square is 0.76-1.96 diameters of its objects
+# (102-262 mm), about 1.2 at their median; the synthetic objects come in every size, so their square scales.
+PAPER_BOX_DIAMETERS = 1.2
 # Camera distance in object diameters: at the default the object spans 108-346 px of the 480 px image; "far"
 # (8-20 diameters, 43-108 px) is nearer the size LM-O's objects have in its 640 × 480 frames.
 DISTANCE_RANGES = {"default": QUERY_DISTANCES, "far": (8.0, 20.0)}
@@ -142,14 +154,15 @@ def split_sources(val_objects: int = 4) -> tuple[list, list]:
     return split_objects(training_object_sources(config.objects, config.seed), val_objects, config.seed)
 
 
-def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects: int = 4,
+def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec | Callable[[float], TemplateSpec],
+            val_objects: int = 4,
             backend: str = "egl", sources: list | None = None, upright: bool = False,
             distances: tuple[float, float] = QUERY_DISTANCES,
             occlusion: Occlusion = OCCLUSION_LEVELS["default"]) -> dict[str, SyntheticQueries]:
     """Register the objects' banks in ``engine`` and return their queries (both cached); the objects are
     ``sources`` (``model_export.data.ObjectSource``), by default the split's validation objects.
-    ``upright``: queries seen from above the object's equator only; ``distances``, ``occlusion``: see
-    ``render_queries``."""
+    ``spec``: the template set, or a function of the object's diameter (mm) giving it. ``upright``: queries seen
+    from above the object's equator only; ``distances``, ``occlusion``: see ``render_queries``."""
     if sources is None:
         sources = split_sources(val_objects)[1]
     workers = LazyRenderWorker(backend)  # no GL context when everything is cached
@@ -158,7 +171,9 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
     try:
         for source in sources:
             mesh = load_training_mesh(source)
-            bank_path = cache_dir / f"bank-{_key(source.name, engine.model.hash, spec.to_dict(), BANK_FORMAT_VERSION)}.npz"
+            object_spec = spec if isinstance(spec, TemplateSpec) else spec(mesh.diameter_mm)
+            bank_path = cache_dir / (f"bank-{_key(source.name, engine.model.hash, object_spec.to_dict(), BANK_FORMAT_VERSION)}"
+                                     ".npz")
             query_key = ((source.name, count, source.seed, IMAGE_SIZE, 1) + (("upright",) if upright else ())
                          + ((list(distances),) if tuple(distances) != QUERY_DISTANCES else ())
                          + ((asdict(occlusion),) if occlusion != OCCLUSION_LEVELS["default"] else ()))
@@ -166,7 +181,7 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec, val_objects
             if bank_path.is_file():
                 bank = load_bank(bank_path, engine.model.hash)
             else:
-                bank, _ = engine.build_bank(mesh, spec, workers())
+                bank, _ = engine.build_bank(mesh, object_spec, workers())
                 save_bank(bank_path, bank)
             engine.add_bank(source.name, source.name, bank)
             if query_path.is_file():
@@ -225,6 +240,34 @@ def run_protocol(engine, queries: dict[str, SyntheticQueries], box_kind: str, ji
             "engine_ms_p50": round(1e3 * float(np.median(times)), 1)}
 
 
+def paper_spec(settings: Settings, diameter_mm: float) -> TemplateSpec:
+    """The paper protocol's template set for an object of ``diameter_mm``: its metric crop ``PAPER_BOX_DIAMETERS``
+    diameters, as the queries' crop."""
+    return replace(template_spec("paper", settings), metric_crop_mm=PAPER_BOX_DIAMETERS * diameter_mm)
+
+
+def run_paper_protocol(engine, queries: dict[str, SyntheticQueries]) -> dict:
+    """``posebank eval``'s paper protocol on the queries: each one's ground-truth-pose crop of
+    ``PAPER_BOX_DIAMETERS`` diameters, no box, no K; class-and-viewpoint Acc15, class accuracy, median viewpoint
+    error (right class) and engine time."""
+    errors, right_class, times = [], [], []
+    for name, q in queries.items():
+        box_mm = PAPER_BOX_DIAMETERS * float(engine.templates(name).meta["diameter_mm"])
+        for i in range(len(q.images)):
+            crop = gt_pose_crop(q.images[i], q.K, q.R_m2c[i], q.t_m2c_mm[i], engine.model.input_size, box_mm)
+            started = time.perf_counter()
+            best = engine.estimate(crop, bbox=None, K=None).best
+            times.append(time.perf_counter() - started)
+            right_class.append(best.object_id == name)
+            errors.append(viewpoint_error_deg(template_view_direction(best.R_m2c),
+                                              pose_view_direction(q.R_m2c[i], q.t_m2c_mm[i])))
+    errors_arr, right = np.array(errors), np.array(right_class)
+    return {"queries": len(errors), "acc15": round(100 * float(np.mean(right & (errors_arr < 15))), 1),
+            "class": round(100 * float(right.mean()), 1),
+            "median_deg": round(float(np.median(errors_arr[right])) if right.any() else float("nan"), 1),
+            "engine_ms_p50": round(1e3 * float(np.median(times)), 1)}
+
+
 def _setting_value(text: str):
     """A ``--set`` value: JSON where it parses (``[1.0, 1.2]``, ``0.5``), else the text itself."""
     try:
@@ -249,6 +292,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--occlusion", choices=sorted(OCCLUSION_LEVELS), default="default",
                         help="how the query images are occluded: default (the training recipe's) or heavy (objects "
                              "at least half visible, up to 50 %% covered)")
+    parser.add_argument("--paper", action="store_true",
+                        help="the paper protocol instead (ground-truth-pose crops, no box or K, upright queries, the "
+                             "paper's template set and engine settings); --protocols is then ignored")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="engine setting override (repeatable, JSON values), e.g. align_passes=0 or search_scales=[1.0]")
     args = parser.parse_args(argv)
@@ -257,20 +303,29 @@ def main(argv: list[str] | None = None) -> int:
     from service.pipeline import PoseEngine
 
     overrides = {name: _setting_value(value) for name, value in (item.split("=", 1) for item in args.set)}
-    settings = Settings(**overrides)
+    settings = engine_settings("paper", overrides=overrides) if args.paper else Settings(**overrides)
     model = FeatureModel.load(args.model, intra_threads=settings.ort_intra_threads,
                               inter_threads=settings.ort_inter_threads)
     engine = PoseEngine(model, settings)
-    spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
-                        render_size=settings.render_size, crop_margin=settings.crop_margin)
+    spec: TemplateSpec | Callable[[float], TemplateSpec] = TemplateSpec(
+        views=settings.views, inplane_step_deg=settings.inplane_step_deg, render_size=settings.render_size,
+        crop_margin=settings.crop_margin)
+    if args.paper:
+        spec, args.upright = (lambda diameter: paper_spec(settings, diameter)), True
     queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend,
                       upright=args.upright, distances=DISTANCE_RANGES[args.distances],
                       occlusion=OCCLUSION_LEVELS[args.occlusion])
-    label = (f"{overrides or 'defaults'}{', upright queries' if args.upright else ''}"
+    label = (f"{overrides or 'defaults'}{', paper protocol' if args.paper else ''}"
+             f"{', upright queries' if args.upright else ''}"
              f"{', far cameras' if args.distances == 'far' else ''}"
              f"{', heavy occlusion' if args.occlusion == 'heavy' else ''}")
     print(f"| protocol | queries | Acc15 % | class % | median deg | t median % d | t < 0.1 d % | depth bias % d | "
           f"engine p50 ms |  ({label})")
+    if args.paper:
+        r = run_paper_protocol(engine, queries)
+        print(f"| paper | {r['queries']} | {r['acc15']} | {r['class']} | {r['median_deg']} | – | – | – | "
+              f"{r['engine_ms_p50']} |", flush=True)
+        return 0
     for name in args.protocols.split(","):
         box_kind, jitter = PROTOCOLS[WITHOUT_K.get(name, name)]
         r = run_protocol(engine, queries, box_kind, jitter, with_k=name not in WITHOUT_K)
