@@ -113,7 +113,7 @@ def engine_settings_record(settings: Settings) -> dict:
         "search_keeps", "search_align_passes", "search_below_confidence",
         "min_confidence", "pose_from", "correspondence_min_cosine", "correspondence_inlier_cells", "correspondence_templates",
         "correspondence_depth_correction", "correspondence_max_turn_deg", "correspondence_prior_deg",
-        "correspondence_without_k",
+        "correspondence_ransac", "correspondence_without_k",
         "correspondence_rematch", "correspondence_rematch_templates")}
 
 

@@ -578,10 +578,13 @@ class PoseEngine:
         inlier_px = s.correspondence_inlier_cells * crop_box.side / grid[1]
         if s.pose_from == "translation":
             return translation_given_rotation(matched, pixels, camera, R_guess, inlier_px)
-        solve = pnp_refine if known_pose else pnp_pose
-        return solve(matched, pixels, camera, R_guess, t_guess, inlier_px,
-                     correct_depth=s.correspondence_depth_correction, prior_deg=s.correspondence_prior_deg,
-                     spread_pixels=centres)
+        if known_pose:
+            return pnp_refine(matched, pixels, camera, R_guess, t_guess, inlier_px,
+                              correct_depth=s.correspondence_depth_correction, prior_deg=s.correspondence_prior_deg,
+                              spread_pixels=centres)
+        return pnp_pose(matched, pixels, camera, R_guess, t_guess, inlier_px,
+                        correct_depth=s.correspondence_depth_correction, prior_deg=s.correspondence_prior_deg,
+                        spread_pixels=centres, ransac=s.correspondence_ransac)
 
     def _best_warp(self, query: np.ndarray, index: BankIndex, matches: list) -> Warp:
         """The warp that best aligns the best ``align_templates`` matches' masked descriptors with ``query``."""

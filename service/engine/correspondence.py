@@ -27,10 +27,11 @@ import cv2
 import numpy as np
 
 from service.engine.checks import check_shape
-from service.engine.kernels import mutual_cell_pairs, outline_lean, reprojection_normal_equations
+from service.engine.kernels import guided_pnp_ransac, mutual_cell_pairs, outline_lean, reprojection_normal_equations
 
 MIN_PAIRS = 6  # fewer mutual pairs than this: no correspondence estimate (the caller keeps the box's)
 MAX_HYPOTHESES = 2048  # pair-of-pairs hypotheses tried; all of them when there are fewer
+GUIDED_HYPOTHESES = 400  # the guided RANSAC's most three-pair hypotheses (fewer where the inliers are many)
 
 
 def cell_depths(depth: np.ndarray, x0: float, y0: float, side: float, grid: tuple[int, int],
@@ -269,7 +270,8 @@ def _checked_pairs(points: np.ndarray, pixels: np.ndarray, spread_pixels: np.nda
 
 def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.ndarray, t_guess: np.ndarray,
              inlier_px: float, min_pairs: int = MIN_PAIRS, correct_depth: bool = False,
-             prior_deg: float = 0.0, spread_pixels: np.ndarray | None = None) -> CorrespondencePose | None:
+             prior_deg: float = 0.0, spread_pixels: np.ndarray | None = None,
+             ransac: str = "opencv") -> CorrespondencePose | None:
     """Rotation and translation from the pairs: OpenCV's RANSAC PnP (iterative, started from the guess), then
     a Levenberg–Marquardt refinement on its inliers, then, with ``prior_deg`` > 0, ``rotation_prior_refine``
     towards ``R_guess`` on them, and, with ``correct_depth``, ``spread_depth_correction`` to the inliers'
@@ -279,6 +281,18 @@ def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.
     if checked is None:
         return None
     object_points, image_points, spread_at = checked
+    if ransac == "guided":
+        K = np.asarray(K, np.float64)
+        R_found, t_found = np.empty((3, 3)), np.empty(3)
+        inlier_mask = np.empty(len(object_points), np.bool_)
+        found = guided_pnp_ransac(object_points, image_points, K[0, 0], K[1, 1], K[0, 2], K[1, 2],
+                                  np.ascontiguousarray(R_guess, np.float64), np.asarray(t_guess, np.float64).copy(),
+                                  float(inlier_px), GUIDED_HYPOTHESES, 0.99, 0, R_found, t_found, inlier_mask)
+        if found < min_pairs:
+            return None
+        return _refined_on(np.flatnonzero(inlier_mask), object_points, image_points, spread_at, K,
+                           cv2.Rodrigues(R_found)[0], t_found.reshape(3, 1), R_guess, inlier_px, correct_depth,
+                           prior_deg)
     rvec, _ = cv2.Rodrigues(np.asarray(R_guess, np.float64))
     tvec = np.asarray(t_guess, np.float64).reshape(3, 1).copy()
     ok, rvec_found, tvec_found, inliers = cv2.solvePnPRansac(

@@ -19,6 +19,7 @@ from service.engine.correspondence import (
     translation_given_rotation,
 )
 from service.engine.geometry import geodesic_deg, look_at_R_m2c, rot_z_deg
+from service.engine.kernels import guided_pnp_ransac
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 610.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -273,10 +274,11 @@ def test_translation_given_rotation_refuses_too_few_pairs_or_inliers(scene):
     assert translation_given_rotation(points[:30], scattered, K, R, inlier_px=1.0, min_pairs=12) is None
 
 
-def test_pnp_pose_recovers_rotation_and_translation_from_a_rough_guess(scene):
+@pytest.mark.parametrize("ransac", ["opencv", "guided"])
+def test_pnp_pose_recovers_rotation_and_translation_from_a_rough_guess(scene, ransac):
     R, t, points, pixels, _ = scene
     R_guess = rot_z_deg(12.0) @ R
-    solved = pnp_pose(points, pixels, K, R_guess, t * np.array([1.05, 0.95, 1.1]), inlier_px=4.0)
+    solved = pnp_pose(points, pixels, K, R_guess, t * np.array([1.05, 0.95, 1.1]), inlier_px=4.0, ransac=ransac)
     assert solved is not None
     assert geodesic_deg(solved.R_m2c, R) < 2.0
     assert np.linalg.norm(solved.t_m2c_mm - t) < 0.02 * t[2]
@@ -359,11 +361,12 @@ def test_rotation_prior_refine_leans_on_the_prior_more_where_the_pairs_constrain
     assert pulls["noisy"] > 3 * pulls["large"]
 
 
-def test_pnp_pose_with_a_prior_stays_between_the_pairs_and_the_guess(scene):
+@pytest.mark.parametrize("ransac", ["opencv", "guided"])
+def test_pnp_pose_with_a_prior_stays_between_the_pairs_and_the_guess(scene, ransac):
     R, t, points, pixels, _ = scene
     R_guess = rot_z_deg(12.0) @ R
-    free = pnp_pose(points, pixels, K, R_guess, t, inlier_px=4.0)
-    held = pnp_pose(points, pixels, K, R_guess, t, inlier_px=4.0, prior_deg=0.5)
+    free = pnp_pose(points, pixels, K, R_guess, t, inlier_px=4.0, ransac=ransac)
+    held = pnp_pose(points, pixels, K, R_guess, t, inlier_px=4.0, prior_deg=0.5, ransac=ransac)
     assert free is not None and held is not None
     assert geodesic_deg(free.R_m2c, R) < 2.0
     assert geodesic_deg(held.R_m2c, R_guess) < geodesic_deg(free.R_m2c, R_guess)
@@ -379,3 +382,49 @@ def test_rotation_prior_refine_keeps_the_pose_on_degenerate_pairs():
     refined, t_refined = rotation_prior_refine(points, pixels, K, R, t, R, prior_deg=5.0, min_sigma_px=0.1)
     assert np.isfinite(refined).all() and np.isfinite(t_refined).all()
     assert geodesic_deg(refined, R) < 1e-6
+
+
+def _guided(points, pixels, R_guess, t_guess, inlier_px, max_hypotheses=400, seed=0):
+    R_out, t_out, inliers = np.empty((3, 3)), np.empty(3), np.empty(len(points), np.bool_)
+    count = guided_pnp_ransac(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(pixels, np.float64),
+                              K[0, 0], K[1, 1], K[0, 2], K[1, 2], np.ascontiguousarray(R_guess, np.float64),
+                              np.asarray(t_guess, np.float64).copy(), inlier_px, max_hypotheses, 0.99, seed,
+                              R_out, t_out, inliers)
+    return count, R_out, t_out, inliers
+
+
+def test_guided_ransac_finds_exactly_the_pairs_that_fit_from_a_guess_30_degrees_off():
+    """Exact pixels, 60 % of them moved far off: the three-pair Newton hypotheses started 30° and 10 % of the
+    depth away reach the true pose, and the inliers are exactly the pairs not moved (none of the moved ones
+    lands within the radius by chance: each is at least 40 px off)."""
+    rng = np.random.default_rng(5)
+    R, t = random_rotation(rng), np.array([-30.0, 20.0, 700.0])
+    points = rng.uniform(-100, 100, size=(50, 3))
+    pixels = project(points, R, t)
+    moved = rng.choice(50, size=30, replace=False)
+    pixels[moved] += rng.uniform(40, 120, size=(30, 2)) * rng.choice([-1, 1], size=(30, 2))
+    axis = np.array([1.0, 2.0, -1.0]) / np.sqrt(6.0)
+    R_guess = cv2.Rodrigues(axis * np.deg2rad(30.0))[0] @ R
+    count, R_found, t_found, inliers = _guided(points, pixels, R_guess, t * [1.0, 1.0, 1.1], inlier_px=2.0)
+    expected = np.ones(50, bool)
+    expected[moved] = False
+    assert count == 20 and np.array_equal(inliers, expected)
+    assert geodesic_deg(R_found, R) < 1e-4 and np.linalg.norm(t_found - t) < 1e-3
+    # reproducible: the same seed draws the same hypotheses
+    again = _guided(points, pixels, R_guess, t * [1.0, 1.0, 1.1], inlier_px=2.0)
+    assert np.array_equal(again[1], R_found) and np.array_equal(again[3], inliers)
+
+
+def test_guided_ransac_keeps_the_guess_where_no_hypothesis_can_be_drawn_or_beats_it():
+    rng = np.random.default_rng(6)
+    R, t = random_rotation(rng), np.array([0.0, 0.0, 600.0])
+    points = rng.uniform(-80, 80, size=(2, 3))  # two pairs: no three-pair hypothesis
+    count, R_found, t_found, inliers = _guided(points, project(points, R, t), R, t, inlier_px=1.0)
+    assert count == 2 and inliers.all()
+    assert np.array_equal(R_found, R) and np.array_equal(t_found, t)
+    # no hypotheses allowed: the guess is the answer, its inliers those it reprojects within the radius
+    points = rng.uniform(-80, 80, size=(12, 3))
+    pixels = project(points, R, t)
+    pixels[:4] += 30.0
+    count, R_found, _, inliers = _guided(points, pixels, R, t, inlier_px=1.0, max_hypotheses=0)
+    assert count == 8 and not inliers[:4].any() and inliers[4:].all() and np.array_equal(R_found, R)
