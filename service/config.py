@@ -170,9 +170,11 @@ class Settings(BaseSettings):
     # 5 was chosen on LM-O (bbox 66.9 -> 68.6, detector 61.9 -> 63.0 %), and synthetic_eval's far cameras,
     # added since, rank it first too (docs/results.md).
     correspondence_prior_deg: float = Field(5.0, ge=0, le=180)
-    # The PnP's RANSAC: OpenCV's (iterative solves of five pairs from the templates' pose, 100 rounds) or
-    # "guided" (kernels.guided_pnp_ransac: Newton steps of three pairs from that pose, up to 400 rounds).
-    correspondence_ransac: Literal["opencv", "guided"] = "opencv"
+    # The PnP's RANSAC: "guided" (kernels.guided_pnp_ransac: Newton steps of three pairs from the templates' pose,
+    # up to 400 hypotheses, the best optimised on its inliers) or OpenCV's (iterative solves of five pairs from
+    # that pose, 100 rounds). On synthetic validation the two are within a point in every cell, guided placing more
+    # translations within 0.1 d, at 0.7 against 5.0 ms a solve (docs/experiments.md, 2026-12-22).
+    correspondence_ransac: Literal["opencv", "guided"] = "guided"
     # Without K, "pnp" solves the rotation in a virtual camera through the crop centre (no translation). On box
     # crops it beats the templates' rotation: synthetic validation (bbox boxes without K) 85.0 -> 90.4 % Acc15,
     # heavily occluded 79.6 -> 81.2 %; LM-O bbox without K 66.6 -> 70.3 %. The paper protocol's ground-truth-pose
