@@ -11,7 +11,7 @@ render had, matched to the query's patches by descriptor, and the pose is solved
   own cosines give it: ``template_lean``), and
 - ``translation_given_rotation`` solves the translation with the rotation the templates gave (linear: two
   equations per pair; the best of every pair-of-pairs hypothesis by inlier count, then least squares on its
-  inliers), or ``pnp_pose`` solves rotation and translation together (OpenCV's RANSAC PnP started from the
+  inliers), or ``pnp_pose`` solves rotation and translation together (a RANSAC PnP started from the
   templates' pose).
 
 A detector's box is the visible part of the object and a few percent off; the box-based translation
@@ -271,8 +271,10 @@ def _checked_pairs(points: np.ndarray, pixels: np.ndarray, spread_pixels: np.nda
 def pnp_pose(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, R_guess: np.ndarray, t_guess: np.ndarray,
              inlier_px: float, min_pairs: int = MIN_PAIRS, correct_depth: bool = False,
              prior_deg: float = 0.0, spread_pixels: np.ndarray | None = None,
-             ransac: str = "opencv") -> CorrespondencePose | None:
-    """Rotation and translation from the pairs: OpenCV's RANSAC PnP (iterative, started from the guess), then
+             ransac: str = "guided") -> CorrespondencePose | None:
+    """Rotation and translation from the pairs: a RANSAC PnP started from the guess (``ransac``: "guided",
+    ``kernels.guided_pnp_ransac``, hypotheses of three pairs solved by Gauss–Newton from the guess and the best
+    one solved again on its inliers; or "opencv", OpenCV's iterative solves of five pairs), then
     a Levenberg–Marquardt refinement on its inliers, then, with ``prior_deg`` > 0, ``rotation_prior_refine``
     towards ``R_guess`` on them, and, with ``correct_depth``, ``spread_depth_correction`` to the inliers'
     ``spread_pixels`` (K, 2) (default: ``pixels``; ``CellPairs.query_centres`` for cell pairs, whose sub-cell

@@ -4,8 +4,9 @@ on their 8-bit rows (``blockwise_uint8_gemv``), for the alignment's warped score
 a few hundred rows under a few hundred warps, whose bilinear reads numpy would make in temporaries), and for the
 correspondence stage's small per-pair work, which numpy would spend in call overhead: a template's sub-cell lean
 (``correspondence.template_lean``), the mutual pairs of a cosine matrix with their sub-cell positions
-(``correspondence.cell_correspondences``) and the normal equations of the rotation-prior refinement
-(``correspondence.rotation_prior_refine``).
+(``correspondence.cell_correspondences``), the normal equations of the rotation-prior refinement
+(``correspondence.rotation_prior_refine``) and the PnP's guided RANSAC (``guided_pnp_ransac``: hundreds of tiny
+Gauss–Newton solves).
 
 numpy has no segment-wise dot product, so in numpy these stages gather every row they read into a new array
 first (the exact stage also a copy of the query row each masked row meets), then multiply and reduce in
@@ -296,39 +297,131 @@ def reprojection_normal_equations(points, pixels, R, t, fx, fy, cx, cy, sigma_px
     return True
 
 
+@compiled("boolean(float64[:, ::1], float64[:, ::1], int64[::1], int64, float64[:, ::1], float64[::1], float64, "
+          "float64, float64, float64, float64[:, ::1], float64[::1])")
+def _gauss_newton_step(points, pixels, chosen, count, R, t, fx, fy, cx, cy, system, step):
+    """One Gauss–Newton step of the reprojection errors of pairs ``chosen[:count]``, applied to (R, t) in place
+    (a left rotation perturbation, as ``reprojection_normal_equations``); False (R, t untouched) where a point
+    is not in front of the camera, the normal equations are singular or the step turns more than a radian.
+
+    Args:
+        system: (6, 7) scratch for the normal equations and their right-hand side. step: (6,) scratch.
+    """
+    system[:] = 0.0
+    for k in range(count):
+        i = chosen[k]
+        a = R[0, 0] * points[i, 0] + R[0, 1] * points[i, 1] + R[0, 2] * points[i, 2]
+        b = R[1, 0] * points[i, 0] + R[1, 1] * points[i, 1] + R[1, 2] * points[i, 2]
+        c = R[2, 0] * points[i, 0] + R[2, 1] * points[i, 1] + R[2, 2] * points[i, 2]
+        z = c + t[2]
+        if not z > 0:
+            return False
+        u_x = (a + t[0]) / z
+        v_y = (b + t[1]) / z
+        gx = fx / z
+        gy = fy / z
+        ju = (-gx * u_x * b, gx * (c + u_x * a), -gx * b, gx, 0.0, -gx * u_x)
+        jv = (-gy * (c + v_y * b), gy * v_y * a, gy * a, 0.0, gy, -gy * v_y)
+        ru = pixels[i, 0] - (u_x * fx + cx)  # negated residuals: the step solves JᵀJ δ = −Jᵀr
+        rv = pixels[i, 1] - (v_y * fy + cy)
+        for row in range(6):
+            system[row, 6] += ju[row] * ru + jv[row] * rv
+            for col in range(6):
+                system[row, col] += ju[row] * ju[col] + jv[row] * jv[col]
+    for col in range(6):  # Gaussian elimination with partial pivoting
+        pivot = col
+        for row in range(col + 1, 6):
+            if abs(system[row, col]) > abs(system[pivot, col]):
+                pivot = row
+        if not abs(system[pivot, col]) > 1e-12 * (1.0 + abs(system[0, 0]) + abs(system[3, 3])):
+            return False
+        if pivot != col:
+            for k in range(7):
+                system[col, k], system[pivot, k] = system[pivot, k], system[col, k]
+        for row in range(col + 1, 6):
+            factor = system[row, col] / system[col, col]
+            for k in range(col, 7):
+                system[row, k] -= factor * system[col, k]
+    for row in range(5, -1, -1):
+        total = system[row, 6]
+        for k in range(row + 1, 6):
+            total -= system[row, k] * step[k]
+        step[row] = total / system[row, row]
+    angle = np.sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2])
+    if not angle <= 1.0:  # also NaN
+        return False
+    if angle > 1e-12:  # R <- exp([step]x) R (Rodrigues)
+        kx, ky, kz = step[0] / angle, step[1] / angle, step[2] / angle
+        s, v = np.sin(angle), 1.0 - np.cos(angle)
+        e00, e01, e02 = 1.0 - v * (ky * ky + kz * kz), v * kx * ky - s * kz, v * kx * kz + s * ky
+        e10, e11, e12 = v * kx * ky + s * kz, 1.0 - v * (kx * kx + kz * kz), v * ky * kz - s * kx
+        e20, e21, e22 = v * kx * kz - s * ky, v * ky * kz + s * kx, 1.0 - v * (kx * kx + ky * ky)
+        for col in range(3):
+            r0, r1, r2 = R[0, col], R[1, col], R[2, col]
+            R[0, col] = e00 * r0 + e01 * r1 + e02 * r2
+            R[1, col] = e10 * r0 + e11 * r1 + e12 * r2
+            R[2, col] = e20 * r0 + e21 * r1 + e22 * r2
+    t[0] += step[3]
+    t[1] += step[4]
+    t[2] += step[5]
+    return True
+
+
+@compiled("int64(float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1], float64, float64, float64, float64, "
+          "float64, int64[::1], float64[::1])")
+def _pose_inliers(points, pixels, R, t, fx, fy, cx, cy, limit, inliers_out, error_out):
+    """How many pairs (R, t) reprojects within squared distance ``limit``, in front of the camera; writes
+    their indices to the start of ``inliers_out`` and the sum of their squared errors to ``error_out[0]``."""
+    count, error = 0, 0.0
+    for i in range(points.shape[0]):
+        z = R[2, 0] * points[i, 0] + R[2, 1] * points[i, 1] + R[2, 2] * points[i, 2] + t[2]
+        if not z > 0:
+            continue
+        du = (R[0, 0] * points[i, 0] + R[0, 1] * points[i, 1] + R[0, 2] * points[i, 2] + t[0]) / z * fx + cx - pixels[i, 0]
+        dv = (R[1, 0] * points[i, 0] + R[1, 1] * points[i, 1] + R[1, 2] * points[i, 2] + t[1]) / z * fy + cy - pixels[i, 1]
+        squared = du * du + dv * dv
+        if squared < limit:
+            inliers_out[count] = i
+            count += 1
+            error += squared
+    error_out[0] = error
+    return count
+
+
 @compiled("int64(float64[:, ::1], float64[:, ::1], float64, float64, float64, float64, float64[:, ::1], "
           "float64[::1], float64, int64, float64, int64, float64[:, ::1], float64[::1], boolean[::1])")
 def guided_pnp_ransac(points, pixels, fx, fy, cx, cy, R_guess, t_guess, inlier_px, max_hypotheses, confidence, seed,
                       R_out, t_out, inliers_out):
-    """RANSAC for the pose of (N, 3) ``points`` seen at (N, 2) ``pixels``, each hypothesis solved from three
-    pairs by Gauss–Newton started at the guess (``correspondence.pnp_pose`` says why); returns the most
-    inliers found and writes that hypothesis's pose and inlier mask.
+    """A locally optimised RANSAC for the pose of (N, 3) ``points`` seen at (N, 2) ``pixels``, each hypothesis
+    solved from three pairs by Gauss–Newton started at the guess (``correspondence.pnp_pose`` says why); returns
+    the most inliers found and writes that pose and its inlier mask.
 
-    A hypothesis: three distinct pairs drawn by a xorshift generator seeded with ``seed`` (so an answer is
-    reproducible), six Newton steps of their six reprojection residuals in a left rotation perturbation and the
-    translation from (``R_guess``, ``t_guess``), dropped where the system is singular, a point leaves the front of
-    the camera or it does not converge. Its inliers: pairs reprojecting within ``inlier_px``, in front. The best has
-    the most inliers, then the smaller sum of their squared errors. The guess itself is hypothesis 0; the loop stops
-    after ``max_hypotheses`` or once a clean sample had ``confidence`` of being drawn at the best inlier share.
+    A hypothesis: three distinct pairs drawn by a xorshift generator seeded with ``seed`` (an answer is
+    reproducible), six Gauss–Newton steps of their reprojection errors from (``R_guess``, ``t_guess``), dropped
+    where a step fails (``_gauss_newton_step``) or the three do not then reproject within a tenth of
+    ``inlier_px``. Its inliers: the pairs reprojecting within ``inlier_px``, in front of the camera; the most
+    inliers win, then the smaller sum of their squared errors. A new best is optimised locally (Chum et al.'s
+    LO-RANSAC): three Gauss–Newton steps on all its inliers, kept where that gains. The guess itself is
+    hypothesis 0; the loop stops after ``max_hypotheses`` or once a clean three-pair sample had ``confidence``
+    of being drawn at the best inlier share.
 
     Args:
         R_out (3, 3), t_out (3,), inliers_out (N,): written (the guess and its inliers where nothing beats it).
     """
     n = points.shape[0]
     limit = inlier_px * inlier_px
-    R = np.empty((3, 3))
-    rotated = np.empty((3, 3))
-    jacobian = np.empty((6, 7))  # the 6 × 6 system and its right-hand side, eliminated in place
-    step = np.empty(6)
+    R, t = np.empty((3, 3)), np.empty(3)
+    system, step = np.empty((6, 7)), np.empty(6)
     chosen = np.zeros(3, np.int64)
+    inliers, best_inliers = np.empty(n, np.int64), np.empty(n, np.int64)
+    error = np.empty(1)
     best_count, best_error = -1, np.inf
     state = np.uint64(seed) * np.uint64(2685821657736338717) + np.uint64(1)
     needed = max_hypotheses
     hypothesis = 0
     while hypothesis <= needed:
         R[:, :] = R_guess
-        t = t_guess.copy()
-        usable = True
+        t[:] = t_guess
         if hypothesis > 0:
             if n < 3:
                 break
@@ -341,118 +434,38 @@ def guided_pnp_ransac(points, pixels, fx, fy, cx, cy, R_guess, t_guess, inlier_p
                     if k == 0 or (pick != chosen[0] and (k == 1 or pick != chosen[1])):
                         break
                 chosen[k] = pick
+            usable = True
             for _ in range(6):
-                for k in range(3):
-                    i = chosen[k]
-                    for a in range(3):
-                        rotated[k, a] = R[a, 0] * points[i, 0] + R[a, 1] * points[i, 1] + R[a, 2] * points[i, 2]
-                    a_, b_, c_ = rotated[k, 0], rotated[k, 1], rotated[k, 2]
-                    z = c_ + t[2]
-                    if not z > 0:
-                        usable = False
-                        break
-                    u_x = (a_ + t[0]) / z
-                    v_y = (b_ + t[1]) / z
-                    gx = fx / z
-                    gy = fy / z
-                    # the rows of reprojection_normal_equations' Jacobian (sigma 1), residuals negated
-                    row = 2 * k
-                    jacobian[row, 0], jacobian[row, 1], jacobian[row, 2] = -gx * u_x * b_, gx * (c_ + u_x * a_), -gx * b_
-                    jacobian[row, 3], jacobian[row, 4], jacobian[row, 5] = gx, 0.0, -gx * u_x
-                    jacobian[row, 6] = pixels[i, 0] - (u_x * fx + cx)
-                    jacobian[row + 1, 0], jacobian[row + 1, 1] = -gy * (c_ + v_y * b_), gy * v_y * a_
-                    jacobian[row + 1, 2], jacobian[row + 1, 3], jacobian[row + 1, 4] = gy * a_, 0.0, gy
-                    jacobian[row + 1, 5] = -gy * v_y
-                    jacobian[row + 1, 6] = pixels[i, 1] - (v_y * fy + cy)
-                if not usable:
-                    break
-                for col in range(6):  # Gaussian elimination with partial pivoting
-                    pivot = col
-                    for r in range(col + 1, 6):
-                        if abs(jacobian[r, col]) > abs(jacobian[pivot, col]):
-                            pivot = r
-                    if abs(jacobian[pivot, col]) < 1e-12:
-                        usable = False
-                        break
-                    if pivot != col:
-                        for c in range(7):
-                            jacobian[col, c], jacobian[pivot, c] = jacobian[pivot, c], jacobian[col, c]
-                    for r in range(col + 1, 6):
-                        factor = jacobian[r, col] / jacobian[col, col]
-                        for c in range(col, 7):
-                            jacobian[r, c] -= factor * jacobian[col, c]
-                if not usable:
-                    break
-                for r in range(5, -1, -1):
-                    total = jacobian[r, 6]
-                    for c in range(r + 1, 6):
-                        total -= jacobian[r, c] * step[c]
-                    step[r] = total / jacobian[r, r]
-                angle = np.sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2])
-                if angle > 1.0:  # a step of more than a radian: far from the guess, not a local fix
+                if not _gauss_newton_step(points, pixels, chosen, 3, R, t, fx, fy, cx, cy, system, step):
                     usable = False
                     break
-                # R <- exp([step]x) R (Rodrigues)
-                if angle > 1e-12:
-                    kx, ky, kz = step[0] / angle, step[1] / angle, step[2] / angle
-                    s, c1 = np.sin(angle), 1.0 - np.cos(angle)
-                    e00, e01, e02 = 1.0 - c1 * (ky * ky + kz * kz), c1 * kx * ky - s * kz, c1 * kx * kz + s * ky
-                    e10, e11, e12 = c1 * kx * ky + s * kz, 1.0 - c1 * (kx * kx + kz * kz), c1 * ky * kz - s * kx
-                    e20, e21, e22 = c1 * kx * kz - s * ky, c1 * ky * kz + s * kx, 1.0 - c1 * (kx * kx + ky * ky)
-                    for col in range(3):
-                        r0, r1, r2 = R[0, col], R[1, col], R[2, col]
-                        R[0, col] = e00 * r0 + e01 * r1 + e02 * r2
-                        R[1, col] = e10 * r0 + e11 * r1 + e12 * r2
-                        R[2, col] = e20 * r0 + e21 * r1 + e22 * r2
-                t[0] += step[3]
-                t[1] += step[4]
-                t[2] += step[5]
-            if usable:  # converged: the three pairs reproject onto themselves
-                for k in range(3):
-                    i = chosen[k]
-                    x = R[0, 0] * points[i, 0] + R[0, 1] * points[i, 1] + R[0, 2] * points[i, 2] + t[0]
-                    y = R[1, 0] * points[i, 0] + R[1, 1] * points[i, 1] + R[1, 2] * points[i, 2] + t[1]
-                    z = R[2, 0] * points[i, 0] + R[2, 1] * points[i, 1] + R[2, 2] * points[i, 2] + t[2]
-                    if not z > 0:
-                        usable = False
-                        break
-                    du = x / z * fx + cx - pixels[i, 0]
-                    dv = y / z * fy + cy - pixels[i, 1]
-                    if du * du + dv * dv > 0.01 * limit:
-                        usable = False
-                        break
-        hypothesis += 1
-        if not usable:
-            continue
-        count, error = 0, 0.0
-        for i in range(n):
-            x = R[0, 0] * points[i, 0] + R[0, 1] * points[i, 1] + R[0, 2] * points[i, 2] + t[0]
-            y = R[1, 0] * points[i, 0] + R[1, 1] * points[i, 1] + R[1, 2] * points[i, 2] + t[1]
-            z = R[2, 0] * points[i, 0] + R[2, 1] * points[i, 1] + R[2, 2] * points[i, 2] + t[2]
-            if z > 0:
-                du = x / z * fx + cx - pixels[i, 0]
-                dv = y / z * fy + cy - pixels[i, 1]
-                squared = du * du + dv * dv
-                if squared < limit:
-                    count += 1
-                    error += squared
-        if count > best_count or (count == best_count and error < best_error):
-            best_count, best_error = count, error
+            hypothesis += 1
+            if not usable or _pose_inliers(points[chosen], pixels[chosen], R, t, fx, fy, cx, cy, 0.01 * limit,
+                                           inliers, error) < 3:
+                continue
+        else:
+            hypothesis += 1
+        count = _pose_inliers(points, pixels, R, t, fx, fy, cx, cy, limit, inliers, error)
+        # a new best, then its local optimisation: three times at most its inliers solved together, kept while
+        # that finds more (or closer) pairs
+        for optimised in range(4):
+            if not (count > best_count or (count == best_count and error[0] < best_error)):
+                break
+            best_count, best_error = count, error[0]
             R_out[:, :] = R
             t_out[:] = t
-            for i in range(n):
-                x = R[0, 0] * points[i, 0] + R[0, 1] * points[i, 1] + R[0, 2] * points[i, 2] + t[0]
-                y = R[1, 0] * points[i, 0] + R[1, 1] * points[i, 1] + R[1, 2] * points[i, 2] + t[1]
-                z = R[2, 0] * points[i, 0] + R[2, 1] * points[i, 1] + R[2, 2] * points[i, 2] + t[2]
-                inliers_out[i] = False
-                if z > 0:
-                    du = x / z * fx + cx - pixels[i, 0]
-                    dv = y / z * fy + cy - pixels[i, 1]
-                    inliers_out[i] = du * du + dv * dv < limit
-            share = count / n
-            clean = share * share * share
-            if clean >= 1.0:
-                needed = min(needed, hypothesis)
-            elif clean > 0.0:  # the standard count, from the start: log(1 - confidence) / log(1 - share³)
-                needed = min(needed, int(np.ceil(np.log(1.0 - confidence) / np.log(1.0 - clean))))
+            best_inliers[:count] = inliers[:count]
+            if optimised == 3 or best_count < 3 or not _gauss_newton_step(points, pixels, best_inliers, best_count,
+                                                                         R, t, fx, fy, cx, cy, system, step):
+                break
+            count = _pose_inliers(points, pixels, R, t, fx, fy, cx, cy, limit, inliers, error)
+        share = best_count / n
+        clean = share * share * share
+        if clean >= 1.0:
+            needed = min(needed, hypothesis - 1)
+        elif clean > 0.0:  # the standard count from the start: log(1 - confidence) / log(1 - share³)
+            needed = min(needed, int(np.ceil(np.log(1.0 - confidence) / np.log(1.0 - clean))))
+    inliers_out[:] = False
+    for k in range(best_count):
+        inliers_out[best_inliers[k]] = True
     return best_count
