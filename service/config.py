@@ -172,7 +172,7 @@ class Settings(BaseSettings):
     correspondence_prior_deg: float = Field(5.0, ge=0, le=180)
     # The PnP's RANSAC: "guided" (kernels.guided_pnp_ransac: Newton steps of three pairs from the templates' pose,
     # up to 400 hypotheses, the best optimised on its inliers) or OpenCV's (iterative solves of five pairs from
-    # that pose, 100 rounds). On synthetic validation the two are within a point in every cell, guided placing more
+    # that pose, 100 rounds). On synthetic validation the two are within 1.2 points in every cell, guided placing more
     # translations within 0.1 d, at 0.7 against 5.0 ms a solve (docs/experiments.md, 2026-12-22).
     correspondence_ransac: Literal["opencv", "guided"] = "guided"
     # Without K, "pnp" solves the rotation in a virtual camera through the crop centre (no translation). On box
