@@ -181,12 +181,13 @@ def test_off_axis_correction_and_translation(engine, worker, driller):
             uv = (K_LM @ t)[:2] / t[2]
             R_true = ray_alignment_rotation(K_LM, uv).T @ bank.R_m2c[template]
             rgb, mask = render_query(worker, driller, R_true, t)
-            for pose_from, tolerance in (("box", 0.02), ("pnp", 0.04)):
-                engine.settings = default.model_copy(update={"pose_from": pose_from})
+            for pose_from, ransac, tolerance in (("box", "guided", 0.02), ("pnp", "guided", 0.04),
+                                                 ("pnp", "opencv", 0.04)):
+                engine.settings = default.model_copy(update={"pose_from": pose_from, "correspondence_ransac": ransac})
                 best = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM, top_k=3).best
                 assert geodesic_deg(best.R_m2c, R_true) < 12
                 assert best.translation_mm is not None
-                assert abs(best.translation_mm[2] - t[2]) < tolerance * t[2], (pose_from, best.translation_mm, t)
+                assert abs(best.translation_mm[2] - t[2]) < tolerance * t[2], (pose_from, ransac, best.translation_mm, t)
                 assert np.linalg.norm(best.translation_mm[:2] - t[:2]) < tolerance * t[2]
     finally:
         engine.settings = default
@@ -489,6 +490,29 @@ def test_the_pnp_reads_lean_corrected_positions_and_the_centres_spread(engine, w
         assert side.max() > 0  # the positions carry sub-cell offsets, the centres do not
         cell_px = np.diff(np.unique(centres[:, 0])).min()
         assert side.max() <= 0.5 * cell_px + 1e-6
+
+
+def test_the_pnp_runs_the_ransac_the_settings_name(engine, worker, driller, monkeypatch):
+    import service.pipeline as pipeline_module
+    from service.engine import correspondence
+
+    asked = []
+
+    def recording_pnp(*args, **kwargs):
+        asked.append(kwargs.get("ransac"))
+        return correspondence.pnp_pose(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline_module, "pnp_pose", recording_pnp)
+    _, _, rgb, mask = next(template_queries(worker, driller, engine.built_bank, np.random.default_rng(11), count=1))
+    default = engine.settings
+    try:
+        for ransac in ("opencv", "guided"):
+            asked.clear()
+            engine.settings = default.model_copy(update={"correspondence_ransac": ransac})
+            engine.estimate(rgb, bbox=np.array(mask_bbox(mask), np.float64), K=K_LM, box_search=False)
+            assert asked and set(asked) == {ransac}
+    finally:
+        engine.settings = default
 
 
 def _record_solves(engine, monkeypatch) -> list[dict]:
