@@ -169,12 +169,26 @@ def test_a_replica_resyncs_a_change_whose_notice_it_missed(app_factory, postgres
     assert not served(), "the replica still serves an object the database no longer marks ready"
 
 
-def test_a_replica_that_stops_mid_build_hands_the_job_back(app_factory, postgres_url, tmp_path):
+def test_a_replica_that_stops_mid_build_hands_the_job_back(app_factory, postgres_url, tmp_path, monkeypatch):
     import psycopg
     from service_helpers import cylinder_ply, register, wait_status
 
     client = app_factory(data_dir=tmp_path / "banks", database_url=postgres_url)
+    runtime = client.app.state.runtime
+    builds, jobs = runtime.objects.builds_model or runtime.engine.model, runtime.objects.jobs
+    embed, building = builds.embed, {}
+
+    def embed_once_cancelled(*args, **kwargs):
+        # The build stays in "embedding" until the stop below has cancelled it (20 s at most): otherwise a build
+        # quick enough, or a stop slow enough on a loaded machine, finishes it first and there is nothing to hand back.
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not ("id" in building and jobs._is_cancelled(building["id"])):
+            time.sleep(0.01)
+        return embed(*args, **kwargs)
+
+    monkeypatch.setattr(builds, "embed", embed_once_cancelled)
     created = register(client, cylinder_ply(), "cylinder", views="upper-1")
+    building["id"] = created["id"]
     assert wait_status(client, created["id"], statuses=("embedding", "ready", "failed"))["status"] == "embedding"
     client.__exit__(None, None, None)  # a graceful stop, as on SIGTERM
     with psycopg.connect(postgres_url, autocommit=True) as conn:
