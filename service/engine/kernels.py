@@ -297,37 +297,20 @@ def reprojection_normal_equations(points, pixels, R, t, fx, fy, cx, cy, sigma_px
     return True
 
 
-@compiled("boolean(float64[:, ::1], float64[:, ::1], int64[::1], int64, float64[:, ::1], float64[::1], float64, "
-          "float64, float64, float64, float64[:, ::1], float64[::1])")
-def _gauss_newton_step(points, pixels, chosen, count, R, t, fx, fy, cx, cy, system, step):
-    """One Gauss–Newton step of the reprojection errors of pairs ``chosen[:count]``, applied to (R, t) in place
-    (a left rotation perturbation, as ``reprojection_normal_equations``); False (R, t untouched) where a point
-    is not in front of the camera, the normal equations are singular or the step turns more than a radian.
+@compiled("boolean(float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1], float64, float64, float64, "
+          "float64, float64[:, ::1], float64[::1], float64[:, ::1], float64[::1])")
+def _gauss_newton_step(points, pixels, R, t, fx, fy, cx, cy, normal, gradient, system, step):
+    """One Gauss–Newton step of the pairs' reprojection errors (``reprojection_normal_equations``, unweighted),
+    applied to (R, t) in place; False (R, t untouched) where a point is not in front of the camera, the normal
+    equations are singular or the step turns more than a radian.
 
     Args:
-        system: (6, 7) scratch for the normal equations and their right-hand side. step: (6,) scratch.
+        normal (6, 6), gradient (6,), system (6, 7), step (6,): scratch.
     """
-    system[:] = 0.0
-    for k in range(count):
-        i = chosen[k]
-        a = R[0, 0] * points[i, 0] + R[0, 1] * points[i, 1] + R[0, 2] * points[i, 2]
-        b = R[1, 0] * points[i, 0] + R[1, 1] * points[i, 1] + R[1, 2] * points[i, 2]
-        c = R[2, 0] * points[i, 0] + R[2, 1] * points[i, 1] + R[2, 2] * points[i, 2]
-        z = c + t[2]
-        if not z > 0:
-            return False
-        u_x = (a + t[0]) / z
-        v_y = (b + t[1]) / z
-        gx = fx / z
-        gy = fy / z
-        ju = (-gx * u_x * b, gx * (c + u_x * a), -gx * b, gx, 0.0, -gx * u_x)
-        jv = (-gy * (c + v_y * b), gy * v_y * a, gy * a, 0.0, gy, -gy * v_y)
-        ru = pixels[i, 0] - (u_x * fx + cx)  # negated residuals: the step solves JᵀJ δ = −Jᵀr
-        rv = pixels[i, 1] - (v_y * fy + cy)
-        for row in range(6):
-            system[row, 6] += ju[row] * ru + jv[row] * rv
-            for col in range(6):
-                system[row, col] += ju[row] * ju[col] + jv[row] * jv[col]
+    if not reprojection_normal_equations(points, pixels, R, t, fx, fy, cx, cy, 1.0, normal, gradient):
+        return False
+    system[:, :6] = normal
+    system[:, 6] = -gradient  # the step solves JᵀJ δ = −Jᵀr
     for col in range(6):  # Gaussian elimination with partial pivoting
         pivot = col
         for row in range(col + 1, 6):
@@ -411,8 +394,9 @@ def guided_pnp_ransac(points, pixels, fx, fy, cx, cy, R_guess, t_guess, inlier_p
     n = points.shape[0]
     limit = inlier_px * inlier_px
     R, t = np.empty((3, 3)), np.empty(3)
-    system, step = np.empty((6, 7)), np.empty(6)
+    normal, gradient, system, step = np.empty((6, 6)), np.empty(6), np.empty((6, 7)), np.empty(6)
     chosen = np.zeros(3, np.int64)
+    subset_points, subset_pixels = np.empty((n, 3)), np.empty((n, 2))  # the pairs a step solves, gathered
     inliers, best_inliers = np.empty(n, np.int64), np.empty(n, np.int64)
     error = np.empty(1)
     best_count, best_error = -1, np.inf
@@ -434,13 +418,16 @@ def guided_pnp_ransac(points, pixels, fx, fy, cx, cy, R_guess, t_guess, inlier_p
                     if k == 0 or (pick != chosen[0] and (k == 1 or pick != chosen[1])):
                         break
                 chosen[k] = pick
+                subset_points[k] = points[pick]
+                subset_pixels[k] = pixels[pick]
             usable = True
             for _ in range(6):
-                if not _gauss_newton_step(points, pixels, chosen, 3, R, t, fx, fy, cx, cy, system, step):
+                if not _gauss_newton_step(subset_points[:3], subset_pixels[:3], R, t, fx, fy, cx, cy, normal,
+                                          gradient, system, step):
                     usable = False
                     break
             hypothesis += 1
-            if not usable or _pose_inliers(points[chosen], pixels[chosen], R, t, fx, fy, cx, cy, 0.01 * limit,
+            if not usable or _pose_inliers(subset_points[:3], subset_pixels[:3], R, t, fx, fy, cx, cy, 0.01 * limit,
                                            inliers, error) < 3:
                 continue
         else:
@@ -455,8 +442,13 @@ def guided_pnp_ransac(points, pixels, fx, fy, cx, cy, R_guess, t_guess, inlier_p
             R_out[:, :] = R
             t_out[:] = t
             best_inliers[:count] = inliers[:count]
-            if optimised == 3 or best_count < 3 or not _gauss_newton_step(points, pixels, best_inliers, best_count,
-                                                                         R, t, fx, fy, cx, cy, system, step):
+            if optimised == 3 or best_count < 3:
+                break
+            for k in range(best_count):
+                subset_points[k] = points[best_inliers[k]]
+                subset_pixels[k] = pixels[best_inliers[k]]
+            if not _gauss_newton_step(subset_points[:best_count], subset_pixels[:best_count], R, t, fx, fy, cx, cy,
+                                      normal, gradient, system, step):
                 break
             count = _pose_inliers(points, pixels, R, t, fx, fy, cx, cy, limit, inliers, error)
         share = best_count / n
