@@ -175,18 +175,22 @@ def test_a_replica_that_stops_mid_build_hands_the_job_back(app_factory, postgres
 
     client = app_factory(data_dir=tmp_path / "banks", database_url=postgres_url)
     runtime = client.app.state.runtime
-    builds, jobs = runtime.objects.builds_model or runtime.engine.model, runtime.objects.jobs
-    embed, building = builds.embed, {}
+    # on the class: the build thread loads a model session of its own at its first build
+    model_class, jobs = type(runtime.engine.model), runtime.objects.jobs
+    embed, building, calls = model_class.embed, {}, []
 
     def embed_once_cancelled(*args, **kwargs):
-        # The build stays in "embedding" until the stop below has cancelled it (20 s at most): otherwise a build
-        # quick enough, or a stop slow enough on a loaded machine, finishes it first and there is nothing to hand back.
+        # After its first view (which puts the build in "embedding"), the build waits until the stop below has
+        # cancelled it (20 s at most): otherwise a build quick enough, or a stop slow enough on a loaded machine,
+        # finishes it first and there is nothing to hand back.
+        calls.append(1)
         deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and not ("id" in building and jobs._is_cancelled(building["id"])):
+        while (len(calls) > 1 and time.monotonic() < deadline
+               and not ("id" in building and jobs._is_cancelled(building["id"]))):
             time.sleep(0.01)
         return embed(*args, **kwargs)
 
-    monkeypatch.setattr(builds, "embed", embed_once_cancelled)
+    monkeypatch.setattr(model_class, "embed", embed_once_cancelled)
     created = register(client, cylinder_ply(), "cylinder", views="upper-1")
     building["id"] = created["id"]
     assert wait_status(client, created["id"], statuses=("embedding", "ready", "failed"))["status"] == "embedding"
