@@ -50,7 +50,7 @@ import numpy as np
 from service.engine.crop import mask_bbox, mask_to_grid, square_crop
 from service.engine.geometry import geodesic_deg, ray_alignment_rotation
 from service.engine.mesh import Mesh, load_mesh
-from service.engine.render import LightRig
+from service.engine.render import RENDERER_VERSION, LightRig
 from service.engine.templates import TemplateSpec, inplane_crops, iter_template_crops, render_setup
 from service.engine.viewpoints import inplane_angles, template_rotations
 
@@ -623,7 +623,7 @@ class DataConfig:
         for name, default in (("query_lights", "fixed"), ("query_appearance", "same"), ("native_layers", ())):
             if fields[name] == default:  # keeps the keys of datasets cached before the option existed
                 del fields[name]
-        text = json.dumps({**fields, "backbone_hash": backbone_hash}, sort_keys=True)
+        text = json.dumps({**fields, "backbone_hash": backbone_hash, "renderer": RENDERER_VERSION}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def template_spec(self, inplane_step_deg: float) -> TemplateSpec:

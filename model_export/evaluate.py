@@ -58,6 +58,7 @@ from service.config import Settings
 from service.engine.bank import BANK_FORMAT_VERSION, CompactBank, TemplateBank, load_bank, save_bank
 from service.engine.crop import gt_pose_crop
 from service.engine.geometry import ray_alignment_rotation
+from service.engine.render import RENDERER_VERSION
 from service.engine.templates import TemplateSpec
 from service.errors import BankMismatch, InvalidInput, PosebankError
 
@@ -126,9 +127,10 @@ def file_sha256(path: Path) -> str:
 
 
 def bank_cache_path(cache_dir: Path, model_hash: str, obj_id: int, mesh_sha256: str, spec: TemplateSpec) -> Path:
-    """``cache_dir/<model hash[:16]>/obj_<id>-<key>.npz``, key = hash of (model, mesh bytes, spec, bank format)."""
+    """``cache_dir/<model hash[:16]>/obj_<id>-<key>.npz``, key = hash of (model, mesh bytes, spec, bank format,
+    renderer version)."""
     key = json.dumps({"model": model_hash, "mesh": mesh_sha256, "spec": spec.to_dict(),
-                      "bank_format": BANK_FORMAT_VERSION}, sort_keys=True)
+                      "bank_format": BANK_FORMAT_VERSION, "renderer": RENDERER_VERSION}, sort_keys=True)
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
     return cache_dir / model_hash[:16] / f"obj_{obj_id:06d}-{digest}.npz"
 

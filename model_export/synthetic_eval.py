@@ -57,6 +57,7 @@ from service.config import Settings
 from service.engine.bank import BANK_FORMAT_VERSION, load_bank, save_bank
 from service.engine.crop import gt_pose_crop, mask_bbox
 from service.engine.geometry import geodesic_deg, ray_alignment_rotation
+from service.engine.render import RENDERER_VERSION
 from service.engine.templates import TemplateSpec
 
 logger = logging.getLogger(__name__)
@@ -172,9 +173,10 @@ def prepare(engine, count: int, cache_dir: Path, spec: TemplateSpec | Callable[[
         for source in sources:
             mesh = load_training_mesh(source)
             object_spec = spec if isinstance(spec, TemplateSpec) else spec(mesh.diameter_mm)
-            bank_path = cache_dir / (f"bank-{_key(source.name, engine.model.hash, object_spec.to_dict(), BANK_FORMAT_VERSION)}"
-                                     ".npz")
-            query_key = ((source.name, count, source.seed, IMAGE_SIZE, 1) + (("upright",) if upright else ())
+            bank_key = _key(source.name, engine.model.hash, object_spec.to_dict(), BANK_FORMAT_VERSION, RENDERER_VERSION)
+            bank_path = cache_dir / f"bank-{bank_key}.npz"
+            query_key = ((source.name, count, source.seed, IMAGE_SIZE, 1, RENDERER_VERSION)
+                         + (("upright",) if upright else ())
                          + ((list(distances),) if tuple(distances) != QUERY_DISTANCES else ())
                          + ((asdict(occlusion),) if occlusion != OCCLUSION_LEVELS["default"] else ()))
             query_path = cache_dir / f"queries-{_key(*query_key)}.npz"

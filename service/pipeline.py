@@ -53,6 +53,7 @@ from service.engine.matching import (
     score_templates,
     top_matches,
 )
+from service.engine.render import RENDERER_VERSION
 from service.engine.routing import ObjectRouter
 from service.engine.templates import TemplateSpec, iter_template_crops, render_setup
 from service.engine.viewpoints import template_rotations
@@ -395,6 +396,7 @@ class PoseEngine:
                 "principal_point": setup.principal_point.tolist(),
                 "diameter_mm": float(mesh.diameter_mm),
                 "spec": spec.to_dict(),
+                "renderer_version": RENDERER_VERSION,
                 # rendering and cropping overlap the embedding, so these add up to more than build_s
                 "render_s": round(render_seconds, 3),
                 "embed_s": round(embed_seconds, 3),

@@ -62,6 +62,11 @@ class LightRig:
 
 
 DEFAULT_RIG = LightRig(_AMBIENT, tuple((d, i, (1.0, 1.0, 1.0)) for d, i in _CAMERA_LIGHTS))
+# Bumped whenever the same mesh, pose and lights render to other pixels: stored in every bank's meta and part of
+# every cache key of renders (evaluation banks, synthetic banks and queries, training data), so nothing rendered
+# by an older renderer is reused as if current. 2: vertex and face colours decoded from sRGB (_OUTPUT_GAMMA).
+RENDERER_VERSION = 2
+_OUTPUT_GAMMA = 2.2  # pyrender's fragment shader writes colour ** (1 / 2.2)
 _UNUSED_LIGHT = ((0.0, 0.0, -1.0), 0.0, (1.0, 1.0, 1.0))  # fills a rig with fewer lights than the scene holds
 # Mesh nodes kept uploaded per Renderer; switching between this many objects costs no re-upload.
 _MESH_CACHE_SIZE = 8
@@ -425,6 +430,13 @@ def _to_pyrender_mesh(mesh: Mesh):
     for primitive in pr_mesh.primitives:
         primitive.material.alphaMode = "OPAQUE"
         primitive.material.doubleSided = True
+        if primitive.color_0 is not None:
+            # pyrender takes vertex/face colours as linear and encodes its output with a 1/2.2 power, while
+            # files store them as display (sRGB) values: decoded here by the inverse power, a stored colour
+            # comes out as stored under full light (raw, 150 came out as 202). Textures it decodes itself.
+            colours = np.array(primitive.color_0, dtype=np.float64)
+            colours[:, :3] = colours[:, :3] ** _OUTPUT_GAMMA
+            primitive.color_0 = colours
     return pr_mesh
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from service.config import Settings
+from service.engine.render import RENDERER_VERSION
 from service.errors import BankMismatch, BankStoreUnavailable, ObjectNotFound
 from service.metrics import Metrics
 from service.schemas import ModelInfo
@@ -171,6 +172,11 @@ class Runtime:
                                                       reason=f"template bank unreadable: {exc}")
                     failed += 1
                     continue
+                if int(bank.meta.get("renderer_version", 1)) < RENDERER_VERSION:
+                    # Served as it is (its descriptors match the model); re-registering renders it again.
+                    log.warning("object %s (%s): templates rendered by an older renderer (version %s, now %s); "
+                                "register the mesh again for templates in its stored colours", record.id,
+                                record.name, bank.meta.get("renderer_version", 1), RENDERER_VERSION)
                 pending.append((record, bank))
                 loaded += 1
                 if len(pending) == PRELOAD_BATCH:

@@ -9,6 +9,7 @@ import numpy as np
 from service_helpers import AUTH, assert_error, box_ply, cylinder_ply, png_bytes, register, sample_image, wait_status
 
 from service.engine.bank import load_bank, save_bank
+from service.engine.render import RENDERER_VERSION
 from service.store.db import SCHEMA_VERSION, Database
 from service.store.repository import INTERRUPTED_REASON, Repository
 
@@ -87,13 +88,19 @@ def test_bank_from_another_model_is_stale_and_startup_survives(app_factory, tmp_
     assert _pose(second)["object_id"] == good["id"]
 
 
-def test_corrupt_bank_fails_that_object_only(app_factory, tmp_path):
-    data_dir = tmp_path / "data"
+def _one_object_registered_and_stopped(app_factory, data_dir):
+    """Register one box, wait for it to be ready, stop the app; (created, the bank's path)."""
     first = app_factory(data_dir=data_dir)
     created = register(first, box_ply(), "box")
     assert wait_status(first, created["id"])["status"] == "ready"
     bank_path = first.app.state.runtime.layout.bank_path(created["id"])
     first.__exit__(None, None, None)
+    return created, bank_path
+
+
+def test_corrupt_bank_fails_that_object_only(app_factory, tmp_path):
+    data_dir = tmp_path / "data"
+    created, bank_path = _one_object_registered_and_stopped(app_factory, data_dir)
     bank_path.write_bytes(b"not an npz")
 
     second = app_factory(data_dir=data_dir)
@@ -130,3 +137,18 @@ def test_a_version_1_database_is_migrated_and_keeps_its_rows(tmp_path):
     record = Repository(db).get_object(object_id="a")
     assert record is not None and record.name == "old" and record.mesh_info is None and record.warnings is None
     db.close()
+
+
+def test_bank_from_an_older_renderer_is_served_with_a_warning(app_factory, tmp_path, caplog):
+    data_dir = tmp_path / "data"
+    created, bank_path = _one_object_registered_and_stopped(app_factory, data_dir)
+    bank = load_bank(bank_path)
+    assert bank.meta["renderer_version"] == RENDERER_VERSION
+    del bank.meta["renderer_version"]  # as banks built before the field existed (renderer version 1)
+    save_bank(bank_path, bank)
+
+    with caplog.at_level("WARNING", logger="service.usecases.lifecycle"):
+        second = app_factory(data_dir=data_dir)
+        assert second.get("/readyz").json()["objects_loaded"] == 1
+    assert _pose(second)["object_id"] == created["id"]
+    assert any(created["id"] in r.message and "older renderer" in r.message for r in caplog.records)

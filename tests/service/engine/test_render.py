@@ -132,6 +132,41 @@ def test_vertex_colours_show_in_rgb(renderer):
     assert r > 2 * g and r > 2 * b
 
 
+def _quad(tmp_path, colour, kind: str):
+    """A 100 mm square facing the camera, coloured ``colour`` (sRGB uint8) by vertex, by face or by texture."""
+    if kind == "texture":
+        from PIL import Image
+
+        Image.fromarray(np.full((8, 8, 3), colour, dtype=np.uint8)).save(tmp_path / "skin.png")
+        (tmp_path / "quad.mtl").write_text("newmtl skin\nKd 1 1 1\nmap_Kd skin.png\n")
+        (tmp_path / "quad.obj").write_text(
+            "mtllib quad.mtl\nusemtl skin\nv -50 -50 0\nv 50 -50 0\nv 50 50 0\nv -50 50 0\n"
+            "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nf 1/1 2/2 3/3\nf 1/1 3/3 4/4\n")
+        return load_mesh(tmp_path / "quad.obj")
+    quad = trimesh.Trimesh(vertices=[[-50, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]],
+                           faces=[[0, 1, 2], [0, 2, 3]], process=False)
+    if kind == "vertex":
+        quad.visual.vertex_colors = np.tile([*colour, 255], (4, 1))
+    else:
+        quad.visual.face_colors = np.tile([*colour, 255], (2, 1))
+    return as_mesh(quad)
+
+
+@pytest.mark.parametrize("kind", ["vertex", "face", "texture"])
+@pytest.mark.parametrize("colour", [(150, 55, 56), (42, 47, 46), (230, 200, 20)])
+def test_stored_colours_come_out_as_stored_under_full_ambient_light(renderer, tmp_path, kind, colour):
+    """Mesh colours are sRGB, as PLY/OBJ files and photographs store them: vertex and face colours must reach
+    the image unchanged, as textures do (pyrender decodes textures from sRGB but not vertex colours, and
+    encodes its output as sRGB), so that templates look like photographs of the object."""
+    ambient_only = LightRig(1.0, ())
+    result = renderer.render(_quad(tmp_path, colour, kind), np.eye(3), np.array([0.0, 0.0, 400.0]), K,
+                             lights=ambient_only)
+    assert result.mask.sum() > 1000
+    # Textures: pyrender decodes them by the sRGB curve and encodes by a 2.2 power, a few levels apart in darks.
+    tolerance = 8.0 if kind == "texture" else 1.5
+    np.testing.assert_allclose(result.rgb[result.mask].astype(float).mean(axis=0), colour, atol=tolerance)
+
+
 def test_untextured_mesh_renders_grey(renderer, sphere):
     result = renderer.render(sphere, np.eye(3), np.array([0.0, 0.0, 400.0]), K)
     r, g, b = result.rgb[result.mask].astype(float).mean(axis=0)
