@@ -35,6 +35,15 @@ log = logging.getLogger(__name__)
 PRELOAD_BATCH = 32  # banks added to the engine at once while loading many (one index rebuild each batch)
 
 
+def _warn_if_rendered_before(object_id: str, name: str, bank) -> None:
+    """Log banks whose templates an older renderer made (``RENDERER_VERSION``): they are served as they are, as
+    their descriptors match the model; registering the mesh again renders them anew."""
+    version = int(bank.meta.get("renderer_version", 1))  # banks from before the field: version 1
+    if version < RENDERER_VERSION:
+        log.warning("object %s (%s): templates rendered by an older renderer (version %s, now %s); register the "
+                    "mesh again for templates in its stored colours", object_id, name, version, RENDERER_VERSION)
+
+
 @dataclass
 class Readiness:
     ready: bool = False
@@ -172,11 +181,7 @@ class Runtime:
                                                       reason=f"template bank unreadable: {exc}")
                     failed += 1
                     continue
-                if int(bank.meta.get("renderer_version", 1)) < RENDERER_VERSION:
-                    # Served as it is (its descriptors match the model); re-registering renders it again.
-                    log.warning("object %s (%s): templates rendered by an older renderer (version %s, now %s); "
-                                "register the mesh again for templates in its stored colours", record.id,
-                                record.name, bank.meta.get("renderer_version", 1), RENDERER_VERSION)
+                _warn_if_rendered_before(record.id, record.name, bank)
                 pending.append((record, bank))
                 loaded += 1
                 if len(pending) == PRELOAD_BATCH:
@@ -284,6 +289,7 @@ class Runtime:
                     self._unservable[object_id] = record.updated_at
                     unservable += 1
                     continue
+                _warn_if_rendered_before(object_id, record.name, bank)
                 pending.append((object_id, record.name, bank))
                 if len(pending) == PRELOAD_BATCH:
                     self._serve(pending)
