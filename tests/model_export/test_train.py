@@ -229,7 +229,7 @@ def test_the_heavy_occlusion_level_covers_more_within_its_cap():
     assert (covered["heavy"] > 0.3).any()
 
 
-def test_random_light_rigs_and_the_dataset_key():
+def test_random_light_rigs_and_the_dataset_key(monkeypatch):
     rng = np.random.default_rng(3)
     rigs = [random_light_rig(rng) for _ in range(200)]
     for rig in rigs:
@@ -240,9 +240,14 @@ def test_random_light_rigs_and_the_dataset_key():
         assert rig.lights[0][0][2] < 0  # the key light shines from the camera's side onto the object
     assert len({rig.lights[0][0] for rig in rigs}) == len(rigs)
     assert any(len(rig.lights) == 3 and rig.lights[2][0][2] > 0 for rig in rigs)  # some rim lights
-    # The option is part of the cache key, and the default keeps the key datasets had before it existed.
+    # The option is part of the cache key, and its default keeps the key datasets had before it existed (pinned
+    # for renderer version 2; "bcfc56013d3ed6e0" before the renderer's version was part of it).
     assert DataConfig().key("h") != DataConfig(query_lights="random").key("h")
-    assert DataConfig().key("e5aa0b995b23908915a094cd9e21b677e047d260423b153eb3d3af6583e8035d") == "bcfc56013d3ed6e0"
+    assert DataConfig().key("e5aa0b995b23908915a094cd9e21b677e047d260423b153eb3d3af6583e8035d") == "065ef32387036b98"
+    # Renders of another renderer are other data.
+    current = DataConfig().key("h")
+    monkeypatch.setattr(data_module, "RENDERER_VERSION", 1)
+    assert DataConfig().key("h") != current
 
 
 def test_grid_option_reaches_the_dataset_and_its_key():

@@ -49,19 +49,21 @@ def engine(worker, driller):
     return eng
 
 
-def render_query(worker, mesh, R_m2c, t_mm, size=(640, 480)):
+def render_query(worker, mesh, R_m2c, t_mm, size=(640, 480), background: int = 0):
     result = worker.render_views(mesh, R_m2c[None], t_mm, K_LM, size[0], size[1])[0]
-    return result.rgb, result.mask
+    rgb = np.where(result.mask[..., None], result.rgb, np.uint8(background))
+    return rgb, result.mask
 
 
-def template_queries(worker, mesh, bank, rng, count: int = 6):
+def template_queries(worker, mesh, bank, rng, count: int = 6, background: int = 0):
     """``count`` renders that each show one of ``bank``'s templates exactly (its crop-frame pose, off-axis
-    corrected) at a random position 700–1000 mm away: (R_true, t, rgb, mask) each."""
+    corrected) at a random position 700–1000 mm away, on a uniform ``background`` grey: (R_true, t, rgb, mask)
+    each."""
     for template in rng.choice(len(bank), size=count, replace=False):
         t = np.array([rng.uniform(-150, 150), rng.uniform(-100, 100), rng.uniform(700, 1000)])
         uv = (K_LM @ t)[:2] / t[2]
         R_true = ray_alignment_rotation(K_LM, uv).T @ bank.R_m2c[template]
-        rgb, mask = render_query(worker, mesh, R_true, t)
+        rgb, mask = render_query(worker, mesh, R_true, t, background=background)
         yield R_true, t, rgb, mask
 
 
@@ -300,7 +302,9 @@ def test_alignment_recovers_the_pose_from_a_shifted_box(engine, worker, driller)
     rng = np.random.default_rng(5)
     errors: dict[int, list] = {0: [], 1: []}
     try:
-        for R_true, t, rgb, mask in template_queries(worker, driller, bank, rng):
+        # On a grey backdrop, as photographs have one: the driller's near-black body on the renders' black would
+        # leave the shifted box's crop no edge to align on.
+        for R_true, t, rgb, mask in template_queries(worker, driller, bank, rng, background=128):
             x, y, w, h = mask_bbox(mask)
             box = np.array([x + 0.1 * w - 0.075 * w, y - 0.1 * h - 0.075 * h, 1.15 * w, 1.15 * h])
             for passes in (0, 1):
