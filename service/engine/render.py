@@ -433,7 +433,8 @@ def _to_pyrender_mesh(mesh: Mesh):
         if primitive.color_0 is not None:
             # pyrender takes vertex/face colours as linear and encodes its output with a 1/2.2 power, while
             # files store them as display (sRGB) values: decoded here by the inverse power, a stored colour
-            # comes out as stored under full light (raw, 150 came out as 202). Textures it decodes itself.
+            # comes out as stored under full light (undecoded, 150 would come out as 202). Textures it decodes
+            # itself.
             colours = np.array(primitive.color_0, dtype=np.float64)
             colours[:, :3] = colours[:, :3] ** _OUTPUT_GAMMA
             primitive.color_0 = colours
