@@ -231,7 +231,12 @@ def test_a_bank_whose_upload_fails_is_never_ready_and_is_built_again(app_factory
         if info["status"] == "ready":
             return True
         assert info["status"] in ("queued", "rendering", "embedding"), info
-        assert not _served(client, object_id), "served before it is ready"
+        if _served(client, object_id):
+            # The build may have committed between the two requests; a replica serves only what is committed
+            # ready, so once served the object must read ready.
+            info = client.get(f"/objects/{object_id}", headers=AUTH).json()
+            assert info["status"] == "ready", f"served before it is ready: {info}"
+            return True
         return False
 
     _until(not_ready_without_its_bank, 120, "the box built after its bank's upload failed once")
