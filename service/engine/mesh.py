@@ -17,6 +17,11 @@ Appearance (``Mesh.appearance``): ``texture`` (an image mapped by UVs), ``vertex
 face colours) or ``uniform`` (one colour, or none). Every mesh that brings no colour at all — an STL, a PLY
 without colours, an OBJ whose MTL did not come with it (trimesh then gives a 2×2 grey placeholder) — gets the
 same light grey (``UNTEXTURED_GREY``), so its templates still show the renderer's shading whatever the format.
+
+Colour space: every colour a ``Mesh`` holds is sRGB-encoded, as PLY, OBJ/MTL and image files store theirs (the
+renderer decodes them: ``render._to_pyrender_mesh``). glTF alone stores vertex colours (``COLOR_0``) and material
+base colours (``baseColorFactor``) as linear light, its textures as sRGB (glTF 2.0, §3.9.2 and §3.7.2.1); trimesh
+reads those numbers as they are, so a glTF's vertex and base colours are encoded to sRGB on loading.
 """
 
 from __future__ import annotations
@@ -46,6 +51,17 @@ UNTEXTURED_GREY = np.array([170, 170, 170, 255], dtype=np.uint8)
 # Above this many (unique) vertices the exact all-pairs diameter is computed on the convex hull only.
 _EXACT_DIAMETER_MAX_VERTICES = 2000
 _PAIRWISE_CHUNK = 1024
+_GLTF_FORMATS = ("glb", "gltf")
+
+
+def _linear_to_srgb_table() -> np.ndarray:
+    """(256,) uint8: the sRGB encoding (IEC 61966-2-1) of each 8-bit linear value."""
+    linear = np.arange(256) / 255.0
+    encoded = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
+    return np.round(encoded * 255).astype(np.uint8)
+
+
+_LINEAR_TO_SRGB = _linear_to_srgb_table()
 
 
 @dataclass(eq=False)
@@ -222,6 +238,9 @@ def _to_single_trimesh(loaded: trimesh.parent.Geometry, fmt: str) -> trimesh.Tri
         if not loaded.geometry:
             raise NotAMesh(f"the {fmt} data parsed to nothing: no geometry found")
         meshes = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+        if fmt in _GLTF_FORMATS:
+            for geometry in meshes:  # before concatenating, which may merge the materials into vertex colours
+                _encode_gltf_colours(geometry)
         if not meshes:
             raise EmptyMesh(f"the {fmt} data holds geometry but no triangle faces (0 faces); a mesh needs >= 1")
         if len(meshes) == 1:
@@ -236,6 +255,25 @@ def _to_single_trimesh(loaded: trimesh.parent.Geometry, fmt: str) -> trimesh.Tri
     raise EmptyMesh(
         f"the {fmt} data is a {type(loaded).__name__}, not a triangle mesh (0 faces); a mesh needs >= 1 face"
     )
+
+
+def _encode_gltf_colours(mesh: trimesh.Trimesh) -> None:
+    """sRGB-encode the linear colours trimesh read from a glTF (module docstring), in place: the vertex colours,
+    and a PBR material's base colour where no texture is mapped, which becomes the mesh's vertex colour (as
+    ``_ensure_visual`` would make it) so that concatenating parts cannot read it unencoded. Textures are sRGB
+    already; alpha is not a colour."""
+    visual = mesh.visual
+    if isinstance(visual, trimesh.visual.ColorVisuals):
+        if visual.defined and visual.kind == "vertex":
+            colours = np.array(visual.vertex_colors, dtype=np.uint8)
+            colours[:, :3] = _LINEAR_TO_SRGB[colours[:, :3]]
+            visual.vertex_colors = colours
+    elif isinstance(visual, trimesh.visual.TextureVisuals) and _texture_image(visual) is None:
+        factor = getattr(visual.material, "baseColorFactor", None)
+        if factor is not None:
+            colour = np.append(_LINEAR_TO_SRGB[np.asarray(factor, dtype=np.uint8).reshape(-1)[:3]], 255)
+            mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(colour.astype(np.uint8),
+                                                                                  (len(mesh.vertices), 1)))
 
 
 def _validate(mesh: trimesh.Trimesh, max_faces: int) -> None:

@@ -88,6 +88,71 @@ def test_ply_vertex_colours_are_kept():
     np.testing.assert_array_equal(mesh.trimesh.visual.vertex_colors[:, :3], np.tile([200, 30, 10], (len(sphere.vertices), 1)))
 
 
+def srgb_encoded(linear_bytes) -> np.ndarray:
+    """IEC 61966-2-1's encoding of 8-bit linear values, written out independently of the loader's table."""
+    x = np.asarray(linear_bytes, dtype=np.float64) / 255
+    return np.round(255 * np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)).astype(np.int64)
+
+
+def box_scene(*parts) -> bytes:
+    """A GLB of 40 mm boxes side by side, each with the visual ``part(box)`` makes."""
+    scene = trimesh.Scene()
+    for i, part in enumerate(parts):
+        box = trimesh.creation.box(extents=(40.0, 40.0, 40.0))
+        box.visual = part(box)
+        scene.add_geometry(box, node_name=f"part{i}", transform=trimesh.transformations.translation_matrix([60 * i, 0, 0]))
+    return export_bytes(scene, "glb")
+
+
+def base_colour(factor):
+    return lambda box: trimesh.visual.TextureVisuals(material=trimesh.visual.material.PBRMaterial(baseColorFactor=factor))
+
+
+def vertex_colour(rgba):
+    return lambda box: trimesh.visual.ColorVisuals(box, vertex_colors=np.tile(rgba, (len(box.vertices), 1)).astype(np.uint8))
+
+
+def test_gltf_vertex_colours_are_linear_and_come_out_srgb_encoded():
+    """glTF stores COLOR_0 as linear light; a Mesh holds sRGB (what PLY stores, and what the renderer decodes).
+    The same bytes from a PLY are kept as they are."""
+    stored = [51, 10, 128, 200]
+    assert srgb_encoded(stored[:3]).tolist() == [124, 56, 188]
+    glb = np.asarray(load_mesh(box_scene(vertex_colour(stored)), file_type="glb").trimesh.visual.vertex_colors)
+    np.testing.assert_array_equal(glb, np.tile([124, 56, 188, 200], (len(glb), 1)))  # alpha is not a colour
+    box = trimesh.creation.box(extents=(40.0, 40.0, 40.0))
+    box.visual = vertex_colour(stored)(box)
+    ply = np.asarray(load_mesh(export_bytes(box, "ply"), file_type="ply").trimesh.visual.vertex_colors)
+    np.testing.assert_array_equal(ply, np.tile(stored, (len(ply), 1)))
+
+
+def test_gltf_base_colour_is_encoded_alike_in_one_part_or_several():
+    """A material's baseColorFactor is linear too; trimesh encodes it when it merges parts' materials but not
+    for a single part, so the loader encodes each part's itself: one colour whatever the part count or mix."""
+    blue, red = [0.2, 0.3, 0.5, 1.0], [0.8, 0.05, 0.05, 1.0]
+    blue_srgb = srgb_encoded(np.round(np.array(blue[:3]) * 255)).tolist()
+    red_srgb = srgb_encoded(np.round(np.array(red[:3]) * 255)).tolist()
+    for parts, expected in (((base_colour(blue),), [blue_srgb]),
+                            ((base_colour(blue), base_colour(red)), [blue_srgb, red_srgb]),
+                            ((base_colour(blue), vertex_colour([204, 13, 13, 255])), [blue_srgb, red_srgb])):
+        mesh = load_mesh(box_scene(*parts), file_type="glb")
+        colours = np.unique(np.asarray(mesh.trimesh.visual.vertex_colors)[:, :3], axis=0)
+        assert sorted(colours.tolist()) == sorted(expected), (len(parts), colours.tolist())
+        assert mesh.coloured
+
+
+def test_gltf_texture_is_kept_as_stored():
+    """glTF textures are sRGB, like every image file: their texels are untouched."""
+    quad = trimesh.Trimesh(vertices=[[-50, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]],
+                           faces=[[0, 1, 2], [0, 2, 3]], process=False)
+    texels = np.zeros((4, 4, 3), dtype=np.uint8)
+    texels[:2], texels[2:] = (20, 40, 220), (200, 180, 10)
+    quad.visual = trimesh.visual.TextureVisuals(uv=[[0, 0], [1, 0], [1, 1], [0, 1]],
+                                                material=trimesh.visual.material.SimpleMaterial(image=Image.fromarray(texels)))
+    mesh = load_mesh(export_bytes(quad, "glb"), file_type="glb")
+    assert mesh.appearance == "texture"
+    np.testing.assert_array_equal(np.asarray(mesh.trimesh.visual.material.image.convert("RGB")), texels)
+
+
 def test_untextured_mesh_gets_uniform_grey():
     mesh = load_mesh(export_bytes(offset_box(), "stl"), file_type="stl")
     assert mesh.trimesh.visual.kind == "vertex"
