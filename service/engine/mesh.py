@@ -271,9 +271,7 @@ def _encode_gltf_colours(mesh: trimesh.Trimesh) -> None:
     elif isinstance(visual, trimesh.visual.TextureVisuals) and _texture_image(visual) is None:
         factor = getattr(visual.material, "baseColorFactor", None)
         if factor is not None:
-            colour = np.append(_LINEAR_TO_SRGB[np.asarray(factor, dtype=np.uint8).reshape(-1)[:3]], 255)
-            mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(colour.astype(np.uint8),
-                                                                                  (len(mesh.vertices), 1)))
+            _paint(mesh, _LINEAR_TO_SRGB[np.asarray(factor, dtype=np.uint8).reshape(-1)[:3]])
 
 
 def _validate(mesh: trimesh.Trimesh, max_faces: int) -> None:
@@ -334,8 +332,7 @@ def _ensure_visual(mesh: trimesh.Trimesh) -> tuple[str, bool]:
             material = visual.material
             main = getattr(material, "main_color", None) if material is not None else None
             colour = np.asarray((102, 102, 102, 255) if main is None else main, dtype=np.uint8)
-            mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(
-                np.append(colour[:3], 255).astype(np.uint8), (len(mesh.vertices), 1)))
+            _paint(mesh, colour)
         else:
             pixels = np.asarray(image.convert("RGB")).reshape(-1, 3)
             if len(pixels) and np.ptp(pixels, axis=0).max() > 0:
@@ -346,19 +343,21 @@ def _ensure_visual(mesh: trimesh.Trimesh) -> tuple[str, bool]:
                 return "texture", True
             colour = pixels[0] if len(pixels) else np.zeros(3, np.uint8)
         if _is_placeholder(colour):
-            _paint_grey(mesh)
+            _paint(mesh, UNTEXTURED_GREY)
             return "uniform", False
         return "uniform", True
     if isinstance(visual, trimesh.visual.ColorVisuals) and visual.defined:
         colours = visual.vertex_colors if visual.kind == "vertex" else visual.face_colors
         distinct = len(np.unique(np.asarray(colours)[:, :3], axis=0))
         return ("vertex_colors" if distinct > 1 else "uniform"), True
-    _paint_grey(mesh)
+    _paint(mesh, UNTEXTURED_GREY)
     return "uniform", False
 
 
-def _paint_grey(mesh: trimesh.Trimesh) -> None:
-    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(UNTEXTURED_GREY, (len(mesh.vertices), 1)))
+def _paint(mesh: trimesh.Trimesh, colour: np.ndarray) -> None:
+    """Give every vertex the RGB of ``colour`` (any alpha it has dropped: opaque)."""
+    rgba = np.append(np.asarray(colour, dtype=np.uint8).reshape(-1)[:3], 255).astype(np.uint8)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(rgba, (len(mesh.vertices), 1)))
 
 
 def _texture_image(visual: trimesh.visual.TextureVisuals):
