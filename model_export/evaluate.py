@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export import bop
+from model_export import bop, pose_error
 from model_export.metrics import (
     DEFAULT_THRESHOLD_DEG,
     accuracy_curve,
@@ -542,14 +542,10 @@ class ObjectShape:
         return cls(vertices[np.sort(chosen)], float(info["diameter"]), symmetric)
 
     def add(self, R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> float:
-        """ADD (mean distance of corresponding model points) or, for a symmetric object, ADD-S (mean distance
-        to the closest GT-posed point), in mm."""
-        est = self.points_mm @ np.asarray(R_est, np.float64).T + np.asarray(t_est, np.float64).reshape(3)
-        gt = self.points_mm @ np.asarray(R_gt, np.float64).T + np.asarray(t_gt, np.float64).reshape(3)
-        if not self.symmetric:
-            return float(np.linalg.norm(est - gt, axis=1).mean())
-        squared = (est ** 2).sum(1)[:, None] + (gt ** 2).sum(1)[None, :] - 2 * est @ gt.T
-        return float(np.sqrt(np.maximum(squared.min(axis=1), 0.0)).mean())
+        """ADD (mean distance of corresponding model points) or, for a symmetric object, ADD-S (for each GT-posed
+        point, the distance to the closest estimated one, averaged, as the BOP toolkit), in mm
+        (``pose_error.add_or_adi``)."""
+        return pose_error.add_or_adi(R_est, t_est, R_gt, t_gt, self.points_mm, self.symmetric)
 
 
 def translation_summary(records: list[dict], objects: list[int], shapes: dict[int, ObjectShape]) -> dict:
