@@ -34,7 +34,8 @@ class BopInstance:
         scene_id, frame_id: BOP scene and image ids; ``instance_index`` is the position in scene_gt[frame].
         obj_id: BOP object id.
         R_m2c: (3, 3) float64 ground-truth object→camera rotation, projected onto SO(3) (the files' matrices
-            are up to ~1% non-orthonormal, which would bias geodesic errors by several degrees).
+            are up to ~1% non-orthonormal, which would bias geodesic errors by several degrees), unless loaded
+            with ``orthonormalise=False``.
         t_m2c_mm: (3,) float64 ground-truth translation in mm.
         K: (3, 3) float64 intrinsics of the full image.
         bbox_obj: (4,) float64 [x, y, w, h] full-silhouette box (may extend past the image).
@@ -92,7 +93,7 @@ def _rgb_path(scene_dir: Path, frame_id: int) -> Path:
 
 
 def load_instances(dataset_dir: str | Path, obj_ids: list[int] | None = None, min_visib: float = 0.0,
-                   split: str = "test") -> list[BopInstance]:
+                   split: str = "test", orthonormalise: bool = True) -> list[BopInstance]:
     """Every GT instance of the listed objects with ``visib_fract >= min_visib``, sorted by scene, frame, index.
 
     Args:
@@ -100,6 +101,8 @@ def load_instances(dataset_dir: str | Path, obj_ids: list[int] | None = None, mi
         obj_ids: objects to keep (None: all annotated).
         min_visib: visibility filter on ``scene_gt_info.visib_fract`` (BOP'19 uses 0.1).
         split: folder under the root holding the scenes.
+        orthonormalise: project the files' rotations onto SO(3) (see :class:`BopInstance`); False keeps them as
+            written, as the BOP toolkit scores against them (``bop19``).
     """
     split_dir = Path(dataset_dir) / split
     if not split_dir.is_dir():
@@ -123,12 +126,13 @@ def load_instances(dataset_dir: str | Path, obj_ids: list[int] | None = None, mi
                     continue
                 if float(info["visib_fract"]) < min_visib:
                     continue
+                R_file = np.asarray(gt["cam_R_m2c"], dtype=np.float64).reshape(3, 3)
                 instances.append(BopInstance(
                     scene_id=scene_id,
                     frame_id=frame_id,
                     instance_index=index,
                     obj_id=obj_id,
-                    R_m2c=nearest_rotation(np.asarray(gt["cam_R_m2c"], dtype=np.float64).reshape(3, 3)),
+                    R_m2c=(nearest_rotation(R_file) if orthonormalise else R_file),
                     t_m2c_mm=np.asarray(gt["cam_t_m2c"], dtype=np.float64).reshape(3),
                     K=K,
                     bbox_obj=np.asarray(info["bbox_obj"], dtype=np.float64),
