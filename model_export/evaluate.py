@@ -16,9 +16,12 @@ Protocols:
       no in-plane copies, ``metric_crop_mm=200``). Error: viewpoint angle between the predicted template's
       view direction and the GT's. The engine runs with ``crop_margin=1.0`` here, so the GT-pose crop is
       the model input as is (the templates' metric crops have no margin either).
+    * ``bop19`` (the BOP Challenge's yardstick, ``model_export/bop19.py``): every ``test_targets_bop19.json``
+      target with its object given, from GT ``--box`` boxes (``--jitter``) or a ``--detections`` file; writes a BOP
+      results CSV next to ``--out`` and reports AR_MSSD, AR_MSPD, their mean and ADD(-S) < 0.1 d.
 
-Both report class-and-pose Acc15 (error < 15° and right class; symmetry-aware from models_info, never
-"symmetric = correct"), per object and overall, class accuracy, pose Acc15 given the class, median error
+``bbox`` and ``paper`` report class-and-pose Acc15 (error < 15° and right class; symmetry-aware from
+models_info, never "symmetric = correct"), per object and overall, class accuracy, pose Acc15 given the class, median error
 (right-class queries), an accuracy-vs-threshold curve and timings. Writes ``--out`` (JSON), prints a
 markdown table and writes a PNG plot next to the JSON when matplotlib is installed.
 """
@@ -65,6 +68,7 @@ from service.errors import BankMismatch, InvalidInput, PosebankError
 logger = logging.getLogger(__name__)
 
 PROTOCOLS = ("bbox", "paper")
+CLI_PROTOCOLS = PROTOCOLS + ("bop19",)  # bop19 runs through model_export/bop19.py, not evaluate()
 PAPER_BOX_MM = 200.0
 PAPER_VIEWS = "upper-2"
 PAPER_INPLANE_STEP_DEG = 360.0
@@ -77,8 +81,9 @@ DEFAULT_CACHE_DIR = Path("cache/banks")
 # ------------------------------------------------------------------------------------------ setup
 def template_spec(protocol: str, settings: Settings, views: str | None = None,
                   inplane_step_deg: float | None = None) -> TemplateSpec:
-    """The template set of a protocol: ``bbox`` = the engine's defaults, ``paper`` = upper-2, no in-plane, 200 mm crop."""
-    if protocol == "bbox":
+    """The template set of a protocol: ``bbox`` (and ``bop19``) = the engine's defaults, ``paper`` = upper-2, no
+    in-plane, 200 mm crop."""
+    if protocol in ("bbox", "bop19"):
         return TemplateSpec(views=views or settings.views,
                             inplane_step_deg=inplane_step_deg or settings.inplane_step_deg,
                             render_size=settings.render_size, crop_margin=settings.crop_margin)
@@ -283,6 +288,8 @@ class EvalConfig:
     keep_queries: bool = True
     class_from: Path | None = None
     background_per_frame: int = 1
+    detections: Path | None = None  # bop19: boxes from a BOP default-detections file instead of the GT
+    method: str = "posebank"  # bop19: METHOD of the results CSV's name
     extra: dict = field(default_factory=dict)
 
 
@@ -816,11 +823,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", type=Path, required=True, help="BOP dataset root (models/, test/)")
     parser.add_argument("--objects", type=parse_objects, default=None, help="object ids, e.g. 1,5,6,8 (default: all)")
     parser.add_argument("--model", type=Path, required=True, help="feature model folder (manifest.json)")
-    parser.add_argument("--protocol", choices=PROTOCOLS, default="bbox",
+    parser.add_argument("--protocol", choices=CLI_PROTOCOLS, default="bbox",
                         help="bbox: bbox_obj crops, full-sphere templates, 3-DoF error; "
-                             "paper: GT-pose crop, upper-2 templates, viewpoint error")
-    parser.add_argument("--min-visib", type=float, default=0.5, help="keep GT instances with visib_fract >= this")
-    parser.add_argument("--limit", type=int, default=None, help="at most N queries, spread evenly (first pass)")
+                             "paper: GT-pose crop, upper-2 templates, viewpoint error; "
+                             "bop19: the dataset's BOP19 targets, object given, BOP results CSV, AR_MSSD/AR_MSPD")
+    parser.add_argument("--min-visib", type=float, default=0.5,
+                        help="keep GT instances with visib_fract >= this (bop19: its targets' 0.1, always)")
+    parser.add_argument("--limit", type=int, default=None,
+                        help="at most N queries (bop19: targets), spread evenly (first pass)")
     parser.add_argument("--jitter", type=float, default=0.0,
                         help="bbox protocol: detector-like box noise, centre shift and size change up to this "
                              "fraction of the box (seeded)")
@@ -848,7 +858,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--background-per-frame", type=int, default=1,
                         help="bbox protocol: boxes per query frame that overlap no object, to measure how often "
                              "the confidence threshold accepts one (0 = none)")
-    parser.add_argument("--out", type=Path, required=True, help="report.json path")
+    parser.add_argument("--detections", type=Path, default=None, metavar="FILE",
+                        help="bop19: boxes from this BOP default-detections JSON (the inst_count best-scored of the "
+                             "target's object in its image) instead of the GT boxes")
+    parser.add_argument("--method", default="posebank",
+                        help="bop19: METHOD in the results CSV's name METHOD_DATASET-test.csv (no underscore)")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="report.json path (bop19: the results CSV is written next to it)")
 
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
@@ -858,7 +874,8 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
                       inplane_step_deg=args.inplane_step, seed=args.seed,
                       cache_dir=None if args.no_cache else args.cache_dir, rebuild_banks=args.rebuild_banks,
                       shortlist=args.shortlist, keep_queries=not args.no_queries, class_from=args.class_from,
-                      background_per_frame=args.background_per_frame)
+                      background_per_frame=args.background_per_frame, detections=args.detections,
+                      method=args.method)
 
 
 def write_outputs(report: dict, out: Path, plot: Path | None = None) -> Path | None:
@@ -871,6 +888,8 @@ def write_outputs(report: dict, out: Path, plot: Path | None = None) -> Path | N
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.protocol == "bop19":
+        return _main_bop19(args)
     try:
         report = evaluate(config_from_args(args))
     except PosebankError as exc:
@@ -880,4 +899,19 @@ def main(args: argparse.Namespace) -> int:
     print(markdown_table(report))
     print(f"\nwrote {args.out}" + (f" and {plot_path}" if plot_path else
                                     " (no plot: matplotlib is not installed; it comes with the train extra)"))
+    return 0
+
+
+def _main_bop19(args: argparse.Namespace) -> int:
+    from model_export import bop19
+
+    try:
+        report, rows = bop19.evaluate_bop19(config_from_args(args))
+    except PosebankError as exc:
+        print(f"posebank eval: {exc.message}")
+        return 2
+    csv_path, plot_path = bop19.write_outputs(report, rows, args.out, args.plot)
+    print(bop19.markdown_table(report))
+    print(f"\nwrote {args.out}, {csv_path}" + (f" and {plot_path}" if plot_path else
+                                               " (no plot: matplotlib is not installed; it comes with the train extra)"))
     return 0
