@@ -57,7 +57,7 @@ paths:
                   maxLength: 65536
                   pattern: ^(?:[ \t\r\n,]*[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?(?:[
                     \t\r\n,]+[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?){3}[ \t\r\n,]*|[
-                    \t\r\n]*\[[-+0-9.eE,\[\] \t\r\n]*\][ \t\r\n]*)$
+                    \t\r\n]*\[[-+0-9.eE,\[\] \t\r\n]*\][ \t\r\n]*|)$
                   description: x,y,w,h in pixels of image, separated by commas and/or spaces (or a JSON
                     list); w and h at least 1, the box overlapping the image and at most 4× its size (else
                     422 invalid_bbox)
@@ -71,7 +71,7 @@ paths:
                   maxLength: 65536
                   pattern: ^(?:[ \t\r\n,]*[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?(?:[
                     \t\r\n,]+[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?){8}[ \t\r\n,]*|[
-                    \t\r\n]*\[[-+0-9.eE,\[\] \t\r\n]*\][ \t\r\n]*)$
+                    \t\r\n]*\[[-+0-9.eE,\[\] \t\r\n]*\][ \t\r\n]*|)$
                   description: 'camera intrinsics: 9 numbers row-major, separated by commas and/or spaces
                     (or a JSON list); a pinhole matrix: fx, fy > 0, K[1][0] = 0, last row 0,0,1 (else
                     422 invalid_intrinsics)'
@@ -81,7 +81,7 @@ paths:
                     type: string
                     maxLength: 16384
                   type: array
-                  maxItems: 59
+                  maxItems: 58
                   description: 'restrict to these objects; comma list or repeated field (empty: all objects)'
                 top_k:
                   type: integer
@@ -107,6 +107,16 @@ paths:
                     time); false: the box as given only (exact boxes, tight latency). Also accepted: 1/0,
                     yes/no, on/off'
                   default: 'true'
+                refine:
+                  type: string
+                  enum:
+                  - 'true'
+                  - 'false'
+                  - ''
+                  description: 'true: refine the answer''s pose by render-and-compare against the object''s
+                    mesh (needs K; the answer''s refinement says what happened); false: the coarse pose;
+                    absent: the server''s setting render_refine_passes (0 = off). Also accepted: 1/0,
+                    yes/no, on/off'
               additionalProperties: false
               type: object
               required:
@@ -210,6 +220,14 @@ paths:
                     most confident answer (more accurate with a detector''s boxes, up to seven times the
                     time); false: the box as given only (exact boxes, tight latency)'
                   default: true
+                refine:
+                  anyOf:
+                  - type: boolean
+                  - type: 'null'
+                  title: Refine
+                  description: 'true: refine the answer''s pose by render-and-compare against the object''s
+                    mesh (needs K; the answer''s refinement says what happened); false: the coarse pose;
+                    absent: the server''s setting render_refine_passes (0 = off)'
               additionalProperties: false
               type: object
               required:
@@ -1010,17 +1028,24 @@ components:
           enum:
           - correspondences
           - templates
+          - refined
           title: Pose Source
           description: 'what the pose was solved from: ''correspondences'' (the best templates'' patches
             paired with the query''s and lifted to 3D with the templates'' depth, then PnP: the rotation,
             and with K the translation; setting pose_from) or ''templates'' (the templates'' refined rotation,
             and with K the translation from the box''s size and centre: where too few patch pairs agreed,
-            or pose_from is box)'
+            or pose_from is box) or ''refined'' (one of those, then refined by render-and-compare against
+            the mesh: refinement)'
         template_index:
           type: integer
           title: Template Index
           description: the best-matching template; the rotation is its pose refined towards its best-scoring
             neighbours (setting refine_candidates; 0 returns the template's pose as is)
+        refinement:
+          anyOf:
+          - $ref: '#/components/schemas/Refinement'
+          - type: 'null'
+          description: the refinement's outcome; null when it was not asked for
       type: object
       required:
       - object_id
@@ -1081,13 +1106,15 @@ components:
             enum:
             - correspondences
             - templates
+            - refined
           - type: 'null'
           title: Pose Source
           description: 'what the pose was solved from: ''correspondences'' (the best templates'' patches
             paired with the query''s and lifted to 3D with the templates'' depth, then PnP: the rotation,
             and with K the translation; setting pose_from) or ''templates'' (the templates'' refined rotation,
             and with K the translation from the box''s size and centre: where too few patch pairs agreed,
-            or pose_from is box); null when no candidate reached min_confidence (no match)'
+            or pose_from is box) or ''refined'' (one of those, then refined by render-and-compare against
+            the mesh: refinement); null when no candidate reached min_confidence (no match)'
         template_index:
           anyOf:
           - type: integer
@@ -1096,6 +1123,12 @@ components:
           description: the best-matching template; the rotation is its pose refined towards its best-scoring
             neighbours (setting refine_candidates; 0 returns the template's pose as is); null when no
             candidate reached min_confidence (no match)
+        refinement:
+          anyOf:
+          - $ref: '#/components/schemas/Refinement'
+          - type: 'null'
+          description: the answer's refinement outcome; null when it was not asked for; null when no candidate
+            reached min_confidence (no match)
         min_confidence:
           type: number
           title: Min Confidence
@@ -1167,6 +1200,69 @@ components:
       - model
       - reason
       title: Readiness
+    Refinement:
+      properties:
+        status:
+          type: string
+          enum:
+          - refined
+          - kept
+          - skipped
+          title: Status
+          description: 'refined: the pose is the refinement''s (pose_source ''refined''); kept: the coarse
+            pose was kept (reason says why); skipped: refinement did not run for this candidate (reason)'
+        reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Reason
+          description: 'why the coarse pose was kept or refinement skipped: behind_camera, out_of_frame,
+            degenerate_pose, too_few_pairs, moved_too_far, not_better; no_intrinsics, no_mesh, not_a_hypothesis'
+        coarse_pose_source:
+          anyOf:
+          - type: string
+            enum:
+            - correspondences
+            - templates
+          - type: 'null'
+          title: Coarse Pose Source
+          description: what the pose it started from was solved from
+        passes:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Passes
+          description: render-and-compare passes run
+        inliers:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Inliers
+          description: the last pass's PnP inliers
+        pairs:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Pairs
+          description: the last pass's pixel pairs
+        agreement:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Agreement
+          description: how well the refined pose's render matches the image (normalised gradient correlation,
+            -1..1)
+        agreement_before:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Agreement Before
+          description: the same for the coarse pose
+      type: object
+      required:
+      - status
+      title: Refinement
+      description: What the render-and-compare refinement did to a candidate's pose (request field refine).
     Rotation:
       properties:
         matrix:

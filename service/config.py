@@ -122,6 +122,16 @@ class Settings(BaseSettings):
     refine_candidates: int = Field(10, ge=0, le=100)
     refine_temperature: float = Field(0.02, gt=0)
     refine_radius_deg: float = Field(50.0, gt=0, le=180)
+    # Render-and-compare refinement of the answer's pose with K (service/engine/refinement.py): passes at most
+    # (0 = off; a request's ``refine`` overrides it), the top candidates refined and chosen between, the crop and
+    # render side, the crop's margin, the pixel step of the pairs, and the PnP's inlier radius in crop pixels.
+    # Off by default: it has not yet beaten the unrefined pose on real images (docs/experiments.md).
+    render_refine_passes: int = Field(0, ge=0, le=10)
+    render_refine_hypotheses: int = Field(1, ge=1, le=10)
+    render_refine_size: int = Field(224, ge=64, le=512)
+    render_refine_margin: float = Field(1.2, ge=1.0, le=3.0)
+    render_refine_pixel_step: int = Field(2, ge=1, le=8)
+    render_refine_inlier_px: float = Field(2.0, gt=0, le=20)
     # Alignment (service/engine/alignment.py): passes that re-crop the query where the best template puts the
     # object and match again (0 = off); the warps searched reach ±align_max_shift_cells grid cells and scales
     # from 1/align_max_scale to align_max_scale. Chosen on synthetic validation renders

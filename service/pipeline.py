@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -53,7 +54,9 @@ from service.engine.matching import (
     score_templates,
     top_matches,
 )
-from service.engine.render import RENDERER_VERSION
+from service.engine.mesh import Mesh
+from service.engine.refinement import RefinementConfig, refine_pose
+from service.engine.render import RENDERER_VERSION, RenderWorker
 from service.engine.routing import ObjectRouter
 from service.engine.templates import TemplateSpec, iter_template_crops, render_setup
 from service.engine.viewpoints import template_rotations
@@ -65,6 +68,8 @@ logger = logging.getLogger(__name__)
 Progress = Callable[[str, float], None]
 T = TypeVar("T")
 RENDER_CHUNK_VIEWS = 16  # views rendered per call, so the first crops are embedded while the rest render
+RENDER_MESHES_KEPT = 32  # meshes the refinement keeps loaded (least recently used dropped)
+MODEL_POINTS = 2000  # model vertices the refinement projects for its crops and checks
 
 
 _EXHAUSTED = object()
@@ -100,6 +105,10 @@ class Candidate:
             templates' rotation and, with K, the translation from the box).
         pair_inliers, pairs: the correspondence solve's inliers among its cell pairs (0, 0 where none ran).
         evidence: (len(confidence.EVIDENCE),) what the engine knew of this match (``match_evidence``).
+        refinement: what the render-and-compare refinement did (``PoseEngine.refine``): ``status`` "refined"
+            (``pose_source`` is then "refined"), "kept" (the coarse pose kept, ``reason`` says why) or "skipped"
+            (not run: ``reason`` "off", "no_intrinsics" or "no_mesh"), with its passes, PnP inliers and pairs and
+            the render-and-compare agreement; None where refinement was not asked for.
         confidence: calibrated P(right object and rotation error < 15°); None when the model has no
             calibration.
     """
@@ -117,6 +126,7 @@ class Candidate:
     pose_source: str = "templates"
     pair_inliers: int = 0
     pairs: int = 0
+    refinement: dict | None = None
 
 
 class StageTimer:
@@ -228,9 +238,16 @@ class _Served:
 class PoseEngine:
     """Holds the feature model and every served bank; thread-safe for concurrent ``estimate`` calls."""
 
-    def __init__(self, model: FeatureModel, settings: Settings | None = None):
+    def __init__(self, model: FeatureModel, settings: Settings | None = None,
+                 mesh_source: Callable[[str], Mesh | None] | None = None):
+        """``mesh_source``: object id → the object's mesh (mm, centred, as its bank was rendered from), or None
+        where it has none; the refinement renders it. None: no refinement."""
         self.model = model
         self.settings = settings or Settings()
+        self.mesh_source = mesh_source
+        self._render_meshes: OrderedDict[str, tuple[Mesh, np.ndarray]] = OrderedDict()
+        self._render_worker: RenderWorker | None = None
+        self._render_lock = threading.Lock()
         self._lock = threading.Lock()
         self._served: dict[str, _Served] = {}
         self._order: list[str] = []
@@ -286,6 +303,7 @@ class PoseEngine:
         with self._lock:
             for object_id, entry in served:
                 self._served[object_id] = entry
+                self._render_meshes.pop(object_id, None)  # a new bank: its mesh may be new too
                 if object_id not in self._order:
                     self._order.append(object_id)
             self._rebuild_index()
@@ -298,6 +316,7 @@ class PoseEngine:
             self._order.remove(object_id)
             self.router.remove(object_id)
             self._rebuild_index()
+            self._render_meshes.pop(object_id, None)
 
     def _rebuild_index(self) -> None:
         # Readers take a reference to the old index, so swapping it in is atomic for them.
@@ -410,7 +429,7 @@ class PoseEngine:
 
     # ---------------------------------------------------------------- query
     def estimate(self, image: np.ndarray, bbox=None, K=None, mask=None, object_ids: list[str] | None = None,
-                 top_k: int = 1, box_search: bool = True) -> PoseEstimate:
+                 top_k: int = 1, box_search: bool = True, refine: bool | None = None) -> PoseEstimate:
         """Pose of the object in ``image``.
 
         Args:
@@ -422,6 +441,8 @@ class PoseEngine:
             top_k: number of candidates returned.
             box_search: try the further boxes of ``search_scales`` and ``search_shifts`` while unsure; False: the
                 first one only (the box as given), for boxes known to be exact or a tighter latency budget.
+            refine: refine the answer's pose by render-and-compare (``refine``); None: where
+                ``render_refine_passes`` is above 0.
         """
         timer = StageTimer()
         with timer("crop"):
@@ -451,7 +472,112 @@ class PoseEngine:
             if answer is None or self._search_key(hypothesis) > self._search_key(answer):
                 answer = hypothesis
         assert answer is not None  # search_scales has at least one factor
+        if refine or (refine is None and self.settings.render_refine_passes > 0):
+            with timer("refine"):
+                self.refine(image, K, answer.candidates)
         return PoseEstimate(answer.candidates, timer.rounded(), answer.crop_centre, tried)
+
+    # ---------------------------------------------------------------- refinement
+    def refinement_config(self) -> RefinementConfig:
+        s = self.settings
+        return RefinementConfig(passes=max(s.render_refine_passes, 1), size=s.render_refine_size,
+                                margin=s.render_refine_margin, pixel_step=s.render_refine_pixel_step,
+                                inlier_px=s.render_refine_inlier_px)
+
+    def refine(self, image: np.ndarray, K: np.ndarray | None, candidates: list[Candidate],
+               config: RefinementConfig | None = None) -> None:
+        """Refine the poses of the first ``render_refine_hypotheses`` candidates of the best one's object by
+        render-and-compare (``engine.refinement.refine_pose``) and put the one whose render agrees best with the
+        image first among them. A candidate's ``refinement`` says what happened; its pose changes only where the
+        refinement rendered closer to the image than the coarse pose did (``pose_source`` "refined").
+
+        ``candidates`` are changed in place. Needs K (the render is the camera's) and the object's mesh
+        (``mesh_source``); without either every candidate is marked skipped. A tracker can pass a previous
+        frame's pose as a candidate."""
+        if not candidates:
+            return
+        config = config or self.refinement_config()
+        best_object = candidates[0].object_id
+        chosen = [c for c in candidates if c.object_id == best_object][:self.settings.render_refine_hypotheses]
+        for candidate in candidates:
+            candidate.refinement = {"status": "skipped", "reason": "not_a_hypothesis"}
+        if K is None:
+            for candidate in chosen:
+                candidate.refinement = {"status": "skipped", "reason": "no_intrinsics"}
+            return
+        shape = self._render_mesh(best_object)
+        if shape is None:
+            for candidate in chosen:
+                candidate.refinement = {"status": "skipped", "reason": "no_mesh"}
+            return
+        mesh, points = shape
+
+        def render(R: np.ndarray, t: np.ndarray, camera: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+            result = self._renderer().render_views(mesh, R[None], t, camera, size, size)[0]
+            return result.rgb, result.depth
+
+        agreements = []
+        for candidate in chosen:
+            if candidate.translation_mm is None:
+                candidate.refinement = {"status": "skipped", "reason": "no_intrinsics"}
+                agreements.append(-np.inf)
+                continue
+            refined = refine_pose(image, K, candidate.R_m2c, candidate.translation_mm, points, render, config)
+            candidate.refinement = {
+                "status": "refined" if refined.refined else "kept", "reason": refined.reason,
+                "coarse_pose_source": candidate.pose_source,
+                "passes": refined.passes, "inliers": refined.inliers, "pairs": refined.pairs,
+                "agreement": None if not np.isfinite(refined.agreement_after) else round(refined.agreement_after, 4),
+                "agreement_before": None if not np.isfinite(refined.agreement_before)
+                else round(refined.agreement_before, 4)}
+            if refined.refined:
+                candidate.R_m2c, candidate.translation_mm = refined.R_m2c, refined.t_m2c_mm
+                candidate.quaternion = rotmat_to_quat(refined.R_m2c)
+                candidate.pose_source = "refined"
+            value = refined.agreement_after if refined.refined else refined.agreement_before
+            agreements.append(value if np.isfinite(value) else -np.inf)
+        if len(chosen) > 1:
+            # the hypothesis that renders closest to the image leads; the others keep their order behind it
+            winner = chosen[int(np.argmax(agreements))]
+            if winner is not candidates[0]:
+                candidates.remove(winner)
+                candidates.insert(0, winner)
+
+    def _render_mesh(self, object_id: str) -> tuple[Mesh, np.ndarray] | None:
+        """The object's mesh and up to ``MODEL_POINTS`` of its vertices, loaded once through ``mesh_source``
+        and kept (least recently used dropped past ``RENDER_MESHES_KEPT``); None without a mesh."""
+        with self._render_lock:
+            kept = self._render_meshes.get(object_id)
+            if kept is not None:
+                self._render_meshes.move_to_end(object_id)
+                return kept
+        if self.mesh_source is None:
+            return None
+        mesh = self.mesh_source(object_id)
+        if mesh is None:
+            return None
+        vertices = np.asarray(mesh.trimesh.vertices, np.float64)
+        step = max(1, len(vertices) // MODEL_POINTS)
+        kept = (mesh, vertices[::step])
+        with self._render_lock:
+            self._render_meshes[object_id] = kept
+            while len(self._render_meshes) > RENDER_MESHES_KEPT:
+                self._render_meshes.popitem(last=False)
+        return kept
+
+    def _renderer(self) -> RenderWorker:
+        """The refinement's own render thread (apart from the builds'), started at its first use."""
+        with self._render_lock:
+            if self._render_worker is None:
+                self._render_worker = RenderWorker(self.settings.render_backend)
+            return self._render_worker
+
+    def close(self) -> None:
+        """Stop the refinement's render thread, if one was started; idempotent."""
+        with self._render_lock:
+            worker, self._render_worker = self._render_worker, None
+        if worker is not None:
+            worker.close()
 
     def _search_key(self, answer: "_Answer") -> tuple[float, float]:
         """What the box search compares between crops (``search_keeps``): the best template's score, or the

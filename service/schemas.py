@@ -40,9 +40,29 @@ _POSE_SOURCE_DESCRIPTION = ("what the pose was solved from: 'correspondences' (t
                             "with the query's and lifted to 3D with the templates' depth, then PnP: the rotation, and "
                             "with K the translation; setting pose_from) or 'templates' (the templates' refined "
                             "rotation, and with K the translation from the box's size and centre: where too few "
-                            "patch pairs agreed, or pose_from is box)")
+                            "patch pairs agreed, or pose_from is box) or 'refined' (one of those, then refined by "
+                            "render-and-compare against the mesh: refinement)")
 _TEMPLATE_DESCRIPTION = ("the best-matching template; the rotation is its pose refined towards its best-scoring "
                          "neighbours (setting refine_candidates; 0 returns the template's pose as is)")
+
+
+class Refinement(BaseModel):
+    """What the render-and-compare refinement did to a candidate's pose (request field refine)."""
+
+    status: Literal["refined", "kept", "skipped"] = Field(
+        description="refined: the pose is the refinement's (pose_source 'refined'); kept: the coarse pose was kept "
+                    "(reason says why); skipped: refinement did not run for this candidate (reason)")
+    reason: str | None = Field(None, description="why the coarse pose was kept or refinement skipped: behind_camera, "
+                                                 "out_of_frame, degenerate_pose, too_few_pairs, moved_too_far, "
+                                                 "not_better; no_intrinsics, no_mesh, not_a_hypothesis")
+    coarse_pose_source: Literal["correspondences", "templates"] | None = Field(
+        None, description="what the pose it started from was solved from")
+    passes: int | None = Field(None, description="render-and-compare passes run")
+    inliers: int | None = Field(None, description="the last pass's PnP inliers")
+    pairs: int | None = Field(None, description="the last pass's pixel pairs")
+    agreement: float | None = Field(None, description="how well the refined pose's render matches the image "
+                                                      "(normalised gradient correlation, -1..1)")
+    agreement_before: float | None = Field(None, description="the same for the coarse pose")
 
 
 class PoseCandidate(BaseModel):
@@ -53,8 +73,10 @@ class PoseCandidate(BaseModel):
     confidence: float | None = Field(description=_CONFIDENCE_DESCRIPTION)
     rotation: Rotation
     translation_mm: list[float] | None = Field(description="object origin in camera coordinates; needs K and bbox")
-    pose_source: Literal["correspondences", "templates"] = Field(description=_POSE_SOURCE_DESCRIPTION)
+    pose_source: Literal["correspondences", "templates", "refined"] = Field(description=_POSE_SOURCE_DESCRIPTION)
     template_index: int = Field(description=_TEMPLATE_DESCRIPTION)
+    refinement: Refinement | None = Field(None, description="the refinement's outcome; null when it was not asked "
+                                                            "for")
 
 
 class ModelInfo(BaseModel):
@@ -76,9 +98,11 @@ class PoseResponse(BaseModel):
     rotation: Rotation | None = Field(description="the answer's rotation" + _NO_MATCH)
     translation_mm: list[float] | None = Field(description="object origin in camera coordinates; needs K and bbox"
                                                + _NO_MATCH)
-    pose_source: Literal["correspondences", "templates"] | None = Field(
+    pose_source: Literal["correspondences", "templates", "refined"] | None = Field(
         description=_POSE_SOURCE_DESCRIPTION + _NO_MATCH)
     template_index: int | None = Field(description=_TEMPLATE_DESCRIPTION + _NO_MATCH)
+    refinement: Refinement | None = Field(None, description="the answer's refinement outcome; null when it was not "
+                                                            "asked for" + _NO_MATCH)
     min_confidence: float = Field(description="the threshold applied: the request's, else the server's default "
                                               "(0 when the model has no calibration)")
     boxes_tried: int = Field(description="crops the box search matched: 1 is the box as given only (the first "
@@ -139,6 +163,7 @@ class PoseJsonRequest(BaseModel):
     top_k: int = Field(1, ge=1, le=inputs.MAX_TOP_K)
     min_confidence: float | None = Field(None, ge=0, le=1, description=inputs.MIN_CONFIDENCE_DESCRIPTION)
     box_search: bool = Field(True, description=inputs.BOX_SEARCH_DESCRIPTION)
+    refine: bool | None = Field(None, description=inputs.REFINE_DESCRIPTION)
 
 
 class MeshInfo(BaseModel):

@@ -83,7 +83,8 @@ async def read_pose_request(request: Request, settings: Settings) -> PoseRequest
                                mask_bytes=mask_bytes, object_ids=inputs.parse_object_ids(form.getlist("object_ids")),
                                top_k=inputs.parse_top_k(_single(form, "top_k")),
                                min_confidence=inputs.parse_min_confidence(_single(form, "min_confidence")),
-                               box_search=inputs.parse_box_search(_single(form, "box_search")))
+                               box_search=inputs.parse_box_search(_single(form, "box_search")),
+                               refine=inputs.parse_flag(_single(form, "refine"), "refine"))
         finally:
             await form.close()
     if content_type == "application/json" or content_type.endswith("+json"):
@@ -104,7 +105,7 @@ async def read_pose_request(request: Request, settings: Settings) -> PoseRequest
             mask_bytes=None if body.mask_base64 is None else _b64(body.mask_base64, "mask_base64", settings,
                                                                   InvalidMask),
             object_ids=inputs.parse_object_ids(body.object_ids), top_k=body.top_k,
-            min_confidence=body.min_confidence, box_search=body.box_search)
+            min_confidence=body.min_confidence, box_search=body.box_search, refine=body.refine)
     raise UnsupportedMediaType(
         f"Content-Type must be multipart/form-data or application/json, got {content_type or '(none)'!r}")
 
@@ -121,10 +122,10 @@ def validation_message(errors: Sequence[Any]) -> str:
 
 
 # The form parser's limits (read_pose_request): 2 files, 64 other fields, 64 KiB a text field; a body over
-# them is malformed (400). The schema keeps inside them: one bbox, K, top_k, min_confidence and box_search leave 59
-# object_ids fields, and 16,384 characters are at most 64 KiB in UTF-8.
+# them is malformed (400). The schema keeps inside them: one bbox, K, top_k, min_confidence, box_search and refine
+# leave 58 object_ids fields, and 16,384 characters are at most 64 KiB in UTF-8.
 FORM_MAX_FILES, FORM_MAX_FIELDS, FORM_MAX_PART_BYTES = 2, 64, 64 * 1024
-FORM_FIELDS = ("image", "mask", "bbox", "K", "object_ids", "top_k", "min_confidence", "box_search")
+FORM_FIELDS = ("image", "mask", "bbox", "K", "object_ids", "top_k", "min_confidence", "box_search", "refine")
 _TEXT_FIELD_MAX_CHARS = FORM_MAX_PART_BYTES // 4
 
 _MULTIPART_SCHEMA = {
@@ -133,18 +134,19 @@ _MULTIPART_SCHEMA = {
     "properties": {
         "image": {"type": "string", "format": "binary",
                   "description": "PNG or JPEG: the crop, or the full image together with bbox"},
-        "bbox": {"type": "string", "pattern": inputs.number_text_pattern(4), "maxLength": FORM_MAX_PART_BYTES,
+        "bbox": {"type": "string", "pattern": inputs.number_text_pattern(4, empty=True),
+                 "maxLength": FORM_MAX_PART_BYTES,
                  "description": "x,y,w,h in pixels of image, separated by commas and/or spaces (or a JSON list); "
                                 "w and h at least 1, the box overlapping the image and at most "
                                 f"{MAX_BBOX_SCALE:g}× its size (else 422 invalid_bbox)",
                  "example": "120,80,64,72"},
         "mask": {"type": "string", "format": "binary", "description": "PNG of the image's size; >0 (or alpha) = object"},
-        "K": {"type": "string", "pattern": inputs.number_text_pattern(9), "maxLength": FORM_MAX_PART_BYTES,
+        "K": {"type": "string", "pattern": inputs.number_text_pattern(9, empty=True), "maxLength": FORM_MAX_PART_BYTES,
               "description": "camera intrinsics: 9 numbers row-major, separated by commas and/or spaces (or a JSON "
                              "list); a pinhole matrix: fx, fy > 0, K[1][0] = 0, last row 0,0,1 (else 422 "
                              "invalid_intrinsics)",
               "example": "572.4,0,325.3,0,573.6,242.0,0,0,1"},
-        "object_ids": {"type": "array", "maxItems": FORM_MAX_FIELDS - 5,
+        "object_ids": {"type": "array", "maxItems": FORM_MAX_FIELDS - 6,
                        "items": {"type": "string", "maxLength": _TEXT_FIELD_MAX_CHARS},
                        "description": "restrict to these objects; comma list or repeated field (empty: all objects)"},
         "top_k": {"type": "integer", "minimum": 1, "maximum": inputs.MAX_TOP_K, "default": 1},
@@ -152,8 +154,10 @@ _MULTIPART_SCHEMA = {
                            "description": inputs.MIN_CONFIDENCE_DESCRIPTION},
         "box_search": {"type": "string", "enum": ["true", "false"], "default": "true",
                        "description": inputs.BOX_SEARCH_DESCRIPTION + ". Also accepted: 1/0, yes/no, on/off"},
+        "refine": {"type": "string", "enum": ["true", "false", ""],
+                   "description": inputs.REFINE_DESCRIPTION + ". Also accepted: 1/0, yes/no, on/off"},
     },
-    # Any other field is refused (422 invalid_input).
+    # Any other field is refused (422 invalid_input). A text field sent empty counts as absent.
     "additionalProperties": False,
 }
 

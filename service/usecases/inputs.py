@@ -34,10 +34,11 @@ _JSON_LIST = r"[ \t\r\n]*\[[-+0-9.eE,\[\] \t\r\n]*\][ \t\r\n]*"
 _NUMBERS_TEXT = re.compile(rf"{_SEPARATOR}*{_NUMBER}(?:{_SEPARATOR}+{_NUMBER})*{_SEPARATOR}*|{_JSON_LIST}")
 
 
-def number_text_pattern(count: int) -> str:
-    """The JSON Schema ``pattern`` of the text form of ``count`` numbers (bbox: 4, K: 9)."""
+def number_text_pattern(count: int, empty: bool = False) -> str:
+    """The JSON Schema ``pattern`` of the text form of ``count`` numbers (bbox: 4, K: 9); with ``empty`` the
+    empty text too (a multipart field sent empty counts as absent)."""
     plain = rf"{_SEPARATOR}*{_NUMBER}(?:{_SEPARATOR}+{_NUMBER}){{{count - 1}}}{_SEPARATOR}*"
-    return rf"^(?:{plain}|{_JSON_LIST})$"
+    return rf"^(?:{plain}|{_JSON_LIST}{'|' if empty else ''})$"
 
 
 # Base64 as /pose's JSON body takes it: the standard alphabet, padded to a multiple of 4, optionally behind a
@@ -229,16 +230,27 @@ BOX_SEARCH_DESCRIPTION = ("true (default): when the first answer is unsure, also
                           "given only (exact boxes, tight latency)")
 
 
+REFINE_DESCRIPTION = ("true: refine the answer's pose by render-and-compare against the object's mesh (needs K; "
+                      "the answer's refinement says what happened); false: the coarse pose; absent: the server's "
+                      "setting render_refine_passes (0 = off)")
+
+
 def parse_box_search(value: object) -> bool:
     """The form's text: true/false (also 1/0, yes/no, on/off, any case); absent means true."""
+    parsed = parse_flag(value, "box_search")
+    return True if parsed is None else parsed
+
+
+def parse_flag(value: object, name: str) -> bool | None:
+    """A form's true/false text (also 1/0, yes/no, on/off, any case); None when absent."""
     if value is None or value == "":
-        return True
+        return None
     text = str(value).strip().lower() if isinstance(value, str) else None
     if text in ("true", "1", "yes", "on"):
         return True
     if text in ("false", "0", "no", "off"):
         return False
-    raise InvalidInput(f"box_search must be true or false, got {value!r}")
+    raise InvalidInput(f"{name} must be true or false, got {value!r}")
 
 
 def parse_min_confidence(value: object) -> float | None:

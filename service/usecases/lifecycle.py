@@ -115,7 +115,10 @@ class Runtime:
                          self.layout.data_dir)
         model = FeatureModel.load(Path(self.settings.model), intra_threads=self.settings.ort_intra_threads,
                                    inter_threads=self.settings.ort_inter_threads)
-        self.engine = engine = PoseEngine(model, self.settings)
+        # the refinement renders each object's stored mesh, read through the object service made below
+        self.engine = engine = PoseEngine(
+            model, self.settings,
+            mesh_source=lambda object_id: None if self.objects is None else self.objects.render_mesh(object_id))
         log.info("feature model %s (%s) loaded from %s", engine.model_info["name"], engine.model_info["hash"][:12],
                  self.settings.model)
         self.objects = ObjectService(settings=self.settings, layout=self.layout, repository=self.repository,
@@ -141,6 +144,8 @@ class Runtime:
             self._listener.stop()
         if self.objects is not None:
             self.objects.close()
+        if self.engine is not None:
+            self.engine.close()
         if self.db is not None:
             self.db.close()
 

@@ -25,7 +25,7 @@ import numpy as np
 from service.atomic import atomic_write_bytes
 from service.config import Settings
 from service.engine.coarse_mesh import CoarseMesh, coarse_mesh
-from service.engine.mesh import load_mesh_upload
+from service.engine.mesh import Mesh, load_mesh_upload
 from service.engine.viewpoints import HEMISPHERES, MAX_LEVEL, count_templates
 from service.errors import (
     EmptyMesh,
@@ -221,6 +221,21 @@ class ObjectService:
             raise ObjectNotFound(f"no object with id {object_id!r}") from None
         mesh = self._load(data, record.mesh_ext, record.units, record.name).trimesh
         return coarse_mesh(mesh.vertices, mesh.faces, COARSE_MESH_MAX_FACES), np.asarray(mesh.bounds)
+
+    def render_mesh(self, object_id: str) -> Mesh | None:
+        """The object's stored mesh as its templates were rendered from (the refinement renders it), or None
+        where it cannot be read (deleted meanwhile, or unreadable: logged)."""
+        try:
+            record = self.get(object_id)
+            path = self.layout.mesh_path(object_id, record.mesh_ext)
+            if not self.bank_store.fetch(path):
+                return None
+            return self._load(path.read_bytes(), record.mesh_ext, record.units, record.name)
+        except ObjectNotFound:
+            return None
+        except Exception as exc:  # a stored mesh that no longer loads: no refinement for it, never a failed pose
+            log.warning("object %s: its mesh cannot be loaded for refinement: %s", object_id, exc)
+            return None
 
     def _load(self, data: bytes, ext: str, units: str | None, name: str):
         """The upload as a Mesh; its references come from its own archive only, never from the disk."""

@@ -19,7 +19,7 @@ import numpy as np
 from service.config import Settings
 from service.errors import InvalidInput, NoObjects, NotReady, ObjectNotFound, ObjectNotReady, Overloaded
 from service.metrics import Metrics
-from service.schemas import ModelInfo, PoseCandidate, PoseResponse, Rotation
+from service.schemas import ModelInfo, PoseCandidate, PoseResponse, Refinement, Rotation
 from service.store.files import is_object_id
 from service.store.repository import Repository
 from service.usecases import inputs
@@ -37,6 +37,7 @@ class PoseRequest:
     top_k: int
     min_confidence: float | None = None  # None: the server's setting
     box_search: bool = True  # False: the box as given only (PoseEngine.estimate)
+    refine: bool | None = None  # None: the server's render_refine_passes decides (PoseEngine.estimate)
 
 
 class PoseAdmission:
@@ -140,7 +141,7 @@ class PoseService:
                                       max_pixels=self.settings.max_image_pixels)
         timing["decode"] = round((time.perf_counter() - t0) * 1000, 3)
         estimate = self.engine.estimate(image, bbox=box, K=K, mask=mask, object_ids=request.object_ids,
-                                        top_k=request.top_k, box_search=request.box_search)
+                                        top_k=request.top_k, box_search=request.box_search, refine=request.refine)
         timing.update({k: float(v) for k, v in estimate.timing_ms.items()})
         timing["total"] = round((time.perf_counter() - t0) * 1000, 3)
         for stage, ms in timing.items():
@@ -168,4 +169,5 @@ def _candidate(candidate) -> PoseCandidate:
         translation_mm=None if translation is None else np.asarray(translation, float).tolist(),
         pose_source=candidate.pose_source,
         template_index=int(candidate.template_index),
+        refinement=None if candidate.refinement is None else Refinement(**candidate.refinement),
     )
