@@ -40,6 +40,7 @@ from model_export.evaluate import (
     EvalConfig,
     LazyRenderWorker,
     _clean,
+    dataset_mesh_source,
     engine_settings,
     engine_settings_record,
     jitter_box,
@@ -554,7 +555,7 @@ def evaluate_bop19(config: EvalConfig, worker=None, engine=None) -> tuple[dict, 
 
         model = FeatureModel.load(config.model_dir, intra_threads=settings.ort_intra_threads,
                                   inter_threads=settings.ort_inter_threads)
-        engine = PoseEngine(model, settings)
+        engine = PoseEngine(model, settings, mesh_source=dataset_mesh_source(dataset))
         spec = TemplateSpec(**{**spec.to_dict(), "crop_size": model.input_size})
         workers = LazyRenderWorker(settings.render_backend, worker)
         try:

@@ -110,6 +110,16 @@ def engine_settings(protocol: str, shortlist: int | None = None, overrides: dict
     return Settings(**{**chosen, **(overrides or {})})
 
 
+def dataset_mesh_source(dataset_dir: Path):
+    """The engine's ``mesh_source`` for a BOP dataset's objects (ids as the banks are served: str(obj_id)):
+    the mesh its bank was rendered from, which the render-and-compare refinement renders."""
+    from service.engine.mesh import load_mesh
+
+    def mesh_of(object_id: str):
+        return load_mesh(bop.mesh_path(dataset_dir, int(object_id)), units="mm", name=f"obj_{int(object_id):06d}")
+    return mesh_of
+
+
 def engine_settings_record(settings: Settings) -> dict:
     """The engine settings that change answers, as a report records them."""
     return {key: getattr(settings, key) for key in (
@@ -120,7 +130,9 @@ def engine_settings_record(settings: Settings) -> dict:
         "min_confidence", "pose_from", "correspondence_min_cosine", "correspondence_inlier_cells", "correspondence_templates",
         "correspondence_depth_correction", "correspondence_max_turn_deg", "correspondence_prior_deg",
         "correspondence_ransac", "correspondence_without_k",
-        "correspondence_rematch", "correspondence_rematch_templates")}
+        "correspondence_rematch", "correspondence_rematch_templates", "render_refine_passes",
+        "render_refine_hypotheses", "render_refine_size", "render_refine_margin", "render_refine_pixel_step",
+        "render_refine_inlier_px")}
 
 
 def file_sha256(path: Path) -> str:
@@ -338,7 +350,7 @@ def evaluate(config: EvalConfig, worker=None) -> dict:
     settings = engine_settings(config.protocol, config.shortlist)
     model = FeatureModel.load(config.model_dir, intra_threads=settings.ort_intra_threads,
                               inter_threads=settings.ort_inter_threads)
-    engine = PoseEngine(model, settings)
+    engine = PoseEngine(model, settings, mesh_source=dataset_mesh_source(dataset))
     spec = template_spec(config.protocol, settings, config.views, config.inplane_step_deg)
     spec = TemplateSpec(**{**spec.to_dict(), "crop_size": model.input_size})  # what build_bank uses
 
