@@ -1192,6 +1192,15 @@ components:
           - type: string
           - type: 'null'
           title: Reason
+        ort_providers:
+          anyOf:
+          - items:
+              type: string
+            type: array
+          - type: 'null'
+          title: Ort Providers
+          description: the ONNX Runtime execution providers the feature model runs on, preferred first
+            (POSEBANK_ORT_PROVIDERS)
       type: object
       required:
       - ready

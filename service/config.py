@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_MODEL_DIR = REPO_ROOT / "models" / "default"
@@ -52,6 +53,11 @@ class Settings(BaseSettings):
     render_backend: Literal["egl", "osmesa"] = "egl"
     ort_intra_threads: int = Field(2, ge=1)
     ort_inter_threads: int = Field(1, ge=1)
+    # ONNX Runtime execution providers, in order of preference (service/inference/providers.py): a comma list or
+    # a JSON list, e.g. CUDAExecutionProvider,CPUExecutionProvider; CPU is always added last. One that is not
+    # installed is dropped with a start-up warning, or, with ort_providers_required, refuses start-up.
+    ort_providers: Annotated[list[str], NoDecode] = ["CPUExecutionProvider"]
+    ort_providers_required: bool = False
     # Niceness of the build worker's threads (Linux; its ONNX Runtime, render and crop threads inherit it), so
     # a registration takes the CPU /pose leaves idle instead of sharing it evenly; 0 = same priority as /pose.
     # benchmarks/load_test.py --during-build measures /pose latency while a build runs.
@@ -229,6 +235,15 @@ class Settings(BaseSettings):
     # against 30.8-34.6 with the default, and p50 26.5 / 28.2 ms at concurrency 1 against 29.4 / 30.2 alternated;
     # a bank build took 21.4 against 20.4 s (docs/results.md, 2026-12-22).
     blas_threads: int = Field(1, ge=0)
+
+    @field_validator("ort_providers", mode="before")
+    @classmethod
+    def _providers_list(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip()
+            names = json.loads(text) if text.startswith("[") else text.split(",")
+            return [str(name).strip() for name in names if str(name).strip()]
+        return value
 
     @field_validator("bank_store_url", "s3_endpoint_url", mode="before")
     @classmethod

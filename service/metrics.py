@@ -39,6 +39,8 @@ class Metrics:
         self.templates = Gauge("posebank_templates_served", "Templates of all served objects",
                                registry=self.registry)
         self.ready = Gauge("posebank_ready", "1 once the model and all banks are loaded", registry=self.registry)
+        self.ort_provider = Gauge("posebank_ort_provider", "1 for each ONNX Runtime execution provider the feature "
+                                  "model runs on", ["provider"], registry=self.registry)
 
     def set_object_counts(self, counts: dict[str, int], statuses: tuple[str, ...]) -> None:
         for status in statuses:

@@ -250,4 +250,6 @@ class Readiness(BaseModel):
     objects_failed: int
     model: ModelInfo | None
     reason: str | None
+    ort_providers: list[str] | None = Field(None, description="the ONNX Runtime execution providers the feature "
+                                                              "model runs on, preferred first (POSEBANK_ORT_PROVIDERS)")
 

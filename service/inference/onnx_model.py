@@ -19,6 +19,7 @@ import numpy as np
 from service.engine.checks import check_shape
 from service.engine.matching import l2_normalise
 from service.errors import ModelError
+from service.inference.providers import CPU, resolve_providers
 
 logger = logging.getLogger(__name__)
 
@@ -66,8 +67,12 @@ class FeatureModel:
 
     @classmethod
     def load(cls, model_dir: str | Path, intra_threads: int = 2, inter_threads: int = 1,
-             verify_hash: bool = True) -> "FeatureModel":
-        """Open the manifest and graphs; raises ModelError with what is wrong and where."""
+             verify_hash: bool = True, providers: list[str] | None = None,
+             providers_required: bool = False) -> "FeatureModel":
+        """Open the manifest and graphs; raises ModelError with what is wrong and where.
+
+        ``providers``: ONNX Runtime execution providers in order of preference (None: CPU); those not installed
+        are dropped with a warning, or, with ``providers_required``, refused (``providers.resolve_providers``)."""
         import onnxruntime as ort
 
         model_dir = Path(model_dir)
@@ -96,14 +101,23 @@ class FeatureModel:
         # that follows in the same request (benchmarks/load_test.py shows it in the /pose latency).
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         graph_count = len(manifest.get("graphs") or [manifest.get("onnx")])
+        available = list(ort.get_available_providers())
+        choice = resolve_providers(providers or [CPU], available, providers_required)
+        if (message := choice.message(available)) is not None:
+            logger.warning(message)
         try:
-            sessions = [ort.InferenceSession(str(f), options, providers=["CPUExecutionProvider"])
+            sessions = [ort.InferenceSession(str(f), options, providers=choice.providers)
                         for f in files[:graph_count]]
         except Exception as exc:  # onnxruntime raises its own untyped errors
             raise ModelError(f"{model_dir}: ONNX Runtime cannot load the graphs: {exc}") from exc
         model = cls(model_dir, manifest, sessions)
         logger.info("loaded feature model %s (%s) from %s", model.name, model.hash[:12], model_dir)
         return model
+
+    @property
+    def providers(self) -> list[str]:
+        """The execution providers the sessions run on, in ONNX Runtime's order of preference."""
+        return list(self.sessions[0].get_providers())
 
     @property
     def name(self) -> str:

@@ -114,7 +114,11 @@ class Runtime:
                 log.info("replica mode: objects and the build queue in PostgreSQL, banks in %s",
                          self.layout.data_dir)
         model = FeatureModel.load(Path(self.settings.model), intra_threads=self.settings.ort_intra_threads,
-                                   inter_threads=self.settings.ort_inter_threads)
+                                   inter_threads=self.settings.ort_inter_threads, providers=self.settings.ort_providers,
+                                   providers_required=self.settings.ort_providers_required)
+        log.info("ONNX Runtime providers: %s", ", ".join(model.providers))
+        for provider in model.providers:
+            self.metrics.ort_provider.labels(provider=provider).set(1)
         # the refinement renders each object's stored mesh, read through the object service made below
         self.engine = engine = PoseEngine(
             model, self.settings,
@@ -317,8 +321,10 @@ class Runtime:
     # ------------------------------------------------------------------ readiness and metrics
     def readiness_report(self) -> ReadinessBody:
         model = None if self.engine is None else ModelInfo(**self.engine.model_info)
+        providers = None if self.engine is None else self.engine.model.providers
         return ReadinessBody(ready=self.readiness.ready, objects_loaded=self.readiness.loaded,
-                             objects_failed=self.readiness.failed, model=model, reason=self.readiness.reason)
+                             objects_failed=self.readiness.failed, model=model, reason=self.readiness.reason,
+                             ort_providers=providers)
 
     def wait_ready(self, timeout: float | None = None) -> bool:
         self.readiness.done.wait(timeout)

@@ -258,7 +258,9 @@ class ObjectService:
 
         if self.builds_model is None:
             model = FeatureModel.load(Path(self.settings.model), intra_threads=self.settings.ort_intra_threads,
-                                      inter_threads=self.settings.ort_inter_threads)
+                                      inter_threads=self.settings.ort_inter_threads,
+                                      providers=self.settings.ort_providers,
+                                      providers_required=self.settings.ort_providers_required)
             if model.hash != self.engine.model_info["hash"]:
                 raise ModelError("the model folder changed on disk since start-up; restart the service")
             self.builds_model = model
