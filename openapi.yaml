@@ -702,20 +702,20 @@ components:
           title: Name
           description: not only white space
         units:
-          anyOf:
-          - type: string
-            enum:
-            - mm
-            - cm
-            - m
-          - type: 'null'
+          type: string
+          enum:
+          - mm
+          - cm
+          - m
+          - ''
           title: Units
-          description: file units; inferred if omitted
+          description: file units; inferred if omitted or empty
         views:
           anyOf:
           - type: string
             pattern: ^[ \t]*(?:upper|full)-0*[0-4][ \t]*$
-          - type: 'null'
+          - type: string
+            maxLength: 0
           title: Views
           description: viewpoint set, e.g. upper-2 or full-2; views × in-plane copies may not exceed max_templates_per_object
             (20,000 by default; else 422)
@@ -724,9 +724,10 @@ components:
           - type: number
             maximum: 360.0
             exclusiveMinimum: 0.0
-          - type: 'null'
+          - type: string
+            maxLength: 0
           title: Inplane Step Deg
-          description: 360 = no in-plane copies
+          description: in-plane step in degrees; 360 = no in-plane copies
       type: object
       required:
       - mesh

@@ -23,6 +23,9 @@ from service.schemas import (
 from service.store.files import MESH_EXTENSIONS
 from service.usecases.objects import COARSE_MESH_MAX_FACES, NAME_PATTERN, VIEWS_PATTERN
 
+UNITS_DESCRIPTION = "file units; inferred if omitted or empty"
+_EMPTY_TEXT = {"type": "string", "maxLength": 0}  # a form field sent empty: as if omitted
+INPLANE_DESCRIPTION = "in-plane step in degrees; 360 = no in-plane copies"
 VIEWS_DESCRIPTION = ("viewpoint set, e.g. upper-2 or full-2; views × in-plane copies may not exceed "
                      f"max_templates_per_object ({Settings.model_fields['max_templates_per_object'].default:,} "
                      "by default; else 422)")
@@ -91,11 +94,18 @@ def register_object(
     # ObjectService.register checks name and views (invalid_input) as the patterns say.
     name: Annotated[str, Form(min_length=1, max_length=200, description="not only white space",
                               json_schema_extra={"pattern": NAME_PATTERN})],
-    units: Annotated[Literal["mm", "cm", "m"] | None, Form(description="file units; inferred if omitted")] = None,
+    # A multipart field is text or absent, never null: the schema offers no null. Sent empty, it counts as
+    # absent (FastAPI's form handling), which the schema says too.
+    units: Annotated[Literal["mm", "cm", "m"] | None, Form(description=UNITS_DESCRIPTION),
+                     WithJsonSchema({"type": "string", "enum": ["mm", "cm", "m", ""],
+                                     "description": UNITS_DESCRIPTION})] = None,
     views: Annotated[str | None, Form(description=VIEWS_DESCRIPTION),
-                     WithJsonSchema({"anyOf": [{"type": "string", "pattern": VIEWS_PATTERN}, {"type": "null"}],
+                     WithJsonSchema({"anyOf": [{"type": "string", "pattern": VIEWS_PATTERN}, _EMPTY_TEXT],
                                      "description": VIEWS_DESCRIPTION})] = None,
-    inplane_step_deg: Annotated[float | None, Form(gt=0, le=360, description="360 = no in-plane copies")] = None,
+    inplane_step_deg: Annotated[float | None, Form(gt=0, le=360, description=INPLANE_DESCRIPTION),
+                                WithJsonSchema({"anyOf": [{"type": "number", "exclusiveMinimum": 0, "maximum": 360},
+                                                          _EMPTY_TEXT],
+                                                "description": INPLANE_DESCRIPTION})] = None,
 ) -> ObjectCreated:
     record = objects.register(filename=mesh.filename, stream=mesh.file, name=name, units=units, views=views,
                                      inplane_step_deg=inplane_step_deg)

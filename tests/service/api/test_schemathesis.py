@@ -11,6 +11,7 @@ counts the cases it makes.
 from __future__ import annotations
 
 import time
+import tomllib
 from collections import Counter
 
 import pytest
@@ -27,14 +28,9 @@ SEED = 20261217
 MAX_EXAMPLES = 180  # per operation and phase; about 2,400 cases in all with 4.32.5
 MIN_CASES = 2000
 
-# Schema-valid requests that /pose and POST /objects still refuse with 422 for reasons JSON Schema cannot
-# state: bytes that do not decode as a PNG/JPEG image or as a mesh of the file's format, a mask of another size
-# than the image, a box that misses the image or is far larger than it, a K that is not a pinhole matrix, a
-# viewpoint set × in-plane step over the template limit. openapi.yaml documents each of them under 422; every
-# rule it can express (patterns, bounds, lengths, extra fields) it does, and those are held to as usual.
-# Everywhere else, and for every other status, positive_data_acceptance keeps its defaults.
-ACCEPTS_SCHEMA_VALID = ["2xx", "3xx", "401", "403", "404", "409", "429", "5xx"]
-CONTENT_RULES_OPERATIONS = ["estimate_pose", "register_object"]
+# The repository's schemathesis settings (the 422s JSON Schema cannot state, deleting only in the stateful phase),
+# as `schemathesis run` reads them; the run here adds its seed and volume.
+CONFIG_FILE = REPO_ROOT / "schemathesis.toml"
 
 
 @pytest.fixture
@@ -56,13 +52,9 @@ def app_with_objects(tmp_path):
 
 
 def _config() -> schemathesis.Config:
-    config = schemathesis.Config.from_dict({
-        "seed": SEED,
-        "generation": {"max-examples": MAX_EXAMPLES, "deterministic": True, "database": "none"},
-        "auth": {"openapi": {"AdminToken": {"bearer": ADMIN_TOKEN}}},
-        "operations": [{"include-operation-id": CONTENT_RULES_OPERATIONS,
-                        "checks": {"positive_data_acceptance": {"expected-statuses": ACCEPTS_SCHEMA_VALID + ["422"]}}}],
-    })
+    settings = tomllib.loads(CONFIG_FILE.read_text().replace("${POSEBANK_ADMIN_TOKEN}", ADMIN_TOKEN))
+    settings.update(seed=SEED, generation={"max-examples": MAX_EXAMPLES, "deterministic": True, "database": "none"})
+    config = schemathesis.Config.from_dict(settings)
     config.projects.override.checks.update(included_check_names=["all"])  # --checks all
     return config
 
