@@ -320,11 +320,6 @@ paths:
               parameters:
                 object_id: $response.body#/objects/0/id
               description: its build status
-            delete_object:
-              operationId: delete_object
-              parameters:
-                object_id: $response.body#/objects/0/id
-              description: stop serving it and delete it
             get_template_image:
               operationId: get_template_image
               parameters:

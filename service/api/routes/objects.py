@@ -61,9 +61,12 @@ _OBJECT_LINKS: dict[str, dict[str, Any]] = {
 }
 
 
-def _links(object_id: str) -> dict:
+def _links(object_id: str, delete: bool = True) -> dict:
+    """The links from a response naming an object; ``delete`` False leaves out deleting it (a listing's first
+    object is one the caller did not make: a stateful client that follows links must not delete what others
+    registered)."""
     return {name: {**link, "parameters": {"object_id": object_id, **link.get("parameters", {})}}
-            for name, link in _OBJECT_LINKS.items()}
+            for name, link in _OBJECT_LINKS.items() if delete or name != "delete_object"}
 
 
 router = APIRouter(prefix="/objects", tags=["objects"], dependencies=[AdminDep],
@@ -114,7 +117,7 @@ def register_object(
 
 
 @router.get("", response_model=ObjectList, summary="All objects and their build status",
-            responses={200: {"links": _links("$response.body#/objects/0/id")}})
+            responses={200: {"links": _links("$response.body#/objects/0/id", delete=False)}})
 def list_objects(objects: ObjectsDep) -> ObjectList:
     return ObjectList(objects=[ObjectInfo.from_record(r) for r in objects.list()])
 

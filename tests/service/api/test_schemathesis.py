@@ -101,5 +101,5 @@ def test_served_api_conforms_to_openapi_yaml(app_with_objects):
     for phase in ("examples", "coverage", "fuzzing", "stateful"):
         assert phases.get(phase) == Status.SUCCESS, phases
         assert cases_by_phase[phase] > 0, cases_by_phase
-    assert stateful_transitions >= 6  # POST /objects and GET /objects each link to three operations
+    assert stateful_transitions >= 5  # POST /objects links to three operations, GET /objects to two (no delete)
     assert statistic.total_cases >= MIN_CASES
