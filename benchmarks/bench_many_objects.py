@@ -42,7 +42,7 @@ from service.engine.crop import square_crop
 from service.engine.matching import MaskedDescriptors, PreparedBank, score_templates, top_matches
 from service.inference.onnx_model import FeatureModel
 from service.pipeline import PoseEngine
-from service.usecases.lifecycle import PRELOAD_BATCH
+from service.runtime import PRELOAD_BATCH
 
 DATASET = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo_bop"
 

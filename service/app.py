@@ -19,7 +19,7 @@ from service.api.routes import health, metrics, objects, pose, ui
 from service.config import Settings, get_settings
 from service.errors import PayloadTooLarge, PosebankError
 from service.metrics import MetricsMiddleware
-from service.usecases.lifecycle import Runtime
+from service.runtime import Runtime
 
 log = logging.getLogger(__name__)
 

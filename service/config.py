@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
@@ -10,7 +11,21 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from service.viewsets import parse_views
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
+_BUCKET = re.compile(r"^[a-z0-9][a-z0-9.-]{1,61}[a-z0-9]$")  # an S3 bucket name
+
+
+def parse_store_url(url: str) -> tuple[str, str]:
+    """``s3://bucket[/prefix]`` → (bucket, prefix), the prefix without slashes at its ends ('' for none)."""
+    scheme, _, rest = url.partition("://")
+    bucket, _, prefix = rest.partition("/")
+    if scheme != "s3" or not _BUCKET.match(bucket):
+        raise ValueError(f"bank store URL must look like s3://bucket/prefix (a valid S3 bucket name), got {url!r}")
+    return bucket, prefix.strip("/")
+
+
 DEFAULT_MODEL_DIR = REPO_ROOT / "models" / "default"
 
 
@@ -254,8 +269,6 @@ class Settings(BaseSettings):
     @field_validator("bank_store_url")
     @classmethod
     def _bank_store_url_parses(cls, value: str | None) -> str | None:
-        from service.store.blobs import parse_store_url
-
         if value is not None:
             parse_store_url(value)
         return value
@@ -289,8 +302,6 @@ class Settings(BaseSettings):
     @field_validator("views")
     @classmethod
     def _views_parse(cls, value: str) -> str:
-        from service.engine.viewpoints import parse_views
-
         parse_views(value)
         return value
 

@@ -6,16 +6,29 @@ thread hop per dependency on every request."""
 from __future__ import annotations
 
 import hmac
-from typing import Annotated
+from typing import Annotated, Any, Protocol
 
 from fastapi import Depends, Request
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 
 from service.api.errors import AdminDisabled, Forbidden, Unauthorized
+from service.config import Settings
 from service.errors import NotReady
-from service.usecases.lifecycle import Runtime
 from service.usecases.objects import ObjectService
 from service.usecases.pose import PoseService
+
+
+class Runtime(Protocol):
+    """What the routes use of the app's composition root (``service.runtime.Runtime``, on ``app.state``): typed
+    here so that the HTTP layer does not import the module that wires it."""
+
+    settings: Settings
+    objects: ObjectService | None
+    poses: PoseService | None
+
+    def readiness_report(self) -> Any: ...
+
+    def render_metrics(self) -> bytes: ...
 
 
 async def get_runtime(request: Request) -> Runtime:

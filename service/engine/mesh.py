@@ -43,8 +43,8 @@ from service.errors import (
     UnsupportedMeshFormat,
     ZeroExtent,
 )
+from service.store.files import SUPPORTED_FORMATS
 
-SUPPORTED_FORMATS = ("ply", "obj", "stl", "glb", "gltf")
 MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 METRES_BELOW_DIAMETER = 3.0
 UNTEXTURED_GREY = np.array([170, 170, 170, 255], dtype=np.uint8)

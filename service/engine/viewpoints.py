@@ -14,24 +14,10 @@ import numpy as np
 
 from service.engine.geometry import look_at_R_m2c, rot_z_deg, rotation_between
 from service.errors import InvalidInput
+from service.viewsets import HEMISPHERES, MAX_LEVEL, parse_views
 
-HEMISPHERES = ("upper", "full")
-MAX_LEVEL = 4
+__all__ = ["HEMISPHERES", "MAX_LEVEL", "parse_views"]  # the grammar lives in service.viewsets; re-exported here
 _EQUATOR_EPS = 1e-6
-
-
-def parse_views(spec: str) -> tuple[str, int]:
-    """``"upper-2"`` → ``("upper", 2)``; raises InvalidInput naming the accepted forms."""
-    try:
-        hemisphere, level_text = spec.strip().split("-")
-        level = int(level_text)
-    except ValueError:
-        raise InvalidInput(f"views must look like 'upper-2' or 'full-2', got {spec!r}") from None
-    if hemisphere not in HEMISPHERES or not 0 <= level <= MAX_LEVEL:
-        raise InvalidInput(
-            f"views must be one of {HEMISPHERES} and a level 0..{MAX_LEVEL} (e.g. 'full-2'), got {spec!r}"
-        )
-    return hemisphere, level
 
 
 @lru_cache(maxsize=16)

@@ -16,13 +16,13 @@ not exist is an answer (``fetch`` returns False), not an error.
 from __future__ import annotations
 
 import logging
-import re
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from service.atomic import atomic_write
+from service.config import parse_store_url
 from service.errors import BankStoreUnavailable
 from service.store.files import DataLayout
 
@@ -32,22 +32,12 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 # S3's bucket naming rules (3..63 lower-case letters, digits, dots, hyphens), checked before any request.
-_BUCKET = re.compile(r"^[a-z0-9][a-z0-9.-]{1,61}[a-z0-9]$")
 # A store that does not answer fails a request within seconds (then 503), rather than holding it.
 CONNECT_TIMEOUT_S = 5.0
 READ_TIMEOUT_S = 60.0
 RETRY_ATTEMPTS = 3
 # Codes S3 (and MinIO, Ceph, moto) give a key or bucket that does not exist.
 _MISSING = {"404", "NoSuchKey", "NotFound"}
-
-
-def parse_store_url(url: str) -> tuple[str, str]:
-    """``s3://bucket[/prefix]`` → (bucket, prefix), the prefix without slashes at its ends ('' for none)."""
-    scheme, _, rest = url.partition("://")
-    bucket, _, prefix = rest.partition("/")
-    if scheme != "s3" or not _BUCKET.match(bucket):
-        raise ValueError(f"bank store URL must look like s3://bucket/prefix (a valid S3 bucket name), got {url!r}")
-    return bucket, prefix.strip("/")
 
 
 class FolderStore:

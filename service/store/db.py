@@ -10,8 +10,9 @@ from __future__ import annotations
 import sqlite3
 import threading
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
+from typing import Any, Protocol
 
 SCHEMA_VERSION = 2
 
@@ -48,6 +49,23 @@ _MIGRATE_V2 = """
 ALTER TABLE objects ADD COLUMN mesh_info TEXT;
 ALTER TABLE objects ADD COLUMN warnings TEXT;
 """
+
+
+class SqlDatabase(Protocol):
+    """What ``Repository`` uses of a database: SQLite's ``Database`` here and PostgreSQL's ``PostgresDatabase``
+    (``store.postgres``) both offer it, so the repository depends on neither module's class."""
+
+    def transaction(self) -> AbstractContextManager[Any]:
+        """One transaction: the connection it runs on; committed on leaving, rolled back on an exception."""
+        ...
+
+    def notify(self, conn: Any, payload: str) -> None:
+        """Send a change notice once ``conn``'s transaction commits (a no-op for one box)."""
+        ...
+
+    def query(self, sql: str, params: tuple | dict = ()) -> list[Any]:
+        """Rows of one read-only statement."""
+        ...
 
 
 class SchemaTooNew(RuntimeError):

@@ -10,8 +10,9 @@ import re
 import shutil
 from pathlib import Path
 
-from service.engine.mesh import SUPPORTED_FORMATS
-
+# The mesh file formats the service reads (service.engine.mesh loads them), and so the extensions a stored mesh
+# may have.
+SUPPORTED_FORMATS = ("ply", "obj", "stl", "glb", "gltf")
 MESH_EXTENSIONS: tuple[str, ...] = (*SUPPORTED_FORMATS, "zip")  # a zip: one mesh and the files it references
 _OBJECT_ID = re.compile(r"^[0-9a-f]{32}$")
 

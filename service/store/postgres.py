@@ -23,8 +23,7 @@ from psycopg.rows import dict_row
 from psycopg_pool import ConnectionPool, PoolTimeout
 
 from service.errors import StoreUnavailable
-from service.store import repository as status
-from service.store.repository import BuildJob, Repository
+from service.store.repository import FAILED, INTERRUPTED_REASON, BuildJob, Repository
 
 log = logging.getLogger(__name__)
 
@@ -199,10 +198,10 @@ class SharedBuildQueue:
                 if row is None:
                     return None
                 if row["attempts"] >= self.max_attempts:
-                    reason = (f"{status.INTERRUPTED_REASON}: its build was cut short {row['attempts']} time(s) "
+                    reason = (f"{INTERRUPTED_REASON}: its build was cut short {row['attempts']} time(s) "
                               f"(the replica building it stopped)")
                     log.warning("object %s: %s; marking it failed", row["object_id"], reason)
-                    self.repository.set_object_status(object_id=row["object_id"], status=status.FAILED,
+                    self.repository.set_object_status(object_id=row["object_id"], status=FAILED,
                                                       reason=reason)
                     continue
                 conn.execute(f"UPDATE jobs SET lease_owner = ?, lease_expires_at = {_NOW} + ?,"

@@ -28,24 +28,7 @@ def write_view_previews(layout: DataLayout, object_id: str, previews: np.ndarray
     os.replace(staging, final)
 
 
-def template_png(layout: DataLayout, object_id: str, view: int, inplane_deg: float) -> bytes | None:
-    """PNG bytes of a template: its view's preview, rotated by its in-plane angle about the centre (the
-    framing is the rotated preview's, not the exact re-cropped box the bank embedded). None when the view's
-    preview is not on disk."""
-    import cv2
-
-    from service.engine.templates import rotate_about
-
+def view_preview(layout: DataLayout, object_id: str, view: int) -> bytes | None:
+    """PNG bytes of a view's preview (its in-plane-0 template crop), or None when it is not on disk."""
     path = layout.view_preview_png(object_id, view)
-    if not path.is_file():
-        return None
-    if inplane_deg == 0:
-        return path.read_bytes()
-    preview = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if preview is None:
-        raise RuntimeError(f"template preview {path} does not decode")
-    rotated = rotate_about(preview, np.array(preview.shape[1::-1]) / 2.0, inplane_deg)
-    ok, encoded = cv2.imencode(".png", rotated)
-    if not ok:
-        raise RuntimeError(f"could not encode template image of view {view}")
-    return encoded.tobytes()
+    return path.read_bytes() if path.is_file() else None

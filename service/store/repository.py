@@ -5,12 +5,8 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
-from service.store.db import Database
-
-if TYPE_CHECKING:
-    from service.store.postgres import PostgresDatabase
+from service.store.db import SqlDatabase
 
 # Object lifecycle. "stale": the bank on disk was built with another feature model.
 QUEUED, RENDERING, EMBEDDING, READY, FAILED, STALE = "queued", "rendering", "embedding", "ready", "failed", "stale"
@@ -76,7 +72,7 @@ class Repository:
     below is what both understand. Every change to an object also sends a change notice (``<status>:<id>``,
     ``deleted:<id>``) that the replicas' listeners receive once the transaction commits."""
 
-    def __init__(self, db: Database | PostgresDatabase):
+    def __init__(self, db: SqlDatabase):
         self.db = db
 
     # --- objects

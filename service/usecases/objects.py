@@ -20,12 +20,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import cv2
 import numpy as np
 
 from service.atomic import atomic_write_bytes
 from service.config import Settings
 from service.engine.coarse_mesh import CoarseMesh, coarse_mesh
 from service.engine.mesh import Mesh, load_mesh_upload
+from service.engine.templates import rotate_about
 from service.engine.viewpoints import HEMISPHERES, MAX_LEVEL, count_templates
 from service.errors import (
     EmptyMesh,
@@ -40,10 +42,9 @@ from service.errors import (
 )
 from service.jobs import BuildJob, JobRunner, SharedJobRunner
 from service.store import previews
-from service.store import repository as status
 from service.store.blobs import FolderStore, S3Store
 from service.store.files import MESH_EXTENSIONS, DataLayout, is_object_id
-from service.store.repository import ObjectRecord, Repository
+from service.store.repository import IN_PROGRESS, READY, ObjectRecord, Repository
 
 log = logging.getLogger(__name__)
 
@@ -169,7 +170,7 @@ class ObjectService:
         """Stop serving, cancel a queued/running build, drop the row and the files."""
         record = self.get(object_id)
         with self.jobs.commit_lock:
-            if record.status in status.IN_PROGRESS:
+            if record.status in IN_PROGRESS:
                 self.jobs.cancel(object_id)
             if object_id in self.engine.object_ids:
                 try:
@@ -195,14 +196,14 @@ class ObjectService:
         """PNG of template ``index``: its view's preview crop (stored at build time), rotated by the
         template's in-plane angle."""
         record = self.get(object_id)
-        if record.status != status.READY or object_id not in self.engine.object_ids:
+        if record.status != READY or object_id not in self.engine.object_ids:
             raise ObjectNotReady(f"object {object_id} is {record.status}; templates exist once it is ready")
         if not 0 <= index < record.template_count:
             raise ObjectNotFound(f"object {object_id} has templates 0..{record.template_count - 1}, not {index}")
         templates = self.engine.templates(object_id)
         view = int(templates.view_index[index])
         self.bank_store.fetch(self.layout.view_preview_png(object_id, view))  # a replica that did not build it
-        image = previews.template_png(self.layout, object_id, view, float(templates.inplane_deg[index]))
+        image = template_png(previews.view_preview(self.layout, object_id, view), float(templates.inplane_deg[index]))
         if image is None:
             raise ObjectNotFound(f"template image {index} of object {object_id} is not on disk")
         return image
@@ -297,7 +298,7 @@ class ObjectService:
         self.bank_store.publish(self.layout.bank_path(job.object_id))
         if self.shared:
             # Replicas: marked ready inside the job runner's transaction, served after it commits (on_committed).
-            self.repository.set_object_status(object_id=job.object_id, status=status.READY, progress=1.0,
+            self.repository.set_object_status(object_id=job.object_id, status=READY, progress=1.0,
                                               template_count=template_count, model_hash=bank.model_hash)
             return template_count
         # Served before it is marked ready, so a client that sees "ready" can always /pose it; if marking
@@ -306,9 +307,25 @@ class ObjectService:
             bank = load_bank(self.layout.bank_path(job.object_id), bank.model_hash, mmap=True)
         self.engine.add_bank(job.object_id, job.name, bank)
         try:
-            self.repository.set_object_status(object_id=job.object_id, status=status.READY, progress=1.0,
+            self.repository.set_object_status(object_id=job.object_id, status=READY, progress=1.0,
                                               template_count=template_count, model_hash=bank.model_hash)
         except Exception:
             self.engine.remove(job.object_id)
             raise
         return template_count
+
+
+def template_png(preview: bytes | None, inplane_deg: float) -> bytes | None:
+    """PNG bytes of a template: its view's preview (``preview``, PNG) rotated by its in-plane angle about the
+    centre (the framing is the rotated preview's, not the exact re-cropped box the bank embedded). None without a
+    preview."""
+    if preview is None or inplane_deg == 0:
+        return preview
+    decoded = cv2.imdecode(np.frombuffer(preview, np.uint8), cv2.IMREAD_COLOR)
+    if decoded is None:
+        raise RuntimeError("a template preview does not decode")
+    rotated = rotate_about(decoded, np.array(decoded.shape[1::-1]) / 2.0, inplane_deg)
+    ok, encoded = cv2.imencode(".png", rotated)
+    if not ok:
+        raise RuntimeError("could not encode a template image")
+    return encoded.tobytes()

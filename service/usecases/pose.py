@@ -14,12 +14,11 @@ from dataclasses import dataclass
 
 import anyio
 import anyio.to_thread
-import numpy as np
 
 from service.config import Settings
 from service.errors import InvalidInput, NoObjects, NotReady, ObjectNotFound, ObjectNotReady, Overloaded
 from service.metrics import Metrics
-from service.schemas import ModelInfo, PoseCandidate, PoseResponse, Refinement, Rotation
+from service.pipeline import Candidate
 from service.store.files import is_object_id
 from service.store.repository import Repository
 from service.usecases import inputs
@@ -38,6 +37,20 @@ class PoseRequest:
     min_confidence: float | None = None  # None: the server's setting
     box_search: bool = True  # False: the box as given only (PoseEngine.estimate)
     refine: bool | None = None  # None: the server's render_refine_passes decides (PoseEngine.estimate)
+
+
+@dataclass
+class PoseAnswer:
+    """What the pose use case found: the engine's candidates (best first), whether the best reached
+    ``threshold`` (else the answer is "no match", the candidates still listed), the box search's crops, the
+    model, and the time of each stage in ms (decoding and the total included). ``api`` turns it into the body."""
+
+    candidates: list[Candidate]
+    accepted: bool
+    threshold: float
+    boxes_tried: int
+    model: dict[str, str]
+    timing_ms: dict[str, float]
 
 
 class PoseAdmission:
@@ -92,7 +105,7 @@ class PoseService:
         finally:
             self.admission.leave()
 
-    async def estimate_async(self, request: PoseRequest) -> PoseResponse:
+    async def estimate_async(self, request: PoseRequest) -> PoseAnswer:
         """Cheap id checks on the event loop, then decode + estimate on the bounded pose thread pool."""
         self.check_object_ids(request.object_ids)
         if self._limiter is None:
@@ -126,7 +139,7 @@ class PoseService:
             return 0.0
         return self.settings.min_confidence if requested is None else requested
 
-    def estimate(self, request: PoseRequest) -> PoseResponse:
+    def estimate(self, request: PoseRequest) -> PoseAnswer:
         """Decode and parse the inputs, estimate, answer. CPU-bound: called in a worker thread."""
         threshold = self.min_confidence(request.min_confidence)
         timing: dict[str, float] = {}
@@ -148,26 +161,7 @@ class PoseService:
             self.metrics.pose_stage.labels(stage=stage).observe(ms / 1000)
         if not estimate.candidates:
             raise NoObjects("no candidate matched")
-        candidates = [_candidate(c) for c in estimate.candidates]
-        best = candidates[0]
+        best = estimate.candidates[0]
         accepted = threshold <= 0 or (best.confidence is not None and best.confidence >= threshold)
-        answer = dict(best) if accepted else dict.fromkeys(PoseCandidate.model_fields)
-        return PoseResponse(**answer, min_confidence=threshold, boxes_tried=estimate.boxes_tried,
-                            candidates=candidates, model=ModelInfo(**self.engine.model_info), timing_ms=timing)
-
-
-def _candidate(candidate) -> PoseCandidate:
-    R = np.asarray(candidate.R_m2c, dtype=np.float64)
-    translation = candidate.translation_mm
-    return PoseCandidate(
-        object_id=candidate.object_id,
-        object_name=candidate.object_name,
-        score=float(candidate.score),
-        confidence=None if candidate.confidence is None else round(float(candidate.confidence), 4),
-        rotation=Rotation(matrix=R.tolist(), quaternion=np.asarray(candidate.quaternion, float).tolist(),
-                          frame=candidate.frame),
-        translation_mm=None if translation is None else np.asarray(translation, float).tolist(),
-        pose_source=candidate.pose_source,
-        template_index=int(candidate.template_index),
-        refinement=None if candidate.refinement is None else Refinement(**candidate.refinement),
-    )
+        return PoseAnswer(estimate.candidates, accepted, threshold, estimate.boxes_tried, dict(self.engine.model_info),
+                          timing)

@@ -147,7 +147,7 @@ def test_bank_from_an_older_renderer_is_served_with_a_warning(app_factory, tmp_p
     del bank.meta["renderer_version"]  # as banks built before the field existed (renderer version 1)
     save_bank(bank_path, bank)
 
-    with caplog.at_level("WARNING", logger="service.usecases.lifecycle"):
+    with caplog.at_level("WARNING", logger="service.runtime"):
         second = app_factory(data_dir=data_dir)
         assert second.get("/readyz").json()["objects_loaded"] == 1
     assert _pose(second)["object_id"] == created["id"]

@@ -10,10 +10,9 @@ import time
 
 import pytest
 
-from service.store import repository as status
 from service.store.db import Database
 from service.store.postgres import ChangeListener, LeaseLost, PostgresDatabase, SharedBuildQueue
-from service.store.repository import Repository
+from service.store.repository import EMBEDDING, FAILED, INTERRUPTED_REASON, READY, Repository
 
 
 def _object(repository: Repository, n: int) -> str:
@@ -42,15 +41,15 @@ def test_the_repository_answers_the_same_over_postgres_and_sqlite(shared, tmp_pa
     answers = []
     for repository in (on_postgres, on_sqlite):
         ids = [_object(repository, n) for n in range(3)]
-        repository.set_object_status(object_id=ids[0], status=status.EMBEDDING, progress=0.5)
+        repository.set_object_status(object_id=ids[0], status=EMBEDDING, progress=0.5)
         repository.set_progress(object_id=ids[0], progress=0.75)
-        repository.set_object_status(object_id=ids[1], status=status.READY, progress=1.0, template_count=16,
+        repository.set_object_status(object_id=ids[1], status=READY, progress=1.0, template_count=16,
                                      model_hash="ab" * 32)
-        repository.set_object_status(object_id=ids[2], status=status.FAILED, reason="broken")
+        repository.set_object_status(object_id=ids[2], status=FAILED, reason="broken")
         assert repository.delete_object(object_id=ids[2]) and not repository.delete_object(object_id=ids[2])
         job = repository.get_job(job_id=repository.get_object(object_id=ids[1]).job_id)
         answers.append(([_comparable(r) for r in repository.list_objects()],
-                        [_comparable(r) for r in repository.list_objects(status=status.READY)],
+                        [_comparable(r) for r in repository.list_objects(status=READY)],
                         repository.count_by_status(), (job.status, job.progress, job.finished_at is not None)))
     assert answers[0] == answers[1]
     assert answers[0][3] == ("done", 1.0, True)
@@ -105,7 +104,7 @@ def test_an_expired_lease_is_claimed_again_then_failed_after_max_attempts(shared
     time.sleep(1.2)
     assert queue.claim("third") is None  # two attempts spent: failed, not claimed
     record = repository.get_object(object_id=object_id)
-    assert record.status == status.FAILED and status.INTERRUPTED_REASON in record.reason
+    assert record.status == FAILED and INTERRUPTED_REASON in record.reason
 
 
 def test_a_released_job_is_claimed_at_once_without_spending_an_attempt(shared):
@@ -128,8 +127,8 @@ def test_change_notices_and_resyncs_reach_the_listener(shared):
         while None not in received and time.monotonic() < deadline:  # listening
             time.sleep(0.05)
         object_id = _object(repository, 1)
-        repository.set_object_status(object_id=object_id, status=status.EMBEDDING, progress=0.5)
-        repository.set_object_status(object_id=object_id, status=status.READY, progress=1.0)
+        repository.set_object_status(object_id=object_id, status=EMBEDDING, progress=0.5)
+        repository.set_object_status(object_id=object_id, status=READY, progress=1.0)
         repository.delete_object(object_id=object_id)
         expected = [f"queued:{object_id}", f"ready:{object_id}", f"deleted:{object_id}"]
         while [p for p in received if p] != expected and time.monotonic() < deadline:

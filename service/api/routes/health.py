@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
+
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
@@ -19,7 +21,7 @@ def healthz() -> Health:
 @router.get("/readyz", response_model=Readiness, summary="Model and every ready object's bank are loaded",
             responses={503: {"model": Readiness, "description": "still loading (or loading failed)"}})
 def readyz(runtime: RuntimeDep):
-    body = runtime.readiness_report()
+    body = Readiness(**asdict(runtime.readiness_report()))
     if not body.ready:
         return JSONResponse(body.model_dump(), status_code=503, headers={"Retry-After": "1"})
     return body

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Request
 
 from service.api.deps import ApiKeyDep, PosesDep
 from service.api.pose_request import POSE_REQUEST_BODY, read_pose_request
+from service.api.pose_response import pose_response
 from service.schemas import MALFORMED_BODY, ErrorResponse, PoseResponse
 
 router = APIRouter(tags=["pose"])
@@ -35,7 +36,7 @@ async def estimate_pose(poses: PosesDep, request: Request) -> PoseResponse:
     # overload burst, whose cause is open: see docs/experiments.md.)
     async with poses.admit(before_refusal=lambda: _discard_body(request)):
         pose_request = await read_pose_request(request, poses.settings)
-        return await poses.estimate_async(pose_request)
+        return pose_response(await poses.estimate_async(pose_request))
 
 
 async def _discard_body(request: Request) -> None:

@@ -17,13 +17,10 @@ from service.config import Settings
 from service.engine.render import RENDERER_VERSION
 from service.errors import BankMismatch, BankStoreUnavailable, ObjectNotFound
 from service.metrics import Metrics
-from service.schemas import ModelInfo
-from service.schemas import Readiness as ReadinessBody
-from service.store import repository as status
 from service.store.blobs import FolderStore, S3Store, open_store
 from service.store.db import Database
 from service.store.files import DataLayout, is_object_id
-from service.store.repository import Repository
+from service.store.repository import FAILED, OBJECT_STATUSES, QUEUED, READY, STALE, Repository
 from service.usecases.objects import ObjectService
 from service.usecases.pose import PoseService
 
@@ -51,6 +48,20 @@ class Readiness:
     loaded: int = 0
     failed: int = 0
     done: threading.Event = field(default_factory=threading.Event)
+
+
+@dataclass(frozen=True)
+class ReadinessReport:
+    """What /readyz says (``api`` turns it into the body): whether the model and every ready object's bank are
+    loaded, how many loaded and failed, the model (name, hash), why not ready, and the ONNX Runtime providers the
+    model runs on."""
+
+    ready: bool
+    objects_loaded: int
+    objects_failed: int
+    model: dict[str, str] | None
+    reason: str | None
+    ort_providers: list[str] | None
 
 
 class Runtime:
@@ -165,28 +176,28 @@ class Runtime:
         def serve_pending() -> None:
             engine.add_banks([(record.id, record.name, bank) for record, bank in pending])
             for record, bank in pending:
-                if record.status != status.READY:
-                    repository.set_object_status(object_id=record.id, status=status.READY,
+                if record.status != READY:
+                    repository.set_object_status(object_id=record.id, status=READY,
                                                  progress=1.0, template_count=len(bank))
             pending.clear()
 
         try:
             # Stale objects are retried too: the model they were built with may be back.
-            for record in repository.list_objects(status=status.READY) + \
-                    repository.list_objects(status=status.STALE):
+            for record in repository.list_objects(status=READY) + \
+                    repository.list_objects(status=STALE):
                 try:
                     bank = load_bank(self.layout.bank_path(record.id), expected_hash, mmap=self.settings.bank_mmap)
                 except BankMismatch as exc:
                     log.warning("object %s (%s) is stale: %s", record.id, record.name, exc.message)
                     repository.set_object_status(
-                        object_id=record.id, status=status.STALE,
+                        object_id=record.id, status=STALE,
                         reason=f"template bank was built with another feature model; register the mesh "
                                f"again to rebuild it ({exc.message})")
                     failed += 1
                     continue
                 except Exception as exc:  # missing or corrupt file: fail that object, never start-up
                     log.error("object %s (%s): cannot load its bank: %s", record.id, record.name, exc)
-                    repository.set_object_status(object_id=record.id, status=status.FAILED,
+                    repository.set_object_status(object_id=record.id, status=FAILED,
                                                       reason=f"template bank unreadable: {exc}")
                     failed += 1
                     continue
@@ -233,7 +244,7 @@ class Runtime:
 
     def _on_notice(self, payload: str | None) -> None:
         """A change notice (``<status>:<id>``, ``deleted:<id>``), or None for a periodic resync."""
-        if payload is not None and payload.startswith(f"{status.QUEUED}:"):
+        if payload is not None and payload.startswith(f"{QUEUED}:"):
             if self.objects is not None:
                 self.objects.jobs.wake()
             return
@@ -266,7 +277,7 @@ class Runtime:
         engine, repository = self.engine, self.repository
         assert engine is not None and repository is not None
         with self._sync_lock:
-            ready = {record.id: record for record in repository.list_objects(status=status.READY)}
+            ready = {record.id: record for record in repository.list_objects(status=READY)}
             served = set(engine.object_ids)
             for object_id in served - ready.keys():
                 try:
@@ -319,12 +330,11 @@ class Runtime:
         pending.clear()
 
     # ------------------------------------------------------------------ readiness and metrics
-    def readiness_report(self) -> ReadinessBody:
-        model = None if self.engine is None else ModelInfo(**self.engine.model_info)
-        providers = None if self.engine is None else self.engine.model.providers
-        return ReadinessBody(ready=self.readiness.ready, objects_loaded=self.readiness.loaded,
-                             objects_failed=self.readiness.failed, model=model, reason=self.readiness.reason,
-                             ort_providers=providers)
+    def readiness_report(self) -> ReadinessReport:
+        engine = self.engine
+        return ReadinessReport(self.readiness.ready, self.readiness.loaded, self.readiness.failed,
+                               None if engine is None else dict(engine.model_info), self.readiness.reason,
+                               None if engine is None else engine.model.providers)
 
     def wait_ready(self, timeout: float | None = None) -> bool:
         self.readiness.done.wait(timeout)
@@ -338,7 +348,7 @@ class Runtime:
             if self.jobs is not None:
                 self.metrics.job_queue_depth.set(self.jobs.depth)
             if self.repository is not None:
-                self.metrics.set_object_counts(self.repository.count_by_status(), status.OBJECT_STATUSES)
+                self.metrics.set_object_counts(self.repository.count_by_status(), OBJECT_STATUSES)
             if self.engine is not None:
                 self.metrics.templates.set(int(self.engine.template_count))
             self.metrics.ready.set(1 if self.readiness.ready else 0)
