@@ -89,7 +89,7 @@ class Samples:
         if len(self.boxes_tried) != len(self.right):
             self.boxes_tried = np.zeros(len(self.right), np.int64)
 
-    def subset(self, keep: np.ndarray) -> "Samples":
+    def subset(self, keep: np.ndarray) -> Samples:
         return Samples(self.evidence[keep], self.right[keep], self.group[keep], self.kind[keep], self.distance[keep],
                        self.boxes_tried[keep])
 

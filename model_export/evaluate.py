@@ -552,7 +552,7 @@ class ObjectShape:
     symmetric: bool
 
     @classmethod
-    def from_bop(cls, dataset: Path, obj_id: int, info: dict, count: int = ADD_POINTS) -> "ObjectShape":
+    def from_bop(cls, dataset: Path, obj_id: int, info: dict, count: int = ADD_POINTS) -> ObjectShape:
         import trimesh
 
         vertices = np.asarray(trimesh.load(bop.mesh_path(dataset, obj_id), process=False).vertices, np.float64)

@@ -18,6 +18,7 @@ previous graphs' outputs. The image normalisation is NOT in the graph: the manif
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
 import json
 import logging
@@ -135,10 +136,8 @@ def _versions() -> dict:
 
     versions = {"torch": torch.__version__, "onnx": onnx.__version__, "posebank": service.__version__}
     for module_name in ("onnxruntime", "diffusers", "transformers", "efficientnet_lite_pytorch"):
-        try:
+        with contextlib.suppress(ImportError, AttributeError):
             versions[module_name] = __import__(module_name).__version__
-        except (ImportError, AttributeError):
-            pass
     return versions
 
 
@@ -234,7 +233,7 @@ def export_model(backbone_name: str, aggregator_kind: str, out_dir: str | Path, 
         "backbone_hash": hash_files(hashed[: 1 + len(backbone_data)]),
         "opset": opset,
         "versions": _versions(),
-        "created": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
+        "created": _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat(),
     }
     if training_info:
         manifest["training"] = training_info

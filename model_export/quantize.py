@@ -168,7 +168,7 @@ def quantize_model(model_dir: str | Path, out_dir: str | Path, images: np.ndarra
                          "graphs": [backbone_file], "from_model": manifest["hash"],
                          "calibration_images": int(len(images)), "calibration": calibration_note,
                          "onnxruntime": onnxruntime.__version__},
-        "created": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
+        "created": _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat(),
     }
     tmp_manifest = out_dir / "manifest.json.tmp"
     tmp_manifest.write_text(json.dumps(quantized, indent=2) + "\n")

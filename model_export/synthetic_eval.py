@@ -111,7 +111,7 @@ class SyntheticQueries:
         np.savez_compressed(path, **self.__dict__)
 
     @classmethod
-    def load(cls, path: Path) -> "SyntheticQueries":
+    def load(cls, path: Path) -> SyntheticQueries:
         with np.load(path) as data:
             return cls(**{key: data[key] for key in data.files})
 

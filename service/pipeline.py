@@ -188,7 +188,7 @@ class ServedTemplates:
         object.__setattr__(self, "_points_mapping", None if self.cell_points is None else mapping_of(self.cell_points))
 
     @classmethod
-    def of(cls, bank: CompactBank) -> "ServedTemplates":
+    def of(cls, bank: CompactBank) -> ServedTemplates:
         return cls(bank.R_m2c, bank.view_index, bank.inplane_deg, bank.boxes, bank.meta, bank.cell_points,
                    bank.prepared.masked.offsets if bank.cell_points is not None else None)
 
@@ -579,7 +579,7 @@ class PoseEngine:
         if worker is not None:
             worker.close()
 
-    def _search_key(self, answer: "_Answer") -> tuple[float, float]:
+    def _search_key(self, answer: _Answer) -> tuple[float, float]:
         """What the box search compares between crops (``search_keeps``): the best template's score, or the
         best candidate's correspondence inliers, or its confidence (none ranks lowest), first and the score only
         between equal ones."""
@@ -591,7 +591,7 @@ class PoseEngine:
             return (-1.0 if confidence is None else float(confidence)), answer.best_score
         return answer.best_score, 0.0
 
-    def _worth_searching(self, answer: "_Answer") -> bool:
+    def _worth_searching(self, answer: _Answer) -> bool:
         """Whether to try the box search's next crop after ``answer`` (the best so far): its best candidate is not
         confident enough, or has no calibrated confidence."""
         if not answer.candidates:
@@ -601,7 +601,7 @@ class PoseEngine:
 
     def _answer(self, image: np.ndarray, crop_source: np.ndarray, box: np.ndarray, K: np.ndarray | None,
                 index: BankIndex, top_k: int, object_ids: list[str] | None, timer: StageTimer,
-                align_passes: int) -> "_Answer":
+                align_passes: int) -> _Answer:
         """Crop ``crop_source`` (a box in ``image``) → features → match → alignment passes → candidates.
         ``box`` is the given object box: the translation reads its size."""
         with timer("crop"):

@@ -112,7 +112,7 @@ class Calibrator:
         object.__setattr__(self, "_columns", np.array([EVIDENCE.index(name) for name in self.features], np.intp))
 
     @classmethod
-    def from_manifest(cls, block: dict | None) -> "Calibrator | None":
+    def from_manifest(cls, block: dict | None) -> Calibrator | None:
         """The manifest's ``confidence`` block, or None when the model has none."""
         if not block:
             return None

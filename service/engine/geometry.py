@@ -31,7 +31,11 @@ def rot_z_deg(angle_deg: float | np.ndarray) -> np.ndarray:
     return R
 
 
-def look_at_R_m2c(view_dirs: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+_Z_UP = np.array([0.0, 0.0, 1.0])
+_Z_UP.flags.writeable = False
+
+
+def look_at_R_m2c(view_dirs: np.ndarray, up: np.ndarray = _Z_UP) -> np.ndarray:
     """Object→camera rotations for cameras on the unit sphere looking at the object origin.
 
     Args:

@@ -257,7 +257,7 @@ class MaskedDescriptors:
             will_need_segments(self._mapping, self.offsets, templates, self.codes.shape[1] * self.codes.itemsize)
 
     @classmethod
-    def from_dense(cls, descriptors: np.ndarray, masks: np.ndarray) -> "MaskedDescriptors":
+    def from_dense(cls, descriptors: np.ndarray, masks: np.ndarray) -> MaskedDescriptors:
         """(N, P, D) L2-normalised descriptors and (N, P) bool masks → their masked rows, quantised."""
         n, locations, dim = descriptors.shape
         masks = masks.astype(bool)
@@ -451,8 +451,8 @@ class BankIndex:
             self.grid = self.masked[0].grid
 
     @classmethod
-    def build(cls, banks: list[tuple[str, str, "PreparedBank"]], int8_coarse: bool = False,
-              threads: int = 1) -> "BankIndex":
+    def build(cls, banks: list[tuple[str, str, PreparedBank]], int8_coarse: bool = False,
+              threads: int = 1) -> BankIndex:
         """Stack banks given as (object_id, name, prepare_bank(...)) in one index.
 
         ``int8_coarse`` runs the coarse stage on 8-bit weights with ``threads`` ORT threads (float32 numpy

@@ -140,7 +140,7 @@ class ArchiveResolver(Resolver):
     def write(self, name: str, data) -> None:
         raise InvalidArchive("mesh references are read-only")
 
-    def namespaced(self, namespace: str) -> "ArchiveResolver":
+    def namespaced(self, namespace: str) -> ArchiveResolver:
         return ArchiveResolver(self.files, posixpath.normpath(posixpath.join(self.folder, namespace)), self.missing)
 
     def keys(self):

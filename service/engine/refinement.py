@@ -163,7 +163,7 @@ _FLOW = None
 def _dis_flow():
     global _FLOW
     if _FLOW is None:
-        _FLOW = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        _FLOW = cv2.DISOpticalFlow.create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
         _FLOW.setFinestScale(0)  # full resolution: the coarser default leaves the depth a few per cent short
     return _FLOW
 

@@ -19,6 +19,7 @@ EGL renderer the pyrender way terminates the display shared by every other rende
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import os
 import queue
@@ -389,10 +390,8 @@ class Renderer:
         camera.znear, camera.zfar = clip_planes(distance_mm, radius_mm)
 
     def __del__(self):
-        try:
+        with contextlib.suppress(Exception):  # at interpreter exit the GL library may be gone already
             self.close()
-        except Exception:
-            pass
 
 
 def clip_planes(distance_mm: float, radius_mm: float) -> tuple[float, float]:

@@ -68,7 +68,7 @@ class FeatureModel:
     @classmethod
     def load(cls, model_dir: str | Path, intra_threads: int = 2, inter_threads: int = 1,
              verify_hash: bool = True, providers: list[str] | None = None,
-             providers_required: bool = False) -> "FeatureModel":
+             providers_required: bool = False) -> FeatureModel:
         """Open the manifest and graphs; raises ModelError with what is wrong and where.
 
         ``providers``: ONNX Runtime execution providers in order of preference (None: CPU); those not installed

@@ -121,10 +121,7 @@ def decode_mask(data: bytes, *, image_shape: tuple[int, int], max_pixels: int) -
     if (image.height, image.width) != tuple(image_shape):
         raise InvalidMask(f"mask is {image.width}×{image.height} but the image is {image_shape[1]}×{image_shape[0]}")
     image = _load(image, "mask", InvalidMask)
-    if "A" in image.getbands():
-        values = np.asarray(image.getchannel("A"))
-    else:
-        values = np.asarray(image.convert("L"))
+    values = np.asarray(image.getchannel("A") if "A" in image.getbands() else image.convert("L"))
     mask = values > 0
     if not mask.any():
         raise InvalidMask("mask is empty (no foreground pixel)")
@@ -151,10 +148,11 @@ def _numbers(value: object, what: str, error: type[InvalidInput], rows: int | No
                 return [float(p) for p in parts]
             except ValueError:
                 raise error(f"{what} must be numbers, got {text[:80]!r}") from None
-    if rows is not None and isinstance(value, (list, tuple)) and any(isinstance(v, (list, tuple)) for v in value):
-        if len(value) != rows or not all(isinstance(row, (list, tuple)) and len(row) == rows and
-                                         not any(isinstance(v, (list, tuple)) for v in row) for row in value):
-            raise error(f"{what} as nested lists must be {rows} rows of {rows} numbers")
+    if (rows is not None and isinstance(value, (list, tuple)) and any(isinstance(v, (list, tuple)) for v in value)
+            and (len(value) != rows or not all(isinstance(row, (list, tuple)) and len(row) == rows
+                                               and not any(isinstance(v, (list, tuple)) for v in row)
+                                               for row in value))):
+        raise error(f"{what} as nested lists must be {rows} rows of {rows} numbers")
     flat: list[float] = []
     stack = [value]  # depth-first, in order, without recursion (the nesting depth is the client's)
     while stack:

@@ -12,13 +12,14 @@ this replica's cache) where it is read and not yet local.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import re
 import threading
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 import cv2
 import numpy as np
@@ -45,6 +46,10 @@ from service.store import previews
 from service.store.blobs import FolderStore, S3Store
 from service.store.files import MESH_EXTENSIONS, DataLayout, is_object_id
 from service.store.repository import IN_PROGRESS, READY, ObjectRecord, Repository
+
+if TYPE_CHECKING:
+    from service.engine.render import RenderWorker
+    from service.inference.onnx_model import FeatureModel
 
 log = logging.getLogger(__name__)
 
@@ -74,9 +79,9 @@ class ObjectService:
         self.repository = repository
         self.engine = engine
         self._on_change = on_change
-        self._render_worker = None
+        self._render_worker: RenderWorker | None = None
         self._render_worker_lock = threading.Lock()
-        self.builds_model = None  # the build thread's own model session, made on its first build
+        self.builds_model: FeatureModel | None = None  # the build thread's own model session, made on its first build
         runner: dict[str, Any] = dict(repository=repository, layout=layout, build=self.build, commit=self.commit,
                                       queue_size=settings.job_queue_size, on_change=on_change,
                                       nice=settings.build_nice)
@@ -173,10 +178,8 @@ class ObjectService:
             if record.status in IN_PROGRESS:
                 self.jobs.cancel(object_id)
             if object_id in self.engine.object_ids:
-                try:
+                with contextlib.suppress(ObjectNotFound):  # replicas: the change listener removed it meanwhile
                     self.engine.remove(object_id)
-                except ObjectNotFound:  # replicas: the change listener removed it meanwhile
-                    pass
             self.repository.delete_object(object_id=object_id)
             self._discard_files(object_id)
         self._on_change()

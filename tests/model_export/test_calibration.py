@@ -83,7 +83,7 @@ def test_background_box_overlaps_no_object_and_gives_up_when_none_fits():
     occupied = np.array([[100, 100, 200, 150], [0, 0, 50, 50]], float)
     for _ in range(50):
         x, y, w, h = background_box((640, 480), occupied, (80, 60), rng)
-        assert 0 <= x and x + w <= 640 and 0 <= y and y + h <= 480 and (w, h) == (80, 60)
+        assert x >= 0 and x + w <= 640 and y >= 0 and y + h <= 480 and (w, h) == (80, 60)
         for ox, oy, ow, oh in occupied:
             assert x + w <= ox or ox + ow <= x or y + h <= oy or oy + oh <= y
     assert background_box((100, 100), np.array([[0, 0, 100, 100]], float), (10, 10), rng) is None

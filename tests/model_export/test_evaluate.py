@@ -144,7 +144,7 @@ def _run_eval(tmp_path: Path, name: str, *extra: str) -> dict:
 
 
 def _check_schema(report: dict, protocol: str) -> None:
-    assert REQUIRED_KEYS <= set(report)
+    assert set(report) >= REQUIRED_KEYS
     assert report["protocol"] == protocol
     assert report["n_queries"] == SMALL_QUERIES == len(report["queries"])
     assert set(report["acc15_per_object"]) == {"5", "8"}

@@ -87,7 +87,7 @@ def test_seeded_initialisation_is_reproducible_and_leaves_the_global_rng_alone()
     b = build_aggregator("cwa", EFFNET_CHANNELS, seed=7)
     c = build_aggregator("cwa", EFFNET_CHANNELS, seed=8)
     assert torch.equal(before, after)
-    for (name, pa), pb, pc in zip(a.state_dict().items(), b.state_dict().values(), c.state_dict().values()):
+    for (name, pa), pb, _pc in zip(a.state_dict().items(), b.state_dict().values(), c.state_dict().values()):
         assert torch.equal(pa, pb), name
     assert not all(torch.equal(pa, pc) for pa, pc in zip(a.state_dict().values(), c.state_dict().values()))
 

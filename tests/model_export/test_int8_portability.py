@@ -40,7 +40,7 @@ def test_the_default_model_cannot_saturate_16_bit_sums():
     quantized = manifest["quantization"]["graphs"]
     assert quantized == [manifest["graphs"][0]]
     assert manifest["quantization"]["weight_code_limit"] == WEIGHT_CODE_LIMIT == 64
-    assert 2 * 255 * WEIGHT_CODE_LIMIT <= np.iinfo(np.int16).max
+    assert np.iinfo(np.int16).max >= 2 * 255 * WEIGHT_CODE_LIMIT
     for graph in manifest["graphs"]:
         assert int8_saturation_problems(DEFAULT_MODEL / graph) == [], graph
     # the check is not vacuous: the graph has int8 weights, and the float convolutions are the ones named

@@ -331,7 +331,7 @@ def test_box_search_recovers_the_pose_from_a_box_that_cuts_the_object(engine, wo
     rng = np.random.default_rng(11)
     errors: dict[str, list] = {"given box": [], "search": []}
     try:
-        for R_true, t, rgb, mask in template_queries(worker, driller, bank, rng):
+        for R_true, _t, rgb, mask in template_queries(worker, driller, bank, rng):
             x, y, w, h = mask_bbox(mask)
             box = np.array([x + 0.2 * w, y + 0.05 * h, 0.75 * w, 0.75 * h])
             for name, scales in (("given box", [1.0]), ("search", [1.0, 1.2])):
@@ -625,7 +625,7 @@ def test_translation_from_correspondences_does_not_read_the_box_size(engine, wor
     depth_errors: dict[str, list] = {"box": [], "translation": [], "pnp": []}
     sources: dict[str, list] = {"box": [], "translation": [], "pnp": []}
     try:
-        for R_true, t, rgb, mask in template_queries(worker, driller, bank, rng):
+        for _R_true, t, rgb, mask in template_queries(worker, driller, bank, rng):
             x, y, w, h = mask_bbox(mask)
             box = np.array([x - 0.05 * w, y - 0.15 * h, 1.2 * w, 1.2 * h])
             answers = {}
@@ -734,7 +734,7 @@ def test_read_ahead_of_mapped_rows_where_they_outgrow_half_the_memory_and_the_sa
                         real_will_read_points(self, templates))
     for setting, memory, expected in (("auto", 2 * rows_bytes + 2, False), ("auto", 2 * rows_bytes - 2, True),
                                       ("on", 10**15, True), ("off", 1, False)):
-        monkeypatch.setattr(pipeline_module, "physical_memory_bytes", lambda: memory)
+        monkeypatch.setattr(pipeline_module, "physical_memory_bytes", lambda memory=memory: memory)
         served = PoseEngine(engine.model, Settings(shortlist=256, bank_read_ahead=setting))
         served.add_bank("driller", "driller", load_bank(tmp_path / "driller.npz", mmap=True))
         assert served.index.read_ahead == expected, (setting, memory)

@@ -58,7 +58,7 @@ def test_routes_each_query_to_its_object_and_the_cascade_then_finds_the_exhausti
     router.add([], index)  # switching on adds every object of the index
     assert router.fitted and len(router) == len(index)
     found = 0
-    for trial in range(20):
+    for _trial in range(20):
         object_id = f"o{rng.integers(20):03d}"
         desc, _ = raw[object_id]
         query = query_near(rng, desc, int(rng.integers(len(desc))))
@@ -151,7 +151,7 @@ def test_scanning_every_list_routes_as_the_exhaustive_ranking_of_the_same_vector
     owner = np.repeat([o.object_id for o in index.objects], [o.count for o in index.objects])
     approximate = ObjectRouter(objects=3, candidates_per_object=21, grid=(H, W), lists=8, probes=2)
     approximate.add([], index)
-    for trial in range(10):
+    for _trial in range(10):
         object_id = f"o{rng.integers(20):03d}"
         query = query_near(rng, raw[object_id][0], int(rng.integers(60)))
         ranked = np.argsort(-(vectors @ exact.query_vector(query)), kind="stable")[:64]
