@@ -34,7 +34,7 @@ class BopInstance:
         scene_id, frame_id: BOP scene and image ids; ``instance_index`` is the position in scene_gt[frame].
         obj_id: BOP object id.
         R_m2c: (3, 3) float64 ground-truth object→camera rotation, projected onto SO(3) (the files' matrices
-            are up to ~1% non-orthonormal, which would bias geodesic errors by several degrees), unless loaded
+            are not quite orthonormal, which would bias geodesic errors by degrees), unless loaded
             with ``orthonormalise=False``.
         t_m2c_mm: (3,) float64 ground-truth translation in mm.
         K: (3, 3) float64 intrinsics of the full image.

@@ -55,7 +55,7 @@ DEFAULT_FEATURES = EVIDENCE
 RIGHT_DEG = 15.0
 L2 = 1e-2  # ridge on the standardised weights: keeps the fit stable where two kinds of evidence move together
 # The hidden layer's default, chosen by leave-one-object-out log loss on heavily occluded renders
-# (docs/experiments.md, 2026-12-21): HIDDEN_UNITS tanh units a net, HIDDEN_SEEDS nets fitted from different starts and
+# (docs/experiments.md): HIDDEN_UNITS tanh units a net, HIDDEN_SEEDS nets fitted from different starts and
 # averaged (as one layer of HIDDEN_UNITS × HIDDEN_SEEDS units), each by full-batch Adam with weight decay.
 HIDDEN_UNITS = 4
 HIDDEN_SEEDS = 5

@@ -97,8 +97,7 @@ def engine_settings(protocol: str, shortlist: int | None = None, overrides: dict
     """Service settings (``POSEBANK_*`` env honoured, then ``overrides``); the paper protocol feeds its crop with no
     extra margin, no box search and the templates' rotation, not one solved from correspondences (its
     ground-truth-pose crop has the templates' metric size and alignment by construction: the solve only adds
-    noise, 89.0 -> 85.1 % on LM-O, and 96.2 -> 92.5 % on ``synthetic_eval --paper``'s heavily occluded far
-    queries: docs/experiments.md)."""
+    noise there, on LM-O and on ``synthetic_eval --paper``: docs/experiments.md)."""
     chosen: dict = {}
     if protocol == "paper":
         chosen["crop_margin"] = 1.0

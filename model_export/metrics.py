@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 # nearest_rotation lives with the engine's geometry (refinement uses it too) and is re-exported here:
-# ground truth from annotation tools is not exactly orthonormal (LM-O: up to 1% off), and the
+# ground truth from annotation tools is not exactly orthonormal (LM-O's is not), and the
 # geodesic angle's arccos turns a cosine off by 0.005 into ~6°, so GT rotations are projected first.
 from service.engine.geometry import geodesic_deg, nearest_rotation  # noqa: F401
 

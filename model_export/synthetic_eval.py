@@ -87,10 +87,9 @@ class Occlusion:
     polygons: tuple[int, int]
 
 
-# "default" is the training recipe's: 60 % of the images, 1-2 polygons, at most 30 % of the silhouette. "heavy"
-# covers objects that stay at least half visible, as ``posebank eval``'s default ``--min-visib 0.5`` admits:
-# 80 % of the images, 2-4 polygons, up to 50 %. On an elliptic silhouette (300 draws) the occluded images had
-# 8 % (default) and 21 % (heavy) of it covered at the median, and none / 24 % over 30 %.
+# "default" is the training recipe's occlusion (the share of images occluded, the polygons, the most of the
+# silhouette covered: the Occlusion fields); "heavy" covers objects that stay at least half visible, as
+# ``posebank eval``'s default ``--min-visib 0.5`` admits.
 OCCLUSION_LEVELS = {"default": Occlusion(0.6, MAX_OCCLUDED_FRACTION, (1, 2)), "heavy": Occlusion(0.8, 0.5, (2, 4))}
 
 

@@ -21,7 +21,7 @@ The vectors are stored in float16 in ``lists`` inverted lists (k-means cells by 
 vectors served at switch-on, also kept), and a search scans the ``probes`` lists whose centres score highest:
 the exact inner product on a share ``probes / lists`` of the templates, plus one scan of the centres. An HNSW
 graph over inner products (usearch, before) searched faster but lost the query's object among many close
-objects far more often than the exhaustive ranking of the same vectors did (docs/results.md, 2026-12-20).
+objects more often than the exhaustive ranking of the same vectors (docs/experiments.md has the comparison).
 """
 
 from __future__ import annotations

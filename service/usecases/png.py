@@ -1,9 +1,8 @@
 """A decoder for the PNGs cameras and clients send most: 8-bit RGB, not interlaced.
 
 The image data are inflated by libdeflate (``imagecodecs.deflate_decode``, which checks the zlib stream's
-Adler-32) and unfiltered by a compiled loop; every chunk's CRC is checked as libspng checks it. For a 640 × 480
-camera frame that is about two thirds of libspng's time, most of the gain libdeflate's inflate over zlib's.
-Anything else — another colour type or depth, interlacing, a chunk out of place, a checksum that does not hold,
+Adler-32) and unfiltered by a compiled loop; every chunk's CRC is checked as libspng checks it. libdeflate's
+inflate is faster than zlib's (benchmarks/load_test.py times the decoding stage). Anything else — another colour type or depth, interlacing, a chunk out of place, a checksum that does not hold,
 a filter byte over 4 — gives ``None``, and the caller decodes the image the general way, whose errors name the
 fault.
 """

@@ -32,8 +32,7 @@ _ERRORS[422] = {"model": ErrorResponse,
 async def estimate_pose(poses: PosesDep, request: Request) -> PoseResponse:
     # Admission first: an overloaded server refuses without parsing or decoding anything. It still reads the
     # upload off the socket: closing a connection with unread bytes makes the kernel send a reset, which a
-    # client can see instead of the 503. (This did not remove the rare ReadError of benchmarks/load_test.py's
-    # overload burst, whose cause is open: see docs/experiments.md.)
+    # client can see instead of the 503.
     async with poses.admit(before_refusal=lambda: _discard_body(request)):
         pose_request = await read_pose_request(request, poses.settings)
         return pose_response(await poses.estimate_async(pose_request))
