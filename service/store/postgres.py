@@ -180,21 +180,30 @@ class SharedBuildQueue:
     claimed ``max_attempts`` times is marked failed instead (a mesh that kills its worker would otherwise kill
     every replica in turn)."""
 
-    def __init__(self, db: PostgresDatabase, repository: Repository, *, lease_s: float, max_attempts: int):
+    def __init__(self, db: PostgresDatabase, repository: Repository, *, lease_s: float, max_attempts: int,
+                 clock: Callable[[], float] | None = None):
+        """``clock``: epoch seconds the leases are read and written against; None (the service): the
+        database's own clock, which every replica shares whatever its own says. Tests pass one they move."""
         self.db = db
         self.repository = repository
         self.lease_s = lease_s
         self.max_attempts = max_attempts
+        self.clock = clock
+
+    def _now(self) -> tuple[str, tuple]:
+        """The SQL for "now" and its parameter: the database's clock, or the injected one's reading."""
+        return (_NOW, ()) if self.clock is None else ("?", (float(self.clock()),))
 
     def claim(self, worker: str) -> Claim | None:
         """The oldest open job nobody holds, now leased to ``worker``; None when there is none."""
         while True:
+            now, at = self._now()
             with self.db.transaction() as conn:
                 row = conn.execute(
                     "SELECT j.id AS job_id, j.object_id, j.attempts, o.name, o.mesh_ext, o.units, o.views,"
                     " o.inplane_step_deg FROM jobs j JOIN objects o ON o.id = j.object_id"
-                    f" WHERE j.finished_at IS NULL AND (j.lease_expires_at IS NULL OR j.lease_expires_at < {_NOW})"
-                    " ORDER BY j.created_at LIMIT 1 FOR UPDATE OF j SKIP LOCKED").fetchone()
+                    f" WHERE j.finished_at IS NULL AND (j.lease_expires_at IS NULL OR j.lease_expires_at < {now})"
+                    " ORDER BY j.created_at LIMIT 1 FOR UPDATE OF j SKIP LOCKED", at).fetchone()
                 if row is None:
                     return None
                 if row["attempts"] >= self.max_attempts:
@@ -204,8 +213,8 @@ class SharedBuildQueue:
                     self.repository.set_object_status(object_id=row["object_id"], status=FAILED,
                                                       reason=reason)
                     continue
-                conn.execute(f"UPDATE jobs SET lease_owner = ?, lease_expires_at = {_NOW} + ?,"
-                             " attempts = attempts + 1 WHERE id = ?", (worker, self.lease_s, row["job_id"]))
+                conn.execute(f"UPDATE jobs SET lease_owner = ?, lease_expires_at = {now} + ?,"
+                             " attempts = attempts + 1 WHERE id = ?", (worker, *at, self.lease_s, row["job_id"]))
                 if row["attempts"]:
                     log.warning("object %s: claiming its build again (attempt %d), its lease expired",
                                 row["object_id"], row["attempts"] + 1)
@@ -215,9 +224,10 @@ class SharedBuildQueue:
 
     def renew(self, job_id: str, worker: str) -> bool:
         """Extend the lease; False when it is no longer ours (deleted, or claimed by another worker)."""
+        now, at = self._now()
         with self.db.transaction() as conn:
-            cursor = conn.execute(f"UPDATE jobs SET lease_expires_at = {_NOW} + ? WHERE id = ? AND lease_owner = ?"
-                                  " AND finished_at IS NULL", (self.lease_s, job_id, worker))
+            cursor = conn.execute(f"UPDATE jobs SET lease_expires_at = {now} + ? WHERE id = ? AND lease_owner = ?"
+                                  " AND finished_at IS NULL", (*at, self.lease_s, job_id, worker))
             return cursor.rowcount == 1
 
     def release(self, job_id: str, worker: str) -> None:
@@ -241,8 +251,9 @@ class SharedBuildQueue:
 
     def waiting(self) -> int:
         """Open jobs that no worker holds: the cluster's queue depth."""
+        now, at = self._now()
         rows = self.db.query(f"SELECT COUNT(*) AS n FROM jobs WHERE finished_at IS NULL AND (lease_expires_at IS NULL"
-                             f" OR lease_expires_at < {_NOW})")
+                             f" OR lease_expires_at < {now})", at)
         return int(rows[0]["n"])
 
 

@@ -91,17 +91,24 @@ def test_claims_skip_a_held_job_and_leases_are_exclusive(shared):
 
 def test_an_expired_lease_is_claimed_again_then_failed_after_max_attempts(shared):
     db, repository = shared
-    queue = SharedBuildQueue(db, repository, lease_s=1, max_attempts=2)
+    now = [1_000_000.0]  # the leases' clock, moved by the test
+    queue = SharedBuildQueue(db, repository, lease_s=30, max_attempts=2, clock=lambda: now[0])
     object_id = _object(repository, 1)
     first = queue.claim("dead")
-    assert queue.claim("alive") is None  # the lease still runs
-    time.sleep(1.2)
+    now[0] += 29
+    assert queue.claim("alive") is None and queue.waiting() == 0  # the lease still runs
+    now[0] += 2
+    assert queue.waiting() == 1
     again = queue.claim("alive")
     assert (again.job_id, again.attempt) == (first.job_id, 2)
     assert not queue.renew(first.job_id, "dead")
     with pytest.raises(LeaseLost), queue.holding(first.job_id, "dead"):
         pass
-    time.sleep(1.2)
+    now[0] += 20
+    assert queue.renew(again.job_id, "alive")  # renewed: runs 30 s from now
+    now[0] += 29
+    assert queue.claim("third") is None and queue.waiting() == 0
+    now[0] += 2
     assert queue.claim("third") is None  # two attempts spent: failed, not claimed
     record = repository.get_object(object_id=object_id)
     assert record.status == FAILED and INTERRUPTED_REASON in record.reason
