@@ -1,4 +1,4 @@
-"""The first stage's graph on three ANN libraries: usearch (what ``service/engine/routing.py`` uses),
+"""The first stage's graph on three ANN libraries: usearch (what ``service/engine/match/routing.py`` uses),
 hnswlib and faiss-cpu, on the same vectors: build time, query time, memory and recall of the nearest
 ``--k`` templates (by inner product) and of the objects they route to, against brute force.
 
@@ -21,9 +21,9 @@ import numpy as np
 
 from benchmarks.bench_many_objects import real_queries
 from service.config import Settings
-from service.engine.bank import load_bank
-from service.engine.matching import BankIndex
-from service.engine.routing import ObjectRouter
+from service.engine.match.bank import load_bank
+from service.engine.match.matching import BankIndex
+from service.engine.match.routing import ObjectRouter
 from service.inference.onnx_model import FeatureModel
 
 M, EF_ADD, EF_SEARCH = 16, 64, 128

@@ -13,9 +13,9 @@ import time
 from pathlib import Path
 
 from service.config import Settings
-from service.engine.mesh import load_mesh
-from service.engine.render import RenderWorker
-from service.engine.templates import TemplateSpec
+from service.engine.render.mesh import load_mesh
+from service.engine.render.renderer import RenderWorker
+from service.engine.render.templates import TemplateSpec
 from service.inference.onnx_model import FeatureModel
 from service.pipeline import PoseEngine
 

@@ -28,9 +28,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from service.engine import matching  # noqa: E402
-from service.engine.bank import load_bank  # noqa: E402
-from service.engine.mapped import mapping_of  # noqa: E402
+from service.engine.match import matching  # noqa: E402
+from service.engine.match.bank import load_bank  # noqa: E402
+from service.engine.match.mapped import mapping_of  # noqa: E402
 
 
 def drop_from_cache(paths: list[Path], masked: list[matching.MaskedDescriptors]) -> None:

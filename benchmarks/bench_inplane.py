@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from service.config import Settings
-from service.engine.crop import mask_bbox
-from service.engine.geometry import geodesic_deg, quat_to_rotmat
-from service.engine.mesh import load_mesh
-from service.engine.render import RenderWorker
-from service.engine.templates import TemplateSpec
+from service.engine.geometry.crop import mask_bbox
+from service.engine.geometry.rotations import geodesic_deg, quat_to_rotmat
+from service.engine.render.mesh import load_mesh
+from service.engine.render.renderer import RenderWorker
+from service.engine.render.templates import TemplateSpec
 from service.inference.onnx_model import FeatureModel
 from service.pipeline import PoseEngine
 

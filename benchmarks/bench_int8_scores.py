@@ -16,8 +16,8 @@ import numpy as np
 
 from benchmarks.bench_many_objects import real_queries
 from service.config import Settings
-from service.engine.bank import TemplateBank, compact_bank
-from service.engine.matching import exact_scores
+from service.engine.match.bank import TemplateBank, compact_bank
+from service.engine.match.matching import exact_scores
 from service.inference.onnx_model import FeatureModel
 
 

@@ -37,9 +37,9 @@ from bench_cold_rows import drop_from_cache  # this folder: on the path when run
 import model_export.evaluate as ev
 from model_export import bop
 from service.config import Settings
-from service.engine.bank import CompactBank, load_bank, save_bank
-from service.engine.crop import square_crop
-from service.engine.matching import MaskedDescriptors, PreparedBank, score_templates, top_matches
+from service.engine.geometry.crop import square_crop
+from service.engine.match.bank import CompactBank, load_bank, save_bank
+from service.engine.match.matching import MaskedDescriptors, PreparedBank, score_templates, top_matches
 from service.inference.onnx_model import FeatureModel
 from service.pipeline import PoseEngine
 from service.runtime import PRELOAD_BATCH

@@ -15,9 +15,9 @@ import time
 import numpy as np
 
 from service.config import Settings
-from service.engine import matching
-from service.engine.matching import BankIndex, l2_normalise, match, prepare_bank
-from service.engine.viewpoints import count_templates
+from service.engine.geometry.viewpoints import count_templates
+from service.engine.match import matching
+from service.engine.match.matching import BankIndex, l2_normalise, match, prepare_bank
 
 
 def synthetic_masks(rng, templates: int, kind: str = "blob") -> np.ndarray:

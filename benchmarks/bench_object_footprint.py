@@ -18,10 +18,10 @@ import time
 from pathlib import Path
 
 from service.config import Settings
-from service.engine.bank import load_bank, save_bank
-from service.engine.mesh import load_mesh
-from service.engine.render import RenderWorker
-from service.engine.templates import TemplateSpec
+from service.engine.match.bank import load_bank, save_bank
+from service.engine.render.mesh import load_mesh
+from service.engine.render.renderer import RenderWorker
+from service.engine.render.templates import TemplateSpec
 from service.inference.onnx_model import FeatureModel
 from service.pipeline import PoseEngine
 from service.store import previews

@@ -1,4 +1,4 @@
-"""Cost of the render-and-compare refinement (service/engine/refinement.py): each stage of one pass, one
+"""Cost of the render-and-compare refinement (service/engine/pose/refinement.py): each stage of one pass, one
 refinement at 1, 2 and 3 passes, and the engine's ``refine`` per hypothesis.
 
 Each mesh is placed at a fixed pose in front of a 640×480 camera over a smooth colour backdrop, and refined from
@@ -19,11 +19,11 @@ import cv2
 import numpy as np
 
 from service.config import Settings
-from service.engine.correspondence import pnp_pose
-from service.engine.geometry import geodesic_deg
-from service.engine.mesh import load_mesh
-from service.engine.refinement import RefinementConfig, agreement, crop_image, flow_pairs, pose_crop, refine_pose
-from service.engine.render import RenderWorker
+from service.engine.geometry.rotations import geodesic_deg
+from service.engine.pose.correspondence import pnp_pose
+from service.engine.pose.refinement import RefinementConfig, agreement, crop_image, flow_pairs, pose_crop, refine_pose
+from service.engine.render.mesh import load_mesh
+from service.engine.render.renderer import RenderWorker
 
 LMO_MODELS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo_bop" / "models"
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])

@@ -52,7 +52,7 @@ def random_rotations(count: int, seed: int = 0) -> np.ndarray:
 def load_meshes() -> dict:
     import trimesh
 
-    from service.engine.mesh import load_mesh
+    from service.engine.render.mesh import load_mesh
 
     small = trimesh.creation.icosphere(subdivisions=3, radius=50.0)
     small.apply_scale([1.0, 0.6, 0.4])  # an ellipsoid, so views differ
@@ -71,7 +71,7 @@ def camera_for(mesh, size: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def throughput(backend: str, views: int) -> None:
-    from service.engine.render import RenderWorker
+    from service.engine.render.renderer import RenderWorker
 
     meshes = load_meshes()
     print(f"[{backend}] RSS before any rendering: {rss_mb():.0f} MB", flush=True)
@@ -98,7 +98,7 @@ def throughput(backend: str, views: int) -> None:
 
 
 def memory(backend: str, total: int, mesh_name: str, size: int, chunk: int = 100) -> None:
-    from service.engine.render import RenderWorker
+    from service.engine.render.renderer import RenderWorker
 
     mesh = load_meshes()[mesh_name]
     K, t = camera_for(mesh, size)

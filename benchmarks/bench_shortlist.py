@@ -19,8 +19,8 @@ import numpy as np
 
 from model_export import bop
 from model_export import evaluate as ev
-from service.engine import matching
-from service.engine.crop import square_crop
+from service.engine.geometry.crop import square_crop
+from service.engine.match import matching
 from service.inference.onnx_model import FeatureModel
 from service.pipeline import PoseEngine
 

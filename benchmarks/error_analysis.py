@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from model_export import bop
-from service.engine.geometry import rotmat_to_quat
+from service.engine.geometry.rotations import rotmat_to_quat
 
 BINS = [0, 15, 30, 60, 120, 181]
 AXIS_TOLERANCE_DEG = 25.0

@@ -145,7 +145,7 @@ def query_request() -> tuple[dict, dict]:
         import cv2
         import numpy as np
 
-        from service.engine.crop import square_crop
+        from service.engine.geometry.crop import square_crop
 
         rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(image_bytes, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         crop, _ = square_crop(rgb, np.array(bbox, float), 224, margin=1.0)

@@ -12,8 +12,8 @@ import argparse
 
 import numpy as np
 
-from service.engine.geometry import quat_to_rotmat
-from service.engine.viewpoints import inplane_angles, template_rotations, view_directions, view_rotations
+from service.engine.geometry.rotations import quat_to_rotmat
+from service.engine.geometry.viewpoints import inplane_angles, template_rotations, view_directions, view_rotations
 
 
 def nearest_template_error_deg(queries: np.ndarray, templates: np.ndarray) -> np.ndarray:

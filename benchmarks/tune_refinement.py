@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from model_export.data import load_dataset
-from service.engine.geometry import geodesic_deg, refine_rotation
-from service.engine.matching import DEFAULT_THRESHOLD, exact_scores, l2_normalise
+from service.engine.geometry.rotations import geodesic_deg, refine_rotation
+from service.engine.match.matching import DEFAULT_THRESHOLD, exact_scores, l2_normalise
 
 TOP = 20
 

@@ -48,7 +48,7 @@ from model_export.evaluate import (
     select_evenly,
     template_spec,
 )
-from service.engine.templates import TemplateSpec
+from service.engine.render.templates import TemplateSpec
 from service.errors import InvalidInput, PosebankError
 
 logger = logging.getLogger(__name__)

@@ -1,6 +1,6 @@
 """Fit the confidence calibration of a model on synthetic renders and store it in the model's manifest.
 
-The engine gives every answer an evidence vector (``service.engine.confidence.EVIDENCE``); this module
+The engine gives every answer an evidence vector (``service.engine.pose.confidence.EVIDENCE``); this module
 learns P(right object and rotation error < 15°) from it with a logistic model (through a small hidden layer
 by default, ``--hidden-units 0`` for a linear one), on the synthetic
 validation harness of ``model_export.synthetic_eval`` (held-out objects of the training split, never LM-O):
@@ -42,8 +42,8 @@ from model_export.synthetic_eval import (
     split_sources,
 )
 from service.config import Settings
-from service.engine.confidence import EVIDENCE, Calibrator
-from service.engine.templates import TemplateSpec
+from service.engine.pose.confidence import EVIDENCE, Calibrator
+from service.engine.render.templates import TemplateSpec
 
 logger = logging.getLogger(__name__)
 

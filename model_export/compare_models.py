@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 if worker is None:
                     from service.config import Settings
-                    from service.engine.render import RenderWorker
+                    from service.engine.render.renderer import RenderWorker
 
                     worker = RenderWorker(backend=Settings().render_backend)
                 report = evaluate(config, worker=worker)

@@ -47,12 +47,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from service.engine.crop import mask_bbox, mask_to_grid, square_crop
-from service.engine.geometry import geodesic_deg, ray_alignment_rotation
-from service.engine.mesh import Mesh, load_mesh
-from service.engine.render import RENDERER_VERSION, LightRig
-from service.engine.templates import TemplateSpec, inplane_crops, iter_template_crops, render_setup
-from service.engine.viewpoints import inplane_angles, template_rotations
+from service.engine.geometry.crop import mask_bbox, mask_to_grid, square_crop
+from service.engine.geometry.rotations import geodesic_deg, ray_alignment_rotation
+from service.engine.geometry.viewpoints import inplane_angles, template_rotations
+from service.engine.render.mesh import Mesh, load_mesh
+from service.engine.render.renderer import RENDERER_VERSION, LightRig
+from service.engine.render.templates import TemplateSpec, inplane_crops, iter_template_crops, render_setup
 
 log = logging.getLogger(__name__)
 
@@ -273,7 +273,7 @@ def perturbed_appearance(mesh: Mesh, rng: np.random.Generator) -> Mesh:
 # ------------------------------------------------------------------------------------------------ queries
 def random_rotations(count: int, rng: np.random.Generator) -> np.ndarray:
     """(count, 3, 3) rotations uniform on SO(3) (normalised Gaussian quaternions)."""
-    from service.engine.geometry import quat_to_rotmat
+    from service.engine.geometry.rotations import quat_to_rotmat
 
     q = rng.normal(size=(count, 4))
     return quat_to_rotmat(q / np.linalg.norm(q, axis=1, keepdims=True))
@@ -726,7 +726,7 @@ def calibration_crops(count: int, crop_size: int = 224, seed: int = 0, objects: 
     jitter) alternating with their positive templates (black background), so the activation ranges cover
     both kinds of crop the service embeds. Never evaluation data.
     """
-    from service.engine.render import RenderWorker
+    from service.engine.render.renderer import RenderWorker
 
     if count < 1:
         raise ValueError(f"need at least one calibration crop, got {count}")
@@ -807,7 +807,7 @@ def _save_examples(path: Path, queries: np.ndarray, templates: np.ndarray) -> No
 def build_dataset(config: DataConfig, cache_dir: str | Path = "cache", backbone_name: str = "effnet-lite0",
                   progress: bool = True, render_backend: str = "egl") -> Path:
     """Build (or find) the cached dataset for ``config``; returns its folder ``cache_dir/data-<key>``."""
-    from service.engine.render import RenderWorker
+    from service.engine.render.renderer import RenderWorker
 
     cache_dir = Path(cache_dir)
     model_dir = backbone_model_dir(backbone_name, cache_dir)

@@ -58,11 +58,11 @@ from model_export.metrics import (
     viewpoint_error_deg,
 )
 from service.config import Settings
-from service.engine.bank import BANK_FORMAT_VERSION, CompactBank, TemplateBank, load_bank, save_bank
-from service.engine.crop import gt_pose_crop
-from service.engine.geometry import ray_alignment_rotation
-from service.engine.render import RENDERER_VERSION
-from service.engine.templates import TemplateSpec
+from service.engine.geometry.crop import gt_pose_crop
+from service.engine.geometry.rotations import ray_alignment_rotation
+from service.engine.match.bank import BANK_FORMAT_VERSION, CompactBank, TemplateBank, load_bank, save_bank
+from service.engine.render.renderer import RENDERER_VERSION
+from service.engine.render.templates import TemplateSpec
 from service.errors import BankMismatch, InvalidInput, PosebankError
 
 logger = logging.getLogger(__name__)
@@ -112,7 +112,7 @@ def engine_settings(protocol: str, shortlist: int | None = None, overrides: dict
 def dataset_mesh_source(dataset_dir: Path):
     """The engine's ``mesh_source`` for a BOP dataset's objects (ids as the banks are served: str(obj_id)):
     the mesh its bank was rendered from, which the render-and-compare refinement renders."""
-    from service.engine.mesh import load_mesh
+    from service.engine.render.mesh import load_mesh
 
     def mesh_of(object_id: str):
         return load_mesh(bop.mesh_path(dataset_dir, int(object_id)), units="mm", name=f"obj_{int(object_id):06d}")
@@ -158,7 +158,7 @@ def load_or_build_bank(engine, dataset_dir: Path, obj_id: int, spec: TemplateSpe
     Returns:
         (bank, info) with info = {templates, cached, load_s | build_s, render_s, embed_s, path}.
     """
-    from service.engine.mesh import load_mesh
+    from service.engine.render.mesh import load_mesh
 
     path_mesh = bop.mesh_path(dataset_dir, obj_id)
     spec = TemplateSpec(**{**spec.to_dict(), "crop_size": engine.model.input_size})  # what build_bank uses
@@ -314,7 +314,7 @@ class LazyRenderWorker:
 
     def __call__(self):
         if self.worker is None:
-            from service.engine.render import RenderWorker
+            from service.engine.render.renderer import RenderWorker
 
             self.worker = RenderWorker(backend=self.backend)
             self.owned = True

@@ -21,7 +21,7 @@ import numpy as np
 # nearest_rotation lives with the engine's geometry (refinement uses it too) and is re-exported here:
 # ground truth from annotation tools is not exactly orthonormal (LM-O's is not), and the
 # geodesic angle's arccos turns a cosine off by 0.005 into ~6°, so GT rotations are projected first.
-from service.engine.geometry import geodesic_deg, nearest_rotation  # noqa: F401
+from service.engine.geometry.rotations import geodesic_deg, nearest_rotation  # noqa: F401
 
 DEFAULT_THRESHOLD_DEG = 15.0
 

@@ -54,11 +54,11 @@ from model_export.data import (
 from model_export.evaluate import LazyRenderWorker, engine_settings, jitter_box, template_spec
 from model_export.metrics import pose_view_direction, template_view_direction, viewpoint_error_deg
 from service.config import Settings
-from service.engine.bank import BANK_FORMAT_VERSION, load_bank, save_bank
-from service.engine.crop import gt_pose_crop, mask_bbox
-from service.engine.geometry import geodesic_deg, ray_alignment_rotation
-from service.engine.render import RENDERER_VERSION
-from service.engine.templates import TemplateSpec
+from service.engine.geometry.crop import gt_pose_crop, mask_bbox
+from service.engine.geometry.rotations import geodesic_deg, ray_alignment_rotation
+from service.engine.match.bank import BANK_FORMAT_VERSION, load_bank, save_bank
+from service.engine.render.renderer import RENDERER_VERSION
+from service.engine.render.templates import TemplateSpec
 
 logger = logging.getLogger(__name__)
 

@@ -112,7 +112,7 @@ def thresholded_scores(query: torch.Tensor, templates: torch.Tensor, masks: torc
 
 
 def _geodesic_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
-    from service.engine.geometry import geodesic_deg
+    from service.engine.geometry.rotations import geodesic_deg
 
     return geodesic_deg(R_a, R_b)
 

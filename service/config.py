@@ -73,7 +73,7 @@ class Settings(BaseSettings):
     render_size: int = Field(320, ge=32, le=2048)
     crop_margin: float = Field(1.1, ge=1.0, le=3.0)
 
-    # --- matching (service/engine/matching.py)
+    # --- matching (service/engine/match/matching.py)
     match_threshold: float = Field(0.2, ge=-1.0, lt=1.0)
     # Per object: templates the coarse stage keeps (0 = all exact) and of those scored exactly; bench_shortlist.py.
     shortlist: int = Field(128, ge=0)

@@ -23,10 +23,30 @@ from typing import TypeVar, cast
 import numpy as np
 
 from service.config import Settings
-from service.engine.alignment import Warp, aligned_square, best_warp, warp_grid
-from service.engine.bank import CompactBank, TemplateBank, compact_bank
-from service.engine.confidence import Calibrator, match_evidence
-from service.engine.correspondence import (
+from service.engine.geometry.crop import CropBox, mask_to_grid, search_boxes, square_box, square_crop, validate_box
+from service.engine.geometry.rotations import (
+    check_intrinsics,
+    geodesic_deg,
+    ray_alignment_rotation,
+    refine_rotation,
+    rotmat_to_quat,
+    translation_from_boxes,
+)
+from service.engine.geometry.viewpoints import template_rotations
+from service.engine.match.bank import CompactBank, TemplateBank, compact_bank
+from service.engine.match.mapped import mapping_of, physical_memory_bytes, will_need_segments
+from service.engine.match.matching import (
+    BankIndex,
+    Match,
+    PreparedBank,
+    ScoredTemplates,
+    score_templates,
+    top_matches,
+)
+from service.engine.match.routing import ObjectRouter
+from service.engine.pose.alignment import Warp, aligned_square, best_warp, warp_grid
+from service.engine.pose.confidence import Calibrator, match_evidence
+from service.engine.pose.correspondence import (
     CorrespondencePose,
     cell_correspondences,
     grid_to_image,
@@ -36,30 +56,10 @@ from service.engine.correspondence import (
     template_lean,
     translation_given_rotation,
 )
-from service.engine.crop import CropBox, mask_to_grid, search_boxes, square_box, square_crop, validate_box
-from service.engine.geometry import (
-    check_intrinsics,
-    geodesic_deg,
-    ray_alignment_rotation,
-    refine_rotation,
-    rotmat_to_quat,
-    translation_from_boxes,
-)
-from service.engine.mapped import mapping_of, physical_memory_bytes, will_need_segments
-from service.engine.matching import (
-    BankIndex,
-    Match,
-    PreparedBank,
-    ScoredTemplates,
-    score_templates,
-    top_matches,
-)
-from service.engine.mesh import Mesh
-from service.engine.refinement import RefinementConfig, refine_pose
-from service.engine.render import RENDERER_VERSION, RenderWorker
-from service.engine.routing import ObjectRouter
-from service.engine.templates import TemplateSpec, iter_template_crops, render_setup
-from service.engine.viewpoints import template_rotations
+from service.engine.pose.refinement import RefinementConfig, refine_pose
+from service.engine.render.mesh import Mesh
+from service.engine.render.renderer import RENDERER_VERSION, RenderWorker
+from service.engine.render.templates import TemplateSpec, iter_template_crops, render_setup
 from service.errors import InvalidInput, ObjectNotFound
 from service.inference.onnx_model import FeatureModel
 
@@ -346,7 +346,7 @@ class PoseEngine:
         same as built one stage after the other (benchmarks/bench_bank_build.py times it).
 
         Args:
-            mesh: a loaded ``service.engine.mesh.Mesh`` (mm, centred).
+            mesh: a loaded ``service.engine.render.mesh.Mesh`` (mm, centred).
             spec: template set; its crop size is replaced by the model's input size.
             worker: the RenderWorker that owns the GL context.
             progress: called in this thread with ("rendering", 0.0) at the start, then ("embedding", share of

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from service.config import Settings
-from service.engine.render import RENDERER_VERSION
+from service.engine.render.renderer import RENDERER_VERSION
 from service.errors import BankMismatch, BankStoreUnavailable, ObjectNotFound
 from service.metrics import Metrics
 from service.store.blobs import FolderStore, S3Store, open_store
@@ -165,7 +165,7 @@ class Runtime:
             self.db.close()
 
     def _preload_banks(self) -> None:
-        from service.engine.bank import load_bank
+        from service.engine.match.bank import load_bank
 
         engine, repository = self.engine, self.repository
         assert engine is not None and repository is not None, "start() opens the store and the engine first"
@@ -272,7 +272,7 @@ class Runtime:
         store) is logged and left unserved here; its status is left alone, as other replicas may serve it. A
         bank store outage stops the sync after serving what loaded, and raises ``BankStoreUnavailable``: the
         next sync (a notice or the resync) tries the rest again."""
-        from service.engine.bank import load_bank
+        from service.engine.match.bank import load_bank
 
         engine, repository = self.engine, self.repository
         assert engine is not None and repository is not None

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
 
-from service.engine.crop import MAX_BBOX_SCALE
+from service.engine.geometry.crop import MAX_BBOX_SCALE
 from service.usecases import inputs
 
 

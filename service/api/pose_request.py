@@ -19,7 +19,7 @@ from starlette.requests import Request
 
 from service.api.errors import UnsupportedMediaType
 from service.config import Settings
-from service.engine.crop import MAX_BBOX_SCALE
+from service.engine.geometry.crop import MAX_BBOX_SCALE
 from service.errors import InvalidImage, InvalidInput, InvalidMask, PayloadTooLarge
 from service.schemas import PoseJsonRequest
 from service.usecases import inputs

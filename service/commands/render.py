@@ -15,10 +15,10 @@ import cv2
 import numpy as np
 
 from service.config import Settings
-from service.engine.mesh import load_mesh
-from service.engine.render import RenderWorker
-from service.engine.templates import TemplateSpec, iter_template_crops, render_setup
-from service.engine.viewpoints import inplane_angles, template_rotations
+from service.engine.geometry.viewpoints import inplane_angles, template_rotations
+from service.engine.render.mesh import load_mesh
+from service.engine.render.renderer import RenderWorker
+from service.engine.render.templates import TemplateSpec, iter_template_crops, render_setup
 from service.errors import PosebankError
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from service.engine.checks import check_shape
-from service.engine.matching import l2_normalise
+from service.engine.match.matching import l2_normalise
 from service.errors import ModelError
 from service.inference.providers import CPU, resolve_providers
 

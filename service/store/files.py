@@ -10,7 +10,7 @@ import re
 import shutil
 from pathlib import Path
 
-# The mesh file formats the service reads (service.engine.mesh loads them), and so the extensions a stored mesh
+# The mesh file formats the service reads (service.engine.render.mesh loads them), and so the extensions a stored mesh
 # may have.
 SUPPORTED_FORMATS = ("ply", "obj", "stl", "glb", "gltf")
 MESH_EXTENSIONS: tuple[str, ...] = (*SUPPORTED_FORMATS, "zip")  # a zip: one mesh and the files it references

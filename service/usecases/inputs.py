@@ -14,8 +14,8 @@ import imagecodecs
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from service.engine.crop import validate_box
-from service.engine.geometry import check_intrinsics
+from service.engine.geometry.crop import validate_box
+from service.engine.geometry.rotations import check_intrinsics
 from service.errors import ImageTooLarge, InvalidBBox, InvalidImage, InvalidInput, InvalidIntrinsics, InvalidMask
 from service.usecases import png
 

@@ -26,10 +26,10 @@ import numpy as np
 
 from service.atomic import atomic_write_bytes
 from service.config import Settings
-from service.engine.coarse_mesh import CoarseMesh, coarse_mesh
-from service.engine.mesh import Mesh, load_mesh_upload
-from service.engine.templates import rotate_about
-from service.engine.viewpoints import HEMISPHERES, MAX_LEVEL, count_templates
+from service.engine.geometry.viewpoints import HEMISPHERES, MAX_LEVEL, count_templates
+from service.engine.render.coarse_mesh import CoarseMesh, coarse_mesh
+from service.engine.render.mesh import Mesh, load_mesh_upload
+from service.engine.render.templates import rotate_about
 from service.errors import (
     EmptyMesh,
     InvalidInput,
@@ -48,7 +48,7 @@ from service.store.files import MESH_EXTENSIONS, DataLayout, is_object_id
 from service.store.repository import IN_PROGRESS, READY, ObjectRecord, Repository
 
 if TYPE_CHECKING:
-    from service.engine.render import RenderWorker
+    from service.engine.render.renderer import RenderWorker
     from service.inference.onnx_model import FeatureModel
 
 log = logging.getLogger(__name__)
@@ -248,7 +248,7 @@ class ObjectService:
 
     # ------------------------------------------------------------------ build worker side
     def _worker(self):
-        from service.engine.render import RenderWorker
+        from service.engine.render.renderer import RenderWorker
 
         with self._render_worker_lock:
             if self._render_worker is None:
@@ -272,7 +272,7 @@ class ObjectService:
 
     def build(self, job: BuildJob, progress):
         """Render and embed ``job``'s templates: (bank, previews). Runs on the build thread."""
-        from service.engine.templates import TemplateSpec
+        from service.engine.render.templates import TemplateSpec
 
         mesh_path = self.layout.mesh_path(job.object_id, job.mesh_ext)
         if not self.bank_store.fetch(mesh_path):  # registered on another replica: fetched from the store
@@ -289,7 +289,7 @@ class ObjectService:
         committed). With an S3 store the bank's upload has returned before the object is marked ready, so a
         ready object's bank is whole in the store. Runs under jobs.commit_lock (replicas: also holding the
         job's row). Returns the template count."""
-        from service.engine.bank import compact_bank, load_bank, save_bank
+        from service.engine.match.bank import compact_bank, load_bank, save_bank
 
         bank, view_previews = built
         template_count = len(bank)

@@ -15,7 +15,7 @@ import zlib
 import imagecodecs
 import numpy as np
 
-from service.engine.kernels import compiled
+from service.engine.match.kernels import compiled
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
 CHANNELS = 3  # colour type 2: RGB

@@ -20,7 +20,7 @@ from model_export.metrics import (
     reliability_bins,
     risk_coverage,
 )
-from service.engine.confidence import EVIDENCE
+from service.engine.pose.confidence import EVIDENCE
 
 
 def test_auroc_is_the_share_of_right_wrong_pairs_ranked_right_with_ties_half():
@@ -203,7 +203,7 @@ class _TruthfulEngine:
         self.queries, self.frame_blind = queries, frame_blind
 
     def estimate(self, image, bbox, K):
-        from service.engine.geometry import ray_alignment_rotation
+        from service.engine.geometry.rotations import ray_alignment_rotation
 
         q = self.queries
         i = int(image[0, 0, 0])  # the query's index, written into its image

@@ -27,7 +27,7 @@ from model_export.evaluate import (
 )
 from service.cli import main as cli_main
 from service.config import Settings
-from service.engine.templates import TemplateSpec
+from service.engine.render.templates import TemplateSpec
 from service.errors import InvalidInput
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -314,7 +314,7 @@ class _TruthfulEngine:
         self.inst, self.frame_blind = inst, frame_blind
 
     def estimate(self, image, bbox, K, object_ids=None):
-        from service.engine.geometry import ray_alignment_rotation
+        from service.engine.geometry.rotations import ray_alignment_rotation
 
         centre = np.array([bbox[0] + bbox[2] / 2, bbox[1] + bbox[3] / 2])
         R = self.inst.R_m2c

@@ -21,7 +21,7 @@ from model_export.checkpoint import (
     save_checkpoint,
 )
 from model_export.export import export_model, hash_files
-from service.engine.matching import l2_normalise
+from service.engine.match.matching import l2_normalise
 
 PAIRS = [("effnet-lite0", "va"), ("effnet-lite0", "na"), ("effnet-lite0", "cwa"), ("effnet-lite0", "none"),
          ("sd15-tiny", "cwa"), ("dinov2-tiny", "cwa")]

@@ -25,7 +25,7 @@ from export_helpers import REPO_ROOT, OrtChain, normalise, real_crops
 from onnx import TensorProto, helper, numpy_helper
 
 from model_export.quantize import WEIGHT_CODE_LIMIT, int8_saturation_problems
-from service.engine.matching import l2_normalise
+from service.engine.match.matching import l2_normalise
 
 DEFAULT_MODEL = REPO_ROOT / "models" / "default"
 

@@ -21,7 +21,7 @@ from model_export.metrics import (
     template_view_direction,
     viewpoint_error_deg,
 )
-from service.engine.geometry import look_at_R_m2c, rot_z_deg
+from service.engine.geometry.rotations import look_at_R_m2c, rot_z_deg
 
 X, Y, Z = np.eye(3)
 

@@ -10,7 +10,7 @@ import pytest
 
 from model_export.synthetic_eval import PAPER_BOX_DIAMETERS, SyntheticQueries, paper_spec, run_paper_protocol
 from service.config import Settings
-from service.engine.geometry import rotation_between
+from service.engine.geometry.rotations import rotation_between
 
 
 class _CropReadingEngine:

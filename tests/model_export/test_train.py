@@ -39,8 +39,8 @@ from model_export.train import (
     masked_similarity,
     pose_soft_targets,
 )
-from service.engine.geometry import geodesic_deg
-from service.engine.viewpoints import inplane_angles, template_rotations, view_directions, view_rotations
+from service.engine.geometry.rotations import geodesic_deg
+from service.engine.geometry.viewpoints import inplane_angles, template_rotations, view_directions, view_rotations
 
 TINY_RUN_ARGS = [
     "--aggregator", "va", "--epochs", "3", "--batch-size", "4", "--lr", "3e-3", "--warmup-steps", "2",
@@ -287,7 +287,7 @@ def test_native_layers_keep_their_resolution_and_resize_to_the_same_numbers():
 def test_perturbed_appearance_changes_colours_smoothly_and_keeps_the_shape():
     import trimesh
 
-    from service.engine.mesh import Mesh
+    from service.engine.render.mesh import Mesh
 
     sphere = trimesh.creation.icosphere(subdivisions=5, radius=50.0)  # ~2 mm edges, like a scanned mesh
     sphere.visual.vertex_colors = np.tile([120, 90, 60, 255], (len(sphere.vertices), 1)).astype(np.uint8)
@@ -326,7 +326,7 @@ def test_masked_similarity_and_info_nce():
 
 
 def test_pose_soft_targets_weight_near_poses_of_the_same_object():
-    from service.engine.geometry import rot_z_deg
+    from service.engine.geometry.rotations import rot_z_deg
 
     base = random_rotations(1, np.random.default_rng(4))[0]
     # templates at 0°, 5°, 30° and 90° from query 0's pose; template 4 is as near as template 1 but another object

@@ -111,7 +111,7 @@ def test_no_module_imports_a_layer_above_its_own():
 
 def test_the_checks_see_a_cycle_and_an_upward_import():
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
-    assert layer_of("service.store.db") > layer_of("service.engine.mesh") > layer_of("service.usecases.pose")
+    assert layer_of("service.store.db") > layer_of("service.engine.render.mesh") > layer_of("service.usecases.pose")
     graph = import_graph()
     assert "service.store.repository" in graph["service.store.postgres"]  # imports are read at all
-    assert "service.engine.correspondence" in graph["service.engine.refinement"]
+    assert "service.engine.pose.correspondence" in graph["service.engine.pose.refinement"]

@@ -8,8 +8,8 @@ import sqlite3
 import numpy as np
 from service_helpers import AUTH, assert_error, box_ply, cylinder_ply, png_bytes, register, sample_image, wait_status
 
-from service.engine.bank import load_bank, save_bank
-from service.engine.render import RENDERER_VERSION
+from service.engine.match.bank import load_bank, save_bank
+from service.engine.render.renderer import RENDERER_VERSION
 from service.store.db import SCHEMA_VERSION, Database
 from service.store.repository import INTERRUPTED_REASON, Repository
 

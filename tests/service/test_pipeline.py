@@ -8,13 +8,19 @@ import numpy as np
 import pytest
 
 from service.config import Settings
-from service.engine.bank import load_bank, save_bank
-from service.engine.confidence import EVIDENCE
-from service.engine.crop import mask_bbox
-from service.engine.geometry import geodesic_deg, look_at_R_m2c, quat_to_rotmat, ray_alignment_rotation, rot_z_deg
-from service.engine.mesh import load_mesh
-from service.engine.render import RenderWorker
-from service.engine.templates import TemplateSpec
+from service.engine.geometry.crop import mask_bbox
+from service.engine.geometry.rotations import (
+    geodesic_deg,
+    look_at_R_m2c,
+    quat_to_rotmat,
+    ray_alignment_rotation,
+    rot_z_deg,
+)
+from service.engine.match.bank import load_bank, save_bank
+from service.engine.pose.confidence import EVIDENCE
+from service.engine.render.mesh import load_mesh
+from service.engine.render.renderer import RenderWorker
+from service.engine.render.templates import TemplateSpec
 from service.errors import BankMismatch, InvalidInput, NoObjects, ObjectNotFound
 from service.inference.onnx_model import FeatureModel
 from service.pipeline import PoseEngine
@@ -409,7 +415,7 @@ def test_box_search_tries_the_shifted_boxes_after_the_scaled_ones(engine, monkey
     """With ``search_shifts`` the search goes on to the box moved left, right, up and down, in that order, until
     an answer is confident enough; the most confident one is kept under ``search_keeps=confidence``."""
     from service import pipeline
-    from service.engine.crop import search_boxes
+    from service.engine.geometry.crop import search_boxes
 
     default = engine.settings
     sources: list[np.ndarray] = []
@@ -463,7 +469,7 @@ def test_the_pnp_reads_lean_corrected_positions_and_the_centres_spread(engine, w
     rows, and the PnP gets the sub-cell positions less that lean as its pixels and the matched cells' centres as
     the spread its depth correction matches."""
     import service.pipeline as pipeline_module
-    from service.engine import correspondence
+    from service.engine.pose import correspondence
 
     leans, pairings, solves = [], [], []
 
@@ -498,7 +504,7 @@ def test_the_pnp_reads_lean_corrected_positions_and_the_centres_spread(engine, w
 
 def test_the_pnp_runs_the_ransac_the_settings_name(engine, worker, driller, monkeypatch):
     import service.pipeline as pipeline_module
-    from service.engine import correspondence
+    from service.engine.pose import correspondence
 
     asked = []
 
@@ -651,8 +657,8 @@ def test_banks_without_cell_points_use_the_calibration_without_pair_evidence(eng
     calibrated by the manifest's ``confidence_without_pairs``; a bank with points, by the main calibration."""
     import dataclasses
 
-    from service.engine.bank import compact_bank
-    from service.engine.confidence import EVIDENCE, Calibrator
+    from service.engine.match.bank import compact_bank
+    from service.engine.pose.confidence import EVIDENCE, Calibrator
 
     def constant(probability: float, features: tuple[str, ...]) -> Calibrator:
         zeros = np.zeros(len(features))

@@ -20,7 +20,7 @@ import psycopg
 import pytest
 from service_helpers import AUTH, box_ply, cylinder_ply, free_port, png_bytes, sample_image, start_server, stop_server
 
-from service.engine.bank import load_bank
+from service.engine.match.bank import load_bank
 
 pytestmark = pytest.mark.slow
 

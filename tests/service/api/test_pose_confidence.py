@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from service_helpers import REPO_ROOT, assert_error, box_ply, png_bytes, register, sample_image, wait_status
 
-from service.engine.confidence import EVIDENCE
+from service.engine.pose.confidence import EVIDENCE
 
 DEFAULT_MODEL = REPO_ROOT / "models" / "default"
 

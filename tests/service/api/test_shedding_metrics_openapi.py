@@ -73,7 +73,7 @@ def test_readyz_is_503_until_banks_are_loaded(app_factory, tmp_path, monkeypatch
     assert wait_status(first, created["id"])["status"] == "ready"
     first.__exit__(None, None, None)
 
-    import service.engine.bank as bank_module
+    import service.engine.match.bank as bank_module
 
     release = threading.Event()
     real_load_bank = bank_module.load_bank

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from service.engine.matching import BankIndex, MaskedDescriptors, cell_means, principal_directions, top_directions
+from service.engine.match.matching import BankIndex, MaskedDescriptors, cell_means, principal_directions, top_directions
 
 CELLS = 7
 DESCRIPTOR_DIM = 64

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from service.engine import matching
-from service.engine.mapped import map_region, mapping_of, physical_memory_bytes, will_need
+from service.engine.match import matching
+from service.engine.match.mapped import map_region, mapping_of, physical_memory_bytes, will_need
 
 
 def test_a_mapped_region_reads_the_file_and_writes_never_reach_it(tmp_path: Path):

@@ -10,7 +10,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from service.engine.mesh import UNTEXTURED_GREY, load_mesh
+from service.engine.render.mesh import UNTEXTURED_GREY, load_mesh
 from service.errors import (
     EmptyMesh,
     MeshError,
@@ -21,7 +21,7 @@ from service.errors import (
     ZeroExtent,
 )
 
-SHARED_MODELS = Path(__file__).resolve().parents[3].parent / "shared/data/lmo_bop/models"
+SHARED_MODELS = Path(__file__).resolve().parents[4].parent / "shared/data/lmo_bop/models"
 BOX_EXTENTS_MM = (100.0, 60.0, 40.0)
 BOX_DIAMETER_MM = float(np.linalg.norm(BOX_EXTENTS_MM))
 OFFSET = np.array([30.0, -20.0, 5.0])

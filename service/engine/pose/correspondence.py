@@ -27,7 +27,12 @@ import cv2
 import numpy as np
 
 from service.engine.checks import check_shape
-from service.engine.kernels import guided_pnp_ransac, mutual_cell_pairs, outline_lean, reprojection_normal_equations
+from service.engine.match.kernels import (
+    guided_pnp_ransac,
+    mutual_cell_pairs,
+    outline_lean,
+    reprojection_normal_equations,
+)
 
 MIN_PAIRS = 6  # fewer mutual pairs than this: no correspondence estimate (the caller keeps the box's)
 MAX_HYPOTHESES = 2048  # pair-of-pairs hypotheses tried; all of them when there are fewer

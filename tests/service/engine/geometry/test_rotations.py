@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from service.engine.checks import ShapeError
-from service.engine.geometry import (
+from service.engine.geometry.rotations import (
     geodesic_deg,
     look_at_R_m2c,
     quat_to_rotmat,

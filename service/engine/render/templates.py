@@ -13,9 +13,9 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from service.engine.correspondence import cell_depths
-from service.engine.crop import mask_bbox, square_crop
-from service.engine.viewpoints import inplane_angles, parse_views, view_directions, view_rotations
+from service.engine.geometry.crop import mask_bbox, square_crop
+from service.engine.geometry.viewpoints import inplane_angles, parse_views, view_directions, view_rotations
+from service.engine.pose.correspondence import cell_depths
 from service.errors import InvalidInput
 
 

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from service.engine.mesh import UNTEXTURED_GREY, load_mesh, load_mesh_upload
-from service.engine.mesh_archive import ArchiveResolver, read_mesh_archive
+from service.engine.render.mesh import UNTEXTURED_GREY, load_mesh, load_mesh_upload
+from service.engine.render.mesh_archive import ArchiveResolver, read_mesh_archive
 from service.errors import InvalidArchive
 
-REPO = Path(__file__).resolve().parents[3]
+REPO = Path(__file__).resolve().parents[4]
 LMO_MODELS = REPO.parent / "shared" / "data" / "lmo_bop" / "models"
 DUCK_FILES = ("duck.obj", "duck.mtl", "duckCM.png")
 LIMIT = 50 * 1024 * 1024
@@ -92,7 +92,7 @@ def test_every_format_without_colours_gets_the_same_material():
 def test_zipped_obj_and_glb_templates_agree(worker):
     """The same textured duck as a zipped OBJ+MTL+PNG and as a GLB renders the same templates, up to rendering
     noise; the grey OBJ alone does not."""
-    from service.engine.templates import TemplateSpec, iter_template_crops, render_setup
+    from service.engine.render.templates import TemplateSpec, iter_template_crops, render_setup
 
     zipped = load_mesh_upload(duck_zip(), "zip", units="m")
     glb = load_mesh_upload(zipped.trimesh.export(file_type="glb"), "glb", units="mm")
@@ -112,7 +112,7 @@ def test_zipped_obj_and_glb_templates_agree(worker):
 
 @pytest.fixture(scope="module")
 def worker():
-    from service.engine.render import RenderWorker
+    from service.engine.render.renderer import RenderWorker
 
     worker = RenderWorker(backend="egl")
     yield worker

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from service.engine.coarse_mesh import coarse_mesh
+from service.engine.render.coarse_mesh import coarse_mesh
 
 
 def test_a_small_mesh_comes_back_whole():

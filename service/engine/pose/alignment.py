@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.engine.checks import check_shape
-from service.engine.kernels import warped_template_scores
+from service.engine.match.kernels import warped_template_scores
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.engine.quantised_gemv import BLOCK, QuantisedGemv, dequantise_rows, quantise_rows
+from service.engine.match.quantised_gemv import BLOCK, QuantisedGemv, dequantise_rows, quantise_rows
 
 
 def test_quantise_round_trip_error_is_at_most_half_a_step():
@@ -67,7 +67,7 @@ def test_gemv_refuses_a_wrong_vector_count_and_a_broken_chain():
 
 
 def test_the_compiled_loop_computes_the_dequantised_product_exactly_up_to_float_sums():
-    from service.engine.kernels import blockwise_uint8_gemv
+    from service.engine.match.kernels import blockwise_uint8_gemv
 
     rng = np.random.default_rng(3)
     for rows, cols in ((2_916, 96), (96, 1_568), (5, 3 * BLOCK)):

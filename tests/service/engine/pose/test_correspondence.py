@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from service.engine.checks import ShapeError
-from service.engine.correspondence import (
+from service.engine.geometry.rotations import geodesic_deg, look_at_R_m2c, rot_z_deg
+from service.engine.match.kernels import guided_pnp_ransac
+from service.engine.pose.correspondence import (
     cell_correspondences,
     cell_depths,
     grid_to_image,
@@ -18,8 +20,6 @@ from service.engine.correspondence import (
     template_lean,
     translation_given_rotation,
 )
-from service.engine.geometry import geodesic_deg, look_at_R_m2c, rot_z_deg
-from service.engine.kernels import guided_pnp_ransac
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 610.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -312,7 +312,7 @@ def _clean_pairs(rng, spread_mm: float, noise_px: float):
 
 
 def test_reprojection_normal_equations_equal_the_numpy_products_and_refuse_points_behind():
-    from service.engine.kernels import reprojection_normal_equations
+    from service.engine.match.kernels import reprojection_normal_equations
 
     rng = np.random.default_rng(10)
     points = rng.uniform(-40, 40, (30, 3))

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.engine.confidence import EVIDENCE, Calibrator, match_evidence
-from service.engine.geometry import geodesic_deg
+from service.engine.geometry.rotations import geodesic_deg
+from service.engine.pose.confidence import EVIDENCE, Calibrator, match_evidence
 
 
 def rotation_z(deg: float) -> np.ndarray:

@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service.engine.alignment import Warp, aligned_square, best_warp, warp_grid, warped_scores
-from service.engine.matching import exact_scores, l2_normalise
+from service.engine.match.matching import exact_scores, l2_normalise
+from service.engine.pose.alignment import Warp, aligned_square, best_warp, warp_grid, warped_scores
 
 H = W = 14
 D = 16

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from service.config import Settings
-from service.engine.matching import BankIndex, l2_normalise, match, prepare_bank
-from service.engine.routing import ObjectRouter
+from service.engine.match.matching import BankIndex, l2_normalise, match, prepare_bank
+from service.engine.match.routing import ObjectRouter
 
 H, W, D = 14, 14, 24
 

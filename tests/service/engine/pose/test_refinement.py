@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from service.engine.geometry import geodesic_deg
-from service.engine.mesh import load_mesh
-from service.engine.refinement import (
+from service.engine.geometry.rotations import geodesic_deg
+from service.engine.pose.refinement import (
     RefinementConfig,
     agreement,
     crop_image,
@@ -19,7 +18,8 @@ from service.engine.refinement import (
     project,
     refine_pose,
 )
-from service.engine.render import Renderer, active_backend
+from service.engine.render.mesh import load_mesh
+from service.engine.render.renderer import Renderer, active_backend
 
 BACKEND = active_backend() or "egl"
 WIDTH, HEIGHT = 640, 480

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from service.engine.checks import ShapeError
-from service.engine.matching import (
+from service.engine.match.matching import (
     COARSE_RANK,
     FINE_STAGE,
     BankIndex,
@@ -211,7 +211,7 @@ def test_masked_scores_with_int32_locations_equal_the_dense_definition():
 
 
 def test_scaled_int8_dots_equal_numpy():
-    from service.engine.kernels import scaled_int8_dots
+    from service.engine.match.kernels import scaled_int8_dots
 
     rng = np.random.default_rng(27)
     codes = rng.integers(-127, 128, size=(50, 37), dtype=np.int8)
@@ -230,7 +230,7 @@ def test_kernels_compile_without_a_writable_cache(monkeypatch):
     the kernels are then compiled in memory instead of failing the import."""
     import numba
 
-    from service.engine import kernels
+    from service.engine.match import kernels
 
     real_njit = numba.njit
 
@@ -708,7 +708,7 @@ def test_a_few_objects_coarse_stage_on_8bit_chains_shortlists_as_float32_does():
 
 
 def test_index_falls_back_to_float32_when_the_8bit_stage_cannot_be_built(monkeypatch):
-    import service.engine.matching as matching_module
+    import service.engine.match.matching as matching_module
 
     def unavailable(*args, **kwargs):
         raise RuntimeError("no MatMulNBits here")

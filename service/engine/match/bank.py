@@ -30,8 +30,8 @@ import numpy as np
 
 from service.atomic import atomic_write
 from service.engine.checks import check_shape
-from service.engine.mapped import map_region
-from service.engine.matching import FINE_STAGE, MaskedDescriptors, PreparedBank, prepare_bank, prepare_masked
+from service.engine.match.mapped import map_region
+from service.engine.match.matching import FINE_STAGE, MaskedDescriptors, PreparedBank, prepare_bank, prepare_masked
 from service.errors import BankMismatch, InvalidInput
 
 BANK_FORMAT_VERSION = 3

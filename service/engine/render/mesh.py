@@ -2,7 +2,7 @@
 
 Formats: PLY, OBJ (+MTL and textures), STL, GLB/GLTF. A GLB/GLTF file is a scene: its geometry is
 concatenated with the scene-graph transforms applied, visuals kept. Bytes are parsed with an
-``ArchiveResolver`` (``service/engine/mesh_archive.py``): the files an OBJ or glTF references (MTL,
+``ArchiveResolver`` (``service/engine/render/mesh_archive.py``): the files an OBJ or glTF references (MTL,
 textures, buffers) come from the archive it was uploaded in (``load_mesh_upload`` with a ``.zip``), never
 from the disk, and those that did not come are listed in ``Mesh.missing_files``.
 
@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from service.engine.mesh_archive import ArchiveResolver, read_mesh_archive
+from service.engine.render.mesh_archive import ArchiveResolver, read_mesh_archive
 from service.errors import (
     EmptyMesh,
     NonFiniteVertices,

@@ -12,7 +12,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from service.engine.geometry import look_at_R_m2c, rot_z_deg, rotation_between
+from service.engine.geometry.rotations import look_at_R_m2c, rot_z_deg, rotation_between
 from service.errors import InvalidInput
 from service.viewsets import HEMISPHERES, MAX_LEVEL, parse_views
 

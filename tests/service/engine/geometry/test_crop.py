@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.engine.crop import (
+from service.engine.geometry.crop import (
     CropBox,
     gt_pose_crop,
     mask_bbox,

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service.engine.geometry import rot_z_deg
-from service.engine.viewpoints import (
+from service.engine.geometry.rotations import rot_z_deg
+from service.engine.geometry.viewpoints import (
     count_templates,
     inplane_angles,
     parse_views,

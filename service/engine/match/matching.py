@@ -14,7 +14,7 @@ descriptors projected on the object's first 32 principal directions, summed over
 1. *coarse*: that score on the pooled vectors' first 96 principal directions *across the object's
    templates* — the query's pooled vector is projected on them, then one matrix–vector product scores every
    template, both on 8-bit weights through ONNX Runtime when the index is built with ``int8_coarse``
-   (``service/engine/quantised_gemv.py``; the stage is memory-bound, and a template costs 108 bytes
+   (``service/engine/match/quantised_gemv.py``; the stage is memory-bound, and a template costs 108 bytes
    there — 96 codes and 3 scales — against 6,272 for its float32 pooled vector), or, for the few objects of a
    routed or restricted query, on the same 8-bit weights in a compiled loop (``few_coarse_8bit``). Keeps
    ``shortlist`` templates per object;
@@ -27,7 +27,7 @@ descriptors projected on the object's first 32 principal directions, summed over
    template overall gives the class.
 
 The fine and exact stages read rows scattered over the index, so they run as compiled loops
-(``service/engine/kernels.py``) that read each row where it lies instead of gathering copies.
+(``service/engine/match/kernels.py``) that read each row where it lies instead of gathering copies.
 
 The pre-stages are the un-thresholded score with descriptors averaged per cell, so with one location per
 cell and full dimension they equal it exactly (tested). Which objects' cascades run at all is the caller's
@@ -43,9 +43,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.engine.checks import check_shape
-from service.engine.kernels import add_rows_at, blockwise_uint8_gemv, masked_cosine_scores, scaled_int8_dots
-from service.engine.mapped import mapping_of, will_need_segments
-from service.engine.quantised_gemv import ZERO_POINT, QuantisedGemv, QuantisedRows, quantise_rows
+from service.engine.match.kernels import add_rows_at, blockwise_uint8_gemv, masked_cosine_scores, scaled_int8_dots
+from service.engine.match.mapped import mapping_of, will_need_segments
+from service.engine.match.quantised_gemv import ZERO_POINT, QuantisedGemv, QuantisedRows, quantise_rows
 from service.errors import InvalidInput, NoObjects, ObjectNotFound
 
 logger = logging.getLogger(__name__)
@@ -218,7 +218,7 @@ class MaskedDescriptors:
 
     The exact score reads nothing else, so this layout holds (and reads per query) only the masked share of
     the grid; one byte per value with one scale per row (``quantise_unit_rows``) is what the bank file
-    stores too, so ``codes`` may be a memory map of the file (``service/engine/bank.py``): only the pages
+    stores too, so ``codes`` may be a memory map of the file (``service/engine/match/bank.py``): only the pages
     of the templates a query scores exactly are then read.
 
     Attributes:

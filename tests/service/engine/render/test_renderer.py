@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from service.engine import render as render_module
 from service.engine.checks import ShapeError
-from service.engine.mesh import load_mesh
-from service.engine.render import DEFAULT_RIG, LightRig, Renderer, RenderWorker, active_backend, clip_planes
+from service.engine.render import renderer as render_module
+from service.engine.render.mesh import load_mesh
+from service.engine.render.renderer import DEFAULT_RIG, LightRig, Renderer, RenderWorker, active_backend, clip_planes
 from service.errors import RenderError
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
+REPO_ROOT = Path(__file__).resolve().parents[4]
 F = 500.0
 WIDTH, HEIGHT = 320, 240  # not square, so a transposed image would show
 K = np.array([[F, 0.0, 160.0], [0.0, F, 120.0], [0.0, 0.0, 1.0]])
@@ -323,8 +323,8 @@ def test_unknown_backend_is_refused():
 BACKEND_SCRIPT = textwrap.dedent("""
     import json, sys
     import numpy as np, trimesh
-    from service.engine.mesh import load_mesh
-    from service.engine.render import RenderWorker, Renderer, active_backend
+    from service.engine.render.mesh import load_mesh
+    from service.engine.render.renderer import RenderWorker, Renderer, active_backend
     from service.errors import RenderError
 
     backend = sys.argv[1]
@@ -395,6 +395,6 @@ def test_backends_agree(both_backends):
 
 
 def test_egl_failure_falls_back_to_osmesa():
-    prelude = "import service.engine.render as r; r._egl_probe_failure = lambda: 'simulated'\n"
+    prelude = "import service.engine.render.renderer as r; r._egl_probe_failure = lambda: 'simulated'\n"
     report = run_backend("egl", prelude)
     assert report["active"] == "osmesa"

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.engine.bank import (
+from service.engine.checks import ShapeError
+from service.engine.match.bank import (
     BANK_FORMAT_VERSION,
     DENSE_FORMAT_VERSION,
     CompactBank,
@@ -18,9 +19,8 @@ from service.engine.bank import (
     load_bank,
     save_bank,
 )
-from service.engine.checks import ShapeError
-from service.engine.mapped import mapping_of
-from service.engine.matching import l2_normalise
+from service.engine.match.mapped import mapping_of
+from service.engine.match.matching import l2_normalise
 from service.errors import BankMismatch, InvalidInput
 
 MODEL_HASH = "ab" * 32

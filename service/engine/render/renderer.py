@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from service.engine.checks import check_shape
-from service.engine.mesh import Mesh
+from service.engine.render.mesh import Mesh
 from service.errors import RenderError
 
 log = logging.getLogger(__name__)

@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from service.engine.correspondence import MIN_PAIRS, pnp_pose
-from service.engine.geometry import geodesic_deg
+from service.engine.geometry.rotations import geodesic_deg
+from service.engine.pose.correspondence import MIN_PAIRS, pnp_pose
 
 # (R_m2c, t_m2c_mm, K, size) → (rgb (size, size, 3) uint8, depth (size, size) float mm, 0 where empty)
 RenderFn = Callable[[np.ndarray, np.ndarray, np.ndarray, int], tuple[np.ndarray, np.ndarray]]

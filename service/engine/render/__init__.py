@@ -1,0 +1,1 @@
+"""Meshes and rendering: loading (and archives), the coarse mesh, the renderer, template crops."""
