@@ -13,20 +13,18 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TypeVar, cast
 
 import numpy as np
 
 from service.config import Settings
-from service.engine.geometry.crop import CropBox, mask_to_grid, search_boxes, square_box, square_crop, validate_box
+from service.engine.geometry.crop import mask_to_grid, search_boxes, square_crop, validate_box
 from service.engine.geometry.rotations import (
     check_intrinsics,
-    geodesic_deg,
     ray_alignment_rotation,
     refine_rotation,
     rotmat_to_quat,
@@ -34,7 +32,7 @@ from service.engine.geometry.rotations import (
 )
 from service.engine.geometry.viewpoints import template_rotations
 from service.engine.match.bank import CompactBank, TemplateBank, compact_bank
-from service.engine.match.mapped import mapping_of, physical_memory_bytes, will_need_segments
+from service.engine.match.mapped import physical_memory_bytes
 from service.engine.match.matching import (
     BankIndex,
     Match,
@@ -44,32 +42,29 @@ from service.engine.match.matching import (
     top_matches,
 )
 from service.engine.match.routing import ObjectRouter
+from service.engine.match.served import ServedTemplates
 from service.engine.pose.alignment import Warp, aligned_square, best_warp, warp_grid
+from service.engine.pose.candidate import Candidate
 from service.engine.pose.confidence import Calibrator, match_evidence
 from service.engine.pose.correspondence import (
-    CorrespondencePose,
-    cell_correspondences,
-    grid_to_image,
     lift_cells,
-    pnp_pose,
-    pnp_refine,
-    template_lean,
-    translation_given_rotation,
 )
-from service.engine.pose.refinement import RefinementConfig, refine_pose
+from service.engine.pose.pairs import pose_from_correspondences
+from service.engine.pose.refinement import RefinementConfig
+from service.engine.pose.refiner import Refiner
 from service.engine.render.mesh import Mesh
-from service.engine.render.renderer import RENDERER_VERSION, RenderWorker
+from service.engine.render.renderer import RENDERER_VERSION
 from service.engine.render.templates import TemplateSpec, iter_template_crops, render_setup
 from service.errors import InvalidInput, ObjectNotFound
 from service.inference.onnx_model import FeatureModel
 
 logger = logging.getLogger(__name__)
 
+__all__ = ["Candidate", "PoseEngine", "PoseEstimate", "ServedTemplates", "StageTimer", "prefetch_next"]
+
 Progress = Callable[[str, float], None]
 T = TypeVar("T")
 RENDER_CHUNK_VIEWS = 16  # views rendered per call, so the first crops are embedded while the rest render
-RENDER_MESHES_KEPT = 32  # meshes the refinement keeps loaded (least recently used dropped)
-MODEL_POINTS = 2000  # model vertices the refinement projects for its crops and checks
 
 
 _EXHAUSTED = object()
@@ -87,46 +82,6 @@ def prefetch_next(items: Iterator[T]) -> Iterator[T]:
         while (item := pending.result()) is not _EXHAUSTED:
             pending = pool.submit(next, items, _EXHAUSTED)
             yield cast(T, item)
-
-
-@dataclass
-class Candidate:
-    """One pose hypothesis.
-
-    Attributes:
-        R_m2c: (3, 3) object→camera rotation, OpenCV axes. ``frame`` says which camera: ``"camera"`` (the
-            full image's, when K was given) or ``"crop"`` (a virtual camera looking through the crop centre).
-            It is template ``template_index``'s pose refined towards its best-scoring neighbours
-            (``geometry.refine_rotation``), or that pose as is with ``refine_candidates`` 0.
-        quaternion: (4,) (w, x, y, z) of R_m2c.
-        translation_mm: (3,) t_m2c in mm in the full camera frame, only when K was given.
-        pose_source: "correspondences" when the cell pairs solved the pose (``Settings.pose_from``: "pnp" the
-            rotation and translation, "translation" the translation only), else "templates" (the refined
-            templates' rotation and, with K, the translation from the box).
-        pair_inliers, pairs: the correspondence solve's inliers among its cell pairs (0, 0 where none ran).
-        evidence: (len(confidence.EVIDENCE),) what the engine knew of this match (``match_evidence``).
-        refinement: what the render-and-compare refinement did (``PoseEngine.refine``): ``status`` "refined"
-            (``pose_source`` is then "refined"), "kept" (the coarse pose kept, ``reason`` says why) or "skipped"
-            (not run: ``reason`` "off", "no_intrinsics" or "no_mesh"), with its passes, PnP inliers and pairs and
-            the render-and-compare agreement; None where refinement was not asked for.
-        confidence: calibrated P(right object and rotation error < 15°); None when the model has no
-            calibration.
-    """
-
-    object_id: str
-    object_name: str
-    template_index: int
-    score: float
-    R_m2c: np.ndarray
-    quaternion: np.ndarray
-    frame: str
-    translation_mm: np.ndarray | None
-    evidence: np.ndarray
-    confidence: float | None
-    pose_source: str = "templates"
-    pair_inliers: int = 0
-    pairs: int = 0
-    refinement: dict | None = None
 
 
 class StageTimer:
@@ -163,61 +118,6 @@ class PoseEstimate:
         return self.candidates[0]
 
 
-@dataclass(frozen=True)
-class ServedTemplates:
-    """What the engine keeps of a served bank: each template's pose, view, in-plane angle and box, the render
-    facts translation needs, and its masked cells' object-frame points. Its descriptors live in the index once
-    prepared (only the masked rows); the dense float16 grid they came from is larger, and nothing reads it
-    again, so it is not kept.
-
-    Attributes: as ``TemplateBank``'s of the same names; ``cell_points`` and ``row_offsets`` (N + 1,) as the
-    compact bank's (template n's points are rows [row_offsets[n], row_offsets[n + 1])), None without points.
-    """
-
-    R_m2c: np.ndarray
-    view_index: np.ndarray
-    inplane_deg: np.ndarray
-    boxes: np.ndarray
-    meta: dict
-    cell_points: np.ndarray | None = None
-    row_offsets: np.ndarray | None = None
-
-    _points_mapping: tuple | None = field(default=None, init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:  # frozen: set once, as the dataclass's own __init__ would
-        object.__setattr__(self, "_points_mapping", None if self.cell_points is None else mapping_of(self.cell_points))
-
-    @classmethod
-    def of(cls, bank: CompactBank) -> ServedTemplates:
-        return cls(bank.R_m2c, bank.view_index, bank.inplane_deg, bank.boxes, bank.meta, bank.cell_points,
-                   bank.prepared.masked.offsets if bank.cell_points is not None else None)
-
-    def __len__(self) -> int:
-        return len(self.R_m2c)
-
-    def square_side(self, template: int) -> float:
-        """Side in render pixels of the square template ``template`` was cut from (``inplane_crops``): the
-        spec's metric crop at the render distance, or ``square_box`` of its silhouette box and the spec's margin.
-        Only banks built with cell points are asked (their meta has the spec)."""
-        spec = self.meta["spec"]
-        if spec.get("metric_crop_mm") is not None:
-            return float(self.meta["focal_px"]) * float(spec["metric_crop_mm"]) / float(self.meta["distance_mm"])
-        return float(square_box(self.boxes[template], float(spec["crop_margin"])).side)
-
-    def will_read_points(self, templates: list[int]) -> None:
-        """Where the cell points are memory-mapped, have the kernel read those of ``templates`` ahead, together
-        (``mapped.will_need_segments``)."""
-        points, offsets = self.cell_points, self.row_offsets
-        if self._points_mapping is not None and points is not None and offsets is not None and templates:
-            will_need_segments(self._points_mapping, offsets, np.asarray(templates), points.shape[1] * points.itemsize)
-
-    def points_of(self, template: int) -> np.ndarray | None:
-        """(M, 3) float32 object-frame points of template ``template``'s masked cells (NaN where no depth)."""
-        if self.cell_points is None or self.row_offsets is None:
-            return None
-        return self.cell_points[self.row_offsets[template]:self.row_offsets[template + 1]].astype(np.float32)
-
-
 @dataclass
 class _Answer:
     """One crop's answer inside ``PoseEngine.estimate``: its candidates, the centre of the crop they were read
@@ -244,10 +144,7 @@ class PoseEngine:
         where it has none; the refinement renders it. None: no refinement."""
         self.model = model
         self.settings = settings or Settings()
-        self.mesh_source = mesh_source
-        self._render_meshes: OrderedDict[str, tuple[Mesh, np.ndarray]] = OrderedDict()
-        self._render_worker: RenderWorker | None = None
-        self._render_lock = threading.Lock()
+        self.refiner = Refiner(mesh_source, self.settings.render_backend)
         self._lock = threading.Lock()
         self._served: dict[str, _Served] = {}
         self._order: list[str] = []
@@ -303,7 +200,7 @@ class PoseEngine:
         with self._lock:
             for object_id, entry in served:
                 self._served[object_id] = entry
-                self._render_meshes.pop(object_id, None)  # a new bank: its mesh may be new too
+                self.refiner.forget(object_id)  # a new bank: its mesh may be new too
                 if object_id not in self._order:
                     self._order.append(object_id)
             self._rebuild_index()
@@ -316,7 +213,7 @@ class PoseEngine:
             self._order.remove(object_id)
             self.router.remove(object_id)
             self._rebuild_index()
-            self._render_meshes.pop(object_id, None)
+            self.refiner.forget(object_id)
 
     def _rebuild_index(self) -> None:
         # Readers take a reference to the old index, so swapping it in is atomic for them.
@@ -486,98 +383,14 @@ class PoseEngine:
 
     def refine(self, image: np.ndarray, K: np.ndarray | None, candidates: list[Candidate],
                config: RefinementConfig | None = None) -> None:
-        """Refine the poses of the first ``render_refine_hypotheses`` candidates of the best one's object by
-        render-and-compare (``engine.refinement.refine_pose``) and put the one whose render agrees best with the
-        image first among them. A candidate's ``refinement`` says what happened; its pose changes only where the
-        refinement rendered closer to the image than the coarse pose did (``pose_source`` "refined").
-
-        ``candidates`` are changed in place. Needs K (the render is the camera's) and the object's mesh
-        (``mesh_source``); without either every candidate is marked skipped. A tracker can pass a previous
-        frame's pose as a candidate."""
-        if not candidates:
-            return
-        config = config or self.refinement_config()
-        best_object = candidates[0].object_id
-        chosen = [c for c in candidates if c.object_id == best_object][:self.settings.render_refine_hypotheses]
-        for candidate in candidates:
-            candidate.refinement = {"status": "skipped", "reason": "not_a_hypothesis"}
-        if K is None:
-            for candidate in chosen:
-                candidate.refinement = {"status": "skipped", "reason": "no_intrinsics"}
-            return
-        shape = self._render_mesh(best_object)
-        if shape is None:
-            for candidate in chosen:
-                candidate.refinement = {"status": "skipped", "reason": "no_mesh"}
-            return
-        mesh, points = shape
-
-        def render(R: np.ndarray, t: np.ndarray, camera: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-            result = self._renderer().render_views(mesh, R[None], t, camera, size, size)[0]
-            return result.rgb, result.depth
-
-        agreements = []
-        for candidate in chosen:
-            if candidate.translation_mm is None:
-                candidate.refinement = {"status": "skipped", "reason": "no_intrinsics"}
-                agreements.append(-np.inf)
-                continue
-            refined = refine_pose(image, K, candidate.R_m2c, candidate.translation_mm, points, render, config)
-            candidate.refinement = {
-                "status": "refined" if refined.refined else "kept", "reason": refined.reason,
-                "coarse_pose_source": candidate.pose_source,
-                "passes": refined.passes, "inliers": refined.inliers, "pairs": refined.pairs,
-                "agreement": None if not np.isfinite(refined.agreement_after) else round(refined.agreement_after, 4),
-                "agreement_before": None if not np.isfinite(refined.agreement_before)
-                else round(refined.agreement_before, 4)}
-            if refined.refined:
-                candidate.R_m2c, candidate.translation_mm = refined.R_m2c, refined.t_m2c_mm
-                candidate.quaternion = rotmat_to_quat(refined.R_m2c)
-                candidate.pose_source = "refined"
-            value = refined.agreement_after if refined.refined else refined.agreement_before
-            agreements.append(value if np.isfinite(value) else -np.inf)
-        if len(chosen) > 1:
-            # the hypothesis that renders closest to the image leads; the others keep their order behind it
-            winner = chosen[int(np.argmax(agreements))]
-            if winner is not candidates[0]:
-                candidates.remove(winner)
-                candidates.insert(0, winner)
-
-    def _render_mesh(self, object_id: str) -> tuple[Mesh, np.ndarray] | None:
-        """The object's mesh and up to ``MODEL_POINTS`` of its vertices, loaded once through ``mesh_source``
-        and kept (least recently used dropped past ``RENDER_MESHES_KEPT``); None without a mesh."""
-        with self._render_lock:
-            kept = self._render_meshes.get(object_id)
-            if kept is not None:
-                self._render_meshes.move_to_end(object_id)
-                return kept
-        if self.mesh_source is None:
-            return None
-        mesh = self.mesh_source(object_id)
-        if mesh is None:
-            return None
-        vertices = np.asarray(mesh.trimesh.vertices, np.float64)
-        step = max(1, len(vertices) // MODEL_POINTS)
-        kept = (mesh, vertices[::step])
-        with self._render_lock:
-            self._render_meshes[object_id] = kept
-            while len(self._render_meshes) > RENDER_MESHES_KEPT:
-                self._render_meshes.popitem(last=False)
-        return kept
-
-    def _renderer(self) -> RenderWorker:
-        """The refinement's own render thread (apart from the builds'), started at its first use."""
-        with self._render_lock:
-            if self._render_worker is None:
-                self._render_worker = RenderWorker(self.settings.render_backend)
-            return self._render_worker
+        """Refine the first ``render_refine_hypotheses`` candidates of the best one's object by render-and-compare
+        (``engine.pose.refiner.Refiner``), in place. A tracker can pass a previous frame's pose as a candidate."""
+        self.refiner.refine(image, K, candidates, config or self.refinement_config(),
+                            self.settings.render_refine_hypotheses)
 
     def close(self) -> None:
         """Stop the refinement's render thread, if one was started; idempotent."""
-        with self._render_lock:
-            worker, self._render_worker = self._render_worker, None
-        if worker is not None:
-            worker.close()
+        self.refiner.close()
 
     def _search_key(self, answer: _Answer) -> tuple[float, float]:
         """What the box search compares between crops (``search_keeps``): the best template's score, or the
@@ -639,7 +452,9 @@ class PoseEngine:
                 candidate = self._candidate(entry.object_id, served, m.template_index, m.score, box, K, R_align,
                                             R_crop)
                 pool = self._object_pool(m, matches)[:self.settings.correspondence_templates]
-                self._pose_from_correspondences(candidate, served.templates, pool, index, query, crop_box, K)
+                pose_from_correspondences(self.settings, self.model.grid, candidate, served.templates,
+                                          [p.template_index for p in pool], index.objects[m.object_slot].start,
+                                          index, query, crop_box, K)
                 candidates.append(candidate)
                 rows.append(m.row)
         with timer("confidence"):
@@ -675,44 +490,6 @@ class PoseEngine:
                 calibrator = self.calibrator_without_pairs
             if calibrator is not None:
                 candidate.confidence = float(calibrator.probability(candidate.evidence))
-
-    def _solve_pairs(self, templates: ServedTemplates, template_indices: list[int], start: int, index: BankIndex,
-                     query: np.ndarray, crop_box: CropBox, camera: np.ndarray, R_guess: np.ndarray,
-                     t_guess: np.ndarray, pairs_made: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
-                     known_pose: bool = False) -> CorrespondencePose | None:
-        """The pose solved from the cell pairs of these templates (of one object, its rows from ``start`` in
-        ``index``) with ``query``: ``pose_from``'s solve, started from (R_guess, t_guess); with ``known_pose``
-        the PnP's refinements alone, from that pose (``pnp_refine``: no RANSAC). ``pairs_made`` holds each
-        template's (points, pixels, centres) pairs with this query once made, so a second solve on some of the
-        same templates does not make them again."""
-        s, grid = self.settings, self.model.grid
-        flat_query = query.reshape(-1, query.shape[-1])
-        if index.read_ahead:
-            templates.will_read_points([t for t in template_indices if t not in pairs_made])
-        for template in template_indices:
-            if template in pairs_made:
-                continue
-            points = templates.points_of(template)
-            assert points is not None  # the bank has cell points
-            rows, locations = index.template_rows(start + template)
-            known = np.isfinite(points).all(axis=1)
-            lean = template_lean(rows, locations, grid)[known]
-            pairs = cell_correspondences(rows[known], flat_query, grid, s.correspondence_min_cosine, lean)
-            pairs_made[template] = (
-                points[known][pairs.template_rows],
-                grid_to_image(pairs.query_cells, crop_box.x0, crop_box.y0, crop_box.side, grid),
-                grid_to_image(pairs.query_centres, crop_box.x0, crop_box.y0, crop_box.side, grid))
-        matched, pixels, centres = (np.concatenate(part) for part in zip(*(pairs_made[t] for t in template_indices)))
-        inlier_px = s.correspondence_inlier_cells * crop_box.side / grid[1]
-        if s.pose_from == "translation":
-            return translation_given_rotation(matched, pixels, camera, R_guess, inlier_px)
-        if known_pose:
-            return pnp_refine(matched, pixels, camera, R_guess, t_guess, inlier_px,
-                              correct_depth=s.correspondence_depth_correction, prior_deg=s.correspondence_prior_deg,
-                              spread_pixels=centres)
-        return pnp_pose(matched, pixels, camera, R_guess, t_guess, inlier_px,
-                        correct_depth=s.correspondence_depth_correction, prior_deg=s.correspondence_prior_deg,
-                        spread_pixels=centres, ransac=s.correspondence_ransac)
 
     def _best_warp(self, query: np.ndarray, index: BankIndex, matches: list) -> Warp:
         """The warp that best aligns the best ``align_templates`` matches' masked descriptors with ``query``."""
@@ -773,64 +550,3 @@ class PoseEngine:
                                                  bank.meta["distance_mm"], offset)
         return Candidate(object_id, served.name, int(template), float(score), R, rotmat_to_quat(R), frame,
                          translation, np.zeros(0), None)
-
-    def _pose_from_correspondences(self, candidate: Candidate, templates: ServedTemplates, pool: list[Match],
-                                   index: BankIndex, query: np.ndarray, crop_box: CropBox, K: np.ndarray | None,
-                                   ) -> None:
-        """Solve ``candidate``'s pose from the cell correspondences of the ``pool`` templates (its own first,
-        then more of its object's best matches: their points share the object's frame) with ``query`` (the
-        features of ``crop_box``), where the bank has cell points.
-
-        The solve's inliers always become the candidate's ``pair_inliers`` / ``pairs`` (confidence evidence:
-        the calibration reads them whatever the pose is taken from). The pose itself is replaced (the
-        translation for ``pose_from`` "translation", the whole pose for "pnp") with K, where enough pairs agree
-        and the PnP turns no further than ``correspondence_max_turn_deg`` from the templates' pose. With "pnp"
-        (and, without K, ``correspondence_without_k``), each of ``correspondence_rematch`` passes solves again on
-        the pairs of the ``correspondence_rematch_templates`` templates nearest the pose solved (refined from it,
-        no RANSAC), keeping that pose where no fewer pairs are inliers.
-
-        Without K the solve runs in the crop's frame: a virtual camera looking through the crop centre, its
-        focal length the template render's scaled by the ratio of crop to template square sides (the object then
-        appears at the templates' distance); its rotation replaces the templates' only with
-        ``correspondence_without_k``, and there is no translation."""
-        s = self.settings
-        if templates.cell_points is None:
-            return
-        with_k = K is not None and candidate.translation_mm is not None
-        if K is not None and candidate.translation_mm is not None:  # with_k, spelled out for the type checker
-            camera, t_guess = K, candidate.translation_mm
-        else:
-            focal = float(templates.meta["focal_px"]) * crop_box.side / templates.square_side(candidate.template_index)
-            camera = np.array([[focal, 0.0, crop_box.centre[0]], [0.0, focal, crop_box.centre[1]], [0.0, 0.0, 1.0]])
-            t_guess = np.array([0.0, 0.0, float(templates.meta["distance_mm"])])
-        start = index.objects[pool[0].object_slot].start
-        pairs_made: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        solved = self._solve_pairs(templates, [m.template_index for m in pool], start, index, query, crop_box,
-                                   camera, candidate.R_m2c, t_guess, pairs_made)
-        if solved is None or geodesic_deg(solved.R_m2c, candidate.R_m2c) > s.correspondence_max_turn_deg:
-            return
-        used = {m.template_index for m in pool}
-        # without K only where the rotation solved will be the answer (correspondence_without_k)
-        passes = s.correspondence_rematch if s.pose_from == "pnp" and (with_k or s.correspondence_without_k) else 0
-        R_align = ray_alignment_rotation(camera, crop_box.centre) if passes else np.eye(3)
-        for _ in range(passes):
-            # The templates nearest the solved pose show the object most like the query: their pairs again.
-            R_crop = R_align @ solved.R_m2c
-            closeness = np.einsum("nij,ij->n", templates.R_m2c, R_crop)
-            nearest = [int(t) for t in np.argsort(-closeness, kind="stable")[:s.correspondence_rematch_templates]]
-            if set(nearest) == used:
-                break
-            used = set(nearest)
-            again = self._solve_pairs(templates, nearest, start, index, query, crop_box, camera,
-                                      solved.R_m2c, solved.t_m2c_mm, pairs_made, known_pose=True)
-            if (again is None or again.inliers < solved.inliers
-                    or geodesic_deg(again.R_m2c, candidate.R_m2c) > s.correspondence_max_turn_deg):
-                break
-            solved = again
-        candidate.pair_inliers, candidate.pairs = solved.inliers, solved.pairs
-        if s.pose_from == "box" or not (with_k or (s.pose_from == "pnp" and s.correspondence_without_k)):
-            return
-        candidate.R_m2c, candidate.quaternion = solved.R_m2c, rotmat_to_quat(solved.R_m2c)
-        if with_k:
-            candidate.translation_mm = solved.t_m2c_mm
-        candidate.pose_source = "correspondences"

@@ -17,6 +17,7 @@ from service.engine.geometry.rotations import (
     rot_z_deg,
 )
 from service.engine.match.bank import load_bank, save_bank
+from service.engine.pose import pairs as pairs_module
 from service.engine.pose.confidence import EVIDENCE
 from service.engine.render.mesh import load_mesh
 from service.engine.render.renderer import RenderWorker
@@ -468,7 +469,6 @@ def test_the_pnp_reads_lean_corrected_positions_and_the_centres_spread(engine, w
     """The engine's wiring of the two outline corrections: every pool template's lean comes from its own masked
     rows, and the PnP gets the sub-cell positions less that lean as its pixels and the matched cells' centres as
     the spread its depth correction matches."""
-    import service.pipeline as pipeline_module
     from service.engine.pose import correspondence
 
     leans, pairings, solves = [], [], []
@@ -485,9 +485,9 @@ def test_the_pnp_reads_lean_corrected_positions_and_the_centres_spread(engine, w
         solves.append((np.asarray(pixels).copy(), None if spread_pixels is None else np.asarray(spread_pixels)))
         return correspondence.pnp_pose(points, pixels, *args, spread_pixels=spread_pixels, **kwargs)
 
-    monkeypatch.setattr(pipeline_module, "template_lean", recording_lean)
-    monkeypatch.setattr(pipeline_module, "pnp_pose", recording_pnp)
-    monkeypatch.setattr(pipeline_module, "cell_correspondences", recording_pairs)
+    monkeypatch.setattr(pairs_module, "template_lean", recording_lean)
+    monkeypatch.setattr(pairs_module, "pnp_pose", recording_pnp)
+    monkeypatch.setattr(pairs_module, "cell_correspondences", recording_pairs)
     _, _, rgb, mask = next(template_queries(worker, driller, engine.built_bank, np.random.default_rng(10), count=1))
     engine.estimate(rgb, bbox=np.array(mask_bbox(mask), np.float64), K=K_LM)
     assert solves and pairings
@@ -503,7 +503,6 @@ def test_the_pnp_reads_lean_corrected_positions_and_the_centres_spread(engine, w
 
 
 def test_the_pnp_runs_the_ransac_the_settings_name(engine, worker, driller, monkeypatch):
-    import service.pipeline as pipeline_module
     from service.engine.pose import correspondence
 
     asked = []
@@ -512,7 +511,7 @@ def test_the_pnp_runs_the_ransac_the_settings_name(engine, worker, driller, monk
         asked.append(kwargs.get("ransac"))
         return correspondence.pnp_pose(*args, **kwargs)
 
-    monkeypatch.setattr(pipeline_module, "pnp_pose", recording_pnp)
+    monkeypatch.setattr(pairs_module, "pnp_pose", recording_pnp)
     _, _, rgb, mask = next(template_queries(worker, driller, engine.built_bank, np.random.default_rng(11), count=1))
     default = engine.settings
     try:
@@ -526,22 +525,21 @@ def test_the_pnp_runs_the_ransac_the_settings_name(engine, worker, driller, monk
 
 
 def _record_solves(engine, monkeypatch) -> list[dict]:
-    """Wrap ``engine._solve_pairs`` to record each call: its templates, whether it was a second solve
-    (``known_pose``), its starting rotation, crop centre, result and the templates' poses."""
+    """Wrap the correspondence stage's ``solve_pairs`` to record each call: its templates, whether it was a second
+    solve (``known_pose``), its starting rotation, crop centre, result and the templates' poses."""
     calls: list[dict] = []
-    solve = engine._solve_pairs
+    solve = pairs_module.solve_pairs
 
-    def recording(templates, template_indices, start, index, query, crop_box, camera, R_guess, t_guess,
-                  pairs_made, known_pose=False):
-        solved = solve(templates, template_indices, start, index, query, crop_box, camera, R_guess, t_guess,
-                       pairs_made, known_pose=known_pose)
+    def recording(settings, grid, templates, template_indices, start, index, query, crop_box, camera, R_guess,
+                  t_guess, pairs_made, known_pose=False):
+        solved = solve(settings, grid, templates, template_indices, start, index, query, crop_box, camera, R_guess,
+                       t_guess, pairs_made, known_pose=known_pose)
         calls.append({"templates": list(template_indices), "known_pose": known_pose, "R_guess": R_guess.copy(),
                       "centre": crop_box.centre.copy(), "solved": solved, "R_m2c": templates.R_m2c})
         return solved
 
-    monkeypatch.setattr(engine, "_solve_pairs", recording)
+    monkeypatch.setattr(pairs_module, "solve_pairs", recording)
     return calls
-
 
 
 def _second_solves_on_nearest(calls: list[dict], frame_of) -> list[int]:
