@@ -708,7 +708,7 @@ def test_a_few_objects_coarse_stage_on_8bit_chains_shortlists_as_float32_does():
 
 
 def test_index_falls_back_to_float32_when_the_8bit_stage_cannot_be_built(monkeypatch):
-    import service.engine.match.matching as matching_module
+    import service.engine.match.index as matching_module
 
     def unavailable(*args, **kwargs):
         raise RuntimeError("no MatMulNBits here")
