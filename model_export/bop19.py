@@ -44,8 +44,8 @@ from model_export.evaluate import (
     engine_settings,
     engine_settings_record,
     jitter_box,
-    load_or_build_bank,
     select_evenly,
+    serve_dataset_banks,
     template_spec,
 )
 from service.engine.render.templates import TemplateSpec
@@ -557,15 +557,8 @@ def evaluate_bop19(config: EvalConfig, worker=None, engine=None) -> tuple[dict, 
                                   inter_threads=settings.ort_inter_threads)
         engine = PoseEngine(model, settings, mesh_source=dataset_mesh_source(dataset))
         spec = TemplateSpec(**{**spec.to_dict(), "crop_size": model.input_size})
-        workers = LazyRenderWorker(settings.render_backend, worker)
-        try:
-            for obj_id in objects:
-                bank, info = load_or_build_bank(engine, dataset, obj_id, spec, config.cache_dir, workers,
-                                                config.rebuild_banks)
-                engine.add_bank(str(obj_id), f"obj_{obj_id:06d}", bank)
-                banks[str(obj_id)] = info
-        finally:
-            workers.close()
+        banks = serve_dataset_banks(engine, dataset, objects, spec, config,
+                                    LazyRenderWorker(settings.render_backend, worker))
         manifest = model.manifest
         model_record = {"name": model.name, "hash": model.hash, "dir": str(config.model_dir),
                         "backbone": manifest.get("backbone"), "aggregator": manifest.get("aggregator"),

@@ -189,6 +189,22 @@ def load_or_build_bank(engine, dataset_dir: Path, obj_id: int, spec: TemplateSpe
                   "build_s": build_s, "render_s": bank.meta.get("render_s"), "embed_s": bank.meta.get("embed_s")}
 
 
+def serve_dataset_banks(engine, dataset: Path, objects: list[int], spec: TemplateSpec, config: EvalConfig,
+                        workers: LazyRenderWorker) -> dict[str, dict]:
+    """Each object's bank from the cache or built (``load_or_build_bank``), served by ``engine`` under its id;
+    ``workers`` is closed after. Returns each object's ``load_or_build_bank`` info."""
+    banks: dict[str, dict] = {}
+    try:
+        for obj_id in objects:
+            bank, info = load_or_build_bank(engine, dataset, obj_id, spec, config.cache_dir, workers,
+                                            config.rebuild_banks)
+            engine.add_bank(str(obj_id), f"obj_{obj_id:06d}", bank)
+            banks[str(obj_id)] = info
+    finally:
+        workers.close()
+    return banks
+
+
 def expected_identity(config: EvalConfig) -> dict:
     """What a report of ``config`` must say about itself to be reused instead of rerun (no model loaded).
 
@@ -353,18 +369,8 @@ def evaluate(config: EvalConfig, worker=None) -> dict:
     spec = template_spec(config.protocol, settings, config.views, config.inplane_step_deg)
     spec = TemplateSpec(**{**spec.to_dict(), "crop_size": model.input_size})  # what build_bank uses
 
-    workers = LazyRenderWorker(settings.render_backend, worker)
-    banks: dict[str, dict] = {}
-    engine_bank_rotations: dict[str, np.ndarray] = {}
-    try:
-        for obj_id in objects:
-            bank, info = load_or_build_bank(engine, dataset, obj_id, spec, config.cache_dir, workers,
-                                            config.rebuild_banks)
-            engine.add_bank(str(obj_id), f"obj_{obj_id:06d}", bank)
-            banks[str(obj_id)] = info
-            engine_bank_rotations[str(obj_id)] = bank.R_m2c
-    finally:
-        workers.close()
+    banks = serve_dataset_banks(engine, dataset, objects, spec, config, LazyRenderWorker(settings.render_backend, worker))
+    engine_bank_rotations = {str(obj_id): engine.templates(str(obj_id)).R_m2c for obj_id in objects}
     banks_s = time.perf_counter() - started
 
     instances = select_evenly(bop.load_instances(dataset, objects, config.min_visib), config.limit)
