@@ -45,11 +45,7 @@ _AMBIENT = 0.25
 # (direction the light travels in GL camera axes, intensity): a key from the upper left of the
 # camera, a weaker fill from the right, and a dim one from below so no side of an untextured object
 # is flat black.
-_CAMERA_LIGHTS = (
-    ((0.35, -0.45, -1.0), 2.2),
-    ((-0.7, 0.1, -1.0), 0.8),
-    ((0.1, 0.8, -0.6), 0.4),
-)
+_CAMERA_LIGHTS = (((0.35, -0.45, -1.0), 2.2), ((-0.7, 0.1, -1.0), 0.8), ((0.1, 0.8, -0.6), 0.4))
 
 
 @dataclass(frozen=True)
