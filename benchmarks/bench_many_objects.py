@@ -155,7 +155,7 @@ def timed_matches(engine: PoseEngine, queries: np.ndarray, routed: bool, probe: 
     objects each was routed to (None: every object); ``probe`` / ``keep`` / ``screen``: the cascade's probe depth,
     the objects it keeps and its screen (default: the settings' ``exact_probe``, ``routed_exact_probe`` and the
     ``routed_screen_*`` screen for a routed query, and ``exact_objects``)."""
-    s, index = engine.settings, engine.index
+    s, index = engine.config, engine.index
     rows, seconds, routes = [], [], []
     for query in queries:
         started = time.perf_counter()

@@ -84,7 +84,7 @@ def add_banks(engine: PoseEngine, paths: list[Path]) -> None:
     """Load and serve each bank under its own id (memory-mapped where ``POSEBANK_BANK_MMAP``, as the service
     does); a table row per bank: RSS (and its anonymous part: what the engine holds, not the page cache of
     the mapped rows) and load + prepare time."""
-    mmap = engine.settings.bank_mmap
+    mmap = Settings().bank_mmap
     print(f"bank_mmap {mmap}")
     print("| objects served | templates served | RSS MB | RSS growth MB | anon RSS MB | anon growth MB | "
           "load + prepare s |")

@@ -22,6 +22,7 @@ from typing import TypeVar, cast
 import numpy as np
 
 from service.config import Settings
+from service.engine.config import EngineConfig
 from service.engine.geometry.crop import mask_to_grid, search_boxes, square_crop, validate_box
 from service.engine.geometry.rotations import (
     check_intrinsics,
@@ -138,20 +139,23 @@ class _Served:
 class PoseEngine:
     """Holds the feature model and every served bank; thread-safe for concurrent ``estimate`` calls."""
 
-    def __init__(self, model: FeatureModel, settings: Settings | None = None,
+    def __init__(self, model: FeatureModel, config: EngineConfig | Settings | None = None,
                  mesh_source: Callable[[str], Mesh | None] | None = None):
-        """``mesh_source``: object id → the object's mesh (mm, centred, as its bank was rendered from), or None
-        where it has none; the refinement renders it. None: no refinement."""
+        """``config``: what the engine reads (``EngineConfig``; a ``Settings`` is reduced to it; None: the
+        defaults, never the environment). ``mesh_source``: object id → the object's mesh (mm, centred, as its
+        bank was rendered from), or None where it has none; the refinement renders it. None: no refinement."""
         self.model = model
-        self.settings = settings or Settings()
-        self.refiner = Refiner(mesh_source, self.settings.render_backend)
+        if config is None:
+            config = EngineConfig.defaults()
+        self.config = config if isinstance(config, EngineConfig) else EngineConfig.from_settings(config)
+        self.refiner = Refiner(mesh_source, self.config.render_backend)
         self._lock = threading.Lock()
         self._served: dict[str, _Served] = {}
         self._order: list[str] = []
         self._index = BankIndex.build([])
-        self.router = ObjectRouter(self.settings.route_objects, self.settings.route_candidates_per_object,
-                                   self.model.grid, objects_max=self.settings.route_objects_max,
-                                   share=self.settings.route_share)
+        self.router = ObjectRouter(self.config.route_objects, self.config.route_candidates_per_object,
+                                   self.model.grid, objects_max=self.config.route_objects_max,
+                                   share=self.config.route_share)
         self.calibrator = Calibrator.from_manifest(model.manifest.get("confidence"))
         # banks without cell points (format 2) have no pair evidence: their answers use this one where the
         # manifest has it (fitted on the same answers without the pair evidence), else the main one
@@ -220,11 +224,11 @@ class PoseEngine:
         entries = [(oid, self._served[oid].name, self._served[oid].prepared) for oid in self._order]
         # With the first stage routing, the coarse stage scores only the routed objects, in numpy: an ORT
         # session holding every object's coarse weights would go unused.
-        int8_coarse = self.settings.coarse_int8 and not self.router.routes(len(entries))
-        index = BankIndex.build(entries, int8_coarse=int8_coarse, threads=self.settings.ort_intra_threads)
-        index.few_coarse_8bit = self.settings.coarse_int8
-        index.read_ahead = self.settings.bank_read_ahead == "on" or (
-            self.settings.bank_read_ahead == "auto"
+        int8_coarse = self.config.coarse_int8 and not self.router.routes(len(entries))
+        index = BankIndex.build(entries, int8_coarse=int8_coarse, threads=self.config.ort_intra_threads)
+        index.few_coarse_8bit = self.config.coarse_int8
+        index.read_ahead = self.config.bank_read_ahead == "on" or (
+            self.config.bank_read_ahead == "auto"
             and sum(rows.mapped_bytes for rows in index.masked) > physical_memory_bytes() / 2)
         self._index = index
         # Each object's prepared arrays now point into the new index, so the stacked copy is the only one;
@@ -284,7 +288,7 @@ class PoseEngine:
         embed_seconds = 0.0
         for view, crops in prefetch_next(view_crops()):
             embed_started = time.perf_counter()
-            descriptors.append(model.embed(crops.crops, self.settings.embed_batch_size).astype(np.float16))
+            descriptors.append(model.embed(crops.crops, self.config.embed_batch_size).astype(np.float16))
             embed_seconds += time.perf_counter() - embed_started
             masks.append(mask_to_grid(crops.masks, self.model.grid))
             views.append(np.full(len(crops.angles), view, np.int32))
@@ -354,29 +358,29 @@ class PoseEngine:
             K = None if K is None else check_intrinsics(K)
         index = self._index
         answer, tried = None, 0
-        further_passes = self.settings.align_passes if self.settings.search_align_passes is None \
-            else self.settings.search_align_passes
+        further_passes = self.config.align_passes if self.config.search_align_passes is None \
+            else self.config.search_align_passes
         if box_search:
-            crop_sources = search_boxes(box, self.settings.search_scales, self.settings.search_shifts)
+            crop_sources = search_boxes(box, self.config.search_scales, self.config.search_shifts)
         else:
-            crop_sources = search_boxes(box, self.settings.search_scales[:1], [])
+            crop_sources = search_boxes(box, self.config.search_scales[:1], [])
         for crop_source in crop_sources:
             if answer is not None and not self._worth_searching(answer):
                 break
-            passes = self.settings.align_passes if tried == 0 else further_passes
+            passes = self.config.align_passes if tried == 0 else further_passes
             hypothesis = self._answer(image, crop_source, box, K, index, top_k, object_ids, timer, passes)
             tried += 1
             if answer is None or self._search_key(hypothesis) > self._search_key(answer):
                 answer = hypothesis
         assert answer is not None  # search_scales has at least one factor
-        if refine or (refine is None and self.settings.render_refine_passes > 0):
+        if refine or (refine is None and self.config.render_refine_passes > 0):
             with timer("refine"):
                 self.refine(image, K, answer.candidates)
         return PoseEstimate(answer.candidates, timer.rounded(), answer.crop_centre, tried)
 
     # ---------------------------------------------------------------- refinement
     def refinement_config(self) -> RefinementConfig:
-        s = self.settings
+        s = self.config
         return RefinementConfig(passes=max(s.render_refine_passes, 1), size=s.render_refine_size,
                                 margin=s.render_refine_margin, pixel_step=s.render_refine_pixel_step,
                                 inlier_px=s.render_refine_inlier_px)
@@ -386,7 +390,7 @@ class PoseEngine:
         """Refine the first ``render_refine_hypotheses`` candidates of the best one's object by render-and-compare
         (``engine.pose.refiner.Refiner``), in place. A tracker can pass a previous frame's pose as a candidate."""
         self.refiner.refine(image, K, candidates, config or self.refinement_config(),
-                            self.settings.render_refine_hypotheses)
+                            self.config.render_refine_hypotheses)
 
     def close(self) -> None:
         """Stop the refinement's render thread, if one was started; idempotent."""
@@ -396,10 +400,10 @@ class PoseEngine:
         """What the box search compares between crops (``search_keeps``): the best template's score, or the
         best candidate's correspondence inliers, or its confidence (none ranks lowest), first and the score only
         between equal ones."""
-        if self.settings.search_keeps == "inliers":
+        if self.config.search_keeps == "inliers":
             inliers = answer.candidates[0].pair_inliers if answer.candidates else 0
             return float(inliers), answer.best_score
-        if self.settings.search_keeps == "confidence":
+        if self.config.search_keeps == "confidence":
             confidence = answer.candidates[0].confidence if answer.candidates else None
             return (-1.0 if confidence is None else float(confidence)), answer.best_score
         return answer.best_score, 0.0
@@ -410,7 +414,7 @@ class PoseEngine:
         if not answer.candidates:
             return True
         confidence = answer.candidates[0].confidence
-        return confidence is None or confidence < self.settings.search_below_confidence
+        return confidence is None or confidence < self.config.search_below_confidence
 
     def _answer(self, image: np.ndarray, crop_source: np.ndarray, box: np.ndarray, K: np.ndarray | None,
                 index: BankIndex, top_k: int, object_ids: list[str] | None, timer: StageTimer,
@@ -418,7 +422,7 @@ class PoseEngine:
         """Crop ``crop_source`` (a box in ``image``) → features → match → alignment passes → candidates.
         ``box`` is the given object box: the translation reads its size."""
         with timer("crop"):
-            crop, crop_box = square_crop(image, crop_source, self.model.input_size, self.settings.crop_margin)
+            crop, crop_box = square_crop(image, crop_source, self.model.input_size, self.config.crop_margin)
         with timer("features"):
             query = self.model.embed(crop[None])[0]
         with timer("match"):
@@ -451,8 +455,8 @@ class PoseEngine:
                 R_crop = self._refined_rotation(m, matches, served.templates)
                 candidate = self._candidate(entry.object_id, served, m.template_index, m.score, box, K, R_align,
                                             R_crop)
-                pool = self._object_pool(m, matches)[:self.settings.correspondence_templates]
-                pose_from_correspondences(self.settings, self.model.grid, candidate, served.templates,
+                pool = self._object_pool(m, matches)[:self.config.correspondence_templates]
+                pose_from_correspondences(self.config, self.model.grid, candidate, served.templates,
                                           [p.template_index for p in pool], index.objects[m.object_slot].start,
                                           index, query, crop_box, K)
                 candidates.append(candidate)
@@ -494,17 +498,17 @@ class PoseEngine:
     def _best_warp(self, query: np.ndarray, index: BankIndex, matches: list) -> Warp:
         """The warp that best aligns the best ``align_templates`` matches' masked descriptors with ``query``."""
         templates = []
-        for m in matches[:self.settings.align_templates]:
+        for m in matches[:self.config.align_templates]:
             templates.append(index.template_rows(m.row))
-        grid = warp_grid(self.settings.align_max_shift_cells, self.settings.align_max_scale)
-        return best_warp(query, templates, grid, self.settings.match_threshold)[1]
+        grid = warp_grid(self.config.align_max_shift_cells, self.config.align_max_scale)
+        return best_warp(query, templates, grid, self.config.match_threshold)[1]
 
     def route(self, query: np.ndarray, index: BankIndex) -> tuple[list[str] | None, int, tuple[int, int] | None]:
         """The objects the first stage passes (H, W, D) ``query`` on to (None: every object), and the cascade's
         probe depth and screen for them: ``routed_exact_probe`` and ``routed_screen_*`` among the many objects
         of a routed query, else ``exact_probe`` and no screen."""
         object_ids = self.router.route(query, index)
-        s = self.settings
+        s = self.config
         if object_ids is None:
             return None, s.exact_probe, None
         screen = (s.routed_screen_probe, s.routed_screen_objects) if s.routed_screen_probe else None
@@ -512,7 +516,7 @@ class PoseEngine:
 
     def _match(self, query: np.ndarray, index: BankIndex, top_k: int, object_ids: list[str] | None,
                ) -> tuple[ScoredTemplates, list[Match]]:
-        s = self.settings
+        s = self.config
         probe, screen = s.exact_probe, None
         if object_ids is None:
             object_ids, probe, screen = self.route(query, index)
@@ -523,18 +527,18 @@ class PoseEngine:
     def _object_pool(self, m: Match, matches: list[Match]) -> list[Match]:
         """``m`` first, then the other matches of its object among the best ``refine_candidates``: the templates
         the refinement averages and the correspondence stage takes its pairs from."""
-        return [m] + [other for other in matches[:self.settings.refine_candidates]
+        return [m] + [other for other in matches[:self.config.refine_candidates]
                       if other.object_slot == m.object_slot and other is not m]
 
     def _refined_rotation(self, m, matches: list, bank: ServedTemplates) -> np.ndarray:
         """Crop-frame rotation of match ``m``: its template's pose moved towards the poses of the other
         matched templates of its object (``geometry.refine_rotation``; the template's own pose if off)."""
-        if self.settings.refine_candidates <= 1:
+        if self.config.refine_candidates <= 1:
             return bank.R_m2c[m.template_index]
         pool = self._object_pool(m, matches)
         return refine_rotation(bank.R_m2c[[other.template_index for other in pool]],
-                               np.array([other.score for other in pool]), 0, self.settings.refine_temperature,
-                               self.settings.refine_radius_deg)
+                               np.array([other.score for other in pool]), 0, self.config.refine_temperature,
+                               self.config.refine_radius_deg)
 
     def _candidate(self, object_id: str, served: _Served, template: int, score: float, box: np.ndarray,
                    K: np.ndarray | None, R_align: np.ndarray | None, R_crop: np.ndarray) -> Candidate:

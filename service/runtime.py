@@ -94,6 +94,7 @@ class Runtime:
     def start(self, *, preload_in_background: bool = True) -> None:
         """Open the store, load the feature model (a broken model fails start-up loudly), then load every
         ready object's bank — in a background thread so /healthz answers at once; /readyz waits for it."""
+        from service.engine.config import EngineConfig
         from service.inference.onnx_model import FeatureModel
         from service.pipeline import PoseEngine
 
@@ -132,7 +133,7 @@ class Runtime:
             self.metrics.ort_provider.labels(provider=provider).set(1)
         # the refinement renders each object's stored mesh, read through the object service made below
         self.engine = engine = PoseEngine(
-            model, self.settings,
+            model, EngineConfig.from_settings(self.settings),
             mesh_source=lambda object_id: None if self.objects is None else self.objects.render_mesh(object_id))
         log.info("feature model %s (%s) loaded from %s", engine.model_info["name"], engine.model_info["hash"][:12],
                  self.settings.model)

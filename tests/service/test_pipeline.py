@@ -149,12 +149,12 @@ def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine
         rgb, mask = render_query(worker, driller, R, np.array([0.0, 0.0, rng.uniform(700, 1000)]))
         queries.append((R, rgb, mask))
     bank = engine.built_bank
-    default = engine.settings
+    default = engine.config
     assert default.refine_candidates > 1
     errors = {}
     try:
         for refine in (0, default.refine_candidates):
-            engine.settings = default.model_copy(update={"refine_candidates": refine, "pose_from": "box"})
+            engine.config = default.model_copy(update={"refine_candidates": refine, "pose_from": "box"})
             errors[refine] = []
             for R, rgb, mask in queries:
                 estimate = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM)
@@ -166,7 +166,7 @@ def test_refinement_moves_poses_between_templates_and_can_be_switched_off(engine
                 assert (off_grid < 1e-3) if refine == 0 else (off_grid < default.refine_radius_deg), (refine, off_grid)
                 errors[refine].append(float(geodesic_deg(best.R_m2c, R)))
     finally:
-        engine.settings = default
+        engine.config = default
     # More candidates than the refinement pool: the ones ranked below it are refined against the pool.
     R, rgb, mask = queries[0]
     many = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM, top_k=default.refine_candidates + 5).candidates
@@ -182,7 +182,7 @@ def test_off_axis_correction_and_translation(engine, worker, driller):
     R_align^T R_n with t within 2 % (the box is exact here); the pose from correspondences is within 12° and 4 %
     (it reads cell-sized pairs, and no box)."""
     bank = engine.built_bank
-    default = engine.settings
+    default = engine.config
     rng = np.random.default_rng(3)
     try:
         for template in rng.choice(len(bank), size=4, replace=False):
@@ -192,14 +192,14 @@ def test_off_axis_correction_and_translation(engine, worker, driller):
             rgb, mask = render_query(worker, driller, R_true, t)
             for pose_from, ransac, tolerance in (("box", "guided", 0.02), ("pnp", "guided", 0.04),
                                                  ("pnp", "opencv", 0.04)):
-                engine.settings = default.model_copy(update={"pose_from": pose_from, "correspondence_ransac": ransac})
+                engine.config = default.model_copy(update={"pose_from": pose_from, "correspondence_ransac": ransac})
                 best = engine.estimate(rgb, bbox=mask_bbox(mask), K=K_LM, top_k=3).best
                 assert geodesic_deg(best.R_m2c, R_true) < 12
                 assert best.translation_mm is not None
                 assert abs(best.translation_mm[2] - t[2]) < tolerance * t[2], (pose_from, ransac, best.translation_mm, t)
                 assert np.linalg.norm(best.translation_mm[:2] - t[:2]) < tolerance * t[2]
     finally:
-        engine.settings = default
+        engine.config = default
 
 
 def test_crop_without_K_is_in_crop_frame(engine, worker, driller):
@@ -220,7 +220,7 @@ def test_pose_from_correspondences_without_K_solves_the_rotation_in_the_crop_fra
     the crop centre and answers a rotation (no translation) closer to the truth than the templates' pose, over
     held-out renders seen off the template grid; off, the answer is the templates' pose."""
     rng = np.random.default_rng(21)
-    default = engine.settings
+    default = engine.config
     errors: dict[str, list] = {"box": [], "pnp": []}
     try:
         for _ in range(6):
@@ -230,17 +230,17 @@ def test_pose_from_correspondences_without_K_solves_the_rotation_in_the_crop_fra
             pad = int(0.1 * max(w, h))
             crop = np.ascontiguousarray(rgb[max(y - pad, 0):y + h + pad, max(x - pad, 0):x + w + pad])
             for pose_from in errors:
-                engine.settings = default.model_copy(update={"pose_from": pose_from, "correspondence_without_k": True})
+                engine.config = default.model_copy(update={"pose_from": pose_from, "correspondence_without_k": True})
                 best = engine.estimate(crop).best
                 assert best.frame == "crop" and best.translation_mm is None
                 assert best.pose_source == ("templates" if pose_from == "box" else "correspondences")
                 assert best.pairs > 0  # the correspondence evidence is read either way
                 assert best.evidence[EVIDENCE.index("without_k")] == 1.0  # the calibration knows the path
                 errors[pose_from].append(float(geodesic_deg(best.R_m2c, R)))
-            engine.settings = default.model_copy(update={"correspondence_without_k": False})
+            engine.config = default.model_copy(update={"correspondence_without_k": False})
             assert engine.estimate(crop).best.pose_source == "templates"
     finally:
-        engine.settings = default
+        engine.config = default
     solved, templates = np.array(errors["pnp"]), np.array(errors["box"])
     assert np.sum(solved < 15) >= np.sum(templates < 15), (solved, templates)
     assert np.median(solved) < np.median(templates), (solved, templates)
@@ -258,7 +258,7 @@ def test_restriction_and_errors(engine):
         engine.estimate(image, K=[[1, 0, 0], [0, 1, 0], [0, 0, 0]])
     with pytest.raises(InvalidInput):
         engine.estimate(image.astype(np.float32))
-    empty = PoseEngine(engine.model, engine.settings)
+    empty = PoseEngine(engine.model, engine.config)
     with pytest.raises(NoObjects):
         empty.estimate(image)
 
@@ -267,7 +267,7 @@ def test_bank_round_trip_serves_the_same_answer(engine, worker, driller, tmp_pat
     bank = engine.built_bank
     save_bank(tmp_path / "bank.npz", bank)
     reloaded = load_bank(tmp_path / "bank.npz", expected_model_hash=engine.model.hash)
-    other = PoseEngine(engine.model, engine.settings)
+    other = PoseEngine(engine.model, engine.config)
     other.add_bank("driller", "driller", reloaded)
     served = other.templates("driller")
     assert len(served) == len(reloaded) and served.R_m2c is reloaded.R_m2c and served.boxes is reloaded.boxes
@@ -305,7 +305,7 @@ def test_alignment_recovers_the_pose_from_a_shifted_box(engine, worker, driller)
     enough at this grid to correct it.) The pose from the templates, which the alignment moves (``pose_from``
     box: correspondences solve the translation without the box)."""
     bank = engine.built_bank
-    default = engine.settings
+    default = engine.config
     rng = np.random.default_rng(5)
     errors: dict[int, list] = {0: [], 1: []}
     try:
@@ -315,13 +315,13 @@ def test_alignment_recovers_the_pose_from_a_shifted_box(engine, worker, driller)
             x, y, w, h = mask_bbox(mask)
             box = np.array([x + 0.1 * w - 0.075 * w, y - 0.1 * h - 0.075 * h, 1.15 * w, 1.15 * h])
             for passes in (0, 1):
-                engine.settings = default.model_copy(update={"align_passes": passes, "align_templates": 3,
+                engine.config = default.model_copy(update={"align_passes": passes, "align_templates": 3,
                                                              "search_scales": [1.0], "search_shifts": [],
                                                              "pose_from": "box"})
                 best = engine.estimate(rgb, bbox=box, K=K_LM).best
                 errors[passes].append((float(geodesic_deg(best.R_m2c, R_true)), ray_angle_deg(best.translation_mm, t)))
     finally:
-        engine.settings = default
+        engine.config = default
     aligned, plain = np.array(errors[1]), np.array(errors[0])
     assert np.sum(aligned[:, 0] < 15) >= 5, aligned
     assert np.median(aligned[:, 0]) < 0.5 * np.median(plain[:, 0]), (aligned, plain)
@@ -334,7 +334,7 @@ def test_box_search_recovers_the_pose_from_a_box_that_cuts_the_object(engine, wo
     With the templates' pose (``pose_from`` box): the pose from correspondences already recovers these
     rotations from the given box alone, so it would not show what the search does."""
     bank = engine.built_bank
-    default = engine.settings
+    default = engine.config
     rng = np.random.default_rng(11)
     errors: dict[str, list] = {"given box": [], "search": []}
     try:
@@ -342,12 +342,12 @@ def test_box_search_recovers_the_pose_from_a_box_that_cuts_the_object(engine, wo
             x, y, w, h = mask_bbox(mask)
             box = np.array([x + 0.2 * w, y + 0.05 * h, 0.75 * w, 0.75 * h])
             for name, scales in (("given box", [1.0]), ("search", [1.0, 1.2])):
-                engine.settings = default.model_copy(update={"search_scales": scales, "search_shifts": [],
+                engine.config = default.model_copy(update={"search_scales": scales, "search_shifts": [],
                                                              "align_passes": 0, "pose_from": "box"})
                 best = engine.estimate(rgb, bbox=box, K=K_LM).best
                 errors[name].append(float(geodesic_deg(best.R_m2c, R_true)))
     finally:
-        engine.settings = default
+        engine.config = default
     searched, given = np.array(errors["search"]), np.array(errors["given box"])
     assert np.sum(searched < 15) > np.sum(given < 15), (searched, given)
     assert np.median(searched) < 0.7 * np.median(given), (searched, given)
@@ -358,7 +358,7 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
     the answer whose best template scores highest; without a confidence it tries every box."""
     from service import pipeline
 
-    default = engine.settings
+    default = engine.config
     scales_only = default.model_copy(update={"search_shifts": []})  # the scaled boxes only (shifts: the next test)
     tried: list[float] = []
     answers = {1.0: (0.30, 0.2), 1.2: (0.50, 0.9), 0.85: (0.40, 0.3)}  # box scale → (best score, confidence)
@@ -374,7 +374,7 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
     monkeypatch.setattr(engine, "_answer", fake_answer)
     image = np.zeros((100, 100, 3), np.uint8)
     try:
-        engine.settings = scales_only.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_below_confidence": 0.7})
+        engine.config = scales_only.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_below_confidence": 0.7})
         estimate = engine.estimate(image, bbox=[10, 10, 50, 50])
         assert estimate.best.score == 0.50 and estimate.boxes_tried == 2
         assert tried == [1.0, 1.2]  # 1.2's confidence 0.9 ends the search
@@ -387,7 +387,7 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
         assert tried == [1.0]  # the request turned the search off
         tried.clear()
         answers[1.0] = (0.30, None)
-        engine.settings = scales_only.model_copy(update={"search_scales": [1.0, 0.85], "search_below_confidence": 0.0})
+        engine.config = scales_only.model_copy(update={"search_scales": [1.0, 0.85], "search_below_confidence": 0.0})
         assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.40  # no confidence: search on
         assert tried == [1.0, 0.85]
         tried.clear()
@@ -396,20 +396,20 @@ def test_box_search_keeps_the_best_scoring_crop_and_stops_when_confident(engine,
         assert tried == [1.0]
         tried.clear()
         # search_keeps inliers: the crop whose answer has the most correspondence inliers (here the lowest score)
-        engine.settings = scales_only.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_keeps": "inliers"})
+        engine.config = scales_only.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_keeps": "inliers"})
         answers.update({1.0: (0.30, 0.2), 1.2: (0.50, 0.2), 0.85: (0.40, 0.2)})
         assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.30
         assert tried == [1.0, 1.2, 0.85]
         tried.clear()
         # search_keeps confidence: the crop whose best candidate is the most confident (here neither the best
         # score nor the most inliers); an answer without a confidence ranks below every one that has one
-        engine.settings = scales_only.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_keeps": "confidence"})
+        engine.config = scales_only.model_copy(update={"search_scales": [1.0, 1.2, 0.85], "search_keeps": "confidence"})
         answers.update({1.0: (0.30, 0.2), 1.2: (0.50, 0.3), 0.85: (0.40, 0.6)})
         assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.40
         answers.update({0.85: (0.40, None)})
         assert engine.estimate(image, bbox=[10, 10, 50, 50]).best.score == 0.50
     finally:
-        engine.settings = default
+        engine.config = default
 
 
 def test_box_search_tries_the_shifted_boxes_after_the_scaled_ones(engine, monkeypatch):
@@ -418,7 +418,7 @@ def test_box_search_tries_the_shifted_boxes_after_the_scaled_ones(engine, monkey
     from service import pipeline
     from service.engine.geometry.crop import search_boxes
 
-    default = engine.settings
+    default = engine.config
     sources: list[np.ndarray] = []
     passes: list[int] = []
     confidences = iter([0.2, 0.3, 0.1, 0.5, 0.9] * 2)
@@ -433,7 +433,7 @@ def test_box_search_tries_the_shifted_boxes_after_the_scaled_ones(engine, monkey
 
     monkeypatch.setattr(engine, "_answer", fake_answer)
     try:
-        engine.settings = default.model_copy(update={"search_scales": [1.0, 1.2], "search_shifts": [0.1],
+        engine.config = default.model_copy(update={"search_scales": [1.0, 1.2], "search_shifts": [0.1],
                                                      "search_below_confidence": 0.7, "search_keeps": "confidence"})
         estimate = engine.estimate(np.zeros((100, 100, 3), np.uint8), bbox=[20, 30, 40, 20])
         expected = search_boxes(np.array([20.0, 30, 40, 20]), [1.0, 1.2], [0.1])
@@ -442,11 +442,11 @@ def test_box_search_tries_the_shifted_boxes_after_the_scaled_ones(engine, monkey
         assert estimate.best.confidence == 0.9
         assert passes == [default.align_passes] * 5  # search_align_passes None: every crop aligned alike
         passes.clear()
-        engine.settings = engine.settings.model_copy(update={"align_passes": 1, "search_align_passes": 0})
+        engine.config = engine.config.model_copy(update={"align_passes": 1, "search_align_passes": 0})
         engine.estimate(np.zeros((100, 100, 3), np.uint8), bbox=[20, 30, 40, 20])
         assert passes == [1, 0, 0, 0, 0]  # the further crops without the alignment pass
     finally:
-        engine.settings = default
+        engine.config = default
 
 
 def test_bank_cell_points_are_the_surface_each_template_cell_shows(engine, driller):
@@ -513,15 +513,15 @@ def test_the_pnp_runs_the_ransac_the_settings_name(engine, worker, driller, monk
 
     monkeypatch.setattr(pairs_module, "pnp_pose", recording_pnp)
     _, _, rgb, mask = next(template_queries(worker, driller, engine.built_bank, np.random.default_rng(11), count=1))
-    default = engine.settings
+    default = engine.config
     try:
         for ransac in ("opencv", "guided"):
             asked.clear()
-            engine.settings = default.model_copy(update={"correspondence_ransac": ransac})
+            engine.config = default.model_copy(update={"correspondence_ransac": ransac})
             engine.estimate(rgb, bbox=np.array(mask_bbox(mask), np.float64), K=K_LM, box_search=False)
             assert asked and set(asked) == {ransac}
     finally:
-        engine.settings = default
+        engine.config = default
 
 
 def _record_solves(engine, monkeypatch) -> list[dict]:
@@ -562,23 +562,23 @@ def test_the_rematch_solves_again_from_the_templates_nearest_the_first_pose(engi
     ``correspondence_rematch_templates`` templates nearest its pose (in the crop's frame) are solved again from
     that pose without RANSAC, and the answer is the second solve wherever it keeps as many inliers; off (0), the
     engine solves once."""
-    default = engine.settings
+    default = engine.config
     calls = _record_solves(engine, monkeypatch)
     queries = list(template_queries(worker, driller, engine.built_bank, np.random.default_rng(12), count=4))
     try:
-        engine.settings = default.model_copy(update={"correspondence_rematch": 0, "search_scales": [1.0],
+        engine.config = default.model_copy(update={"correspondence_rematch": 0, "search_scales": [1.0],
                                                      "search_shifts": []})
         for _, _, rgb, mask in queries:
             engine.estimate(rgb, bbox=np.array(mask_bbox(mask), np.float64), K=K_LM)
         assert calls and not any(call["known_pose"] for call in calls)
         calls.clear()
-        engine.settings = default.model_copy(update={"correspondence_rematch": 1, "search_scales": [1.0],
+        engine.config = default.model_copy(update={"correspondence_rematch": 1, "search_scales": [1.0],
                                                      "search_shifts": []})
         answers = []
         for _, _, rgb, mask in queries:
             answers.append(engine.estimate(rgb, bbox=np.array(mask_bbox(mask), np.float64), K=K_LM).best)
     finally:
-        engine.settings = default
+        engine.config = default
     # with K the solved pose is in the camera's frame: the templates are nearest it seen from the crop
     for k in _second_solves_on_nearest(
             calls, lambda first: ray_alignment_rotation(K_LM, first["centre"]) @ first["solved"].R_m2c):
@@ -594,7 +594,7 @@ def test_without_K_the_rematch_runs_where_the_solved_rotation_is_the_answer(engi
     """Crops without K: with ``correspondence_without_k`` the second solve runs in the crop's virtual camera from
     the first solve's pose, on the templates nearest it (the crop's frame is the templates' own), and its pose can
     be the answer; without that setting the templates' rotation is the answer, and nothing is solved again."""
-    default = engine.settings
+    default = engine.config
     calls = _record_solves(engine, monkeypatch)
     crops = []
     for _, _, rgb, mask in template_queries(worker, driller, engine.built_bank, np.random.default_rng(12), count=4):
@@ -602,17 +602,17 @@ def test_without_K_the_rematch_runs_where_the_solved_rotation_is_the_answer(engi
         pad = int(0.1 * max(w, h))
         crops.append(np.ascontiguousarray(rgb[max(y - pad, 0):y + h + pad, max(x - pad, 0):x + w + pad]))
     try:
-        engine.settings = default.model_copy(update={"correspondence_without_k": False, "search_scales": [1.0],
+        engine.config = default.model_copy(update={"correspondence_without_k": False, "search_scales": [1.0],
                                                      "search_shifts": []})
         for crop in crops:
             assert engine.estimate(crop).best.pose_source == "templates"
         assert calls and not any(call["known_pose"] for call in calls)
         calls.clear()
-        engine.settings = default.model_copy(update={"correspondence_without_k": True, "search_scales": [1.0],
+        engine.config = default.model_copy(update={"correspondence_without_k": True, "search_scales": [1.0],
                                                      "search_shifts": []})
         answers = [engine.estimate(crop).best for crop in crops]
     finally:
-        engine.settings = default
+        engine.config = default
     _second_solves_on_nearest(calls, lambda first: first["solved"].R_m2c)  # without K: already the crop's frame
     rematched = [call["solved"] for call in calls if call["known_pose"] and call["solved"] is not None]
     answered = [best.R_m2c for best in answers if best.pose_source == "correspondences"]
@@ -624,7 +624,7 @@ def test_translation_from_correspondences_does_not_read_the_box_size(engine, wor
     the depth solved from the template's cell correspondences does not; the rotation is the same either way
     (``pose_from`` "translation" keeps it), and "pnp" answers a rotation of its own."""
     bank = engine.built_bank
-    default = engine.settings
+    default = engine.config
     rng = np.random.default_rng(8)
     depth_errors: dict[str, list] = {"box": [], "translation": [], "pnp": []}
     sources: dict[str, list] = {"box": [], "translation": [], "pnp": []}
@@ -634,14 +634,14 @@ def test_translation_from_correspondences_does_not_read_the_box_size(engine, wor
             box = np.array([x - 0.05 * w, y - 0.15 * h, 1.2 * w, 1.2 * h])
             answers = {}
             for pose_from in depth_errors:
-                engine.settings = default.model_copy(update={"pose_from": pose_from, "search_scales": [1.0]})
+                engine.config = default.model_copy(update={"pose_from": pose_from, "search_scales": [1.0]})
                 best = engine.estimate(rgb, bbox=box, K=K_LM).best
                 depth_errors[pose_from].append(abs(best.translation_mm[2] - t[2]) / t[2])
                 sources[pose_from].append(best.pose_source)
                 answers[pose_from] = best
             assert np.array_equal(answers["translation"].R_m2c, answers["box"].R_m2c)
     finally:
-        engine.settings = default
+        engine.config = default
     assert set(sources["box"]) == {"templates"}
     assert sources["translation"].count("correspondences") >= 5 and sources["pnp"].count("correspondences") >= 5
     box_error, solved = np.array(depth_errors["box"]), np.array(depth_errors["translation"])
@@ -663,7 +663,7 @@ def test_banks_without_cell_points_use_the_calibration_without_pair_evidence(eng
         return Calibrator(features, zeros, np.ones(len(features)), zeros, float(np.log(probability / (1 - probability))))
 
     with_points = compact_bank(engine.built_bank)
-    other = PoseEngine(engine.model, engine.settings)
+    other = PoseEngine(engine.model, engine.config)
     other.add_bank("old", "old", dataclasses.replace(with_points, cell_points=None))
     other.calibrator, other.calibrator_without_pairs = constant(0.9, EVIDENCE), constant(0.3, EVIDENCE[:11])
     rgb, mask = render_query(worker, driller, engine.built_bank.R_m2c[42], np.array([20.0, -10.0, 900.0]))
@@ -694,7 +694,7 @@ def test_a_query_the_first_stage_routed_gets_the_deeper_probe_behind_a_screen(en
     for routed in (None, served_ids):
         monkeypatch.setattr(engine.router, "route", lambda query, index, routed=routed: routed)
         engine.estimate(image, box_search=False)
-    settings = engine.settings
+    settings = engine.config
     assert settings.routed_exact_probe != settings.exact_probe and settings.routed_screen_probe > 0
     assert depths[0] == (settings.exact_probe, None)
     assert depths[-1] == (settings.routed_exact_probe, (settings.routed_screen_probe, settings.routed_screen_objects))
@@ -702,7 +702,7 @@ def test_a_query_the_first_stage_routed_gets_the_deeper_probe_behind_a_screen(en
     engine.estimate(image, object_ids=served_ids, box_search=False)  # the client's own choice: not routed
     assert set(depths) == {(settings.exact_probe, None)}
     monkeypatch.setattr(engine.router, "route", lambda query, index: served_ids)
-    monkeypatch.setattr(settings, "routed_screen_probe", 0)  # 0: no screen
+    monkeypatch.setattr(engine, "config", settings.model_copy(update={"routed_screen_probe": 0}))  # 0: no screen
     depths.clear()
     engine.estimate(image, box_search=False)
     assert set(depths) == {(settings.routed_exact_probe, None)}
