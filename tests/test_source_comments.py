@@ -15,16 +15,16 @@ DATE = re.compile(r"\b20\d\d-\d\d-\d\d\b")
 FIGURE = re.compile(r"\b\d+(?:[.,]\d+)?\s?(?:ms|%)(?!\w)")
 # (file, text of the line) where a figure is a definition or a parameter of the code, not a measurement.
 DEFINITIONS = {
-    ("model_export/bop19.py", "at least 10 % visible"),  # BOP19's target rule
-    ("model_export/bop19.py", "10 % and the other below"),
-    ("model_export/bop19.py", "by more than 1 ms"),  # the CSV check's tolerance
+    ("model_export/bop_files.py", "at least 10 % visible"),  # BOP19's target rule
+    ("model_export/bop_files.py", "10 % and the other below"),
+    ("model_export/bop_files.py", "by more than 1 ms"),  # the CSV check's tolerance
     ("model_export/synthetic_eval.py", "within 10 % of it"),  # the metric reported
-    ("model_export/data.py", "~45 % of the image"),  # the camera distance's geometry
+    ("model_export/data_queries.py", "~45 % of the image"),  # the camera distance's geometry
+    ("model_export/data_queries.py", "~20-70 % of the image"),  # the query cameras' parameters
     ("model_export/data.py", "~30 % of the silhouette"),  # the augmentation recipe's parameters
     ("model_export/data.py", "±10 %)"),
-    ("model_export/data.py", "~25 % procedural"),
-    ("model_export/data.py", "±~35 %)"),
-    ("model_export/data.py", "~20-70 % of the image"),
+    ("model_export/data_sources.py", "~25 % procedural"),
+    ("model_export/data_sources.py", "±~35 %)"),
 }
 
 
