@@ -61,7 +61,7 @@ def main() -> None:
     if any(mapping_of(rows.codes) is None for rows in index.masked):
         raise SystemExit("a bank's rows could not be mapped (format 1, or a compressed member)")
     rng = np.random.default_rng(0)
-    query = rng.standard_normal(index.grid).astype(np.float32)
+    query = rng.standard_normal(index.dense_shape).astype(np.float32)
     query /= np.linalg.norm(query, axis=1, keepdims=True)
     print(f"{len(paths)} banks ({sum(p.stat().st_size for p in paths) / 1e9:.1f} GB), {args.templates} random "
           f"templates each per query, {args.queries} cold queries per mode")

@@ -75,7 +75,7 @@ def synthetic_copy(source: CompactBank, order: np.ndarray, signs: np.ndarray, co
     exact, so a copy costs no re-quantisation (which is why it is one, not a general rotation)."""
     masked = source.prepared.masked
     moved = MaskedDescriptors(np.ascontiguousarray(masked.codes[:, order] * signs), masked.scales, masked.locations,
-                              masked.offsets, masked.grid)
+                              masked.offsets, masked.dense_shape)
     basis = source.prepared.basis[order] * signs[:, None]  # (x[order]·signs) @ basis' = x @ basis
     prepared = PreparedBank(moved, basis, source.prepared.fine_codes, source.prepared.fine_scales,
                             source.prepared.coarse_basis, source.prepared.coarse, source.prepared.coarse_chain)
@@ -97,7 +97,7 @@ def bank_paths(sources: list[Path], count: int, work_dir: Path, spread: tuple[fl
         if source not in loaded:
             loaded[source] = load_bank(sources[source], model_hash)
         rng = np.random.default_rng(k)
-        order, signs = signed_permutation(rng, loaded[source].prepared.masked.grid[1], rng.uniform(*spread))
+        order, signs = signed_permutation(rng, loaded[source].prepared.masked.dense_shape[1], rng.uniform(*spread))
         copy = synthetic_copy(loaded[source], order, signs, k)
         save_bank(work_dir / f"copy-{k:05d}.npz", copy)
         sample = slice(0, 2_000)  # how far a copy's descriptors moved: cosine to the source's, per row

@@ -43,7 +43,7 @@ def synthetic_index(objects: int, templates: int, dim: int, rng, int8_coarse: bo
 
 
 def time_match(index: BankIndex, settings: Settings, repeats: int, rng, exhaustive: bool = False) -> float:
-    dim = index.grid[1]
+    dim = index.dense_shape[1]
     queries = [l2_normalise(rng.standard_normal((14, 14, dim)).astype(np.float32)) for _ in range(repeats)]
     stages = dict(shortlist=0 if exhaustive else settings.shortlist, exact_per_object=settings.exact_per_object,
                   exact_objects=settings.exact_objects, probe=settings.exact_probe)

@@ -475,7 +475,7 @@ class PoseEngine:
             return
         objects = index.template_object[scored.rows]
         rotations = np.empty((len(scored.rows), 3, 3))
-        coverage = index.mask_sizes[scored.rows] / index.grid[0]  # mask share of the grid
+        coverage = index.mask_sizes[scored.rows] / index.dense_shape[0]  # mask share of the grid
         for slot in np.unique(objects):
             entry = index.objects[slot]
             served = self._served.get(entry.object_id)

@@ -116,8 +116,8 @@ class CompactBank:
         self.inplane_deg = np.asarray(self.inplane_deg, np.float32)
         self.boxes = np.asarray(self.boxes, np.float32)
         _check_poses(self, len(self.prepared.masked))
-        if self.prepared.masked.grid[0] != self.grid[0] * self.grid[1]:
-            raise InvalidInput(f"masked rows on {self.prepared.masked.grid[0]} locations, grid {self.grid}")
+        if self.prepared.masked.dense_shape[0] != self.grid[0] * self.grid[1]:
+            raise InvalidInput(f"masked rows on {self.prepared.masked.dense_shape[0]} locations, grid {self.grid}")
         if self.cell_points is not None:
             self.cell_points = np.asarray(self.cell_points, np.float16)
             check_shape(self.cell_points, (len(self.prepared.masked.scales), 3), "cell_points")
@@ -248,9 +248,9 @@ def load_bank(path: str | Path, expected_model_hash: str | None = None, mmap: bo
     grid = (int(meta["grid"][0]), int(meta["grid"][1]))
     masked = MaskedDescriptors(arrays["codes"], arrays["row_scales"], arrays["locations"], arrays["offsets"],
                                (grid[0] * grid[1], int(arrays["basis"].shape[0])))
-    if arrays["basis"].shape[1] != min(FINE_STAGE.dim, masked.grid[1]):
+    if arrays["basis"].shape[1] != min(FINE_STAGE.dim, masked.dense_shape[1]):
         raise InvalidInput(f"{path}: basis of {arrays['basis'].shape[1]} directions, expected "
-                           f"{min(FINE_STAGE.dim, masked.grid[1])}")
+                           f"{min(FINE_STAGE.dim, masked.dense_shape[1])}")
     prepared = prepare_masked(masked, arrays["basis"], grid, arrays["coarse_basis"])
     return CompactBank(prepared, grid, meta=meta, cell_points=cell_points,
                        **{name: arrays[name] for name in _POSES})

@@ -130,8 +130,8 @@ def score_templates(
         raise InvalidInput(f"screen must score >= 1 template of each object and keep >= exact_objects "
                            f"({exact_objects}) objects, got {screen}")
     height, width, dim = query.shape
-    if index.grid != (height * width, dim):
-        raise InvalidInput(f"query grid {query.shape} does not match the bank grid {index.grid}")
+    if index.dense_shape != (height * width, dim):
+        raise InvalidInput(f"query grid {query.shape} does not match the banks' templates {index.dense_shape}")
     query = query.astype(np.float32, copy=False)
     slots = index.slots_for(object_ids)
     if shortlist == 0:

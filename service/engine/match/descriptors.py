@@ -189,24 +189,24 @@ class MaskedDescriptors:
             order; row k stands for ``codes[k] · scales[k]``, unit length.
         scales: (K,) float32.
         locations: (K,) int16 (int32 above 32,767 locations), each row's location p on the flattened H·W grid.
-        offsets: (N + 1,) int64. grid: (P, D), the dense shape of one template.
+        offsets: (N + 1,) int64. dense_shape: (P, D), the dense shape of one template: P grid locations of D values.
     """
 
     codes: np.ndarray
     scales: np.ndarray
     locations: np.ndarray
     offsets: np.ndarray
-    grid: tuple[int, int]
+    dense_shape: tuple[int, int]
 
     def __post_init__(self) -> None:
         # the kernels take exactly these dtypes; a memory map (writable copy-on-write) passes unchanged
         if self.codes.dtype != np.int8 or not self.codes.flags.c_contiguous:
             self.codes = np.ascontiguousarray(self.codes, dtype=np.int8)
         self.scales = np.ascontiguousarray(self.scales, dtype=np.float32)
-        location_type = np.int16 if self.grid[0] <= np.iinfo(np.int16).max else np.int32
+        location_type = np.int16 if self.dense_shape[0] <= np.iinfo(np.int16).max else np.int32
         self.locations = np.ascontiguousarray(self.locations, dtype=location_type)
         self.offsets = np.ascontiguousarray(self.offsets, dtype=np.int64)
-        check_shape(self.codes, (len(self.scales), self.grid[1]), "codes")
+        check_shape(self.codes, (len(self.scales), self.dense_shape[1]), "codes")
         check_shape(self.locations, (len(self.scales),), "locations")
         if len(self.offsets) < 1 or self.offsets[0] != 0 or self.offsets[-1] != len(self.scales) or (
                 np.diff(self.offsets) < 0).any():

@@ -38,7 +38,7 @@ class BankIndex:
         coarse_bases: one (G, r) per object; bases: one (D, d) per object.
         template_object: (N,) int row → object slot. objects: one entry per object, rows [start, start + count).
         mask_sizes: (N,) int32 each template's masked location count.
-        grid: (P, D) the dense shape of one template.
+        dense_shape: (P, D) the dense shape of one template (P grid locations of D values).
         slot_of: object id → slot (built once here, not per request).
         coarse_gemv: the coarse stage on 8-bit weights for every object (``QuantisedGemv``), or None = float32.
         few_coarse_8bit: a query's cascade over a few objects (a first stage's, or a client's ``object_ids``)
@@ -59,7 +59,7 @@ class BankIndex:
     coarse_gemv: QuantisedGemv | None = None
     coarse_chains: list[list[QuantisedRows]] = field(default_factory=list)  # per slot, for ``prepared``
     mask_sizes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
-    grid: tuple[int, int] = (0, 0)
+    dense_shape: tuple[int, int] = (0, 0)
     slot_of: dict[str, int] = field(default_factory=dict)
     read_ahead: bool = False  # advise the mapped rows the exact stage reads (MaskedDescriptors.will_read) first
     few_coarse_8bit: bool = False
@@ -72,7 +72,7 @@ class BankIndex:
             self.basis_columns = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
         if self.masked:
             self.mask_sizes = np.concatenate([m.mask_sizes() for m in self.masked]).astype(np.int32)
-            self.grid = self.masked[0].grid
+            self.dense_shape = self.masked[0].dense_shape
 
     @classmethod
     def build(cls, banks: list[tuple[str, str, PreparedBank]], int8_coarse: bool = False,

@@ -203,4 +203,4 @@ def _subset(masked: MaskedDescriptors, templates: np.ndarray) -> MaskedDescripto
     rows = np.concatenate([np.arange(masked.offsets[t], masked.offsets[t + 1]) for t in templates])
     sizes = masked.mask_sizes()[templates]
     return MaskedDescriptors(masked.codes[rows], masked.scales[rows], masked.locations[rows],
-                             np.concatenate([[0], np.cumsum(sizes)]), masked.grid)
+                             np.concatenate([[0], np.cumsum(sizes)]), masked.dense_shape)

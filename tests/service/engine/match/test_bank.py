@@ -64,7 +64,7 @@ def assert_same_served_bank(loaded: CompactBank, expected: CompactBank) -> None:
     got, want = loaded.prepared, expected.prepared
     for name in ("codes", "scales", "locations", "offsets"):
         np.testing.assert_array_equal(getattr(got.masked, name), getattr(want.masked, name))
-    assert got.masked.grid == want.masked.grid
+    assert got.masked.dense_shape == want.masked.dense_shape
     for name in ("basis", "coarse_basis", "fine_codes", "fine_scales", "coarse"):
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
     for name in ("R_m2c", "view_index", "inplane_deg", "boxes"):

@@ -466,7 +466,7 @@ def test_prepare_bank_shapes():
     prepared = prepare_bank(desc, masks)
     masked = prepared.masked
     assert masked.codes.shape == (masks.sum(), D) and masked.codes.dtype == np.int8
-    assert masked.codes.flags["C_CONTIGUOUS"] and masked.grid == (H * W, D)
+    assert masked.codes.flags["C_CONTIGUOUS"] and masked.dense_shape == (H * W, D)
     np.testing.assert_array_equal(masked.mask_sizes(), masks.reshape(7, -1).sum(axis=1))
     # D = 8 caps the projections at 8; the 6x6 grid caps 7x7 cells at 6x6
     assert prepared.basis.shape == (D, min(FINE_STAGE.dim, D))
@@ -497,7 +497,7 @@ def test_bank_index_build_layout():
     rng = np.random.default_rng(13)
     index, raw = make_index(rng)
     assert len(index) == 75
-    assert [len(m) for m in index.masked] == [30, 20, 25] and index.grid == (H * W, D)
+    assert [len(m) for m in index.masked] == [30, 20, 25] and index.dense_shape == (H * W, D)
     assert index.fine_codes.shape == (75, pooled_width()) and index.fine_scales.shape == (75,)
     # each object's coarse rank is capped by its templates (30, 20, 25); shorter rows are zero-padded
     assert index.coarse.shape == (75, 30)
@@ -532,7 +532,7 @@ def test_index_rebuilt_from_its_prepared_views_is_the_same(int8_coarse):
     index, raw = make_index(rng, sizes=sizes, d=16, int8_coarse=int8_coarse)
     views = [index.prepared(slot) for slot in range(3)]
     b = views[1]
-    assert len(b.masked) == 40 and b.masked.offsets[0] == 0 and b.masked.grid == index.grid
+    assert len(b.masked) == 40 and b.masked.offsets[0] == 0 and b.masked.dense_shape == index.dense_shape
     assert b.masked is index.masked[1]
     for view, stacked in [(b.fine_codes, index.fine_codes), (b.coarse, index.coarse)]:
         assert np.shares_memory(view, stacked)
