@@ -23,6 +23,7 @@ rebuild it (it goes into checkpoints and the model manifest).
 from __future__ import annotations
 
 import copy
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -45,13 +46,13 @@ class Aggregator(nn.Module):
 
     def __init__(self, layer_channels: list[int], grid: tuple[int, int] | list[int] | int, descriptor_dim: int):
         super().__init__()
-        grid = (grid, grid) if isinstance(grid, int) else tuple(int(g) for g in grid)
-        if len(grid) != 2 or min(grid) <= 0:
+        shape = (grid, grid) if isinstance(grid, int) else tuple(int(g) for g in grid)
+        if len(shape) != 2 or min(shape) <= 0:
             raise ValueError(f"grid must be one or two positive ints, got {grid}")
         if not layer_channels:
             raise ValueError("an aggregator needs at least one input layer")
         self.layer_channels = [int(c) for c in layer_channels]
-        self.grid = grid
+        self.grid: tuple[int, int] = (shape[0], shape[1])
         self.descriptor_dim = int(descriptor_dim)
 
     @property
@@ -88,6 +89,8 @@ class LayerSubsetAggregator(Aggregator):
     up to stride 16 skips the backbone's stride-32 stage.
     """
 
+    layers: list[int]
+
     def __init__(self, layer_channels, grid, descriptor_dim, layers=None):
         super().__init__(layer_channels, grid, descriptor_dim)
         self.layers = _read_layers(self.layer_channels, layers)
@@ -116,10 +119,11 @@ class VanillaAggregator(LayerSubsetAggregator):
 
     def forward(self, *maps: torch.Tensor) -> torch.Tensor:
         """maps: L tensors (B, C_l, h_l, w_l) → (B, D, H, W)."""
-        out = None
+        out: torch.Tensor | None = None
         for feature_map, projection in zip(self._read(maps), self.projections):
             term = projection(_resize(feature_map, self.grid))
             out = term if out is None else out + term
+        assert out is not None  # an aggregator reads at least one layer
         return out
 
 
@@ -253,9 +257,11 @@ class BackboneTailAggregator(Aggregator):
 
     def __init__(self, layer_channels, grid=14, descriptor_dim: int | None = None, backbone: str = "effnet-lite0",
                  input_layer: int = 1, first_block: int = 5, last_block: int = 10):
-        from model_export.backbones import build_backbone
+        from model_export.backbones import EfficientNetLiteBackbone, build_backbone
 
         source = build_backbone(backbone)
+        if not isinstance(source, EfficientNetLiteBackbone):
+            raise ValueError(f"a tail aggregator continues an EfficientNet-Lite backbone's blocks, not {backbone}")
         if not 0 <= input_layer < len(source.output_blocks) or source.output_blocks[input_layer] != first_block - 1:
             raise ValueError(f"layer {input_layer} of {backbone} is not the output of block {first_block - 1} "
                              f"(its layers end at blocks {source.output_blocks})")
@@ -322,6 +328,7 @@ def build_aggregator(kind: str, layer_channels: list[int], grid=14, descriptor_d
     try:
         if seed is not None:
             torch.manual_seed(int(seed))
+        module: Aggregator
         if kind == "none":
             module = SingleLayerSelector(layer_channels, grid, descriptor_dim=None, **kwargs)
         elif kind == "tail":
@@ -337,9 +344,9 @@ def build_aggregator(kind: str, layer_channels: list[int], grid=14, descriptor_d
 def direct_convs(aggregator: Aggregator) -> list[nn.Conv2d]:
     """Per layer read, the 3×3 conv that maps it straight to the descriptor: VA's projection, NA/CWA's shortcut."""
     if isinstance(aggregator, VanillaAggregator):
-        return list(aggregator.projections)
+        return [cast(nn.Conv2d, conv) for conv in aggregator.projections]
     if isinstance(aggregator, NonlinearAggregator):
-        return [extractor.shortcut for extractor in aggregator.extractors]
+        return [cast(nn.Conv2d, extractor.shortcut) for extractor in aggregator.extractors]
     raise ValueError(f"a {aggregator.kind!r} aggregator has no per-layer convs")
 
 
@@ -353,6 +360,7 @@ def start_as_projection(aggregator: Aggregator, layer: int, basis: torch.Tensor)
     an orthogonal D = C basis, exactly their cosines) and can reach every layer.
     """
     convs = direct_convs(aggregator)
+    assert isinstance(aggregator, LayerSubsetAggregator)  # direct_convs refused any other kind
     if layer not in aggregator.layers:
         raise ValueError(f"the aggregator does not read backbone layer {layer} (it reads {aggregator.layers})")
     if tuple(basis.shape) != (aggregator.descriptor_dim, aggregator.layer_channels[layer]):

@@ -226,7 +226,7 @@ class StableDiffusionBackbone(Backbone):
         latent_mean = moments[:, : moments.shape[1] // 2] * self.latent_scale
         batch = image.shape[0]
         timestep = torch.zeros(batch, dtype=torch.long, device=image.device)
-        context = self.text_embedding.expand(batch, -1, -1)
+        context = self.text_embedding.expand(batch, -1, -1)  # type: ignore[operator]
         self._captured = []
         try:
             self.unet(latent_mean, timestep, encoder_hidden_states=context, return_dict=False)
@@ -286,7 +286,7 @@ def tiny_sd_components(seed: int = 0):
     text_encoder = CLIPTextModel(text_config).eval()
     # What CLIPTokenizer("", padding="max_length") gives: <bos> <eos> then <eos>-padding.
     token_ids = torch.tensor([[98] + [99] * 7])
-    return unet.eval(), vae.eval(), text_encoder, token_ids
+    return unet.eval(), vae.eval(), text_encoder, token_ids  # type: ignore[attr-defined]
 
 
 def _build_sd15_tiny(input_size: int, seed: int = 0) -> StableDiffusionBackbone:

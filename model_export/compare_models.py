@@ -14,6 +14,7 @@ import argparse
 import json
 import logging
 from pathlib import Path
+from typing import Any
 
 from model_export.data import SHARED_ROOT
 from model_export.evaluate import (
@@ -75,7 +76,7 @@ def find_reusable(folders: list[Path]) -> list[tuple[Path, dict]]:
 
 
 def describe_setting(reports: list[dict], args: argparse.Namespace) -> str:
-    specs = {}
+    specs: dict[str, Any] = {}
     for report in reports:
         spec = report["spec"]
         specs.setdefault(report["protocol"], f"{spec['views']} views × in-plane step {spec['inplane_step_deg']:g}°"

@@ -40,6 +40,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -128,7 +129,7 @@ class BackboneFeatures:
 
         from model_export.aggregators import _resize
 
-        outputs = [[] for _ in self.layer_shapes]
+        outputs: list[list[np.ndarray]] = [[] for _ in self.layer_shapes]
         for start in range(0, len(crops), batch_size):
             x = (crops[start : start + batch_size].astype(np.float32) / 255.0 - self.mean) / self.std
             maps = self.session.run(None, {self.manifest["input_name"]: np.ascontiguousarray(x.transpose(0, 3, 1, 2))})
@@ -230,7 +231,9 @@ def _object_arrays(source: ObjectSource, config: DataConfig, worker, backgrounds
     angles = inplane_angles(step)
     R_templates = template_rotations(setup.R_m2c, angles)
     size = config.render_size
-    crops, R_crop, occluded = [], [], []
+    crops: list[np.ndarray] = []
+    R_crop_list: list[np.ndarray] = []
+    occluded: list[float] = []
     # its own generator, so the queries' poses are those of the "same" dataset
     query_mesh = (perturbed_appearance(mesh, np.random.default_rng(source.seed + 11))
                   if config.query_appearance == "perturbed" else mesh)
@@ -245,9 +248,9 @@ def _object_arrays(source: ObjectSource, config: DataConfig, worker, backgrounds
             query = make_query(render.rgb, render.mask, cameras.K, R, rng, backgrounds, config.crop_size,
                                config.crop_margin)
             crops.append(query.crop)
-            R_crop.append(query.R_crop)
+            R_crop_list.append(query.R_crop)
             occluded.append(query.occluded_fraction)
-    R_crop = np.stack(R_crop)
+    R_crop = np.stack(R_crop_list)
     nearest = [nearest_template(R, R_templates) for R in R_crop]
     positive = np.array([n[0] for n in nearest])
     error = np.array([n[1] for n in nearest])
@@ -272,10 +275,9 @@ def _object_arrays(source: ObjectSource, config: DataConfig, worker, backgrounds
             template_masks.append(view_crops.masks)
         template_R = R_templates[positive]
         positive = np.arange(queries)
-    template_crops = np.concatenate(template_crops)
     grid_masks = mask_to_grid(np.concatenate(template_masks), (config.grid, config.grid))
     return {"query_crops": np.stack(crops), "query_R": R_crop, "positive": positive, "error": error,
-            "occluded": np.array(occluded), "template_crops": template_crops, "template_R": template_R,
+            "occluded": np.array(occluded), "template_crops": np.concatenate(template_crops), "template_R": template_R,
             "template_mask": grid_masks, "faces": len(mesh.trimesh.faces), "diameter_mm": mesh.diameter_mm}
 
 
@@ -312,10 +314,10 @@ def _build_split(sources: list[ObjectSource], config: DataConfig, queries: int, 
     """Render, embed and write one split to ``out_dir/<prefix>_*``; returns its summary."""
     from tqdm import tqdm
 
-    lists = {k: [] for k in ("query_object", "query_R", "positive", "error", "occluded", "template_object",
+    lists: dict[str, list[np.ndarray]] = {k: [] for k in ("query_object", "query_R", "positive", "error", "occluded", "template_object",
                              "template_R", "template_mask")}
-    query_feats = [[] for _ in features.layer_shapes]
-    template_feats = [[] for _ in features.layer_shapes]
+    query_feats: list[list[np.ndarray]] = [[] for _ in features.layer_shapes]
+    template_feats: list[list[np.ndarray]] = [[] for _ in features.layer_shapes]
     template_offset = 0
     object_info = []
     # Render + augment the next object on a helper thread while ONNX Runtime embeds the current one.
@@ -349,7 +351,7 @@ def _build_split(sources: list[ObjectSource], config: DataConfig, queries: int, 
     for layer in range(len(features.layer_shapes)):
         np.save(out_dir / f"{prefix}_query_l{layer}.npy", np.concatenate(query_feats[layer]))
         np.save(out_dir / f"{prefix}_template_l{layer}.npy", np.concatenate(template_feats[layer]))
-    np.savez(out_dir / f"{prefix}_meta.npz", **{k: np.concatenate(v) for k, v in lists.items()})
+    np.savez(out_dir / f"{prefix}_meta.npz", **{k: np.concatenate(v) for k, v in lists.items()})  # type: ignore[arg-type]
     errors = np.concatenate(lists["error"])
     return {"objects": object_info, "queries": int(len(errors)), "templates": int(template_offset),
             "positive_error_deg": {"mean": float(errors.mean()), "max": float(errors.max())},
@@ -401,7 +403,7 @@ def build_dataset(config: DataConfig, cache_dir: str | Path = "cache", backbone_
 
 
 def load_split(data_dir: Path, prefix: str, layers: int, mmap: bool = False) -> SplitArrays:
-    mode = "r" if mmap else None
+    mode: Literal["r"] | None = "r" if mmap else None
     meta = np.load(data_dir / f"{prefix}_meta.npz")
     info = json.loads((data_dir / "meta.json").read_text())[prefix]
     return SplitArrays(

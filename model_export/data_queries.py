@@ -176,11 +176,13 @@ def random_light_rig(rng: np.random.Generator) -> LightRig:
     and a random ambient level — so the query's shading differs from its template's."""
     def direction(spread: float, z: float) -> tuple[float, float, float]:
         vector = np.array([rng.uniform(-spread, spread), rng.uniform(-spread, spread), z])
-        return tuple(float(v) for v in vector / np.linalg.norm(vector))
+        x, y, w = (float(v) for v in vector / np.linalg.norm(vector))
+        return x, y, w
 
     def tint() -> tuple[float, float, float]:
         colour = rng.uniform(0.8, 1.0, 3)
-        return tuple(float(c) for c in colour / colour.max())
+        r, g, b = (float(c) for c in colour / colour.max())
+        return r, g, b
 
     lights = [(direction(1.5, -1.0), float(rng.uniform(1.0, 3.5)), tint()),
               (direction(2.0, -1.0), float(rng.uniform(0.0, 1.2)), tint())]
@@ -192,12 +194,12 @@ def random_light_rig(rng: np.random.Generator) -> LightRig:
 def relight(rgb: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Vary the object's lighting after rendering (the renderer's lights are fixed): gain, tint, gamma
     and a linear shading gradient across the silhouette. Returns float32 (H, W, 3) in 0..255."""
-    out = rgb.astype(np.float32) / 255.0
+    out: np.ndarray = rgb.astype(np.float32) / 255.0
     out = out ** rng.uniform(0.7, 1.4)
     out *= rng.uniform(0.6, 1.4) * rng.uniform(0.85, 1.15, 3).astype(np.float32)
     ys, xs = np.nonzero(mask)
     if xs.size:
-        radius = max(np.ptp(xs), np.ptp(ys), 1) / 2
+        radius = max(float(np.ptp(xs)), float(np.ptp(ys)), 1.0) / 2
         angle = rng.uniform(0, 2 * np.pi)
         yy, xx = np.mgrid[0 : rgb.shape[0], 0 : rgb.shape[1]]
         ramp = (np.cos(angle) * (xx - xs.mean()) + np.sin(angle) * (yy - ys.mean())) / radius
@@ -235,7 +237,7 @@ def add_occluders(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
 
 def photometric_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Whole-image brightness / contrast / saturation jitter, blur and sensor noise; uint8 in and out."""
-    out = image.astype(np.float32)
+    out: np.ndarray = image.astype(np.float32)
     if rng.random() < 0.8:
         mean = out.mean()
         out = (out - mean) * rng.uniform(0.6, 1.4) + mean * rng.uniform(0.7, 1.3)

@@ -9,6 +9,7 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -197,6 +198,7 @@ def load_training_mesh(source: ObjectSource) -> Mesh:
     rng = np.random.default_rng(source.seed)
     if source.procedural:
         return _paint(procedural_mesh(source.seed), rng)
+    assert source.path is not None  # a named or random_urdfs mesh has its file
     path = assert_no_evaluation_data(pybullet_data_dir() / source.path)
     mesh = load_mesh(path, name=source.name)
     return mesh if _has_colour_variation(mesh.trimesh) else _paint(mesh, rng)
@@ -214,7 +216,7 @@ def perturbed_appearance(mesh: Mesh, rng: np.random.Generator) -> Mesh:
     import trimesh
 
     tm = mesh.trimesh
-    visual = tm.visual.to_color() if tm.visual.kind == "texture" else tm.visual
+    visual: Any = tm.visual.to_color() if tm.visual.kind == "texture" else tm.visual  # type: ignore[union-attr]
     rgb = np.asarray(visual.vertex_colors, dtype=np.float64)[:, :3] / 255.0
     if len(rgb) != len(tm.vertices):  # face colours only: nothing to perturb per vertex
         return mesh

@@ -34,6 +34,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -403,7 +404,7 @@ def _score_query(engine, inst: bop.BopInstance, image: np.ndarray, config: EvalC
                   engine_timing_ms=estimate.timing_ms)
     for key in ("error_deg", "viewpoint_error_deg", "oracle_error_deg", "template_error_deg"):
         if key in record:
-            record[key] = round(float(record[key]), 4)
+            record[key] = round(float(record[key]), 4)  # type: ignore[arg-type]
     return record
 
 
@@ -423,7 +424,8 @@ class ObjectShape:
     def from_bop(cls, dataset: Path, obj_id: int, info: dict, count: int = ADD_POINTS) -> ObjectShape:
         import trimesh
 
-        vertices = np.asarray(trimesh.load(bop.mesh_path(dataset, obj_id), process=False).vertices, np.float64)
+        mesh: Any = trimesh.load(bop.mesh_path(dataset, obj_id), process=False)
+        vertices = np.asarray(mesh.vertices, np.float64)
         chosen = np.random.default_rng(obj_id).choice(len(vertices), min(count, len(vertices)), replace=False)
         symmetric = bool(info.get("symmetries_discrete") or info.get("symmetries_continuous"))
         return cls(vertices[np.sort(chosen)], float(info["diameter"]), symmetric)

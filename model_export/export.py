@@ -26,6 +26,7 @@ import sys
 import tempfile
 import warnings
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -178,13 +179,13 @@ def export_model(backbone_name: str, aggregator_kind: str, out_dir: str | Path, 
     size = backbone.input_size
     if weights is None:
         grid = int(grid or max(1, round(size / 16)))
-        extra_args = {}
+        extra_args: dict[str, Any] = {}
         if aggregator_kind == "none":
             extra_args["layer"] = default_layer_for_none(backbone.layer_strides) if layer is None else layer
         elif aggregator_kind == "cwa":
             extra_args["context_hidden"] = context_hidden
         elif aggregator_kind == "tail":
-            descriptor_dim = None  # the blocks' own output channels
+            descriptor_dim = None  # type: ignore[assignment]  # the blocks' own output channels
         aggregator = build_aggregator(aggregator_kind, backbone.layer_channels, grid=grid,
                                       descriptor_dim=descriptor_dim, seed=seed, **extra_args)
     if list(aggregator.layer_channels) != list(backbone.layer_channels):
@@ -213,7 +214,7 @@ def export_model(backbone_name: str, aggregator_kind: str, out_dir: str | Path, 
     graph_io[0]["external_data"] = backbone_data
     graph_io[1]["external_data"] = aggregator_data
     grid_hw = list(aggregator.grid)
-    manifest = {
+    manifest: dict[str, Any] = {
         "format_version": MANIFEST_FORMAT_VERSION,
         "name": name or out_dir.name,
         "graphs": [BACKBONE_FILE, AGGREGATOR_FILE],

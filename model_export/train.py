@@ -36,6 +36,7 @@ import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -275,7 +276,7 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
     train_split, val_split = dataset.train, dataset.val
     layer_channels = [int(s[0]) for s in dataset.meta["layer_shapes"]]
     grid = int(dataset.meta["config"]["grid"])
-    extra_args = {"context_hidden": context_hidden} if kind == "cwa" else {}
+    extra_args: dict[str, Any] = {"context_hidden": context_hidden} if kind == "cwa" else {}
     if layers is not None:
         if kind == "tail":
             raise ValueError("--layers is for va/na/cwa; the tail reads one layer (--native-layers)")
@@ -297,7 +298,7 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
                 "anchor_weight": anchor_weight, "soft_positives_deg": soft_positives_deg,
                 "layers": list(layers) if layers is not None else None,
                 "trainable_parameters": count_parameters(aggregator), **(extra_info or {})}
-    training_log = {"format_version": LOG_FORMAT_VERSION, "settings": settings,
+    training_log: dict[str, Any] = {"format_version": LOG_FORMAT_VERSION, "settings": settings,
                     "data": {"train_pairs": len(train_split), "val_queries": len(val_split),
                              "val_templates": int(len(val_split.template_R)),
                              "train_objects": train_split.objects, "val_objects": val_split.objects},
@@ -320,7 +321,7 @@ def train(dataset: Dataset, kind: str, out_dir: Path, *, backbone_name: str, inp
         reference.requires_grad_(False)
     optimizer = torch.optim.Adam(aggregator.parameters(), lr=lr, weight_decay=weight_decay)
     generator = torch.Generator().manual_seed(seed)
-    best = {"epoch": None, "loss": float("inf")}
+    best: dict[str, Any] = {"epoch": None, "loss": float("inf")}
     if init is not None:
         shutil.copyfile(save_checkpoint(out_dir / "epoch_000.pt", aggregator, config,
                                         extra={"epoch": 0, "settings": settings, "selection": training_log["selection"]}),

@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 from model_export.checkpoint import (
     checkpoint_config,
@@ -66,7 +67,8 @@ def main() -> None:
     members = [args.run / "epoch_000.pt", args.run / "best.pt"]
     if args.soup:
         members = [args.run / "best.pt", args.soup / "best.pt"]
-    models = [(f"alpha {alpha:g}", interpolate_checkpoints(*members, alpha)[0]) for alpha in args.alphas]
+    models: list[tuple[str, object]] = [(f"alpha {alpha:g}", interpolate_checkpoints(members[0], members[1], alpha)[0])
+                                        for alpha in args.alphas]
     if args.concat:
         models.append(("concat", concatenate_va_checkpoints(members)[0]))
     if models:
@@ -80,11 +82,12 @@ def main() -> None:
         from model_export.export import export_model
 
         members = [str(m) for m in members]
+        extra: dict[str, Any]
         if args.concat:
             aggregator, config = concatenate_va_checkpoints(members)
             name, extra = "concat.pt", {"concatenated": members}
         else:
-            aggregator, config = interpolate_checkpoints(*members, args.alpha)
+            aggregator, config = interpolate_checkpoints(members[0], members[1], args.alpha)
             kind = "soup" if args.soup else "wise"
             name = f"{kind}_{args.soup.name}_{args.alpha:g}.pt" if args.soup else f"wise_{args.alpha:g}.pt"
             extra = {kind: {"alpha": args.alpha, "start": members[0], "end": members[1]}}
