@@ -115,7 +115,7 @@ paths:
                   - ''
                   description: 'true: refine the answer''s pose by render-and-compare against the object''s
                     mesh (needs K; the answer''s refinement says what happened); false: the coarse pose;
-                    absent: the server''s setting render_refine_passes (0 = off). Also accepted: 1/0,
+                    absent: the server''s setting render_refine (off by default). Also accepted: 1/0,
                     yes/no, on/off'
               additionalProperties: false
               type: object
@@ -227,7 +227,7 @@ paths:
                   title: Refine
                   description: 'true: refine the answer''s pose by render-and-compare against the object''s
                     mesh (needs K; the answer''s refinement says what happened); false: the coarse pose;
-                    absent: the server''s setting render_refine_passes (0 = off)'
+                    absent: the server''s setting render_refine (off by default)'
               additionalProperties: false
               type: object
               required:

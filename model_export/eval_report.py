@@ -44,7 +44,7 @@ def engine_settings_record(settings: Settings) -> dict:
         "min_confidence", "pose_from", "correspondence_min_cosine", "correspondence_inlier_cells", "correspondence_templates",
         "correspondence_depth_correction", "correspondence_max_turn_deg", "correspondence_prior_deg",
         "correspondence_ransac", "correspondence_without_k",
-        "correspondence_rematch", "correspondence_rematch_templates", "render_refine_passes",
+        "correspondence_rematch", "correspondence_rematch_templates", "render_refine", "render_refine_passes",
         "render_refine_hypotheses", "render_refine_size", "render_refine_margin", "render_refine_pixel_step",
         "render_refine_inlier_px")}
 

@@ -101,9 +101,11 @@ class Settings(BaseSettings):
     refine_candidates: int = Field(10, ge=0, le=100)
     refine_temperature: float = Field(0.02, gt=0)
     refine_radius_deg: float = Field(50.0, gt=0, le=180)
-    # Render-and-compare refinement with K (engine/refinement.py; passes 0 = off, a request's refine overrides it);
+    # Render-and-compare refinement with K (engine/pose/refinement.py; a request's refine overrides the switch) and
+    # its passes at most, hypotheses, crop side and margin, pixel step, PnP inlier radius (crop px);
     # posebank eval --protocol bop19 measures it, benchmarks/bench_refinement.py its cost.
-    render_refine_passes: int = Field(0, ge=0, le=10)
+    render_refine: bool = False
+    render_refine_passes: int = Field(3, ge=1, le=10)
     render_refine_hypotheses: int = Field(1, ge=1, le=10)
     render_refine_size: int = Field(224, ge=64, le=512)
     render_refine_margin: float = Field(1.2, ge=1.0, le=3.0)

@@ -343,7 +343,7 @@ class PoseEngine:
             box_search: try the further boxes of ``search_scales`` and ``search_shifts`` while unsure; False: the
                 first one only (the box as given), for boxes known to be exact or a tighter latency budget.
             refine: refine the answer's pose by render-and-compare (``refine``); None: where
-                ``render_refine_passes`` is above 0.
+                ``render_refine`` is on.
         """
         timer = StageTimer()
         with timer("crop"):
@@ -373,7 +373,7 @@ class PoseEngine:
             if answer is None or self._search_key(hypothesis) > self._search_key(answer):
                 answer = hypothesis
         assert answer is not None  # search_scales has at least one factor
-        if refine or (refine is None and self.config.render_refine_passes > 0):
+        if refine or (refine is None and self.config.render_refine):
             with timer("refine"):
                 self.refine(image, K, answer.candidates)
         return PoseEstimate(answer.candidates, timer.rounded(), answer.crop_centre, tried)
@@ -381,7 +381,7 @@ class PoseEngine:
     # ---------------------------------------------------------------- refinement
     def refinement_config(self) -> RefinementConfig:
         s = self.config
-        return RefinementConfig(passes=max(s.render_refine_passes, 1), size=s.render_refine_size,
+        return RefinementConfig(passes=s.render_refine_passes, size=s.render_refine_size,
                                 margin=s.render_refine_margin, pixel_step=s.render_refine_pixel_step,
                                 inlier_px=s.render_refine_inlier_px)
 

@@ -41,6 +41,7 @@ class EngineConfig(BaseModel):
     refine_candidates: int
     refine_temperature: float
     refine_radius_deg: float
+    render_refine: bool
     render_refine_passes: int
     render_refine_hypotheses: int
     render_refine_size: int

@@ -230,7 +230,7 @@ BOX_SEARCH_DESCRIPTION = ("true (default): when the first answer is unsure, also
 
 REFINE_DESCRIPTION = ("true: refine the answer's pose by render-and-compare against the object's mesh (needs K; "
                       "the answer's refinement says what happened); false: the coarse pose; absent: the server's "
-                      "setting render_refine_passes (0 = off)")
+                      "setting render_refine (off by default)")
 
 
 def parse_box_search(value: object) -> bool:

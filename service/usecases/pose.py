@@ -36,7 +36,7 @@ class PoseRequest:
     top_k: int
     min_confidence: float | None = None  # None: the server's setting
     box_search: bool = True  # False: the box as given only (PoseEngine.estimate)
-    refine: bool | None = None  # None: the server's render_refine_passes decides (PoseEngine.estimate)
+    refine: bool | None = None  # None: the server's render_refine decides (PoseEngine.estimate)
 
 
 @dataclass

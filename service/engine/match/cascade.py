@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from service.config import Settings
 from service.engine.match.descriptors import FINE_STAGE, cell_means
 from service.engine.match.index import BankIndex
 from service.engine.match.kernels import blockwise_uint8_gemv, scaled_int8_dots
@@ -16,8 +17,9 @@ from service.errors import InvalidInput, NoObjects
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_THRESHOLD = 0.2  # the paper's τ (method-spec §4): cosines below it add nothing to a score
-PROBE = 8  # fine-stage best templates per object scored exactly to pick the objects worth scoring fully (Settings.exact_probe)
+# The defaults of a direct call are the settings' (match_threshold: the paper's τ, method-spec §4; exact_probe).
+DEFAULT_THRESHOLD = Settings.model_fields["match_threshold"].default
+PROBE = Settings.model_fields["exact_probe"].default
 
 
 @dataclass

@@ -30,12 +30,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from service.config import Settings
 from service.engine.geometry.rotations import geodesic_deg
 from service.engine.pose.correspondence import MIN_PAIRS, pnp_pose
 
 # (R_m2c, t_m2c_mm, K, size) → (rgb (size, size, 3) uint8, depth (size, size) float mm, 0 where empty)
 RenderFn = Callable[[np.ndarray, np.ndarray, np.ndarray, int], tuple[np.ndarray, np.ndarray]]
 
+_DEFAULTS = Settings.model_fields  # each default is the setting's (render_refine_*)
 MIN_DEPTH_MM = 1.0  # a model point nearer the camera than this: the pose cannot be rendered
 MIN_SILHOUETTE_PX = 4.0  # a silhouette smaller than this on the image: nothing to compare
 MAX_SILHOUETTE_SCALE = 8.0  # a silhouette box more than this many times the image: a degenerate pose
@@ -43,7 +45,7 @@ MAX_SILHOUETTE_SCALE = 8.0  # a silhouette box more than this many times the ima
 
 @dataclass(frozen=True)
 class RefinementConfig:
-    """What one refinement reads (``Settings`` fields of the same names with a ``refine_`` prefix).
+    """What one refinement reads (the first five: ``Settings``' ``render_refine_*`` fields, whose defaults are theirs).
 
     Attributes:
         passes: render-and-compare passes at most.
@@ -57,11 +59,11 @@ class RefinementConfig:
             refused.
     """
 
-    passes: int = 3
-    size: int = 224
-    margin: float = 1.2
-    pixel_step: int = 2
-    inlier_px: float = 2.0
+    passes: int = _DEFAULTS["render_refine_passes"].default
+    size: int = _DEFAULTS["render_refine_size"].default
+    margin: float = _DEFAULTS["render_refine_margin"].default
+    pixel_step: int = _DEFAULTS["render_refine_pixel_step"].default
+    inlier_px: float = _DEFAULTS["render_refine_inlier_px"].default
     converge_deg: float = 0.05
     converge_mm: float = 0.2
     max_turn_deg: float = 20.0
