@@ -61,6 +61,7 @@ from model_export.bop_files import (  # noqa: F401  (the protocol's inputs and C
     valid_ground_truth,
     write_results_csv,
 )
+from model_export.eval_report import pyplot, save_figure
 from model_export.evaluate import (
     EvalConfig,
     LazyRenderWorker,
@@ -453,12 +454,8 @@ def markdown_table(report: dict) -> str:
 def write_plot(report: dict, path: Path) -> bool:
     """Recall vs threshold, MSSD (fraction of the diameter) and MSPD (px at 640 wide), overall and per object, to a
     PNG; False when matplotlib is missing."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = pyplot()
+    if plt is None:
         return False
     thresholds = report["thresholds"]
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
@@ -479,10 +476,7 @@ def write_plot(report: dict, path: Path) -> bool:
     axes[0].set_title(f"AR_MSSD {_fmt(report['ar_mssd'])}")
     axes[1].set_title(f"AR_MSPD {_fmt(report['ar_mspd'])}")
     fig.suptitle(f"{report['model'].get('name')} / bop19 ({report['n_targets']} targets)")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
     return True
 
 

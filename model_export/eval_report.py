@@ -178,15 +178,8 @@ def _report(config: EvalConfig, model, spec: TemplateSpec, settings: Settings, o
         "model": {"name": model.name, "hash": model.hash, "dir": str(config.model_dir),
                   "backbone": manifest.get("backbone"), "aggregator": manifest.get("aggregator"),
                   "trained": manifest.get("trained")},
-        "dataset": str(Path(config.dataset).resolve()),
+        **run_fields(config),
         "objects": objects,
-        "min_visib": config.min_visib,
-        "limit": config.limit,
-        "jitter": config.jitter if config.protocol == "bbox" else None,
-        "box": config.box if config.protocol == "bbox" else None,
-        "without_k": config.without_k if config.protocol == "bbox" else None,
-        "class_from": str(config.class_from) if config.class_from else None,
-        "seed": config.seed,
         "spec": spec.to_dict(),
         "templates_per_object": {o: b["templates"] for o, b in banks.items()},
         "engine_settings": engine_settings_record(settings),
@@ -215,6 +208,38 @@ def _report(config: EvalConfig, model, spec: TemplateSpec, settings: Settings, o
         report["queries"] = [{k: v for k, v in r.items() if k != "engine_timing_ms"} for r in records]
     report.update(config.extra)
     return _clean(report)
+
+
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (files only), or None where matplotlib is not installed."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    return plt
+
+
+def save_figure(fig, path: Path) -> None:
+    """Lay out ``fig``, write it to ``path`` (its folder made) and free it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def run_fields(config: EvalConfig) -> dict:
+    """What a run's configuration says of its queries, as its report records it and a cached report must match:
+    the dataset, the visibility floor and limit, the bbox protocol's box, jitter and K, the class source, the seed."""
+    bbox = config.protocol == "bbox"
+    return {"dataset": str(Path(config.dataset).resolve()), "min_visib": config.min_visib, "limit": config.limit,
+            "jitter": config.jitter if bbox else None, "box": config.box if bbox else None,
+            "without_k": config.without_k if bbox else None,
+            "class_from": str(config.class_from) if config.class_from else None, "seed": config.seed}
 
 
 def _fmt(value, digits: int = 1) -> str:
@@ -268,12 +293,8 @@ def write_confidence_plot(report: dict, path: Path) -> bool:
     confidence = report.get("confidence") or {}
     if not confidence.get("available"):
         return False
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = pyplot()
+    if plt is None:
         return False
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
     bins = [b for b in confidence["reliability"] if b["count"]]
@@ -303,21 +324,14 @@ def write_confidence_plot(report: dict, path: Path) -> bool:
     for ax in (left, right):
         ax.grid(alpha=0.3)
     fig.suptitle(f"{report['model']['name']} / {report['protocol']} ({report['n_queries']} queries)")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
     return True
 
 
 def write_plot(report: dict, path: Path) -> bool:
     """Accuracy vs threshold (5°-45°), overall and per object, to a PNG; False when matplotlib is missing."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = pyplot()
+    if plt is None:
         return False
     curve = report["accuracy_curve"]
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
@@ -331,10 +345,7 @@ def write_plot(report: dict, path: Path) -> bool:
     ax.set_title(f"{report['model']['name']} / {report['protocol']} ({report['n_queries']} queries)")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
+    save_figure(fig, path)
     return True
 
 

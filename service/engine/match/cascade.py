@@ -20,6 +20,9 @@ logger = logging.getLogger(__name__)
 # The defaults of a direct call are the settings' (match_threshold: the paper's τ, method-spec §4; exact_probe).
 DEFAULT_THRESHOLD = Settings.model_fields["match_threshold"].default
 PROBE = Settings.model_fields["exact_probe"].default
+SHORTLIST = Settings.model_fields["shortlist"].default
+EXACT_PER_OBJECT = Settings.model_fields["exact_per_object"].default
+EXACT_OBJECTS = Settings.model_fields["exact_objects"].default
 
 
 @dataclass
@@ -116,9 +119,9 @@ def score_templates(
     index: BankIndex,
     object_ids: list[str] | None = None,
     threshold: float = DEFAULT_THRESHOLD,
-    shortlist: int = 128,
-    exact_per_object: int = 32,
-    exact_objects: int = 2,
+    shortlist: int = SHORTLIST,
+    exact_per_object: int = EXACT_PER_OBJECT,
+    exact_objects: int = EXACT_OBJECTS,
     probe: int = PROBE,
     screen: tuple[int, int] | None = None,
 ) -> ScoredTemplates:
@@ -205,9 +208,9 @@ def match(
     top_k: int = 1,
     object_ids: list[str] | None = None,
     threshold: float = DEFAULT_THRESHOLD,
-    shortlist: int = 128,
-    exact_per_object: int = 32,
-    exact_objects: int = 2,
+    shortlist: int = SHORTLIST,
+    exact_per_object: int = EXACT_PER_OBJECT,
+    exact_objects: int = EXACT_OBJECTS,
     probe: int = PROBE,
     screen: tuple[int, int] | None = None,
 ) -> list[Match]:

@@ -24,6 +24,7 @@ holds no GL state.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -159,15 +160,15 @@ def crop_image(image: np.ndarray, camera: CropCamera) -> np.ndarray:
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
-_FLOW = None
+_FLOW = threading.local()  # one DIS instance per thread: concurrent /pose requests must not share its state
 
 
 def _dis_flow():
-    global _FLOW
-    if _FLOW is None:
-        _FLOW = cv2.DISOpticalFlow.create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-        _FLOW.setFinestScale(0)  # full resolution: the coarser default leaves the depth a few per cent short
-    return _FLOW
+    flow = getattr(_FLOW, "dis", None)
+    if flow is None:
+        flow = _FLOW.dis = cv2.DISOpticalFlow.create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        flow.setFinestScale(0)  # full resolution: the coarser default stops short of the depth
+    return flow
 
 
 def flow_pairs(render_rgb: np.ndarray, render_depth: np.ndarray, crop: np.ndarray, K_crop: np.ndarray,
