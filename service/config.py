@@ -111,6 +111,12 @@ class Settings(BaseSettings):
     render_refine_margin: float = Field(1.2, ge=1.0, le=3.0)
     render_refine_pixel_step: int = Field(2, ge=1, le=8)
     render_refine_inlier_px: float = Field(2.0, gt=0, le=20)
+    # /detect (engine/detect/detector.py): the object sizes searched (px), the frame side searched at most, the
+    # windows verified per object; posebank eval --protocol bop19 --detect measures them.
+    detect_object_sides: list[float] = Field(default_factory=lambda: [60.0, 90.0, 135.0, 200.0], min_length=1,
+                                             max_length=8)
+    detect_max_side: int = Field(640, ge=64, le=4096)
+    detect_proposals_per_object: int = Field(6, ge=1, le=50)
     # Alignment passes (engine/alignment.py; 0 = off) and the warps they search; model_export.synthetic_eval.
     align_passes: int = Field(1, ge=0, le=3)
     align_max_shift_cells: float = Field(2.0, ge=0, le=7)

@@ -23,6 +23,9 @@ import numpy as np
 
 from service.config import Settings
 from service.engine.config import EngineConfig
+from service.engine.detect.confidence import DetectionCalibrator
+from service.engine.detect.detector import DetectionResult, Detector, DetectorConfig
+from service.engine.detect.heads import load_background_cells
 from service.engine.geometry.crop import mask_to_grid, search_boxes, square_crop, validate_box
 from service.engine.geometry.rotations import (
     check_intrinsics,
@@ -105,14 +108,15 @@ class StageTimer:
 
 @dataclass
 class PoseEstimate:
-    """The candidates, best first; the time of each stage; the centre (u, v) of the crop the answer was
-    read from (the given box's square, or the alignment's re-crop), in the image's pixels; and how many of the
-    box search's scaled boxes were tried."""
+    """The candidates, best first; the time of each stage; the centre (u, v) and side of the square crop the
+    answer was read from (the given box's square, or the alignment's re-crop), in the image's pixels; and how
+    many of the box search's scaled boxes were tried."""
 
     candidates: list[Candidate]
     timing_ms: dict[str, float]
     crop_centre: np.ndarray
     boxes_tried: int = 1
+    crop_side: float = 0.0
 
     @property
     def best(self) -> Candidate:
@@ -127,6 +131,7 @@ class _Answer:
     candidates: list[Candidate]
     crop_centre: np.ndarray
     best_score: float
+    crop_side: float = 0.0
 
 
 @dataclass
@@ -160,6 +165,12 @@ class PoseEngine:
         # banks without cell points (format 2) have no pair evidence: their answers use this one where the
         # manifest has it (fitted on the same answers without the pair evidence), else the main one
         self.calibrator_without_pairs = Calibrator.from_manifest(model.manifest.get("confidence_without_pairs"))
+        c = self.config
+        self.detector = Detector(
+            DetectorConfig(tuple(c.detect_object_sides), c.detect_max_side, c.detect_proposals_per_object,
+                           crop_margin=c.crop_margin),
+            load_background_cells(model.model_dir),
+            DetectionCalibrator.from_manifest(model.manifest.get("detection_confidence")))
 
     # ---------------------------------------------------------------- registry
     @property
@@ -218,6 +229,7 @@ class PoseEngine:
             self.router.remove(object_id)
             self._rebuild_index()
             self.refiner.forget(object_id)
+            self.detector.forget(object_id)
 
     def _rebuild_index(self) -> None:
         # Readers take a reference to the old index, so swapping it in is atomic for them.
@@ -376,7 +388,14 @@ class PoseEngine:
         if refine or (refine is None and self.config.render_refine):
             with timer("refine"):
                 self.refine(image, K, answer.candidates)
-        return PoseEstimate(answer.candidates, timer.rounded(), answer.crop_centre, tried)
+        return PoseEstimate(answer.candidates, timer.rounded(), answer.crop_centre, tried, float(answer.crop_side))
+
+    # ---------------------------------------------------------------- detection
+    def detect(self, image: np.ndarray, K: np.ndarray | None = None, object_ids: list[str] | None = None,
+               max_detections: int = 10, min_confidence: float = 0.0) -> DetectionResult:
+        """The served objects (or ``object_ids``) found in the whole of ``image``, each verified by ``estimate``
+        (``engine.detect.detector``); best first."""
+        return self.detector.detect(self, image, K, object_ids, max_detections, min_confidence)
 
     # ---------------------------------------------------------------- refinement
     def refinement_config(self) -> RefinementConfig:
@@ -464,7 +483,7 @@ class PoseEngine:
         with timer("confidence"):
             align_gain = (matches[0].score - first_best) if matches else 0.0
             self._add_confidence(candidates, rows, scored, index, shift_cells, scale, align_gain, K is None)
-        return _Answer(candidates, crop_box.centre, matches[0].score if matches else -np.inf)
+        return _Answer(candidates, crop_box.centre, matches[0].score if matches else -np.inf, float(crop_box.side))
 
     def _add_confidence(self, candidates: list[Candidate], rows: list[int], scored: ScoredTemplates,
                         index: BankIndex, shift_cells: float, scale: float, align_gain: float,

@@ -68,6 +68,10 @@ class EngineConfig(BaseModel):
     correspondence_without_k: bool
     correspondence_rematch: int
     correspondence_rematch_templates: int
+    # detection
+    detect_object_sides: list[float]
+    detect_max_side: int
+    detect_proposals_per_object: int
 
     @classmethod
     def from_settings(cls, settings: Settings) -> EngineConfig:
