@@ -301,6 +301,187 @@ paths:
       security:
       - ApiKey: []
       - {}
+  /detect:
+    post:
+      tags:
+      - pose
+      summary: 'Every registered object found in a whole frame: boxes, poses and calibrated confidences'
+      operationId: detect_objects
+      requestBody:
+        content:
+          multipart/form-data:
+            schema:
+              properties:
+                image:
+                  type: string
+                  format: binary
+                  description: 'PNG or JPEG: the whole frame'
+                K:
+                  type: string
+                  maxLength: 65536
+                  pattern: ^(?:[ \t\r\n,]*[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?(?:[
+                    \t\r\n,]+[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?){8}[ \t\r\n,]*|[
+                    \t\r\n]*\[[-+0-9.eE,\[\] \t\r\n]*\][ \t\r\n]*|)$
+                  description: 'camera intrinsics: 9 numbers row-major (or a JSON list); gives each detection''s
+                    translation_mm'
+                  example: 572.4,0,325.3,0,573.6,242.0,0,0,1
+                object_ids:
+                  items:
+                    type: string
+                    maxLength: 16384
+                  type: array
+                  maxItems: 60
+                  description: 'look for these objects only; comma list or repeated field (empty: all)'
+                max_detections:
+                  type: integer
+                  maximum: 100.0
+                  minimum: 1.0
+                  default: 10
+                min_confidence:
+                  type: number
+                  maximum: 1.0
+                  minimum: 0.0
+                  description: 'list only detections whose confidence reaches this (0-1). Default: the
+                    server''s detect_min_confidence setting. A model without a detection calibration refuses
+                    a value above 0 (422 invalid_input)'
+              additionalProperties: false
+              type: object
+              required:
+              - image
+            encoding:
+              image:
+                contentType: image/png, image/jpeg
+          application/json:
+            schema:
+              properties:
+                image_base64:
+                  type: string
+                  pattern: ^(?:data:[^,]{0,94},)?(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=)?$
+                  title: Image Base64
+                  description: 'PNG or JPEG bytes, base64 (standard alphabet, padded; a data: URL prefix
+                    is allowed)'
+                K:
+                  anyOf:
+                  - items:
+                      items:
+                        type: number
+                      type: array
+                      maxItems: 3
+                      minItems: 3
+                    type: array
+                    maxItems: 3
+                    minItems: 3
+                  - items:
+                      type: number
+                    type: array
+                    maxItems: 9
+                    minItems: 9
+                  - type: string
+                    pattern: ^(?:[ \t\r\n,]*[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?(?:[
+                      \t\r\n,]+[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?){8}[ \t\r\n,]*|[
+                      \t\r\n]*\[[-+0-9.eE,\[\] \t\r\n]*\][ \t\r\n]*)$
+                  - type: 'null'
+                  title: K
+                  description: '3×3 intrinsics or 9 numbers row-major (or the text form of the multipart
+                    field); a pinhole matrix: fx, fy > 0, K[1][0] = 0, last row 0, 0, 1 (else 422 invalid_intrinsics)'
+                object_ids:
+                  anyOf:
+                  - items:
+                      type: string
+                    type: array
+                  - type: string
+                  - type: 'null'
+                  title: Object Ids
+                  description: 'look for these objects only (empty: all objects)'
+                max_detections:
+                  type: integer
+                  maximum: 100.0
+                  minimum: 1.0
+                  title: Max Detections
+                  default: 10
+                min_confidence:
+                  anyOf:
+                  - type: number
+                    maximum: 1.0
+                    minimum: 0.0
+                  - type: 'null'
+                  title: Min Confidence
+                  description: 'list only detections whose confidence reaches this (0-1). Default: the
+                    server''s detect_min_confidence setting. A model without a detection calibration refuses
+                    a value above 0 (422 invalid_input)'
+              additionalProperties: false
+              type: object
+              required:
+              - image_base64
+              title: DetectJsonRequest
+              description: The JSON alternative to the multipart form of POST /detect.
+        required: true
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/DetectResponse'
+        '401':
+          description: Unauthorized
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '403':
+          description: Forbidden
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '404':
+          description: Not Found
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '409':
+          description: Conflict
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '413':
+          description: Request Entity Too Large
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '415':
+          description: Unsupported Media Type
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '422':
+          description: 'invalid fields, or what the schema cannot say: an image that does not decode,
+            K not a pinhole matrix, min_confidence above 0 for a model without a detection calibration'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '503':
+          description: Service Unavailable
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '400':
+          description: 'a body that cannot be parsed (bad_request): multipart without a boundary or with
+            broken framing, or over the form parser''s limits'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+      security:
+      - ApiKey: []
+      - {}
   /objects:
     get:
       tags:
@@ -774,6 +955,109 @@ components:
       title: CoarseMesh
       description: A coarse copy of an object's mesh, for drawing its outline over an image (the /ui page
         does).
+    DetectResponse:
+      properties:
+        detections:
+          items:
+            $ref: '#/components/schemas/Detection'
+          type: array
+          title: Detections
+        min_confidence:
+          type: number
+          title: Min Confidence
+          description: 'the threshold applied: the request''s, else the server''s detect_min_confidence
+            (0 when the model has no detection calibration)'
+        proposals:
+          type: integer
+          title: Proposals
+          description: windows the pose engine verified
+        model:
+          $ref: '#/components/schemas/ModelInfo'
+        timing_ms:
+          additionalProperties:
+            type: number
+          type: object
+          title: Timing Ms
+      type: object
+      required:
+      - detections
+      - min_confidence
+      - proposals
+      - model
+      - timing_ms
+      title: DetectResponse
+      description: Every detection that reached min_confidence, best first (at most max_detections).
+    Detection:
+      properties:
+        object_id:
+          type: string
+          title: Object Id
+        object_name:
+          type: string
+          title: Object Name
+        bbox:
+          items:
+            type: number
+          type: array
+          title: Bbox
+          description: '[x, y, w, h] of the object in the image, pixels: the answering template''s silhouette
+            box placed where the pose engine found the object'
+        score:
+          type: number
+          title: Score
+          description: the pose engine's template score at the box
+        proposal:
+          type: number
+          title: Proposal
+          description: the cell heads' mean probability over the window the detection started from (0-1)
+        confidence:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Confidence
+          description: calibrated probability (0-1) that the box holds this object at IoU >= 0.5, fitted
+            with the model on synthetic scenes; null when the model has no detection calibration
+        rotation:
+          $ref: '#/components/schemas/Rotation'
+        translation_mm:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Translation Mm
+          description: object origin in camera coordinates; needs K
+        pose_source:
+          type: string
+          enum:
+          - correspondences
+          - templates
+          - refined
+          title: Pose Source
+          description: 'what the pose was solved from: ''correspondences'' (the best templates'' patches
+            paired with the query''s and lifted to 3D with the templates'' depth, then PnP: the rotation,
+            and with K the translation; setting pose_from) or ''templates'' (the templates'' refined rotation,
+            and with K the translation from the box''s size and centre: where too few patch pairs agreed,
+            or pose_from is box) or ''refined'' (one of those, then refined by render-and-compare against
+            the mesh: refinement)'
+        template_index:
+          type: integer
+          title: Template Index
+          description: the best-matching template; the rotation is its pose refined towards its best-scoring
+            neighbours (setting refine_candidates; 0 returns the template's pose as is)
+      type: object
+      required:
+      - object_id
+      - object_name
+      - bbox
+      - score
+      - proposal
+      - confidence
+      - rotation
+      - translation_mm
+      - pose_source
+      - template_index
+      title: Detection
     ErrorBody:
       properties:
         code:

@@ -15,7 +15,7 @@ from starlette.routing import Match
 from service.api.errors import Unauthorized
 from service.api.limits import BODY_TOO_LARGE_SCOPE_KEY, BodySizeLimit
 from service.api.pose_request import validation_message
-from service.api.routes import health, metrics, objects, pose, ui
+from service.api.routes import detect, health, metrics, objects, pose, ui
 from service.config import Settings, get_settings
 from service.errors import PayloadTooLarge, PosebankError
 from service.metrics import MetricsMiddleware
@@ -152,14 +152,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         generate_unique_id_function=operation_id,
     )
     app.state.runtime = runtime
-    for router_module in (health, pose, objects, metrics, ui):
+    for router_module in (health, pose, detect, objects, metrics, ui):
         app.include_router(router_module.router)
     app.add_exception_handler(PosebankError, _posebank_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(Exception, _unexpected_error)
     pose_body_limit = settings.max_upload_bytes * 4 // 3 + _MULTIPART_SLACK_BYTES  # base64 JSON is 4/3
-    app.add_middleware(BodySizeLimit, limits={"/pose": pose_body_limit,
+    app.add_middleware(BodySizeLimit, limits={"/pose": pose_body_limit, "/detect": pose_body_limit,
                                               "/objects": settings.max_mesh_bytes + _MULTIPART_SLACK_BYTES},
                        default_limit=_MULTIPART_SLACK_BYTES)
     app.add_middleware(MetricsMiddleware, metrics=runtime.metrics)

@@ -149,6 +149,11 @@ class Settings(BaseSettings):
     correspondence_rematch_templates: int = Field(5, ge=1, le=20)
     # Below this calibrated confidence /pose answers "no match" (0 = always answer); model_export.calibrate.
     min_confidence: float = Field(0.5, ge=0, le=1)
+    # /detect lists detections from this calibrated confidence up (0 = all); model_export.calibrate_detection.
+    detect_min_confidence: float = Field(0.5, ge=0, le=1)
+    # /pose without bbox: "detect" answers from the best of the whole image and /detect's detections (by pose
+    # confidence), "whole_image" from the whole image only (a client posting crops, at no detection cost).
+    pose_without_bbox: Literal["detect", "whole_image"] = "detect"
 
     # --- limits
     max_faces: int = Field(1_000_000, ge=1)

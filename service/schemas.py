@@ -166,6 +166,48 @@ class PoseJsonRequest(BaseModel):
     refine: bool | None = Field(None, description=inputs.REFINE_DESCRIPTION)
 
 
+class DetectJsonRequest(BaseModel):
+    """The JSON alternative to the multipart form of POST /detect."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    image_base64: Annotated[str, Field(description="PNG or JPEG bytes, base64 (standard alphabet, padded; a data: URL "
+                                                   "prefix is allowed)",
+                                       json_schema_extra={"pattern": inputs.BASE64_PATTERN})]
+    K: Annotated[list[list[float]] | list[float] | str | None, _documented(_K_SCHEMA)] = None
+    object_ids: list[str] | str | None = Field(None, description="look for these objects only (empty: all objects)")
+    max_detections: int = Field(inputs.DEFAULT_DETECTIONS, ge=1, le=inputs.MAX_DETECTIONS)
+    min_confidence: float | None = Field(None, ge=0, le=1, description=inputs.DETECT_MIN_CONFIDENCE_DESCRIPTION)
+
+
+class Detection(BaseModel):
+    object_id: str
+    object_name: str
+    bbox: list[float] = Field(description="[x, y, w, h] of the object in the image, pixels: the answering template's "
+                                          "silhouette box placed where the pose engine found the object")
+    score: float = Field(description="the pose engine's template score at the box")
+    proposal: float = Field(description="the cell heads' mean probability over the window the detection started "
+                                        "from (0-1)")
+    confidence: float | None = Field(description="calibrated probability (0-1) that the box holds this object at "
+                                                 "IoU >= 0.5, fitted with the model on synthetic scenes; null when "
+                                                 "the model has no detection calibration")
+    rotation: Rotation
+    translation_mm: list[float] | None = Field(description="object origin in camera coordinates; needs K")
+    pose_source: Literal["correspondences", "templates", "refined"] = Field(description=_POSE_SOURCE_DESCRIPTION)
+    template_index: int = Field(description=_TEMPLATE_DESCRIPTION)
+
+
+class DetectResponse(BaseModel):
+    """Every detection that reached min_confidence, best first (at most max_detections)."""
+
+    detections: list[Detection]
+    min_confidence: float = Field(description="the threshold applied: the request's, else the server's "
+                                              "detect_min_confidence (0 when the model has no detection calibration)")
+    proposals: int = Field(description="windows the pose engine verified")
+    model: ModelInfo
+    timing_ms: dict[str, float]
+
+
 class MeshInfo(BaseModel):
     """What the service understood of the uploaded mesh."""
 

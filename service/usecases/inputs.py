@@ -21,6 +21,7 @@ from service.usecases import png
 
 ACCEPTED_IMAGE_FORMATS = ("PNG", "JPEG")
 MAX_TOP_K = 100
+DEFAULT_DETECTIONS, MAX_DETECTIONS = 10, 100
 
 # The text forms of bbox and K, as regular expressions in the subset that Python's re and ECMA-262 (JSON
 # Schema) read alike. The parser refuses text that does not match, so the patterns in the OpenAPI document
@@ -203,23 +204,37 @@ def parse_object_ids(values: Iterable[object] | str | None) -> list[str] | None:
 
 
 def parse_top_k(value: object) -> int:
+    return parse_count(value, "top_k", 1, MAX_TOP_K)
+
+
+def parse_max_detections(value: object) -> int:
+    return parse_count(value, "max_detections", DEFAULT_DETECTIONS, MAX_DETECTIONS)
+
+
+def parse_count(value: object, name: str, default: int, maximum: int) -> int:
+    """A form's (or JSON's) whole number in 1..``maximum``; ``default`` when absent."""
     if value is None or value == "":
-        return 1
+        return default
     try:
         if isinstance(value, bool) or not isinstance(value, (int, float, str)):
             raise ValueError
-        top_k = int(value) if not isinstance(value, float) or value.is_integer() else None
+        count = int(value) if not isinstance(value, float) or value.is_integer() else None
     except (TypeError, ValueError):
-        top_k = None
-    if top_k is None or not 1 <= top_k <= MAX_TOP_K:
-        raise InvalidInput(f"top_k must be an integer in 1..{MAX_TOP_K}, got {value!r}")
-    return top_k
+        count = None
+    if count is None or not 1 <= count <= maximum:
+        raise InvalidInput(f"{name} must be an integer in 1..{maximum}, got {value!r}")
+    return count
 
 
 MIN_CONFIDENCE_DESCRIPTION = ("answer only when the best candidate's confidence reaches this (0-1); below it the "
                               "answer fields are null and the candidates are still listed. Default: the server's "
                               "min_confidence setting. A model without a confidence calibration refuses a value "
                               "above 0 (422 invalid_input)")
+
+
+DETECT_MIN_CONFIDENCE_DESCRIPTION = ("list only detections whose confidence reaches this (0-1). Default: the "
+                                     "server's detect_min_confidence setting. A model without a detection "
+                                     "calibration refuses a value above 0 (422 invalid_input)")
 
 
 BOX_SEARCH_DESCRIPTION = ("true (default): when the first answer is unsure, also crop from the box scaled by the "

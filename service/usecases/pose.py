@@ -14,8 +14,10 @@ from dataclasses import dataclass
 
 import anyio
 import anyio.to_thread
+import numpy as np
 
 from service.config import Settings
+from service.engine.detect.detector import Detection
 from service.errors import InvalidInput, NoObjects, NotReady, ObjectNotFound, ObjectNotReady, Overloaded
 from service.metrics import Metrics
 from service.pipeline import Candidate
@@ -37,6 +39,29 @@ class PoseRequest:
     min_confidence: float | None = None  # None: the server's setting
     box_search: bool = True  # False: the box as given only (PoseEngine.estimate)
     refine: bool | None = None  # None: the server's render_refine decides (PoseEngine.estimate)
+
+
+@dataclass(frozen=True)
+class DetectRequest:
+    """A /detect request as the HTTP layer read it (parsed here, once)."""
+
+    image_bytes: bytes
+    K: object
+    object_ids: list[str] | None
+    max_detections: int = inputs.DEFAULT_DETECTIONS
+    min_confidence: float | None = None  # None: the server's detect_min_confidence
+
+
+@dataclass
+class DetectAnswer:
+    """What the detection use case found: the detections (best first), the threshold applied, the windows
+    verified, the model and the time of each stage in ms."""
+
+    detections: list[Detection]
+    threshold: float
+    proposals: int
+    model: dict[str, str]
+    timing_ms: dict[str, float]
 
 
 @dataclass
@@ -112,6 +137,38 @@ class PoseService:
             self._limiter = anyio.CapacityLimiter(self.settings.pose_threads)
         return await anyio.to_thread.run_sync(functools.partial(self.estimate, request), limiter=self._limiter)
 
+    async def detect_async(self, request: DetectRequest) -> DetectAnswer:
+        """``estimate_async`` for /detect: the same checks, thread pool and admission."""
+        self.check_object_ids(request.object_ids)
+        if self._limiter is None:
+            self._limiter = anyio.CapacityLimiter(self.settings.pose_threads)
+        return await anyio.to_thread.run_sync(functools.partial(self.detect, request), limiter=self._limiter)
+
+    def detect(self, request: DetectRequest) -> DetectAnswer:
+        """Decode and parse the inputs, detect, answer. CPU-bound: called in a worker thread."""
+        threshold = self.detect_min_confidence(request.min_confidence)
+        t0 = time.perf_counter()
+        image = inputs.decode_image(request.image_bytes, max_pixels=self.settings.max_image_pixels)
+        K = None if request.K is None else inputs.parse_intrinsics(request.K)
+        timing = {"decode": round((time.perf_counter() - t0) * 1000, 3)}
+        found = self.engine.detect(image, K=K, object_ids=request.object_ids,
+                                   max_detections=request.max_detections, min_confidence=threshold)
+        timing.update({k: float(v) for k, v in found.timing_ms.items()})
+        timing["total"] = round((time.perf_counter() - t0) * 1000, 3)
+        for stage, ms in timing.items():
+            self.metrics.pose_stage.labels(stage=f"detect_{stage}").observe(ms / 1000)
+        return DetectAnswer(found.detections, threshold, found.proposals, dict(self.engine.model_info), timing)
+
+    def detect_min_confidence(self, requested: float | None) -> float:
+        """``min_confidence`` for /detect: the request's, else the setting; 0 (and a request above 0 refused)
+        for a model without a detection calibration."""
+        if self.engine.detector.calibrator is None:
+            if requested:
+                raise InvalidInput(f"min_confidence {requested:g} needs a model with a detection calibration; "
+                                   f"{self.engine.model_info['name']} has none")
+            return 0.0
+        return self.settings.detect_min_confidence if requested is None else requested
+
     def check_object_ids(self, object_ids: list[str] | None) -> None:
         """Before any decoding: 503 while loading, 409 when nothing is served, 404 unknown id, 409 known but
         not ready."""
@@ -153,6 +210,10 @@ class PoseService:
             mask = inputs.decode_mask(request.mask_bytes, image_shape=(height, width),
                                       max_pixels=self.settings.max_image_pixels)
         timing["decode"] = round((time.perf_counter() - t0) * 1000, 3)
+        if box is None and self.settings.pose_without_bbox == "detect":
+            box, detect_ms = self.box_from_detection(image if mask is None else image * mask[..., None], K,
+                                                     request.object_ids)
+            timing["detect"] = detect_ms
         estimate = self.engine.estimate(image, bbox=box, K=K, mask=mask, object_ids=request.object_ids,
                                         top_k=request.top_k, box_search=request.box_search, refine=request.refine)
         timing.update({k: float(v) for k, v in estimate.timing_ms.items()})
@@ -165,3 +226,21 @@ class PoseService:
         accepted = threshold <= 0 or (best.confidence is not None and best.confidence >= threshold)
         return PoseAnswer(estimate.candidates, accepted, threshold, estimate.boxes_tried, dict(self.engine.model_info),
                           timing)
+
+    def box_from_detection(self, image, K, object_ids: list[str] | None) -> tuple[np.ndarray | None, float]:
+        """/pose without a box: the box of the best of /detect's detections, or None (the whole image) where
+        the whole image's own answer is at least as confident; ranked by the pose engine's confidence at each
+        (a crop posted whole keeps its old answer). Returns (box, the milliseconds it took)."""
+        started = time.perf_counter()
+        found = self.engine.detect(image, K=K, object_ids=object_ids, max_detections=3)
+        box: np.ndarray | None = None
+        if found.detections:
+            whole = self.engine.estimate(image, K=K, object_ids=object_ids, box_search=False, refine=False).best
+            best = max(found.detections, key=lambda d: _confidence(d.candidate))
+            if _confidence(best.candidate) > _confidence(whole):
+                box = best.bbox
+        return box, round((time.perf_counter() - started) * 1000, 3)
+
+
+def _confidence(candidate: Candidate) -> float:
+    return -1.0 if candidate.confidence is None else float(candidate.confidence)

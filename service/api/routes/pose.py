@@ -33,12 +33,12 @@ async def estimate_pose(poses: PosesDep, request: Request) -> PoseResponse:
     # Admission first: an overloaded server refuses without parsing or decoding anything. It still reads the
     # upload off the socket: closing a connection with unread bytes makes the kernel send a reset, which a
     # client can see instead of the 503.
-    async with poses.admit(before_refusal=lambda: _discard_body(request)):
+    async with poses.admit(before_refusal=lambda: discard_body(request)):
         pose_request = await read_pose_request(request, poses.settings)
         return pose_response(await poses.estimate_async(pose_request))
 
 
-async def _discard_body(request: Request) -> None:
+async def discard_body(request: Request) -> None:
     """Read and drop the request body (its size is already capped by the body-size middleware)."""
     async for _ in request.stream():
         pass

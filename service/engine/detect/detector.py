@@ -125,7 +125,6 @@ class Detector:
         for object_id, (boxes, scores) in proposals.items():
             found = [self.verify(engine, image, K, object_id, box, float(score), rank)
                      for rank, (box, score) in enumerate(zip(boxes, scores))]
-            found = [d for d in found if d is not None]
             keep = nms(np.array([d.bbox for d in found]).reshape(-1, 4), np.array([d.rank_key for d in found]),
                        self.config.detection_iou)
             detections += [found[i] for i in keep]
@@ -160,8 +159,8 @@ class Detector:
         return out
 
     def verify(self, engine, image: np.ndarray, K: np.ndarray | None, object_id: str, box: np.ndarray,
-               proposal: float, rank: int) -> Detection | None:
-        """The pose engine's answer for one proposal as a detection (None where the box falls off the image)."""
+               proposal: float, rank: int) -> Detection:
+        """The pose engine's answer for one proposal (cut to the image) as a detection."""
         height, width = image.shape[:2]
         box = clip_box(box, width, height)
         estimate = engine.estimate(image, bbox=box, K=K, object_ids=[object_id], top_k=1, box_search=False,
