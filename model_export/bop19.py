@@ -340,7 +340,19 @@ def evaluate_bop19(config: EvalConfig, worker=None, engine=None) -> tuple[dict, 
         settings_record = engine_settings_record(settings)
     banks_s = time.perf_counter() - started
 
-    if config.detections is not None:
+    detection_report = None
+    if config.detect and config.detections is not None:
+        raise InvalidInput("--detect and --detections both give the boxes: pass one")
+    if config.detect:
+        from model_export.bop_detect import run_detector, score_detections
+
+        detections, detect_seconds = run_detector(engine, ground_truth, objects)
+        detection_report = score_detections(detections, ground_truth, objects)
+        detection_report["per_image_ms"] = _percentiles([1e3 * v for v in detect_seconds.values()])
+        detection_report["detections"] = detections
+        boxes = detection_boxes(detections, targets)
+        extra_seconds = {key: float(v) for key, v in detect_seconds.items()}
+    elif config.detections is not None:
         detections = load_detections(config.detections)
         boxes = detection_boxes(detections, targets)
         extra_seconds = detection_times(detections)
@@ -367,8 +379,8 @@ def evaluate_bop19(config: EvalConfig, worker=None, engine=None) -> tuple[dict, 
         "dataset": str(dataset.resolve()),
         "objects": objects,
         "limit": config.limit,
-        "box": None if config.detections is not None else config.box,
-        "jitter": None if config.detections is not None else config.jitter,
+        "box": None if config.detections is not None or config.detect else config.box,
+        "jitter": None if config.detections is not None or config.detect else config.jitter,
         "detections": None if config.detections is None else str(config.detections),
         "detections_sha256": None if config.detections is None else _file_sha256(config.detections),
         "seed": config.seed,
@@ -408,7 +420,7 @@ def evaluate_bop19(config: EvalConfig, worker=None, engine=None) -> tuple[dict, 
             "queries_s": round(queries_s, 2),
             "scoring_s": round(scoring_s, 2),
             "csv_time_note": ("the CSV's time is the seconds of all engine.estimate calls of an image"
-                              + (" plus the detector's time for it" if config.detections is not None else "")
+                              + (" plus the detector's time for it" if config.detections is not None or config.detect else "")
                               + "; image decoding excluded"),
         },
     }
@@ -417,6 +429,8 @@ def evaluate_bop19(config: EvalConfig, worker=None, engine=None) -> tuple[dict, 
         report["targets"] = [{**t, **{k: ran[(t["scene_id"], t["im_id"], t["obj_id"])][k]
                                       for k in ("boxes", "engine_ms", "pose_sources", "failures")}}
                              for t in scores["targets"]]
+    if detection_report is not None:
+        report["detection"] = detection_report
     report.update(config.extra)
     report["total_s"] = round(time.perf_counter() - started, 2)
     return _clean(report), rows
@@ -430,6 +444,7 @@ def _fmt(value, digits: int = 3) -> str:
 def markdown_table(report: dict) -> str:
     """Per-object and overall BOP19 figures of one report as a markdown table, then timing and pose sources."""
     boxes = (f"detections `{Path(report['detections']).name}`" if report.get("detections") else
+             "the engine's own detector" if report.get("detection") else
              f"GT box `{report.get('box')}`, jitter {report.get('jitter') or 0:g}")
     lines = [f"**{report['model'].get('name')}**, protocol `bop19` ({boxes}), {report['n_targets']} targets, "
              f"{report['n_estimates']} estimates, method `{report['method']}`",
@@ -448,6 +463,18 @@ def markdown_table(report: dict) -> str:
                   f"{timing['banks_s']:.1f} s, queries {timing['queries_s']:.1f} s",
               "pose source: " + (", ".join(f"{k} {100 * v:.1f} %" for k, v in report["pose_source_share"].items())
                                  or "–")]
+    detection = report.get("detection")
+    if detection:
+        lines += ["", "| object | 2D AP | AP50 | AP75 | recall @ IoU 0.5 | GT boxes |", "|---|---|---|---|---|---|"]
+        for obj_id, s in detection["per_object"].items():
+            lines.append(f"| {obj_id} | {_fmt(s['ap'])} | {_fmt(s['ap50'])} | {_fmt(s['ap75'])} | "
+                         f"{_fmt(s['recall50'])} | {s['positives']} |")
+        lines.append(f"| **mean** | **{_fmt(detection['ap'])}** | {_fmt(detection['ap50'])} | "
+                     f"{_fmt(detection['ap75'])} | {_fmt(detection['recall50'])} | |")
+        per_image = detection["per_image_ms"]
+        lines += ["", f"detector ms per image p50 {_fmt(per_image['p50'], 1)} / p90 {_fmt(per_image['p90'], 1)}; "
+                      f"absent (image, object) pairs {detection['absent_frames']}, best false detection below 0.5 "
+                      f"on {_fmt(detection['absent_frames_below_0_5'])}"]
     return "\n".join(lines)
 
 
@@ -486,6 +513,11 @@ def write_outputs(report: dict, rows: Sequence[ResultRow], out: Path, plot: Path
     sha256) and the plot (``plot`` or ``out`` with ``.png``); returns (CSV path, plot path or None)."""
     out = Path(out)
     csv_path = write_results_csv(out.parent / report["csv_name"], rows)
+    detection = report.get("detection")
+    if detection is not None and "detections" in detection:  # the list goes to its own BOP-format file
+        detections_path = out.parent / report["csv_name"].replace("-test.csv", "-test-detections.json")
+        detections_path.write_text(json.dumps(detection.pop("detections")))
+        detection["file"] = str(detections_path)
     report["csv"] = str(csv_path)
     report["csv_sha256"] = _file_sha256(csv_path)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -42,6 +42,7 @@ from model_export.synthetic_eval import (
     split_sources,
 )
 from service.config import Settings
+from service.engine.detect.confidence import DetectionCalibrator
 from service.engine.pose.confidence import EVIDENCE, Calibrator
 from service.engine.render.templates import TemplateSpec
 
@@ -259,7 +260,7 @@ def summary(probabilities: np.ndarray, samples: Samples, thresholds=(0.5, 0.7, 0
     return out
 
 
-def write_manifest_block(model_dir: Path, calibrator: Calibrator, provenance: dict, block: str = "confidence") -> None:
+def write_manifest_block(model_dir: Path, calibrator: Calibrator | DetectionCalibrator, provenance: dict, block: str = "confidence") -> None:
     """Store the calibration as ``block`` of ``model_dir/manifest.json`` (the graphs and their hash are
     untouched)."""
     path = model_dir / "manifest.json"

@@ -226,6 +226,7 @@ class EvalConfig:
     background_per_frame: int = 1
     detections: Path | None = None  # bop19: boxes from a BOP default-detections file instead of the GT
     method: str = "posebank"  # bop19: METHOD of the results CSV's name
+    detect: bool = False  # bop19: boxes from the engine's own detector (PoseEngine.detect), scored as 2D detection
     extra: dict = field(default_factory=dict)
 
 
@@ -491,6 +492,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detections", type=Path, default=None, metavar="FILE",
                         help="bop19: boxes from this BOP default-detections JSON (the inst_count best-scored of the "
                              "target's object in its image) instead of the GT boxes")
+    parser.add_argument("--detect", action="store_true",
+                        help="bop19: boxes from the engine's own detector; also reports 2D detection AP and recall "
+                             "and writes its detections in the BOP default-detections format")
     parser.add_argument("--method", default="posebank",
                         help="bop19: METHOD in the results CSV's name METHOD_DATASET-test.csv (no underscore)")
     parser.add_argument("--out", type=Path, required=True,
@@ -505,7 +509,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
                       cache_dir=None if args.no_cache else args.cache_dir, rebuild_banks=args.rebuild_banks,
                       shortlist=args.shortlist, keep_queries=not args.no_queries, class_from=args.class_from,
                       background_per_frame=args.background_per_frame, detections=args.detections,
-                      method=args.method)
+                      method=args.method, detect=args.detect)
 
 
 def write_outputs(report: dict, out: Path, plot: Path | None = None) -> Path | None:

@@ -68,6 +68,7 @@ const pose = {
   file: null,       // the chosen image File
   bitmap: null,     // its decoded pixels
   result: null,     // the last /pose answer
+  detections: null, // /detect's detections when no box was drawn
   overlay: null,    // the shown candidate's drawing: {candidate, mesh, layer, drawn}
   shown: 0,         // which candidate is drawn
   K: null,          // the K the answer was computed with
@@ -141,6 +142,7 @@ function boxText([x0, y0], [x1, y1]) {
 async function chooseImage(file) {
   if (!file) return;
   pose.result = null;
+  pose.detections = null;
   clearAnswer();
   try {
     pose.bitmap = await createImageBitmap(file);
@@ -167,6 +169,7 @@ function redraw() {
   if (pose.bitmap) ctx.drawImage(pose.bitmap, 0, 0);
   const box = parseBox($("bbox").value);
   if (pose.result) drawShown(ctx);
+  if (pose.detections) drawDetections(ctx, pose.detections);
   if (pose.result) drawCrop("crop-pose-canvas", canvas);
   if (box) {
     ctx.save();
@@ -204,10 +207,13 @@ async function estimate() {
   if (!$("box-search").checked) form.append("box_search", "false");
   $("pose-submit").disabled = true;
   say("pose-message", "estimating…");
+  pose.detections = null;
   const started = performance.now();
   try {
     const result = await callJson("/pose", { method: "POST", body: form, apiKey: true });
     const roundTrip = performance.now() - started;
+    // No box drawn: /pose answered from the best detection; /detect lists them all, outlined over the image.
+    if (!boxField) pose.detections = await findAll(kText, ids);
     pose.result = result;
     pose.shown = 0;
     pose.K = parseK(kText);
@@ -227,6 +233,36 @@ async function estimate() {
   } finally {
     $("pose-submit").disabled = false;
   }
+}
+
+async function findAll(kText, ids) {
+  const form = new FormData();
+  form.append("image", pose.file, pose.file.name);
+  if (kText) form.append("K", kText);
+  if (ids) form.append("object_ids", ids);
+  try {
+    const found = await callJson("/detect", { method: "POST", body: form, apiKey: true });
+    return found.detections;
+  } catch (error) {
+    return null;  // the pose answer stands without the outlines
+  }
+}
+
+function drawDetections(ctx, detections) {
+  ctx.save();
+  ctx.lineWidth = Math.max(1, ctx.canvas.width / 400);
+  ctx.font = `${Math.max(11, Math.round(ctx.canvas.width / 50))}px sans-serif`;
+  for (const d of detections) {
+    const [x, y, w, h] = d.bbox;
+    ctx.strokeStyle = "#ffd400";
+    ctx.strokeRect(x, y, w, h);
+    const label = `${d.object_name}${d.confidence === null ? "" : ` ${fmt(d.confidence)}`}`;
+    ctx.fillStyle = "rgba(0, 0, 0, 0.6)";
+    ctx.fillRect(x, Math.max(0, y - 16), ctx.measureText(label).width + 6, 16);
+    ctx.fillStyle = "#ffd400";
+    ctx.fillText(label, x + 3, Math.max(12, y - 4));
+  }
+  ctx.restore();
 }
 
 function showAnswer(result, roundTrip) {

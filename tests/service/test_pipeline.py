@@ -749,3 +749,40 @@ def test_read_ahead_of_mapped_rows_where_they_outgrow_half_the_memory_and_the_sa
     first = answers["off", False]
     for best in answers.values():
         assert best.template_index == first.template_index and np.allclose(best.R_m2c, first.R_m2c)
+
+
+
+@pytest.fixture(scope="module")
+def trained_engine(worker, driller):
+    """The default (trained) model with the driller served: detection needs features that tell it from clutter."""
+    eng = PoseEngine(FeatureModel.load(REPO / "models" / "default"), Settings(shortlist=256))
+    bank, _ = eng.build_bank(driller, SPEC, worker)
+    eng.add_bank("driller", "driller", bank)
+    return eng
+
+
+@pytest.mark.parametrize("view, t_mm, seed", [([0.3, -0.8, 0.5], [-180.0, -90.0, 900.0], 5),
+                                               ([-0.5, -0.6, 0.4], [150.0, 80.0, 700.0], 6),
+                                               ([0.1, -0.9, 0.3], [0.0, 0.0, 1200.0], 7)])
+def test_detect_finds_the_object_in_a_whole_frame_of_clutter(trained_engine, worker, driller, view, t_mm, seed):
+    """The driller rendered at a pose and place, on procedural clutter: the best detection's box is on it."""
+    from service.engine.detect.boxes import box_iou
+    from service.engine.detect.heads import procedural_backgrounds
+
+    R = look_at_R_m2c(np.array([view]))[0]
+    rgb, mask = render_query(worker, driller, R, np.array(t_mm))
+    frame = np.where(mask[..., None], rgb, procedural_backgrounds(1, 640, seed=seed)[0][:480])
+    truth = mask_bbox(mask)
+    found = trained_engine.detect(frame, K=K_LM, max_detections=5)
+    assert found.detections and found.proposals >= len(found.detections)
+    best = found.detections[0]
+    assert best.object_id == "driller" and box_iou(best.bbox[None], truth)[0] >= 0.5, (best.bbox, truth)
+    assert best.candidate.translation_mm is not None and best.evidence.shape == (4,)
+    keys = [d.rank_key for d in found.detections]
+    assert keys == sorted(keys, reverse=True)
+    if seed == 5:  # a frame four times as large is searched downscaled and answered in its own pixels
+        large = np.repeat(np.repeat(frame, 2, axis=0), 2, axis=1)
+        best_large = trained_engine.detect(large, K=np.diag([2.0, 2.0, 1.0]) @ K_LM, max_detections=1).detections[0]
+        assert box_iou(best_large.bbox[None], truth * 2)[0] >= 0.5, (best_large.bbox, truth * 2)
+    with pytest.raises(ObjectNotFound):
+        trained_engine.detect(frame, object_ids=["nope"])

@@ -43,7 +43,7 @@ from service.engine.detect.heads import (
     sample_rows,
 )
 from service.engine.pose.candidate import Candidate
-from service.errors import InvalidInput
+from service.errors import InvalidInput, ObjectNotFound
 
 WINDOWS_RANKED = 3000  # per object, the best-scored windows NMS picks the proposals from
 
@@ -198,7 +198,7 @@ class Detector:
     def _fit(self, engine, object_id: str, others: tuple[str, ...]) -> CellHead:
         index = engine.index
         if object_id not in index.slot_of:
-            raise InvalidInput(f"object {object_id} is not served")
+            raise ObjectNotFound(f"object {object_id} is not served")
         seed = zlib.crc32(object_id.encode())
         positives = sample_rows(index.masked[index.slot_of[object_id]].codes, POSITIVES, seed)
         per_other = OTHER_CELLS // max(1, len(others))

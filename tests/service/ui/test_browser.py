@@ -350,3 +350,40 @@ def test_a_no_match_answer_and_confidence_are_shown(page):
     assert cells[:5] == ["1", "can", "0.210", "0.040", "4"], cells
     page.locator("#candidates tbody tr").first.click()  # a candidate of a no-match answer can still be drawn
     page.wait_for_function("() => document.querySelector('#overlay-note').textContent.startsWith('can, template 4')")
+
+
+def test_without_a_box_every_detection_is_outlined(page):
+    """No box drawn: the page asks /detect too and outlines each detection (stood-in answers, every field
+    known), in the detections' colour at their boxes' edges and nowhere else."""
+    rotation = {"matrix": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "quaternion": [1, 0, 0, 0], "frame": "crop"}
+    candidate = {"object_id": "a" * 32, "object_name": "can", "score": 0.21, "confidence": 0.9,
+                 "rotation": rotation, "translation_mm": None, "template_index": 4, "pose_source": "templates"}
+    answer = {**candidate, "min_confidence": 0.5, "boxes_tried": 1, "candidates": [candidate],
+              "model": {"name": "m", "hash": "0" * 64}, "timing_ms": {"total": 1.5}}
+    detection = {key: candidate[key] for key in ("object_id", "object_name", "score", "confidence", "rotation",
+                                                 "translation_mm", "template_index", "pose_source")}
+    detections = {"detections": [{**detection, "bbox": [100, 120, 80, 60], "proposal": 0.8},
+                                 {**detection, "object_name": "ape", "bbox": [400, 300, 50, 40], "proposal": 0.6}],
+                  "min_confidence": 0.5, "proposals": 8, "model": {"name": "m", "hash": "0" * 64},
+                  "timing_ms": {"total": 9.0}}
+    asked = []
+    page.route("**/pose", lambda route: route.fulfill(status=200, json=answer))
+    page.route("**/detect", lambda route: (asked.append(route.request.url), route.fulfill(status=200, json=detections)))
+    page.goto("/ui")
+    page.set_input_files("#image-file", str(SCENE / "rgb" / f"{int(IMAGE_ID):06d}.png"))
+    page.wait_for_function("() => document.querySelector('#image-canvas').width === 640")
+    page.click("#pose-submit")
+    page.wait_for_selector("#pose-message.ok")
+    assert len(asked) == 1
+
+    def pixel(x: int, y: int) -> list[int]:
+        return page.evaluate(f"() => Array.from(document.querySelector('#image-canvas').getContext('2d')"
+                             f".getImageData({x}, {y}, 1, 1).data)")
+
+    def yellow(x: int, y: int) -> bool:  # the outline's #ffd400, blended where the line covers part of a pixel
+        r, g, b, _ = pixel(x, y)
+        return r > 180 and g > 140 and b < 60 and r > b + 150
+
+    assert yellow(140, 120) and yellow(100, 150)  # the first box's top and left edges
+    assert yellow(425, 340)  # the second box's bottom edge
+    assert not yellow(140, 150) and not yellow(300, 250)  # inside a box, and away from both: the image
