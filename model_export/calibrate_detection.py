@@ -11,6 +11,7 @@ sample and with each group held out (fitted on the others); ``--write`` stores t
 manifest's ``detection_confidence`` block. Usage::
 
     python -m model_export.calibrate_detection --queries 40 [--training-groups 1] [--write]
+        [--samples-out FILE | --samples-in FILE]
 """
 
 from __future__ import annotations
@@ -69,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--training-groups", type=int, default=1)
     parser.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE)
     parser.add_argument("--write", action="store_true", help="store the fit on every sample in the manifest")
+    parser.add_argument("--samples-out", type=Path, default=None, help="save the collected evidence (.npz)")
+    parser.add_argument("--samples-in", type=Path, default=None, help="fit on saved evidence instead of collecting")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from service.inference.onnx_model import FeatureModel
@@ -81,10 +84,16 @@ def main(argv: list[str] | None = None) -> int:
                         render_size=settings.render_size, crop_margin=settings.crop_margin)
     groups = object_groups(args.training_groups)
     parts = []
-    for group in groups:
+    if args.samples_in:
+        with np.load(args.samples_in) as saved:
+            parts = [(saved[f"evidence_{i}"], saved[f"right_{i}"]) for i in range(int(saved["groups"]))]
+    for group in groups if not parts else []:
         engine = PoseEngine(model, settings)
         queries = prepare(engine, args.queries, args.cache_dir, spec, backend=settings.render_backend, sources=group)
         parts.append(collect(engine, queries))
+    if args.samples_out:
+        np.savez(args.samples_out, groups=len(parts), **{f"evidence_{i}": e for i, (e, _) in enumerate(parts)},
+                 **{f"right_{i}": r for i, (_, r) in enumerate(parts)})
     evidence = np.concatenate([e for e, _ in parts])
     right = np.concatenate([r for _, r in parts])
     calibrator = fit(evidence, right)

@@ -5,8 +5,9 @@ marked ``ignore`` (below 10 % visible) are neither hits nor misses: a detection 
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -29,7 +30,7 @@ class ScoredBox:
     score: float
 
 
-def match_detections(detections: Sequence[ScoredBox], truth: dict[Hashable, list[GroundTruthBox]],
+def match_detections(detections: Sequence[ScoredBox], truth: Mapping[Any, list[GroundTruthBox]],
                      threshold: float) -> tuple[np.ndarray, np.ndarray]:
     """COCO's greedy matching at one IoU ``threshold``: detections by descending score (ties in input order),
     each to the unmatched counted box of its image it overlaps most (at least ``threshold``), else to an ignored
@@ -72,7 +73,7 @@ def average_precision(hits: np.ndarray, positives: int) -> float:
     return float(np.where(at < len(envelope), envelope[np.minimum(at, len(envelope) - 1)], 0.0).mean())
 
 
-def detection_scores(detections: Sequence[ScoredBox], truth: dict[Hashable, list[GroundTruthBox]]) -> dict:
+def detection_scores(detections: Sequence[ScoredBox], truth: Mapping[Any, list[GroundTruthBox]]) -> dict:
     """One object's ``ap`` (mean over ``IOU_THRESHOLDS``), ``ap50``, ``ap75``, ``recall50`` (share of the counted
     boxes some detection hits at IoU 0.5), and the counts."""
     positives = sum(1 for boxes in truth.values() for g in boxes if not g.ignore)

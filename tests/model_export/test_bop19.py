@@ -320,3 +320,43 @@ def test_bop19_refuses_what_it_cannot_score(tiny, tmp_path):
     (tiny / bop19.TARGETS_FILE).unlink()
     with pytest.raises(InvalidInput):
         bop19.evaluate_bop19(EvalConfig(dataset=tiny, model_dir=tmp_path, protocol="bop19"), engine=FakeEngine(tiny))
+
+
+class DetectingEngine(FakeEngine):
+    """``FakeEngine`` that also detects: each instance at least 10 % visible of the asked objects at its visible
+    box (confidence 0.9), and one false alarm of object 2 in image 3, where object 2 is absent (0.3)."""
+
+    def detect(self, image, K=None, object_ids=None, max_detections=10, min_confidence=0.0):
+        frame = next(i.frame_id for i in self.instances if np.allclose(i.K, K) and
+                     np.array_equal(bop.read_rgb(i.rgb_path), image))
+        found = [argparse.Namespace(object_id=str(i.obj_id), bbox=i.bbox_visib, rank_key=0.9)
+                 for i in self.instances if i.frame_id == frame and i.visib_fract >= 0.1
+                 and str(i.obj_id) in object_ids]
+        if frame == 3:
+            found.append(argparse.Namespace(object_id="2", bbox=np.array([10.0, 10.0, 40.0, 40.0]), rank_key=0.3))
+        return argparse.Namespace(detections=found)
+
+
+def test_bop19_runner_with_its_own_detector(tiny, tmp_path):
+    # every image has a different picture, so that the fake detector can tell them apart
+    for im_id in SCENE:
+        cv2.imwrite(str(tiny / "test" / "000001" / "rgb" / f"{im_id:06d}.png"), np.full((480, 640, 3), im_id, np.uint8))
+    engine = DetectingEngine(tiny)
+    config = EvalConfig(dataset=tiny, model_dir=tmp_path, protocol="bop19", detect=True, method="posebankdet")
+    report, rows = bop19.evaluate_bop19(config, engine=engine)
+    detection = report["detection"]
+    # every counted box found, the one false alarm ranked below them: AP 1 for both objects
+    assert detection["ap"] == pytest.approx(1.0) and detection["recall50"] == pytest.approx(1.0)
+    assert detection["per_object"]["1"]["positives"] == 4 and detection["per_object"]["2"]["positives"] == 2
+    # absent pairs: object 1 in image 2; object 2 in image 1 (5 % visible: ignored) and image 3 (the false alarm)
+    assert detection["absent_frames"] == 3 and detection["absent_frames_below_0_5"] == pytest.approx(1.0)
+    assert len(detection["detections"]) == 7 and {"scene_id", "image_id", "category_id", "bbox", "score", "time"} \
+        <= set(detection["detections"][0])
+    # the 6D targets are answered from those boxes: object 1 exactly, object 2 20 mm off (as FakeEngine does)
+    assert report["per_object"]["1"]["ar_mssd"] == pytest.approx(0.75)  # image 3's answer has no translation
+    csv_path, _ = bop19.write_outputs(report, rows, tmp_path / "report.json")
+    written = json.loads(Path(report["detection"]["file"]).read_text())
+    assert len(written) == 7 and "detections" not in report["detection"]
+    with pytest.raises(InvalidInput):
+        bop19.evaluate_bop19(EvalConfig(dataset=tiny, model_dir=tmp_path, protocol="bop19", detect=True,
+                                        detections=tmp_path / "x.json"), engine=engine)
