@@ -129,12 +129,14 @@ def ensure_objects(client: httpx.Client, headers: dict, build_timeout_s: float) 
         time.sleep(10)
 
 
-QUERY_MODE = {"mode": "full"}
+QUERY_MODE: dict = {"mode": "full", "crop_box": False}
 
 
 def query_request() -> tuple[dict, dict]:
     """The LM-O scene 2 image 3 with the can's box and the camera K: full image + bbox, as a robot sends;
-    or (``--crop``) a 224×224 PNG crop around that box, sent alone (the crop is the query)."""
+    or (``--crop``) a 224×224 PNG crop around that box, sent alone (the crop is the query: the server detects in
+    it, then answers the better of its detections and the whole crop), with ``--crop-box`` sent with the box
+    0,0,224,224 (the whole crop as the box, no detection)."""
     scene = LMO / "test" / "000002"
     info = json.loads((scene / "scene_gt_info.json").read_text())["3"]
     gt = json.loads((scene / "scene_gt.json").read_text())["3"]
@@ -150,7 +152,8 @@ def query_request() -> tuple[dict, dict]:
         rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(image_bytes, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         crop, _ = square_crop(rgb, np.array(bbox, float), 224, margin=1.0)
         ok, png = cv2.imencode(".png", cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
-        return {"image": ("crop.png", png.tobytes(), "image/png")}, {}
+        fields = {"bbox": "0,0,224,224"} if QUERY_MODE.get("crop_box") else {}
+        return {"image": ("crop.png", png.tobytes(), "image/png")}, fields
     files = {"image": ("scene.png", image_bytes, "image/png")}
     return files, {"bbox": ",".join(map(str, bbox)), "K": json.dumps(K)}
 
@@ -287,11 +290,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--overload-concurrency", type=int, default=96)
     parser.add_argument("--build-timeout-s", type=float, default=1800.0)
     parser.add_argument("--crop", action="store_true", help="post 224x224 crops instead of the full 640x480 image")
+    parser.add_argument("--crop-box", action="store_true", help="with --crop: send the whole crop as the box")
     parser.add_argument("--soak", type=int, metavar="N", help="instead: N requests, the server's RSS every 500")
     parser.add_argument("--during-build", action="store_true",
                         help="instead: p50/p99 idle, then while a mesh with the default template set builds")
     args = parser.parse_args(argv)
     QUERY_MODE["mode"] = "crop" if args.crop else "full"
+    QUERY_MODE["crop_box"] = bool(args.crop_box)
 
     process = None
     if args.url:
