@@ -4,9 +4,12 @@ permutation of a share of the axes, so each copy scores like a similar but diffe
 frames (640×480) searched for every served object, one thread.
 
 Prints, per object count, ``PoseEngine.detect``'s p50 / p90 per frame and its stages (the cell heads are fitted
-on the first frame after the objects change: that frame's head time is shown apart). Usage::
+on the first frame after the objects change: that frame's head time is shown apart). ``--absent NPZ ...`` serves
+banks of objects that are not in LM-O's frames (e.g. ``cache/synthetic/bank-*.npz``, which
+``model_export.synthetic_eval`` and the calibrations build) first, as the issue's "4 other meshes": their detections
+are all false alarms, and the share of frames whose best one scores below 0.5 is printed. Usage::
 
-    python benchmarks/bench_detect.py [--counts 8 10 50 100] [--frames 10] [--banks NPZ ...]
+    python benchmarks/bench_detect.py [--counts 8 10 50 100] [--frames 10] [--banks NPZ ...] [--absent NPZ ...]
         [--work-dir /tmp/posebank-many-objects]
 """
 
@@ -35,6 +38,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=10)
     parser.add_argument("--banks", type=Path, nargs="+", default=None,
                         help="real banks (default: the eval cache's default-set banks of the model)")
+    parser.add_argument("--absent", type=Path, nargs="*", default=[],
+                        help="banks of objects absent from LM-O, served with the real ones (their copies are not)")
     parser.add_argument("--work-dir", type=Path, default=Path("/tmp/posebank-many-objects"))
     parser.add_argument("--spread", type=float, nargs=2, default=(0.2, 0.6))
     args = parser.parse_args()
@@ -52,12 +57,17 @@ def main() -> None:
     print(f"model {model.name}; {len(sources)} real banks; {len(images)} LM-O frames {images[0][0].shape[1]}×"
           f"{images[0][0].shape[0]}; {settings.detect_proposals_per_object} proposals per object, object sides "
           f"{settings.detect_object_sides}")
-    print("| objects | first frame (heads fitted) s | p50 s | p90 s | proposals ms p50 | verify ms p50 | detections p50 |")
-    print("|---|---|---|---|---|---|---|")
+    print("| objects | first frame (heads fitted) s | p50 s | p90 s | proposals ms p50 | verify ms p50 | detections p50 "
+          "| absent objects' best false detection < 0.5 |")
+    print("|---|---|---|---|---|---|---|---|")
     for count in args.counts:
         engine = PoseEngine(model, settings)
         paths = bank_paths(sources, count, args.work_dir, tuple(args.spread), model.hash)
-        engine.add_banks([(f"o{k:05d}", p.stem, load_bank(p, model.hash)) for k, p in enumerate(paths)])
+        served = [(f"o{k:05d}", p.stem, load_bank(p, model.hash)) for k, p in enumerate(paths)]
+        served += [(f"absent{k}", p.stem, load_bank(p, model.hash)) for k, p in enumerate(args.absent)]
+        engine.add_banks(served)
+        absent = {f"absent{k}" for k in range(len(args.absent))}
+        below = []
         started = time.perf_counter()
         engine.detect(*images[0][:1], K=images[0][1])
         first = time.perf_counter() - started
@@ -69,8 +79,13 @@ def main() -> None:
             proposals.append(result.timing_ms["proposals"])
             verify.append(result.timing_ms["verify"])
             found.append(len(result.detections))
-        print(f"| {count} | {first:.2f} | {np.percentile(seconds, 50):.2f} | {np.percentile(seconds, 90):.2f} | "
-              f"{np.percentile(proposals, 50):.0f} | {np.percentile(verify, 50):.0f} | {np.median(found):.0f} |",
+            scores = [d.rank_key for d in result.detections if d.object_id in absent]
+            if absent:
+                below.append(max(scores, default=0.0) < 0.5)
+        share = f"{np.mean(below):.2f} of {len(below)}" if below else "–"
+        print(f"| {count + len(args.absent)} | {first:.2f} | {np.percentile(seconds, 50):.2f} | {np.percentile(seconds, 90):.2f} | "
+              f"{np.percentile(proposals, 50):.0f} | {np.percentile(verify, 50):.0f} | {np.median(found):.0f} | "
+              f"{share} |",
               flush=True)
 
 

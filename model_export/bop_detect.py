@@ -2,8 +2,8 @@
 target image, score its boxes as BOP scores 2D detection (``detection_metrics``), and hand them on as a BOP
 default-detections list, so that the 6D targets are answered from them as from any detector's file.
 
-Also measured: false alarms, i.e. on each (image, object) where the object is absent (no instance at least 10 %
-visible), the best confidence of that object's detections (none counts as 0)."""
+Also measured: false alarms, i.e. on each (image, object) where the object is absent (no instance at least
+``MIN_VISIB`` visible), the best confidence of that object's detections (none counts as 0)."""
 
 from __future__ import annotations
 
@@ -73,6 +73,6 @@ def score_detections(detections: Sequence[dict], ground_truth: dict[ImageKey, li
         "absent_frames": int(len(alarms)),
         "absent_frames_below_0_5": float((alarms < FALSE_ALARM_CONFIDENCE).mean()) if len(alarms) else None,
         "note": "COCO AP over IoU 0.50:0.95 (101-point), per object then averaged; GT = bbox_visib, instances "
-                "below 10 % visible ignored; absent_frames: (image, object) pairs without a counted instance, "
+                "below a tenth visible ignored; absent_frames: (image, object) pairs without a counted instance, "
                 "absent_frames_below_0_5 the share whose best detection of that object scores below 0.5",
     }

@@ -1,7 +1,7 @@
 """2D detection metrics as BOP (from 2022) and COCO define them, for ``posebank eval --protocol bop19 --detect``
 (pure numpy): per object, AP averaged over IoU 0.50:0.05:0.95 with COCO's 101-point interpolated precision, and
 the recall at IoU 0.5; then their mean over objects. Ground-truth boxes surround the visible mask; instances
-marked ``ignore`` (below 10 % visible) are neither hits nor misses: a detection matching one is dropped."""
+marked ``ignore`` (below a tenth visible) are neither hits nor misses: a detection matching one is dropped."""
 
 from __future__ import annotations
 

@@ -216,10 +216,12 @@ class PoseEngine:
             for object_id, entry in served:
                 self._served[object_id] = entry
                 self.refiner.forget(object_id)  # a new bank: its mesh may be new too
+                self.detector.forget(object_id)  # and its head was fitted on the old bank's cells
                 if object_id not in self._order:
                     self._order.append(object_id)
             self._rebuild_index()
             self.router.add([(object_id, entry.prepared.masked) for object_id, entry in served], self._index)
+        self.detector.prefit(self)
 
     def remove(self, object_id: str) -> None:
         with self._lock:
@@ -230,6 +232,7 @@ class PoseEngine:
             self._rebuild_index()
             self.refiner.forget(object_id)
             self.detector.forget(object_id)
+        self.detector.prefit(self)  # the others' heads were fitted against this object's cells
 
     def _rebuild_index(self) -> None:
         # Readers take a reference to the old index, so swapping it in is atomic for them.

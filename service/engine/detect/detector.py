@@ -106,6 +106,7 @@ class Detector:
     calibrator: DetectionCalibrator | None = None
     _heads: dict[str, _Heads] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    _generation: int = 0  # prefit's: a newer call stops an older one's thread
 
     # ------------------------------------------------------------------ the data path
     def detect(self, engine, image: np.ndarray, K: np.ndarray | None = None, object_ids: list[str] | None = None,
@@ -116,15 +117,22 @@ class Detector:
         if max_detections < 1:
             raise InvalidInput(f"max_detections must be >= 1, got {max_detections}")
         started = time.perf_counter()
-        objects = list(object_ids) if object_ids is not None else engine.object_ids
-        heads = self.heads(engine, objects)
+        index = engine.index  # one snapshot: objects added or removed meanwhile are not half seen
+        objects = list(object_ids) if object_ids is not None else [entry.object_id for entry in index.objects]
+        unknown = [o for o in objects if o not in index.slot_of and o not in engine.object_ids]
+        if unknown:
+            raise ObjectNotFound(f"unknown object id(s): {', '.join(unknown)}")
+        heads = self.heads(engine, [o for o in objects if o in index.slot_of], index)
         heads_done = time.perf_counter()
         proposals = self.propose(engine, image, heads)
         proposed = time.perf_counter()
         detections = []
         for object_id, (boxes, scores) in proposals.items():
-            found = [self.verify(engine, image, K, object_id, box, float(score), rank)
-                     for rank, (box, score) in enumerate(zip(boxes, scores))]
+            try:
+                found = [self.verify(engine, image, K, object_id, box, float(score), rank)
+                         for rank, (box, score) in enumerate(zip(boxes, scores))]
+            except ObjectNotFound:  # removed since the snapshot: it is not in the frame's answer
+                continue
             keep = nms(np.array([d.bbox for d in found]).reshape(-1, 4), np.array([d.rank_key for d in found]),
                        self.config.detection_iou)
             detections += [found[i] for i in keep]
@@ -175,9 +183,10 @@ class Detector:
                          estimate.crop_centre)
 
     # ------------------------------------------------------------------ the cell heads
-    def heads(self, engine, object_ids: list[str]) -> dict[str, CellHead]:
-        """Each object's head, fitted where missing or fitted against other objects than the served ones."""
-        index = engine.index
+    def heads(self, engine, object_ids: list[str], index=None) -> dict[str, CellHead]:
+        """Each object's head, fitted where missing or fitted against other objects than those served in
+        ``index`` (None: the engine's current one)."""
+        index = engine.index if index is None else index
         served = sorted(index.slot_of)
         out = {}
         with self._lock:
@@ -186,17 +195,35 @@ class Detector:
                 key = (object_id, others, engine.model.hash)
                 cached = self._heads.get(object_id)
                 if cached is None or cached.key != key:
-                    cached = _Heads(key, self._fit(engine, object_id, others))
+                    cached = _Heads(key, self._fit(engine, index, object_id, others))
                     self._heads[object_id] = cached
                 out[object_id] = cached.head
         return out
+
+    def prefit(self, engine) -> None:
+        """Fit, in a background thread, the head of every served object that has none or a stale one, one at a
+        time (a detection meanwhile fits what it needs itself), so that the first /detect after start-up or a
+        registration does not pay for them. A later call supersedes a running one."""
+        with self._lock:
+            self._generation += 1
+            generation = self._generation
+
+        def fit_all() -> None:
+            for object_id in engine.object_ids:
+                if self._generation != generation:
+                    return
+                try:
+                    self.heads(engine, [object_id])
+                except ObjectNotFound:  # removed meanwhile
+                    continue
+
+        threading.Thread(target=fit_all, name="posebank-detect-heads", daemon=True).start()
 
     def forget(self, object_id: str) -> None:
         with self._lock:
             self._heads.pop(object_id, None)
 
-    def _fit(self, engine, object_id: str, others: tuple[str, ...]) -> CellHead:
-        index = engine.index
+    def _fit(self, engine, index, object_id: str, others: tuple[str, ...]) -> CellHead:
         if object_id not in index.slot_of:
             raise ObjectNotFound(f"object {object_id} is not served")
         seed = zlib.crc32(object_id.encode())

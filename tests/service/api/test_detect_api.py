@@ -19,21 +19,44 @@ def frame() -> np.ndarray:
 def test_multipart_detections_have_the_pose_fields(served):
     client, info = served
     response = client.post("/detect", files={"image": ("frame.png", png_bytes(frame()))},
-                           data={"K": ",".join(map(str, K_FLAT)), "max_detections": "5"})
+                           data={"K": ",".join(map(str, K_FLAT)), "max_detections": "5", "min_confidence": "0"})
     assert response.status_code == 200, response.text
     body = response.json()
     assert body["model"]["name"] and {"proposals", "verify", "total"} <= set(body["timing_ms"])
-    # the tiny model has no detection calibration: nothing is filtered, confidence is null
     assert body["min_confidence"] == 0.0
     assert 1 <= len(body["detections"]) <= 5 and body["proposals"] >= len(body["detections"])
-    proposals = [d["proposal"] for d in body["detections"]]
-    assert proposals == sorted(proposals, reverse=True)
+    confidences = [d["confidence"] for d in body["detections"]]
+    assert confidences == sorted(confidences, reverse=True) and all(0 <= c <= 1 for c in confidences)
     for d in body["detections"]:
-        assert d["object_id"] == info["id"] and d["object_name"] == "box" and d["confidence"] is None
+        assert d["object_id"] == info["id"] and d["object_name"] == "box" and 0 <= d["proposal"] <= 1
         x, y, w, h = d["bbox"]
         assert x >= 0 and y >= 0 and w >= 1 and h >= 1 and x + w <= 320 + 1e-6 and y + h <= 240 + 1e-6
         assert d["rotation"]["frame"] == "camera" and len(d["translation_mm"]) == 3
         assert 0 <= d["template_index"] < info["template_count"]
+
+
+def test_min_confidence_filters_and_defaults_to_the_setting(served):
+    client, _ = served
+    image = {"image": ("frame.png", png_bytes(frame()))}
+    every = client.post("/detect", files=image, data={"min_confidence": "0", "max_detections": "100"}).json()
+    default = client.post("/detect", files=image).json()
+    assert default["min_confidence"] == 0.5
+    assert [d["bbox"] for d in default["detections"]] == [d["bbox"] for d in every["detections"]
+                                                          if d["confidence"] >= 0.5][:10]
+    assert client.post("/detect", files=image, data={"min_confidence": "1"}).json()["detections"] == []
+
+
+def test_a_model_without_a_detection_calibration_refuses_a_threshold(served):
+    client, _ = served
+    detector = client.app.state.runtime.engine.detector
+    calibrator, detector.calibrator = detector.calibrator, None
+    try:
+        image = {"image": ("frame.png", png_bytes(frame()))}
+        assert_error(client.post("/detect", files=image, data={"min_confidence": "0.5"}), 422, "invalid_input")
+        body = client.post("/detect", files=image).json()
+        assert body["min_confidence"] == 0.0 and all(d["confidence"] is None for d in body["detections"])
+    finally:
+        detector.calibrator = calibrator
 
 
 def test_json_body_and_object_ids(served):
@@ -53,8 +76,7 @@ def test_bad_input_gets_the_pose_routes_4xx(served):
     assert_error(client.post("/detect", files=image, data={"max_detections": "0"}), 422, "invalid_input")
     assert_error(client.post("/detect", files=image, data={"max_detections": "101"}), 422, "invalid_input")
     assert_error(client.post("/detect", files=image, data={"colour": "red"}), 422, "invalid_input")
-    # the model has no detection calibration: a threshold above 0 cannot be honoured
-    assert_error(client.post("/detect", files=image, data={"min_confidence": "0.5"}), 422, "invalid_input")
+    assert_error(client.post("/detect", files=image, data={"min_confidence": "1.5"}), 422, "invalid_input")
     assert_error(client.post("/detect", files=image, data={"K": "1,2,3"}), 422, "invalid_intrinsics")
     assert_error(client.post("/detect", files=image, data={"object_ids": "nope"}), 404, "object_not_found")
     assert_error(client.post("/detect", files={"image": ("x.png", b"not an image")}), 422, "invalid_image")

@@ -108,7 +108,7 @@ def test_operation_ids_are_stable():
 
     spec = yaml.safe_load((REPO_ROOT / "openapi.yaml").read_text())
     ids = {op["operationId"] for path in spec["paths"].values() for op in path.values()}
-    assert ids == {"healthz", "readyz", "estimate_pose", "register_object", "list_objects", "get_object",
+    assert ids == {"healthz", "readyz", "estimate_pose", "detect_objects", "register_object", "list_objects", "get_object",
                    "delete_object", "get_template_image", "get_coarse_mesh", "metrics"}
 
 
