@@ -154,6 +154,8 @@ class Settings(BaseSettings):
     # /pose without bbox: "detect" answers from the best of the whole image and /detect's detections (by pose
     # confidence), "whole_image" from the whole image only (a client posting crops, at no detection cost).
     pose_without_bbox: Literal["detect", "whole_image"] = "detect"
+    # ... for images whose shorter side is at least this (px); a smaller one is taken as a crop of the object.
+    detect_min_frame_side: int = Field(320, ge=1)
 
     # --- limits
     max_faces: int = Field(1_000_000, ge=1)

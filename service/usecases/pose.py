@@ -210,7 +210,8 @@ class PoseService:
             mask = inputs.decode_mask(request.mask_bytes, image_shape=(height, width),
                                       max_pixels=self.settings.max_image_pixels)
         timing["decode"] = round((time.perf_counter() - t0) * 1000, 3)
-        if box is None and self.settings.pose_without_bbox == "detect":
+        if box is None and self.settings.pose_without_bbox == "detect" and \
+                min(height, width) >= self.settings.detect_min_frame_side:
             box, detect_ms = self.box_from_detection(image if mask is None else image * mask[..., None], K,
                                                      request.object_ids)
             timing["detect"] = detect_ms

@@ -88,11 +88,17 @@ def test_bad_input_gets_the_pose_routes_4xx(served):
                  "image_too_large")
 
 
-def test_pose_without_bbox_still_answers_a_crop(served):
+def test_pose_without_bbox_detects_in_a_frame_and_not_in_a_crop(served):
     client, info = served
     crop = np.zeros((96, 128, 3), np.uint8)
     crop[20:76, 30:100] = 170
     response = client.post("/pose", files={"image": ("crop.png", png_bytes(crop))})
     assert response.status_code == 200, response.text
     body = response.json()
-    assert body["object_id"] == info["id"] and "detect" in body["timing_ms"]
+    # shorter side below detect_min_frame_side (320): a crop of the object, answered whole as before
+    assert body["object_id"] == info["id"] and "detect" not in body["timing_ms"]
+    big = np.full((360, 480, 3), 30, np.uint8)
+    big[150:240, 210:330] = 170
+    response = client.post("/pose", files={"image": ("frame.png", png_bytes(big))})
+    assert response.status_code == 200, response.text
+    assert "detect" in response.json()["timing_ms"]
