@@ -8,7 +8,6 @@ registrations is refused (503 + Retry-After) instead of piling up unbounded work
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import threading
 import time
@@ -20,6 +19,7 @@ from service.errors import QueueFull, StoreUnavailable
 from service.store import repository as repo_status
 from service.store.files import DataLayout
 from service.store.repository import BuildJob, Repository
+from service.threads import lower_thread_priority
 
 log = logging.getLogger(__name__)
 
@@ -27,18 +27,6 @@ log = logging.getLogger(__name__)
 # so "rendering" lasts only until the first chunk is rendered, and the embedding sets the pace after that.
 _STAGE_SPAN = {"rendering": (0.0, 0.05), "embedding": (0.05, 0.98)}
 _PROGRESS_WRITE_EVERY = 0.02
-
-
-def lower_thread_priority(nice: int) -> None:
-    """Raise the calling thread's niceness by ``nice`` (Linux schedules threads one by one; threads it starts
-    later inherit the value). Elsewhere, or where refused, builds keep the normal priority."""
-    if nice <= 0 or not hasattr(os, "setpriority"):
-        return
-    try:
-        thread_id = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, thread_id, os.getpriority(os.PRIO_PROCESS, thread_id) + nice)
-    except OSError as exc:
-        log.warning("build worker keeps its priority: %s", exc)
 
 
 class JobCancelled(Exception):

@@ -221,7 +221,7 @@ class PoseEngine:
                     self._order.append(object_id)
             self._rebuild_index()
             self.router.add([(object_id, entry.prepared.masked) for object_id, entry in served], self._index)
-        self.detector.prefit(self)
+        self.detector.prefit(self, self.config.build_nice)
 
     def remove(self, object_id: str) -> None:
         with self._lock:
@@ -232,7 +232,7 @@ class PoseEngine:
             self._rebuild_index()
             self.refiner.forget(object_id)
             self.detector.forget(object_id)
-        self.detector.prefit(self)  # the others' heads were fitted against this object's cells
+        self.detector.prefit(self, self.config.build_nice)  # the others' heads were fitted against its cells
 
     def _rebuild_index(self) -> None:
         # Readers take a reference to the old index, so swapping it in is atomic for them.

@@ -21,6 +21,7 @@ class EngineConfig(BaseModel):
     render_backend: Literal["egl", "osmesa"]
     ort_intra_threads: int
     embed_batch_size: int
+    build_nice: int
     crop_margin: float
     # matching
     match_threshold: float

@@ -8,7 +8,7 @@ import threading
 import pytest
 from service_helpers import box_ply, register, wait_status
 
-from service.jobs import lower_thread_priority
+from service.threads import lower_thread_priority
 
 
 @pytest.mark.skipif(not hasattr(os, "setpriority"), reason="thread priorities are set on Linux only")

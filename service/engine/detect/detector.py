@@ -44,6 +44,7 @@ from service.engine.detect.heads import (
 )
 from service.engine.pose.candidate import Candidate
 from service.errors import InvalidInput, ObjectNotFound
+from service.threads import lower_thread_priority
 
 WINDOWS_RANKED = 3000  # per object, the best-scored windows NMS picks the proposals from
 
@@ -200,15 +201,17 @@ class Detector:
                 out[object_id] = cached.head
         return out
 
-    def prefit(self, engine) -> None:
+    def prefit(self, engine, nice: int = 0) -> None:
         """Fit, in a background thread, the head of every served object that has none or a stale one, one at a
         time (a detection meanwhile fits what it needs itself), so that the first /detect after start-up or a
-        registration does not pay for them. A later call supersedes a running one."""
+        registration does not pay for them. A later call supersedes a running one. The thread runs ``nice``
+        steps below the requests (a thousand objects take minutes)."""
         with self._lock:
             self._generation += 1
             generation = self._generation
 
         def fit_all() -> None:
+            lower_thread_priority(nice)
             for object_id in engine.object_ids:
                 if self._generation != generation:
                     return
