@@ -99,8 +99,9 @@ class _Heads:
 
 @dataclass
 class Detector:
-    """Holds the cell heads (fitted on first use, refitted when the objects they were fitted against change)
-    and the background cells; thread-safe."""
+    """Holds the cell heads (fitted by ``prefit``'s thread when the served objects change, or by the first
+    detection that needs them; refitted when the objects they were fitted against change) and the background
+    cells; thread-safe."""
 
     config: DetectorConfig
     background: np.ndarray | None = None  # (N, D) unit rows; None: procedural clutter, embedded on first use
