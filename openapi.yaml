@@ -971,6 +971,16 @@ components:
           type: integer
           title: Proposals
           description: windows the pose engine verified
+        objects_searched:
+          type: integer
+          title: Objects Searched
+          description: 'objects searched: those asked for whose cell head is ready (after a registration
+            the heads are fitted in the background; a detection fits at most 8 itself)'
+        objects_verified:
+          type: integer
+          title: Objects Verified
+          description: 'objects whose proposals were verified: at most the server''s detect_objects_verified,
+            those whose best window scores highest'
         model:
           $ref: '#/components/schemas/ModelInfo'
         timing_ms:
@@ -983,6 +993,8 @@ components:
       - detections
       - min_confidence
       - proposals
+      - objects_searched
+      - objects_verified
       - model
       - timing_ms
       title: DetectResponse

@@ -117,6 +117,8 @@ class Settings(BaseSettings):
                                              max_length=8)
     detect_max_side: int = Field(640, ge=64, le=4096)
     detect_proposals_per_object: int = Field(6, ge=1, le=50)
+    # ... and the objects whose proposals are verified at most (those whose best window scores highest).
+    detect_objects_verified: int = Field(16, ge=1, le=1000)
     # Alignment passes (engine/alignment.py; 0 = off) and the warps they search; model_export.synthetic_eval.
     align_passes: int = Field(1, ge=0, le=3)
     align_max_shift_cells: float = Field(2.0, ge=0, le=7)

@@ -168,7 +168,7 @@ class PoseEngine:
         c = self.config
         self.detector = Detector(
             DetectorConfig(tuple(c.detect_object_sides), c.detect_max_side, c.detect_proposals_per_object,
-                           crop_margin=c.crop_margin),
+                           c.detect_objects_verified, crop_margin=c.crop_margin),
             load_background_cells(model.model_dir),
             DetectionCalibrator.from_manifest(model.manifest.get("detection_confidence")))
 

@@ -204,6 +204,11 @@ class DetectResponse(BaseModel):
     min_confidence: float = Field(description="the threshold applied: the request's, else the server's "
                                               "detect_min_confidence (0 when the model has no detection calibration)")
     proposals: int = Field(description="windows the pose engine verified")
+    objects_searched: int = Field(description="objects searched: those asked for whose cell head is ready (after a "
+                                              "registration the heads are fitted in the background; a detection "
+                                              "fits at most 8 itself)")
+    objects_verified: int = Field(description="objects whose proposals were verified: at most the server's "
+                                              "detect_objects_verified, those whose best window scores highest")
     model: ModelInfo
     timing_ms: dict[str, float]
 

@@ -73,6 +73,7 @@ class EngineConfig(BaseModel):
     detect_object_sides: list[float]
     detect_max_side: int
     detect_proposals_per_object: int
+    detect_objects_verified: int
 
     @classmethod
     def from_settings(cls, settings: Settings) -> EngineConfig:

@@ -62,6 +62,8 @@ class DetectAnswer:
     proposals: int
     model: dict[str, str]
     timing_ms: dict[str, float]
+    objects_searched: int = 0
+    objects_verified: int = 0
 
 
 @dataclass
@@ -157,7 +159,8 @@ class PoseService:
         timing["total"] = round((time.perf_counter() - t0) * 1000, 3)
         for stage, ms in timing.items():
             self.metrics.pose_stage.labels(stage=f"detect_{stage}").observe(ms / 1000)
-        return DetectAnswer(found.detections, threshold, found.proposals, dict(self.engine.model_info), timing)
+        return DetectAnswer(found.detections, threshold, found.proposals, dict(self.engine.model_info), timing,
+                            found.objects_searched, found.objects_verified)
 
     def detect_min_confidence(self, requested: float | None) -> float:
         """``min_confidence`` for /detect: the request's, else the setting; 0 (and a request above 0 refused)

@@ -758,6 +758,7 @@ def trained_engine(worker, driller):
     eng = PoseEngine(FeatureModel.load(REPO / "models" / "default"), Settings(shortlist=256))
     bank, _ = eng.build_bank(driller, SPEC, worker)
     eng.add_bank("driller", "driller", bank)
+    eng.built_bank = bank
     return eng
 
 
@@ -786,3 +787,22 @@ def test_detect_finds_the_object_in_a_whole_frame_of_clutter(trained_engine, wor
         assert box_iou(best_large.bbox[None], truth * 2)[0] >= 0.5, (best_large.bbox, truth * 2)
     with pytest.raises(ObjectNotFound):
         trained_engine.detect(frame, object_ids=["nope"])
+
+
+def test_detect_is_bounded_however_many_objects_are_served(trained_engine):
+    """A detection fits at most a few heads itself (the rest wait for the background fit) and verifies the
+    proposals of at most ``detect_objects_verified`` objects."""
+    from service.engine.detect.detector import FITS_PER_DETECTION, Detector
+
+    engine = PoseEngine(trained_engine.model, trained_engine.config.with_changes(detect_objects_verified=2))
+    count = FITS_PER_DETECTION + 2
+    engine.add_banks([(f"o{k}", f"copy {k}", trained_engine.built_bank) for k in range(count)])
+    fresh = Detector(engine.detector.config, engine.detector.background, engine.detector.calibrator)
+    assert len(fresh.heads(engine, engine.object_ids, fit_at_most=3)) == 3
+    assert len(fresh.heads(engine, engine.object_ids)) == count  # without a bound, every one
+    frame = np.full((480, 640, 3), 90, np.uint8)
+    engine.detector = fresh
+    found = engine.detect(frame, max_detections=100, min_confidence=0.0)
+    assert found.objects_searched == count and found.objects_verified == 2
+    assert found.proposals <= 2 * engine.config.detect_proposals_per_object
+    assert len({d.object_id for d in found.detections}) <= 2

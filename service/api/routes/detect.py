@@ -45,4 +45,5 @@ def detect_response(answer: DetectAnswer) -> DetectResponse:
             rotation=pose.rotation, translation_mm=pose.translation_mm, pose_source=pose.pose_source,
             template_index=pose.template_index))
     return DetectResponse(detections=detections, min_confidence=answer.threshold, proposals=answer.proposals,
+                          objects_searched=answer.objects_searched, objects_verified=answer.objects_verified,
                           model=ModelInfo(**answer.model), timing_ms=answer.timing_ms)

@@ -47,6 +47,7 @@ from service.errors import InvalidInput, ObjectNotFound
 from service.threads import lower_thread_priority
 
 WINDOWS_RANKED = 3000  # per object, the best-scored windows NMS picks the proposals from
+FITS_PER_DETECTION = 8  # heads a detection fits itself at most; the others' objects wait for prefit's thread
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,7 @@ class DetectorConfig:
     object_sides: tuple[float, ...] = (60.0, 90.0, 135.0, 200.0)
     max_side: int = 640
     proposals_per_object: int = 6
+    objects_verified: int = 16  # the objects whose best proposals score highest get their proposals verified
     window_share: float = 0.8
     proposal_iou: float = 0.3
     detection_iou: float = 0.5
@@ -84,11 +86,14 @@ class Detection:
 
 @dataclass
 class DetectionResult:
-    """The detections, best first; the time of each stage (ms); how many proposals were verified."""
+    """The detections, best first; the time of each stage (ms); how many proposals were verified; how many
+    objects were searched (those with a head ready) and how many of them had their proposals verified."""
 
     detections: list[Detection]
     timing_ms: dict[str, float]
     proposals: int = 0
+    objects_searched: int = 0
+    objects_verified: int = 0
 
 
 @dataclass
@@ -124,9 +129,14 @@ class Detector:
         unknown = [o for o in objects if o not in index.slot_of and o not in engine.object_ids]
         if unknown:
             raise ObjectNotFound(f"unknown object id(s): {', '.join(unknown)}")
-        heads = self.heads(engine, [o for o in objects if o in index.slot_of], index)
+        heads = self.heads(engine, [o for o in objects if o in index.slot_of], index, FITS_PER_DETECTION)
         heads_done = time.perf_counter()
         proposals = self.propose(engine, image, heads)
+        # The verification costs a pose answer a proposal: with many objects, only those whose best window
+        # scores highest are verified, so that a frame's time is bounded whatever the number served.
+        best = {o: float(scores[0]) if len(scores) else -np.inf for o, (_, scores) in proposals.items()}
+        kept = sorted(best, key=lambda o: -best[o])[:self.config.objects_verified]
+        proposals = {o: proposals[o] for o in kept}
         proposed = time.perf_counter()
         detections = []
         for object_id, (boxes, scores) in proposals.items():
@@ -143,7 +153,7 @@ class Detector:
         timing = {"heads": heads_done - started, "proposals": proposed - heads_done,
                   "verify": time.perf_counter() - proposed}
         return DetectionResult(detections[:max_detections], {k: round(v * 1e3, 3) for k, v in timing.items()},
-                               sum(len(b) for b, _ in proposals.values()))
+                               sum(len(b) for b, _ in proposals.values()), len(heads), len(proposals))
 
     def propose(self, engine, image: np.ndarray, heads: dict[str, CellHead]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Per object, its proposals' boxes (P, 4) in ``image``'s pixels and their scores (P,), best first."""
@@ -185,19 +195,26 @@ class Detector:
                          estimate.crop_centre)
 
     # ------------------------------------------------------------------ the cell heads
-    def heads(self, engine, object_ids: list[str], index=None) -> dict[str, CellHead]:
+    def heads(self, engine, object_ids: list[str], index=None, fit_at_most: int | None = None) -> dict[str, CellHead]:
         """Each object's head, fitted where missing or fitted against other objects than those served in
-        ``index`` (None: the engine's current one)."""
+        ``index`` (None: the engine's current one). With ``fit_at_most``, at most that many are fitted here; past
+        it a stale head is used as it is and an object without one is left out (``prefit``'s thread fits them)."""
         index = engine.index if index is None else index
         served = sorted(index.slot_of)
         out = {}
+        fitted = 0
         with self._lock:
             for object_id in object_ids:
                 others = tuple(o for o in served if o != object_id)[:OTHER_OBJECTS]
                 key = (object_id, others, engine.model.hash)
                 cached = self._heads.get(object_id)
                 if cached is None or cached.key != key:
+                    if fit_at_most is not None and fitted >= fit_at_most:
+                        if cached is not None:  # fitted against other objects than now: still a head
+                            out[object_id] = cached.head
+                        continue
                     cached = _Heads(key, self._fit(engine, index, object_id, others))
+                    fitted += 1
                     self._heads[object_id] = cached
                 out[object_id] = cached.head
         return out

@@ -25,6 +25,7 @@ def test_multipart_detections_have_the_pose_fields(served):
     assert body["model"]["name"] and {"proposals", "verify", "total"} <= set(body["timing_ms"])
     assert body["min_confidence"] == 0.0
     assert 1 <= len(body["detections"]) <= 5 and body["proposals"] >= len(body["detections"])
+    assert body["objects_searched"] == 1 and body["objects_verified"] == 1
     confidences = [d["confidence"] for d in body["detections"]]
     assert confidences == sorted(confidences, reverse=True) and all(0 <= c <= 1 for c in confidences)
     for d in body["detections"]:
