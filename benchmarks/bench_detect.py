@@ -4,7 +4,8 @@ permutation of a share of the axes, so each copy scores like a similar but diffe
 frames (640×480) searched for every served object, one thread.
 
 Prints, per object count, ``PoseEngine.detect``'s p50 / p90 per frame and its stages (the cell heads are fitted
-on the first frame after the objects change: that frame's head time is shown apart). ``--absent NPZ ...`` serves
+in a background thread when the objects change; here all of them are fitted first, and timed apart). With more
+objects than ``detect_objects_verified`` only that many objects' proposals are verified. ``--absent NPZ ...`` serves
 banks of objects that are not in LM-O's frames (e.g. ``cache/synthetic/bank-*.npz``, which
 ``model_export.synthetic_eval`` and the calibrations build) first, as the issue's "4 other meshes": their detections
 are all false alarms, and the share of frames whose best one scores below 0.5 is printed. Usage::
@@ -57,9 +58,9 @@ def main() -> None:
     print(f"model {model.name}; {len(sources)} real banks; {len(images)} LM-O frames {images[0][0].shape[1]}×"
           f"{images[0][0].shape[0]}; {settings.detect_proposals_per_object} proposals per object, object sides "
           f"{settings.detect_object_sides}")
-    print("| objects | first frame (heads fitted) s | p50 s | p90 s | proposals ms p50 | verify ms p50 | detections p50 "
-          "| absent objects' best false detection < 0.5 |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| objects | heads fitted s | p50 s | p90 s | proposals ms p50 | verify ms p50 | detections p50 "
+          "| objects verified | absent objects' best false detection < 0.5 |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for count in args.counts:
         engine = PoseEngine(model, settings)
         paths = bank_paths(sources, count, args.work_dir, tuple(args.spread), model.hash)
@@ -67,9 +68,10 @@ def main() -> None:
         served += [(f"absent{k}", p.stem, load_bank(p, model.hash)) for k, p in enumerate(args.absent)]
         engine.add_banks(served)
         absent = {f"absent{k}" for k in range(len(args.absent))}
-        below = []
+        below: list[bool] = []
+        verified: list[int] = []
         started = time.perf_counter()
-        engine.detect(*images[0][:1], K=images[0][1])
+        engine.detector.heads(engine, engine.object_ids)  # every head, before the frames are timed
         first = time.perf_counter() - started
         seconds, proposals, verify, found = [], [], [], []
         for image, K in images:
@@ -79,13 +81,14 @@ def main() -> None:
             proposals.append(result.timing_ms["proposals"])
             verify.append(result.timing_ms["verify"])
             found.append(len(result.detections))
+            verified.append(result.objects_verified)
             scores = [d.rank_key for d in result.detections if d.object_id in absent]
             if absent:
                 below.append(max(scores, default=0.0) < 0.5)
         share = f"{np.mean(below):.2f} of {len(below)}" if below else "–"
         print(f"| {count + len(args.absent)} | {first:.2f} | {np.percentile(seconds, 50):.2f} | {np.percentile(seconds, 90):.2f} | "
               f"{np.percentile(proposals, 50):.0f} | {np.percentile(verify, 50):.0f} | {np.median(found):.0f} | "
-              f"{share} |",
+              f"{np.median(verified):.0f} | {share} |",
               flush=True)
 
 
