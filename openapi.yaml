@@ -424,13 +424,13 @@ paths:
               schema:
                 $ref: '#/components/schemas/DetectResponse'
         '401':
-          description: Unauthorized
+          description: an API key is configured and X-API-Key is missing
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
-          description: Forbidden
+          description: an API key is configured and X-API-Key is wrong
           content:
             application/json:
               schema:

@@ -25,6 +25,7 @@ import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -43,6 +44,7 @@ from model_export.synthetic_eval import (
 )
 from service.config import Settings
 from service.engine.detect.confidence import DetectionCalibrator
+from service.engine.logistic import fit_logistic, standardisation
 from service.engine.pose.confidence import EVIDENCE, Calibrator
 from service.engine.render.templates import TemplateSpec
 
@@ -134,6 +136,19 @@ def collect(engine, queries: dict[str, SyntheticQueries], protocols=CALIBRATION_
                    np.full(len(right), distance), np.array(tried, np.int64))
 
 
+def default_model_and_spec(model_dir: Path) -> tuple[Settings, Any, TemplateSpec]:
+    """The settings, the feature model of ``model_dir`` and the default template set the calibrations register
+    their objects with."""
+    from service.inference.onnx_model import FeatureModel
+
+    settings = Settings()
+    model = FeatureModel.load(model_dir, intra_threads=settings.ort_intra_threads,
+                              inter_threads=settings.ort_inter_threads)
+    spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
+                        render_size=settings.render_size, crop_margin=settings.crop_margin)
+    return settings, model, spec
+
+
 def object_groups(training_groups: int, seed: int = 0) -> list[list]:
     """The validation objects, then ``training_groups`` groups of ``GROUP_SIZE`` training-split objects
     (drawn at random, no symmetric ones): each group is registered on its own, like one deployment."""
@@ -145,23 +160,6 @@ def object_groups(training_groups: int, seed: int = 0) -> list[list]:
 
 def concatenate(parts: list[Samples]) -> Samples:
     return Samples(*(np.concatenate([getattr(p, name) for p in parts]) for name in SAMPLE_FIELDS))
-
-
-def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = L2, iterations: int = 50) -> tuple[np.ndarray, float]:
-    """Ridge-penalised logistic regression by Newton's method: (weights, bias) for standardised ``x``."""
-    n, d = x.shape
-    design = np.hstack([x, np.ones((n, 1))])
-    theta = np.zeros(d + 1)
-    penalty = np.diag([l2 * n] * d + [0.0])  # the bias is not penalised
-    for _ in range(iterations):
-        p = 1.0 / (1.0 + np.exp(-(design @ theta)))
-        gradient = design.T @ (p - y) + penalty @ theta
-        hessian = (design * (p * (1 - p))[:, None]).T @ design + penalty + 1e-9 * np.eye(d + 1)
-        step = np.linalg.solve(hessian, gradient)
-        theta -= step
-        if np.abs(step).max() < 1e-8:
-            break
-    return theta[:d], float(theta[d])
 
 
 def fit_hidden_layer(x: np.ndarray, y: np.ndarray, units: int = HIDDEN_UNITS, seeds: int = HIDDEN_SEEDS,
@@ -205,8 +203,7 @@ def fit_calibrator(samples: Samples, features: tuple[str, ...] = DEFAULT_FEATURE
     otherwise through a hidden layer of that many units a net (``fit_hidden_layer``)."""
     columns = [EVIDENCE.index(f) for f in features]
     x = samples.evidence[:, columns]
-    mean, scale = x.mean(axis=0), x.std(axis=0)
-    scale = np.where(scale > 1e-9, scale, 1.0)
+    mean, scale = standardisation(x)
     y = samples.right.astype(np.float64)
     if hidden_units:
         hidden_w, hidden_b, weights, bias = fit_hidden_layer((x - mean) / scale, y, hidden_units)
@@ -303,14 +300,9 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown distance range(s) {unknown}; known: {sorted(DISTANCE_RANGES)}")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    from service.inference.onnx_model import FeatureModel
     from service.pipeline import PoseEngine
 
-    settings = Settings()
-    model = FeatureModel.load(args.model, intra_threads=settings.ort_intra_threads,
-                              inter_threads=settings.ort_inter_threads)
-    spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
-                        render_size=settings.render_size, crop_margin=settings.crop_margin)
+    settings, model, spec = default_model_and_spec(args.model)
     groups = object_groups(args.training_groups)
     provenance: dict = {"queries_per_object": args.queries, "distances": distances, "occlusion": args.occlusion,
                         "objects": [[s.name for s in group] for group in groups]}

@@ -23,14 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.calibrate import object_groups, write_manifest_block
+from model_export.calibrate import default_model_and_spec, object_groups, write_manifest_block
 from model_export.metrics import auroc, expected_calibration_error
 from model_export.synthetic_eval import DEFAULT_CACHE, prepare
 from service.config import Settings
 from service.engine.detect.boxes import box_iou
 from service.engine.detect.confidence import DETECTION_EVIDENCE, DetectionCalibrator
-from service.engine.detect.heads import fit_logistic
-from service.engine.render.templates import TemplateSpec
+from service.engine.logistic import fit_standardised
 
 logger = logging.getLogger(__name__)
 RIGHT_IOU = 0.5
@@ -50,10 +49,7 @@ def collect(engine, queries: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit(evidence: np.ndarray, right: np.ndarray) -> DetectionCalibrator:
-    mean, scale = evidence.mean(axis=0), evidence.std(axis=0)
-    scale = np.where(scale > 1e-9, scale, 1.0)
-    weights, bias = fit_logistic((evidence - mean) / scale, right.astype(np.float64), L2)
-    return DetectionCalibrator(mean, scale, weights, bias)
+    return DetectionCalibrator(*fit_standardised(evidence, right.astype(np.float64), L2))
 
 
 def summary(probabilities: np.ndarray, right: np.ndarray) -> dict:
@@ -74,14 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--samples-in", type=Path, default=None, help="fit on saved evidence instead of collecting")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    from service.inference.onnx_model import FeatureModel
     from service.pipeline import PoseEngine
 
-    settings = Settings()
-    model = FeatureModel.load(args.model, intra_threads=settings.ort_intra_threads,
-                              inter_threads=settings.ort_inter_threads)
-    spec = TemplateSpec(views=settings.views, inplane_step_deg=settings.inplane_step_deg,
-                        render_size=settings.render_size, crop_margin=settings.crop_margin)
+    settings, model, spec = default_model_and_spec(args.model)
     groups = object_groups(args.training_groups)
     parts = []
     if args.samples_in:

@@ -3,22 +3,19 @@ are parsed once, by ``service.usecases.inputs``, in the use case."""
 
 from __future__ import annotations
 
-import json
-
-from pydantic import ValidationError
 from starlette.requests import Request
 
-from service.api.errors import UnsupportedMediaType
 from service.api.pose_request import (
     FORM_MAX_FIELDS,
     FORM_MAX_PART_BYTES,
-    _b64,
-    _file_bytes,
-    _single,
-    validation_message,
+    base64_bytes,
+    body_kind,
+    form_image,
+    form_value,
+    read_json,
 )
 from service.config import Settings
-from service.errors import InvalidImage, InvalidInput
+from service.errors import InvalidImage
 from service.schemas import DetectJsonRequest
 from service.usecases import inputs
 from service.usecases.pose import DetectRequest
@@ -28,40 +25,19 @@ _TEXT_FIELD_MAX_CHARS = FORM_MAX_PART_BYTES // 4
 
 
 async def read_detect_request(request: Request, settings: Settings) -> DetectRequest:
-    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    if content_type in ("multipart/form-data", "application/x-www-form-urlencoded"):
+    if body_kind(request) == "form":
         form = await request.form(max_files=1, max_fields=FORM_MAX_FIELDS, max_part_size=FORM_MAX_PART_BYTES)
         try:
-            unknown = set(form.keys()) - set(FORM_FIELDS)
-            if unknown:
-                raise InvalidInput(f"unknown form field(s): {', '.join(sorted(unknown))}")
-            image = _single(form, "image")
-            if image is None:
-                raise InvalidImage("missing form field 'image' (PNG or JPEG file)")
-            return DetectRequest(image_bytes=await _file_bytes(image, "image", settings, InvalidImage),
-                                 K=_single(form, "K"),
+            return DetectRequest(image_bytes=await form_image(form, FORM_FIELDS, settings), K=form_value(form, "K"),
                                  object_ids=inputs.parse_object_ids(form.getlist("object_ids")),
-                                 max_detections=inputs.parse_max_detections(_single(form, "max_detections")),
-                                 min_confidence=inputs.parse_min_confidence(_single(form, "min_confidence")))
+                                 max_detections=inputs.parse_max_detections(form_value(form, "max_detections")),
+                                 min_confidence=inputs.parse_min_confidence(form_value(form, "min_confidence")))
         finally:
             await form.close()
-    if content_type == "application/json" or content_type.endswith("+json"):
-        raw = await request.body()
-        try:
-            document = json.loads(raw)
-        except json.JSONDecodeError as exc:
-            raise InvalidInput(f"request body is not valid JSON: {exc.msg} at {exc.pos}") from None
-        except (ValueError, RecursionError) as exc:
-            raise InvalidInput(f"request body is not valid JSON: {str(exc)[:200]}") from None
-        try:
-            body = DetectJsonRequest.model_validate(document)
-        except ValidationError as exc:
-            raise InvalidInput(validation_message(exc.errors())) from None
-        return DetectRequest(image_bytes=_b64(body.image_base64, "image_base64", settings, InvalidImage), K=body.K,
-                             object_ids=inputs.parse_object_ids(body.object_ids),
-                             max_detections=body.max_detections, min_confidence=body.min_confidence)
-    raise UnsupportedMediaType(
-        f"Content-Type must be multipart/form-data or application/json, got {content_type or '(none)'!r}")
+    body = await read_json(request, DetectJsonRequest)
+    return DetectRequest(image_bytes=base64_bytes(body.image_base64, "image_base64", settings, InvalidImage),
+                         K=body.K, object_ids=inputs.parse_object_ids(body.object_ids),
+                         max_detections=body.max_detections, min_confidence=body.min_confidence)
 
 
 _MULTIPART_SCHEMA = {

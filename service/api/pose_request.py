@@ -11,9 +11,9 @@ import base64
 import binascii
 import json
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, TypeVar
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 from starlette.datastructures import UploadFile
 from starlette.requests import Request
 
@@ -25,6 +25,8 @@ from service.schemas import PoseJsonRequest
 from service.usecases import inputs
 from service.usecases.pose import PoseRequest
 
+JsonBody = TypeVar("JsonBody", bound=BaseModel)
+
 
 def _check_size(data: bytes, what: str, settings: Settings) -> bytes:
     if len(data) > settings.max_upload_bytes:
@@ -32,14 +34,14 @@ def _check_size(data: bytes, what: str, settings: Settings) -> bytes:
     return data
 
 
-async def _file_bytes(value: object, what: str, settings: Settings, error: type[InvalidInput]) -> bytes:
+async def file_bytes(value: object, what: str, settings: Settings, error: type[InvalidInput]) -> bytes:
     if not isinstance(value, UploadFile):
         raise error(f"{what} must be sent as a file part (multipart/form-data)")
     data = await value.read(settings.max_upload_bytes + 1)
     return _check_size(data, what, settings)
 
 
-def _b64(text: str, what: str, settings: Settings, error: type[InvalidInput]) -> bytes:
+def base64_bytes(text: str, what: str, settings: Settings, error: type[InvalidInput]) -> bytes:
     """Strict base64 (standard alphabet, padded), optionally behind a ``data:...,`` prefix: what
     ``inputs.BASE64_PATTERN`` says."""
     if "," in text[:100] and text.startswith("data:"):  # tolerate data: URLs
@@ -54,7 +56,7 @@ def _b64(text: str, what: str, settings: Settings, error: type[InvalidInput]) ->
         raise error(f"{what} is not valid base64") from None
 
 
-def _single(form, key: str) -> object | None:
+def form_value(form, key: str) -> object | None:
     values = form.getlist(key)
     if len(values) > 1:
         raise InvalidInput(f"{key} given {len(values)} times; send it once")
@@ -63,51 +65,68 @@ def _single(form, key: str) -> object | None:
     return values[0]
 
 
-async def read_pose_request(request: Request, settings: Settings) -> PoseRequest:
+def body_kind(request: Request) -> str:
+    """"form" (multipart or urlencoded) or "json" by the Content-Type; 415 for anything else. A urlencoded form
+    cannot carry the image, but parsing it gives the clearer "image must be a file" error."""
     content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    # A urlencoded form cannot carry the image, but parsing it gives the clearer "image must be a file" error.
     if content_type in ("multipart/form-data", "application/x-www-form-urlencoded"):
+        return "form"
+    if content_type == "application/json" or content_type.endswith("+json"):
+        return "json"
+    raise UnsupportedMediaType(
+        f"Content-Type must be multipart/form-data or application/json, got {content_type or '(none)'!r}")
+
+
+async def form_image(form, fields: Sequence[str], settings: Settings) -> bytes:
+    """The form's image bytes, after refusing fields other than ``fields``."""
+    unknown = set(form.keys()) - set(fields)
+    if unknown:
+        raise InvalidInput(f"unknown form field(s): {', '.join(sorted(unknown))}")
+    image = form_value(form, "image")
+    if image is None:
+        raise InvalidImage("missing form field 'image' (PNG or JPEG file)")
+    return await file_bytes(image, "image", settings, InvalidImage)
+
+
+async def read_json(request: Request, model: type[JsonBody]) -> JsonBody:
+    """The body parsed as JSON and validated by ``model``; 422 with a readable message otherwise."""
+    raw = await request.body()
+    try:
+        document = json.loads(raw)
+    except json.JSONDecodeError as exc:
+        raise InvalidInput(f"request body is not valid JSON: {exc.msg} at {exc.pos}") from None
+    except (ValueError, RecursionError) as exc:  # not UTF-8/16/32, an integer over 4,300 digits, deep nesting
+        raise InvalidInput(f"request body is not valid JSON: {str(exc)[:200]}") from None
+    try:
+        return model.model_validate(document)
+    except ValidationError as exc:
+        raise InvalidInput(validation_message(exc.errors())) from None
+
+
+async def read_pose_request(request: Request, settings: Settings) -> PoseRequest:
+    if body_kind(request) == "form":
         form = await request.form(max_files=FORM_MAX_FILES, max_fields=FORM_MAX_FIELDS,
                                   max_part_size=FORM_MAX_PART_BYTES)
         try:
-            unknown = set(form.keys()) - set(FORM_FIELDS)
-            if unknown:
-                raise InvalidInput(f"unknown form field(s): {', '.join(sorted(unknown))}")
-            image = _single(form, "image")
-            if image is None:
-                raise InvalidImage("missing form field 'image' (PNG or JPEG file)")
-            image_bytes = await _file_bytes(image, "image", settings, InvalidImage)
-            mask = _single(form, "mask")
-            mask_bytes = None if mask is None else await _file_bytes(mask, "mask", settings, InvalidMask)
-            return PoseRequest(image_bytes=image_bytes, bbox=_single(form, "bbox"), K=_single(form, "K"),
+            image_bytes = await form_image(form, FORM_FIELDS, settings)
+            mask = form_value(form, "mask")
+            mask_bytes = None if mask is None else await file_bytes(mask, "mask", settings, InvalidMask)
+            return PoseRequest(image_bytes=image_bytes, bbox=form_value(form, "bbox"), K=form_value(form, "K"),
                                mask_bytes=mask_bytes, object_ids=inputs.parse_object_ids(form.getlist("object_ids")),
-                               top_k=inputs.parse_top_k(_single(form, "top_k")),
-                               min_confidence=inputs.parse_min_confidence(_single(form, "min_confidence")),
-                               box_search=inputs.parse_box_search(_single(form, "box_search")),
-                               refine=inputs.parse_flag(_single(form, "refine"), "refine"))
+                               top_k=inputs.parse_top_k(form_value(form, "top_k")),
+                               min_confidence=inputs.parse_min_confidence(form_value(form, "min_confidence")),
+                               box_search=inputs.parse_box_search(form_value(form, "box_search")),
+                               refine=inputs.parse_flag(form_value(form, "refine"), "refine"))
         finally:
             await form.close()
-    if content_type == "application/json" or content_type.endswith("+json"):
-        raw = await request.body()
-        try:
-            document = json.loads(raw)
-        except json.JSONDecodeError as exc:
-            raise InvalidInput(f"request body is not valid JSON: {exc.msg} at {exc.pos}") from None
-        except (ValueError, RecursionError) as exc:  # not UTF-8/16/32, an integer over 4,300 digits, deep nesting
-            raise InvalidInput(f"request body is not valid JSON: {str(exc)[:200]}") from None
-        try:
-            body = PoseJsonRequest.model_validate(document)
-        except ValidationError as exc:
-            raise InvalidInput(validation_message(exc.errors())) from None
-        return PoseRequest(
-            image_bytes=_b64(body.image_base64, "image_base64", settings, InvalidImage),
-            bbox=body.bbox, K=body.K,
-            mask_bytes=None if body.mask_base64 is None else _b64(body.mask_base64, "mask_base64", settings,
-                                                                  InvalidMask),
-            object_ids=inputs.parse_object_ids(body.object_ids), top_k=body.top_k,
-            min_confidence=body.min_confidence, box_search=body.box_search, refine=body.refine)
-    raise UnsupportedMediaType(
-        f"Content-Type must be multipart/form-data or application/json, got {content_type or '(none)'!r}")
+    body = await read_json(request, PoseJsonRequest)
+    return PoseRequest(
+        image_bytes=base64_bytes(body.image_base64, "image_base64", settings, InvalidImage),
+        bbox=body.bbox, K=body.K,
+        mask_bytes=None if body.mask_base64 is None else base64_bytes(body.mask_base64, "mask_base64", settings,
+                                                                      InvalidMask),
+        object_ids=inputs.parse_object_ids(body.object_ids), top_k=body.top_k,
+        min_confidence=body.min_confidence, box_search=body.box_search, refine=body.refine)
 
 
 def validation_message(errors: Sequence[Any]) -> str:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from model_export import calibrate
-from model_export.calibrate import Samples, fit_calibrator, fit_logistic, held_out_probabilities
+from model_export.calibrate import Samples, fit_calibrator, held_out_probabilities
 from model_export.evaluate import background_box
 from model_export.metrics import (
     auroc,
@@ -20,6 +20,7 @@ from model_export.metrics import (
     reliability_bins,
     risk_coverage,
 )
+from service.engine.logistic import fit_logistic
 from service.engine.pose.confidence import EVIDENCE
 
 

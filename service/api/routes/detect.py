@@ -2,26 +2,20 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from fastapi import APIRouter, Request
 
 from service.api.deps import ApiKeyDep, PosesDep
 from service.api.detect_request import DETECT_REQUEST_BODY, read_detect_request
 from service.api.pose_response import pose_candidate
-from service.api.routes.pose import discard_body
-from service.schemas import MALFORMED_BODY, Detection, DetectResponse, ErrorResponse, ModelInfo
+from service.api.routes.pose import discard_body, image_route_errors
+from service.schemas import Detection, DetectResponse, ModelInfo
 from service.usecases.pose import DetectAnswer
 
 router = APIRouter(tags=["pose"])
 
-_ERRORS: dict[int | str, dict[str, Any]] = {code: {"model": ErrorResponse}
-                                           for code in (401, 403, 404, 409, 413, 415, 422, 503)}
-_ERRORS[400] = MALFORMED_BODY
-_ERRORS[422] = {"model": ErrorResponse,
-                "description": "invalid fields, or what the schema cannot say: an image that does not decode, K not a "
-                               "pinhole matrix, min_confidence above 0 for a model without a detection calibration"}
+_ERRORS = image_route_errors("invalid fields, or what the schema cannot say: an image that does not decode, K not "
+                             "a pinhole matrix, min_confidence above 0 for a model without a detection calibration")
 
 
 @router.post("/detect", response_model=DetectResponse, dependencies=[ApiKeyDep], responses=_ERRORS,

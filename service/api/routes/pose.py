@@ -13,15 +13,21 @@ from service.schemas import MALFORMED_BODY, ErrorResponse, PoseResponse
 
 router = APIRouter(tags=["pose"])
 
-_ERRORS: dict[int | str, dict[str, Any]] = {code: {"model": ErrorResponse}
-                                           for code in (401, 403, 404, 409, 413, 415, 422, 503)}
-_ERRORS[400] = MALFORMED_BODY
-_ERRORS[401] = {"model": ErrorResponse, "description": "an API key is configured and X-API-Key is missing"}
-_ERRORS[403] = {"model": ErrorResponse, "description": "an API key is configured and X-API-Key is wrong"}
-_ERRORS[422] = {"model": ErrorResponse,
-                "description": "invalid fields, or what the schema cannot say: an image that does not decode (or a "
-                               "mask of another size), a box that misses the image or dwarfs it, K not a pinhole "
-                               "matrix"}
+def image_route_errors(unprocessable: str) -> dict[int | str, dict[str, Any]]:
+    """The error answers of a route that takes an image (/pose, /detect); ``unprocessable`` says what its 422s
+    are beyond the schema."""
+    errors: dict[int | str, dict[str, Any]] = {code: {"model": ErrorResponse}
+                                               for code in (401, 403, 404, 409, 413, 415, 422, 503)}
+    errors[400] = MALFORMED_BODY
+    errors[401] = {"model": ErrorResponse, "description": "an API key is configured and X-API-Key is missing"}
+    errors[403] = {"model": ErrorResponse, "description": "an API key is configured and X-API-Key is wrong"}
+    errors[422] = {"model": ErrorResponse, "description": unprocessable}
+    return errors
+
+
+_ERRORS = image_route_errors("invalid fields, or what the schema cannot say: an image that does not decode (or a "
+                             "mask of another size), a box that misses the image or dwarfs it, K not a pinhole "
+                             "matrix")
 
 
 # X-API-Key is checked only when Settings.api_key is set; the empty requirement says that a request without

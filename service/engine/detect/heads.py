@@ -16,6 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from service.engine.logistic import fit_standardised
+
 logger = logging.getLogger(__name__)
 
 BACKGROUND_FILE = "detector_background.npy"  # (N, D) int8 unit rows × 127, in the model's folder
@@ -31,23 +33,6 @@ def unit_rows(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, np.float32)
     norms = np.linalg.norm(x, axis=-1, keepdims=True)
     return x / np.where(norms > 0, norms, 1.0)
-
-
-def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = L2, iterations: int = 50) -> tuple[np.ndarray, float]:
-    """Ridge-penalised logistic regression by Newton's method: (weights, bias) for standardised ``x``."""
-    n, d = x.shape
-    design = np.hstack([x, np.ones((n, 1))])
-    theta = np.zeros(d + 1)
-    penalty = np.diag([l2 * n] * d + [0.0])  # the bias is not penalised
-    for _ in range(iterations):
-        p = 1.0 / (1.0 + np.exp(-(design @ theta)))
-        gradient = design.T @ (p - y) + penalty @ theta
-        hessian = (design * (p * (1 - p))[:, None]).T @ design + penalty + 1e-9 * np.eye(d + 1)
-        step = np.linalg.solve(hessian, gradient)
-        theta -= step
-        if np.abs(step).max() < 1e-8:
-            break
-    return theta[:d], float(theta[d])
 
 
 @dataclass(frozen=True)
@@ -69,9 +54,7 @@ def fit_cell_head(positives: np.ndarray, negatives: np.ndarray, l2: float = L2) 
         raise ValueError("a cell head needs positive and negative cells")
     x = np.concatenate([positives, negatives]).astype(np.float64)
     y = np.r_[np.ones(len(positives)), np.zeros(len(negatives))]
-    mean, scale = x.mean(axis=0), x.std(axis=0)
-    scale = np.where(scale > 1e-9, scale, 1.0)
-    weights, bias = fit_logistic((x - mean) / scale, y, l2)
+    mean, scale, weights, bias = fit_standardised(x, y, l2)
     return CellHead((weights / scale).astype(np.float32), float(bias - (mean / scale) @ weights))
 
 
