@@ -41,6 +41,7 @@ from service.engine.detect.heads import (
     fit_cell_head,
     procedural_backgrounds,
     sample_rows,
+    stack_heads,
 )
 from service.engine.pose.candidate import Candidate
 from service.errors import InvalidInput, ObjectNotFound
@@ -158,18 +159,22 @@ class Detector:
     def propose(self, engine, image: np.ndarray, heads: dict[str, CellHead]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Per object, its proposals' boxes (P, 4) in ``image``'s pixels and their scores (P,), best first."""
         model, s = engine.model, self.config
+        if not heads:
+            return {}
         shrink = min(1.0, s.max_side / max(image.shape[:2]))
         searched = image if shrink == 1.0 else _resized(image, shrink)
         boxes: dict[str, list[np.ndarray]] = {o: [] for o in heads}
         scores: dict[str, list[np.ndarray]] = {o: [] for o in heads}
+        stacked = stack_heads(list(heads.values()))
         for side in s.object_sides:
             scale = frame_scale(side, model.input_size, model.grid[0], s.crop_margin, s.window_share)
             tiles, rows, cols = tile_frame(searched, scale.factor, model.input_size)
             cells = stitch(model.embed(tiles), rows, cols)
-            for object_id, head in heads.items():
-                means = window_means(head.probability(cells), scale.window_cells)
-                boxes[object_id].append(window_boxes(means.shape, scale) / shrink)
-                scores[object_id].append(means.ravel())
+            means = window_means(stacked.probability(cells), scale.window_cells)  # every object's, one product
+            windows = window_boxes(means.shape[:2], scale) / shrink
+            for channel, object_id in enumerate(heads):
+                boxes[object_id].append(windows)
+                scores[object_id].append(means[..., channel].ravel())
         out = {}
         for object_id in heads:
             object_boxes, object_scores = np.concatenate(boxes[object_id]), np.concatenate(scores[object_id])

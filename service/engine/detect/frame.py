@@ -55,12 +55,14 @@ def stitch(grids: np.ndarray, rows: int, cols: int) -> np.ndarray:
 
 
 def window_means(values: np.ndarray, window: int) -> np.ndarray:
-    """(H, W) cell values → (H − window + 1, W − window + 1) means over every ``window`` × ``window`` block
-    (top-left corner indexed), from one integral image; empty where the map is smaller than the window."""
-    height, width = values.shape
+    """(H, W) or (H, W, C) cell values → (H − window + 1, W − window + 1[, C]) means over every ``window`` ×
+    ``window`` block (top-left corner indexed), channel by channel, from one integral image; empty where the map
+    is smaller than the window."""
+    height, width = values.shape[:2]
     if height < window or width < window:
-        return np.zeros((0, 0), np.float64)
-    integral = cv2.integral(np.ascontiguousarray(values, dtype=np.float64))
+        return np.zeros((0, 0) + values.shape[2:], np.float64)
+    integral = np.zeros((height + 1, width + 1) + values.shape[2:], np.float64)
+    integral[1:, 1:] = np.cumsum(np.cumsum(values, axis=0, dtype=np.float64), axis=1)
     return (integral[window:, window:] - integral[:-window, window:] - integral[window:, :-window]
             + integral[:-window, :-window]) / (window * window)
 

@@ -37,14 +37,22 @@ def unit_rows(x: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class CellHead:
-    """P(object) = sigmoid(cell · weights + bias) for unit descriptor cells."""
+    """P(object) = sigmoid(cell · weights + bias) for unit descriptor cells; ``weights`` (D,) and a float bias,
+    or (D, K) and (K,) for K heads stacked (``stack_heads``)."""
 
     weights: np.ndarray
-    bias: float
+    bias: float | np.ndarray
 
     def probability(self, cells: np.ndarray) -> np.ndarray:
-        """(..., D) unit cells → (...) probabilities."""
+        """(..., D) unit cells → (...) probabilities, (..., K) for K stacked heads."""
         return 1.0 / (1.0 + np.exp(-(cells @ self.weights + self.bias)))
+
+
+def stack_heads(heads: list[CellHead]) -> CellHead:
+    """Several heads as one whose probability has a last axis of one channel per head (one matrix product)."""
+    dim = heads[0].weights.shape[0] if heads else 0
+    weights = np.stack([h.weights for h in heads], axis=1) if heads else np.zeros((dim, 0), np.float32)
+    return CellHead(weights, np.array([h.bias for h in heads], np.float32))
 
 
 def fit_cell_head(positives: np.ndarray, negatives: np.ndarray, l2: float = L2) -> CellHead:

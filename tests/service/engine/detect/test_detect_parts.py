@@ -9,7 +9,14 @@ import pytest
 from service.engine.detect.boxes import box_iou, clip_box, nms
 from service.engine.detect.confidence import DETECTION_EVIDENCE, DetectionCalibrator
 from service.engine.detect.frame import frame_scale, stitch, tile_frame, window_boxes, window_means
-from service.engine.detect.heads import fit_cell_head, procedural_backgrounds, sample_rows, unit_rows
+from service.engine.detect.heads import (
+    CellHead,
+    fit_cell_head,
+    procedural_backgrounds,
+    sample_rows,
+    stack_heads,
+    unit_rows,
+)
 
 
 def test_box_iou_by_hand():
@@ -103,3 +110,14 @@ def test_the_detection_calibration_round_trips_through_the_manifest_and_refuses_
         DetectionCalibrator.from_manifest({**calibrator.to_manifest(), "features": ["proposal"]})
     with pytest.raises(ValueError):
         DetectionCalibrator(np.zeros(n), np.zeros(n), np.zeros(n), 0.0)  # a scale must be positive
+
+
+def test_stacked_heads_and_channel_means_equal_one_head_at_a_time():
+    rng = np.random.default_rng(4)
+    heads = [CellHead(rng.normal(size=8).astype(np.float32), float(rng.normal())) for _ in range(3)]
+    cells = unit_rows(rng.normal(size=(7, 9, 8)))
+    together = stack_heads(heads).probability(cells)
+    assert together.shape == (7, 9, 3)
+    for k, head in enumerate(heads):
+        assert np.allclose(together[..., k], head.probability(cells), atol=1e-6)
+        assert np.allclose(window_means(together, 3)[..., k], window_means(head.probability(cells), 3))
